@@ -1,0 +1,42 @@
+"""Addressing schemes: how a node id turns a DBC message id into a wire id.
+
+One DBC describes a device type once; addressing lets it serve any number of
+devices at different node ids without copying it.
+"""
+
+from __future__ import annotations
+
+from canplug.errors import ConfigError
+from canplug.spec import AddressingSpec
+
+__all__ = ["wire_id", "is_shared", "MAX_STANDARD_ID", "MAX_EXTENDED_ID"]
+
+MAX_STANDARD_ID = 0x7FF
+MAX_EXTENDED_ID = 0x1FFF_FFFF
+
+
+def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) -> int:
+    """Return the wire id of DBC message ``dbc_id`` for ``node_id`` under ``spec``.
+
+    Raises :class:`ConfigError` when the result does not fit the id width.
+    """
+    if spec.scheme == "offset":
+        result = (dbc_id if spec.base is None else spec.base) + node_id
+    elif spec.scheme == "shift":
+        assert spec.shift is not None  # guaranteed by AddressingSpec
+        result = (node_id << spec.shift) | dbc_id
+    else:  # fixed and payload: one wire id for every device of the type
+        result = dbc_id if spec.wire_id is None else spec.wire_id
+    limit = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
+    if result > limit:
+        width = "29" if extended else "11"
+        raise ConfigError(
+            f"addressing {spec.scheme!r}: node id {node_id} gives wire id 0x{result:X}, "
+            f"expected at most 0x{limit:X} for a {width}-bit id"
+        )
+    return result
+
+
+def is_shared(spec: AddressingSpec) -> bool:
+    """Whether all devices of a type receive on one wire id (routed by payload)."""
+    return spec.scheme == "payload"

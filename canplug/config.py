@@ -1,0 +1,195 @@
+"""Load a YAML configuration (``yaml.safe_load``) into a :class:`SystemSpec`.
+
+Every error becomes one :class:`ConfigError` that names the file, the line,
+the key path (``devices[2].node_id``), what was expected and what was found.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ValidationError
+from pydantic_core import ErrorDetails
+
+from canplug.clock import Clock
+from canplug.errors import ConfigError
+from canplug.spec import DeviceType
+from canplug.sysspec import LocatedValueError, SystemSpec
+from canplug.system import BusFactory, CanSystem
+
+__all__ = ["load_config", "load_config_text", "validate_system", "format_key_path"]
+
+Loc = tuple[str | int, ...]
+
+
+def format_key_path(loc: Loc) -> str:
+    """``("devices", 2, "node_id")`` -> ``devices[2].node_id``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def load_config(path: str | Path) -> SystemSpec:
+    """Read and validate the configuration file at ``path``."""
+    file = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise ConfigError("expected a configuration file, found nothing at this path", file=file) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read the file: {exc.strerror}", file=file) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(f"expected UTF-8 text, found byte 0x{raw[exc.start]:02x}",
+                          file=file, line=line) from None
+    return load_config_text(text, file=file)
+
+
+def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
+    """Validate configuration ``text``; ``file`` is only used in messages."""
+    try:
+        tree = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        problem = exc.problem or exc.context or "invalid YAML"
+        raise ConfigError(f"YAML syntax error: {problem}", file=file,
+                          line=mark.line + 1 if mark is not None else None) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"YAML error: {exc}", file=file) from None
+    if data is None:
+        raise ConfigError("expected a mapping with at least 'devices', found an empty file", file=file)
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a mapping at the top level, found {type(data).__name__}",
+                          file=file, line=1)
+    try:
+        return SystemSpec.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        first = errors[0]
+        message, loc = _describe(first)
+        if len(errors) > 1:
+            message += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
+        path, line = _locate(tree, loc, missing=first["type"] == "missing")
+        raise ConfigError(message, file=file, line=line, key_path=format_key_path(path)) from None
+
+
+def validate_system(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
+                    file: str | None = None, text: str | None = None,
+                    clock: Clock | None = None, bus_factory: BusFactory | None = None) -> CanSystem:
+    """Build an (unconfigured) :class:`CanSystem`: the checks that need the
+    device types. Errors are located in ``file`` when its ``text`` is given."""
+    try:
+        return CanSystem(spec, device_types, clock=clock, bus_factory=bus_factory)
+    except ConfigError as exc:
+        if exc.file is not None or file is None:
+            raise
+        line = None
+        if exc.key_path and text is not None:
+            tree = yaml.compose(text, Loader=yaml.SafeLoader)
+            _, line = _locate(tree, _parse_key_path(exc.key_path), missing=False)
+        raise exc.located(file=file, line=line) from None
+
+
+def _parse_key_path(path: str) -> Loc:
+    loc: list[str | int] = []
+    for part in path.replace("[", ".[").split("."):
+        if not part:
+            continue
+        loc.append(int(part[1:-1]) if part.startswith("[") else part)
+    return tuple(loc)
+
+
+def _describe(error: ErrorDetails) -> tuple[str, Loc]:
+    kind = error["type"]
+    loc: Loc = tuple(error["loc"])
+    found = error.get("input")
+    if kind == "missing":
+        return f"missing required key {loc[-1]!r}", loc
+    if kind == "extra_forbidden":
+        allowed = _allowed_keys(loc[:-1])
+        hint = f"; expected one of {allowed}" if allowed else ""
+        return f"unknown key {loc[-1]!r}{hint}", loc
+    ctx = error.get("ctx") or {}
+    cause = ctx.get("error")
+    if isinstance(cause, LocatedValueError):
+        return str(cause), cause.loc
+    msg = error["msg"]
+    if msg.startswith("Value error, "):
+        return msg[len("Value error, "):], loc
+    if msg.startswith("Input should be "):
+        return f"expected {msg[len('Input should be '):]}, found {found!r}", loc
+    return f"{msg}, found {found!r}", loc
+
+
+def _allowed_keys(loc: Loc) -> list[str]:
+    """Field names of the model at ``loc`` inside :class:`SystemSpec`."""
+    current: Any = SystemSpec
+    for part in loc:
+        current = _step(current, part)
+        if current is None:
+            return []
+    model = _as_model(current)
+    return sorted(model.model_fields) if model is not None else []
+
+
+def _as_model(annotation: Any) -> type[BaseModel] | None:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            model = _as_model(arg)
+            if model is not None:
+                return model
+    return None
+
+
+def _step(annotation: Any, part: str | int) -> Any:
+    model = _as_model(annotation)
+    if model is not None:
+        field = model.model_fields.get(str(part))
+        return None if field is None else field.annotation
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (list, tuple) and args:
+        return args[0]
+    if origin is dict and len(args) == 2:
+        return args[1]
+    return None
+
+
+def _locate(tree: yaml.Node | None, loc: Loc, *, missing: bool) -> tuple[Loc, int | None]:
+    """Follow ``loc`` through the composed YAML; return the part of it that
+    exists in the file (plus a missing key's name) and the line it is on."""
+    node = tree
+    found: list[str | int] = []
+    line = tree.start_mark.line + 1 if tree is not None else None
+    for part in loc:
+        child: yaml.Node | None = None
+        key_line: int | None = None
+        if isinstance(node, yaml.MappingNode):
+            for key_node, value_node in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.value == str(part):
+                    child, key_line = value_node, key_node.start_mark.line + 1
+                    break
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+            child = node.value[part]
+            key_line = child.start_mark.line + 1
+        if child is None:
+            if missing and part == loc[-1]:
+                found.append(part)
+            break
+        found.append(part)
+        node, line = child, key_line
+    return tuple(found), line

@@ -1,0 +1,29 @@
+"""The hooks a canplug plugin may implement.
+
+A plugin is a module (or object) registered under the ``canplug`` entry-point
+group. Its hooks are called once, when plugins load, with keyword arguments;
+none is ever called per frame.
+"""
+
+from __future__ import annotations
+
+import pluggy
+
+from canplug.spec import DeviceType
+
+__all__ = ["PROJECT_NAME", "hookspec", "hookimpl", "canplug_device_types"]
+
+PROJECT_NAME = "canplug"
+hookspec = pluggy.HookspecMarker(PROJECT_NAME)
+hookimpl = pluggy.HookimplMarker(PROJECT_NAME)
+
+
+@hookspec
+def canplug_device_types() -> list[DeviceType]:  # type: ignore[empty-body]
+    """Return the device types this plugin provides.
+
+    Shall return a list (possibly empty) of :class:`canplug.DeviceType`
+    instances, each with a name unique across all installed plugins. It is
+    called once at load; a plugin that raises, or returns anything else, is
+    reported by name and skipped, and the other plugins still load.
+    """

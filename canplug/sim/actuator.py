@@ -1,0 +1,149 @@
+"""A simulated command-response actuator (sim model ``"actuator"``).
+
+It speaks the device type's own protocol, through the same compiled codecs and
+wire ids as the host side, and models a rigid joint: the command's PD law plus
+feed-forward torque, clamped to the torque range, drives
+``inertia * acceleration = torque - damping * velocity``, integrated with
+semi-implicit Euler in steps of at most 0.25 ms. Temperature rises with
+torque squared and relaxes to ambient.
+
+Contract with the device type: command interfaces named ``position``,
+``velocity``, ``kp``, ``kd``, ``effort``; state interfaces among
+``position``, ``velocity``, ``effort``, ``temperature``, ``error_code``;
+special frames ``enter_motor_mode``, ``exit_motor_mode``, ``set_zero``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+
+from canplug.device import Device
+from canplug.errors import ConfigError
+from canplug.sysspec import SimSpec
+
+__all__ = ["ActuatorPhysics", "SimActuator", "REQUIRED_COMMANDS"]
+
+REQUIRED_COMMANDS = ("position", "velocity", "kp", "kd", "effort")
+_MAX_STEP_S = 0.25e-3
+_HEATING = 0.02  # K/s per (N m)^2
+_COOLING_S = 60.0  # thermal time constant
+
+
+@dataclass
+class ActuatorPhysics:
+    """State and parameters of the simulated joint."""
+
+    inertia: float
+    damping: float
+    torque_limit: float
+    ambient_c: float
+    position: float = 0.0
+    velocity: float = 0.0
+    torque: float = 0.0
+    temperature_c: float = 25.0
+
+    def advance(self, dt: float, command: dict[str, float] | None, enabled: bool) -> None:
+        """Integrate ``dt`` seconds under ``command`` (zero-order hold)."""
+        if dt <= 0:
+            return
+        steps = max(1, math.ceil(dt / _MAX_STEP_S))
+        h = dt / steps
+        limit = self.torque_limit
+        for _ in range(steps):
+            if enabled and command is not None:
+                tau = (command["kp"] * (command["position"] - self.position)
+                       + command["kd"] * (command["velocity"] - self.velocity)
+                       + command["effort"])
+                tau = -limit if tau < -limit else limit if tau > limit else tau
+            else:
+                tau = 0.0
+            self.velocity += (tau - self.damping * self.velocity) / self.inertia * h
+            self.position += self.velocity * h
+            self.torque = tau
+        self.temperature_c += (_HEATING * self.torque**2
+                               - (self.temperature_c - self.ambient_c) / _COOLING_S) * dt
+
+
+class SimActuator:
+    """One simulated actuator, answering every frame on its command wire id."""
+
+    def __init__(self, device: Device, sim: SimSpec) -> None:
+        command = device.command_route
+        feedback = device.feedback_route
+        if command is None or feedback is None:
+            raise ConfigError(f"device {device.name!r}: the actuator simulator needs command "
+                              "and feedback messages")
+        missing = [n for n in REQUIRED_COMMANDS if n not in device.command_specs]
+        if missing:
+            raise ConfigError(f"device {device.name!r}: the actuator simulator needs command "
+                              f"interfaces {list(REQUIRED_COMMANDS)}, missing {missing}")
+        self.name = device.name
+        self.node_id = device.node_id
+        self.wire_id = command.wire_id
+        self.extended = command.extended
+        self._command = command
+        self._feedback = feedback
+        self._command_signals = {n: s.signal for n, s in device.command_specs.items()}
+        self._state_signals = {n: s.signal for n, s in device.state_specs.items()}
+        spec = device.device_type.spec
+        self._specials = {spec.special_payload(n): n for n in spec.special_frames}
+        torque_signal = command.codec.signals[self._command_signals["effort"]]
+        self.physics = ActuatorPhysics(
+            inertia=sim.inertia, damping=sim.damping,
+            torque_limit=max(abs(torque_signal.minimum), abs(torque_signal.maximum)),
+            ambient_c=sim.ambient_temperature_c, position=sim.initial_position,
+            temperature_c=sim.ambient_temperature_c,
+        )
+        self.short_reply = sim.short_reply
+        self.enabled = False
+        self.zero_offset = 0.0
+        self.command: dict[str, float] | None = None
+        self.commands_received = 0
+        self.replies_sent = 0
+        self._last_ns: int | None = None
+
+    def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
+        """Apply one received frame at ``now_ns`` and return the reply."""
+        if self._last_ns is not None:
+            self.physics.advance((now_ns - self._last_ns) / 1e9, self.command, self.enabled)
+        self._last_ns = now_ns
+        data = bytes(msg.data)
+        special = self._specials.get(data)
+        if special == "enter_motor_mode":
+            self.enabled = True
+        elif special == "exit_motor_mode":
+            self.enabled = False
+            self.command = None
+        elif special == "set_zero":
+            self.zero_offset = self.physics.position
+        elif special is None:
+            if len(data) != self._command.codec.length:
+                return None  # firmware ignores frames of the wrong length
+            signals = self._command.codec.decode(data)
+            self.command = {n: signals[s] for n, s in self._command_signals.items()}
+            self.command["position"] += self.zero_offset
+            self.commands_received += 1
+        return self.reply()
+
+    def reply(self) -> can.Message:
+        """The feedback frame for the current state."""
+        p = self.physics
+        quantities = {
+            "position": p.position - self.zero_offset,
+            "velocity": p.velocity,
+            "effort": p.torque,
+            "temperature": round(p.temperature_c),
+            "error_code": 0.0,
+        }
+        signals = {self._state_signals[n]: v for n, v in quantities.items() if n in self._state_signals}
+        if self._feedback.node_signal is not None:
+            signals[self._feedback.node_signal] = float(self.node_id)
+        data, _ = self._feedback.codec.encode(signals)
+        if self.short_reply:
+            data = data[:6]
+        self.replies_sent += 1
+        return can.Message(arbitration_id=self._feedback.wire_id,
+                           is_extended_id=self._feedback.extended, data=data)

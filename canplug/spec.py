@@ -1,0 +1,230 @@
+"""Declarative models of a device type: what a plugin says about a device.
+
+A device type names its DBC, its I/O pattern, which DBC message plays which
+role, how a node id turns DBC ids into wire ids, which signal backs which
+state or command interface, raw special frames, and default policies. The
+Python class :class:`DeviceType` carries such a spec and the small conversion
+methods a plugin may override for what a DBC cannot say.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "Pattern",
+    "Role",
+    "Scope",
+    "AddressingSpec",
+    "MessageSpec",
+    "InterfaceSpec",
+    "SignalRange",
+    "PolicySpec",
+    "DeviceTypeSpec",
+    "DeviceType",
+]
+
+Pattern = Literal["broadcast", "query_response", "command_response"]
+"""How a device talks: see the glossary of DESIGN.md."""
+
+Role = Literal["command", "feedback"]
+"""What a DBC message is for a device type."""
+
+Scope = Literal["joint", "device"]
+"""Whether an interface is named ``<joint>/x`` or ``<device>/x``."""
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_HEX = re.compile(r"^([0-9A-Fa-f]{2}){0,64}$")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AddressingSpec(_Strict):
+    """How a node id maps a DBC message id to the id on the wire.
+
+    - ``fixed``: wire id = ``wire_id`` if given, else the DBC id; every device
+      of the type shares it, so it only suits single-instance messages.
+    - ``offset``: wire id = (``base`` if given, else the DBC id) + node id.
+    - ``shift``: wire id = (node id << ``shift``) | DBC id (ODrive style; with
+      shift 5, node 3 and DBC id 0x0C give 0x6C).
+    - ``payload``: wire id = ``wire_id`` if given, else the DBC id, shared by all
+      devices; the node id is the value of the DBC signal named ``signal``.
+    """
+
+    scheme: Literal["fixed", "offset", "shift", "payload"]
+    shift: int | None = Field(default=None, ge=1, le=28)
+    base: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
+    wire_id: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
+    signal: str | None = None
+
+    @model_validator(mode="after")
+    def _check_params(self) -> AddressingSpec:
+        if self.scheme == "payload" and not self.signal:
+            raise ValueError("scheme 'payload' needs 'signal': the DBC signal holding the node id")
+        if self.scheme != "payload" and self.signal is not None:
+            raise ValueError(f"'signal' is only for scheme 'payload', not {self.scheme!r}")
+        if self.scheme == "offset" and self.wire_id is not None:
+            raise ValueError("scheme 'offset' takes 'base', not 'wire_id'")
+        if self.scheme != "offset" and self.base is not None:
+            raise ValueError(f"'base' is only for scheme 'offset', not {self.scheme!r}")
+        if (self.scheme == "shift") != (self.shift is not None):
+            raise ValueError("scheme 'shift' needs 'shift' (bits), and only it takes one")
+        if self.scheme == "shift" and self.wire_id is not None:
+            raise ValueError("scheme 'shift' takes 'shift', not 'wire_id'")
+        return self
+
+
+class MessageSpec(_Strict):
+    """A DBC message playing a role for a device type, and its addressing."""
+
+    message: str
+    addressing: AddressingSpec
+
+
+class InterfaceSpec(_Strict):
+    """A state or command interface backed by one DBC signal.
+
+    ``default`` applies to command interfaces: the value used while the
+    controller never set the interface. ``None`` makes the interface required:
+    until it is set, the device sends no command frame. ``optional`` applies to
+    state interfaces: the signal may be missing from short frames (some
+    firmware omits trailing bytes); the previous value is kept then.
+    """
+
+    signal: str
+    scope: Scope = "joint"
+    default: float | None = None
+    optional: bool = False
+
+
+class SignalRange(_Strict):
+    """A linear map of a signal over its whole raw range: raw 0 is ``minimum``,
+    raw ``2**n - 1`` is ``maximum`` (the MIT-protocol convention)."""
+
+    minimum: float
+    maximum: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SignalRange:
+        if not self.maximum > self.minimum:
+            raise ValueError(
+                f"expected maximum > minimum, got minimum={self.minimum}, maximum={self.maximum}"
+            )
+        return self
+
+
+class PolicySpec(_Strict):
+    """Freshness and transmit defaults of a device type; a device may override."""
+
+    stale_timeout_ms: float = Field(default=20.0, gt=0)
+    lost_timeout_ms: float = Field(default=500.0, gt=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PolicySpec:
+        if self.lost_timeout_ms < self.stale_timeout_ms:
+            raise ValueError(
+                "expected lost_timeout_ms >= stale_timeout_ms, got "
+                f"lost_timeout_ms={self.lost_timeout_ms}, stale_timeout_ms={self.stale_timeout_ms}"
+            )
+        return self
+
+
+class DeviceTypeSpec(_Strict):
+    """The declarative part of a device type.
+
+    ``signal_ranges`` keys are ``"Message.signal"``; they replace the DBC's
+    scale and offset for that signal (e.g. per-model velocity ranges).
+    ``special_frames`` are raw payloads (hex) sent on the command message's wire
+    id; ``on_activate`` / ``on_deactivate`` list the ones the lifecycle sends.
+    ``sim_model`` names the simulator model (``"actuator"``), or ``None``.
+    """
+
+    name: str
+    description: str = ""
+    dbc: Path
+    pattern: Pattern
+    messages: dict[Role, MessageSpec]
+    state_interfaces: dict[str, InterfaceSpec] = Field(default_factory=dict)
+    command_interfaces: dict[str, InterfaceSpec] = Field(default_factory=dict)
+    signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    special_frames: dict[str, str] = Field(default_factory=dict)
+    on_activate: tuple[str, ...] = ()
+    on_deactivate: tuple[str, ...] = ()
+    policy: PolicySpec = PolicySpec()
+    sim_model: str | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _identifier(cls, value: str) -> str:
+        if not _NAME.match(value):
+            raise ValueError(f"expected an identifier ([A-Za-z_][A-Za-z0-9_]*), got {value!r}")
+        return value
+
+    @field_validator("special_frames")
+    @classmethod
+    def _hex_payloads(cls, value: dict[str, str]) -> dict[str, str]:
+        for name, payload in value.items():
+            if not _HEX.match(payload.replace(" ", "")) or len(payload.replace(" ", "")) > 16:
+                raise ValueError(
+                    f"special frame {name!r}: expected up to 8 bytes of hex, got {payload!r}"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DeviceTypeSpec:
+        if self.pattern == "command_response":
+            for role in ("command", "feedback"):
+                if role not in self.messages:
+                    raise ValueError(f"pattern 'command_response' needs a {role!r} message")
+        for key in (*self.on_activate, *self.on_deactivate):
+            if key not in self.special_frames:
+                raise ValueError(
+                    f"lifecycle frame {key!r} is not in special_frames "
+                    f"(known: {sorted(self.special_frames)})"
+                )
+        if self.special_frames and "command" not in self.messages:
+            raise ValueError("special_frames are sent on the command message's id; add a 'command' message")
+        for name in (*self.state_interfaces, *self.command_interfaces):
+            if not _NAME.match(name):
+                raise ValueError(f"interface name: expected an identifier, got {name!r}")
+        return self
+
+    def special_payload(self, name: str) -> bytes:
+        """Return the bytes of special frame ``name``."""
+        return bytes.fromhex(self.special_frames[name].replace(" ", ""))
+
+
+class DeviceType:
+    """A device type: its declarative :class:`DeviceTypeSpec` plus conversions.
+
+    The engine calls the conversion methods with plain dicts of interface
+    values; a plugin overrides them for what a DBC cannot express (gear ratio,
+    joint direction, units). The defaults pass values through unchanged. They
+    run on the hot path, once per frame: keep them cheap and pure.
+    """
+
+    def __init__(self, spec: DeviceTypeSpec) -> None:
+        self.spec = spec
+
+    @property
+    def name(self) -> str:
+        """The device type's name, as configs refer to it."""
+        return self.spec.name
+
+    def convert_command(self, values: Mapping[str, float]) -> Mapping[str, float]:
+        """Map command interface values (joint units) to signal-level units."""
+        return values
+
+    def convert_feedback(self, values: Mapping[str, float]) -> Mapping[str, float]:
+        """Map state interface values decoded from feedback to joint units."""
+        return values
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.spec.name!r})"

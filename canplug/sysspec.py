@@ -1,0 +1,197 @@
+"""Pydantic models of a system configuration: bus, loop, transmit and receive
+settings, devices, the demo controller and the simulator switch.
+
+These are plain data, validated field by field; :mod:`canplug.config` loads
+them from YAML and adds the checks that need the plugin registry.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Literal
+
+import can
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from canplug.spec import SignalRange
+
+__all__ = [
+    "LocatedValueError",
+    "BusSpec",
+    "LoopSpec",
+    "TxSpec",
+    "RxSpec",
+    "PolicyOverride",
+    "SimSpec",
+    "DeviceSpec",
+    "TrajectorySpec",
+    "SystemSpec",
+]
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _identifier(value: str) -> str:
+    if not _NAME.match(value):
+        raise ValueError(f"expected an identifier ([A-Za-z_][A-Za-z0-9_]*), found {value!r}")
+    return value
+
+
+class BusSpec(_Strict):
+    """A CAN bus, opened with python-can: ``interface``, ``channel``, ``bitrate``,
+    plus any other python-can keyword arguments under ``options``."""
+
+    name: str = "can0"
+    interface: str = "virtual"
+    channel: str | int = "canplug"
+    bitrate: int = Field(default=1_000_000, gt=0, le=8_000_000)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("interface")
+    @classmethod
+    def _known_interface(cls, value: str) -> str:
+        if value not in can.interfaces.VALID_INTERFACES:
+            known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+            raise ValueError(f"expected a python-can interface ({known}), found {value!r}")
+        return value
+
+    @field_validator("options")
+    @classmethod
+    def _no_duplicates(cls, value: dict[str, Any]) -> dict[str, Any]:
+        for key in ("interface", "channel", "bitrate"):
+            if key in value:
+                raise ValueError(f"{key!r} belongs beside 'options', not inside it")
+        return value
+
+
+class LoopSpec(_Strict):
+    """The control loop."""
+
+    rate_hz: float = Field(default=1000.0, gt=0, le=100_000)
+
+
+class TxSpec(_Strict):
+    """Transmit settings: pacing between frames of one write, per-frame timeout."""
+
+    inter_frame_delay_us: float = Field(default=0.0, ge=0, le=100_000)
+    frame_timeout_ms: float = Field(default=1.0, gt=0, le=10_000)
+
+
+class RxSpec(_Strict):
+    """Receive settings: how much one ``read()`` may drain."""
+
+    max_frames_per_read: int = Field(default=1000, gt=0)
+    time_budget_us: float = Field(default=500.0, gt=0)
+
+
+class PolicyOverride(_Strict):
+    """Per-device overrides of the device type's policy defaults."""
+
+    stale_timeout_ms: float | None = Field(default=None, gt=0)
+    lost_timeout_ms: float | None = Field(default=None, gt=0)
+
+
+class SimSpec(_Strict):
+    """Parameters of a simulated device (used with ``simulate: true``)."""
+
+    inertia: float = Field(default=0.01, gt=0, description="kg m^2 at the output")
+    damping: float = Field(default=0.05, ge=0, description="N m s / rad")
+    initial_position: float = 0.0
+    ambient_temperature_c: float = 25.0
+    short_reply: bool = Field(default=False, description="send 6-byte replies like some firmware")
+
+
+class DeviceSpec(_Strict):
+    """One device on a bus."""
+
+    name: str
+    type: str
+    node_id: int = Field(ge=0, le=0x1FFF_FFFF)
+    joint: str | None = None
+    policy: PolicyOverride = PolicyOverride()
+    command_defaults: dict[str, float] = Field(default_factory=dict)
+    signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    sim: SimSpec = SimSpec()
+
+    @field_validator("name")
+    @classmethod
+    def _check_name(cls, value: str) -> str:
+        return _identifier(value)
+
+    @property
+    def joint_name(self) -> str:
+        """The joint this device drives; defaults to the device name."""
+        return self.joint if self.joint is not None else self.name
+
+
+class TrajectorySpec(_Strict):
+    """A demo-controller target for one joint: ``hold`` a position or follow
+    ``offset + amplitude * sin(2 pi frequency_hz t + phase)``."""
+
+    kind: Literal["hold", "sine"] = "hold"
+    offset: float = 0.0
+    amplitude: float = 0.0
+    frequency_hz: float = Field(default=0.5, gt=0)
+    phase_deg: float = 0.0
+    kp: float = Field(default=20.0, ge=0)
+    kd: float = Field(default=1.0, ge=0)
+
+
+class SystemSpec(_Strict):
+    """A whole configuration file."""
+
+    bus: BusSpec = BusSpec()
+    loop: LoopSpec = LoopSpec()
+    tx: TxSpec = TxSpec()
+    rx: RxSpec = RxSpec()
+    devices: list[DeviceSpec] = Field(min_length=1)
+    controller: dict[str, TrajectorySpec] = Field(default_factory=dict)
+    simulate: bool = False
+
+    @model_validator(mode="after")
+    def _unique(self) -> SystemSpec:
+        names: dict[str, int] = {}
+        joints: dict[str, str] = {}
+        for index, device in enumerate(self.devices):
+            if device.name in names:
+                raise _located(
+                    f"duplicate device name {device.name!r}: also devices[{names[device.name]}]",
+                    "devices", index, "name",
+                )
+            names[device.name] = index
+            if device.joint_name in joints:
+                raise _located(
+                    f"joint {device.joint_name!r} is driven by both {joints[device.joint_name]!r} "
+                    f"and {device.name!r}; expected one device per joint",
+                    "devices", index, "joint",
+                )
+            joints[device.joint_name] = device.name
+        for joint in self.controller:
+            if joint not in joints:
+                raise _located(
+                    f"expected a joint of a device ({sorted(joints)}), found {joint!r}",
+                    "controller", joint,
+                )
+        if self.simulate and self.bus.interface != "virtual":
+            raise _located(
+                f"simulate: true runs simulated devices on python-can's virtual bus; "
+                f"expected interface 'virtual', found {self.bus.interface!r}",
+                "bus", "interface",
+            )
+        return self
+
+
+class LocatedValueError(ValueError):
+    """A model-level validation error that knows its key path."""
+
+    def __init__(self, message: str, loc: tuple[str | int, ...]) -> None:
+        super().__init__(message)
+        self.loc = loc
+
+
+def _located(message: str, *loc: str | int) -> LocatedValueError:
+    return LocatedValueError(message, loc)

@@ -1,0 +1,372 @@
+"""`CanSystem`: the ros2_control-like hardware interface over CAN.
+
+Lifecycle: ``configure()`` opens the bus and attaches the RX observers,
+``activate()`` sends each device's activation frames (enter motor mode),
+``deactivate()`` its deactivation frames, ``shutdown()`` closes everything.
+Each control cycle calls ``read(time, period)``, then the controller sets
+command interfaces, then ``write(time, period)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+import can
+
+from canplug.bus import CanBus, open_python_can_bus, route_key
+from canplug.clock import Clock, MonotonicClock
+from canplug.device import Device, Health, Route, build_device
+from canplug.errors import ConfigError, FrameError, LifecycleError
+from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
+from canplug.spec import DeviceType
+from canplug.sysspec import BusSpec, SystemSpec
+
+__all__ = ["ReturnType", "LifecycleState", "BusFactory", "CanSystem"]
+
+
+class ReturnType(str, Enum):
+    """Result of ``read()`` / ``write()``, as ros2_control's ``return_type``."""
+
+    OK = "ok"
+    ERROR = "error"
+
+
+class LifecycleState(str, Enum):
+    """Lifecycle states, as ros2_control's hardware components."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FINALIZED = "finalized"
+
+
+BusFactory = Callable[[BusSpec], can.BusABC]
+"""Opens the python-can bus of a :class:`BusSpec` (injectable for tests)."""
+
+
+def _open_bus(spec: BusSpec) -> can.BusABC:
+    return open_python_can_bus(interface=spec.interface, channel=spec.channel,
+                               bitrate=spec.bitrate, options=dict(spec.options))
+
+
+@dataclass(frozen=True, slots=True)
+class _WireUse:
+    device: str
+    message: str
+    index: int
+    share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
+
+
+class CanSystem:
+    """A set of CAN devices behind ``read()`` / ``write()``.
+
+    Construction validates the configuration against the device types (DBC
+    messages and signals, wire-id collisions) without touching a bus, so it is
+    also the check behind ``canplug check``.
+    """
+
+    def __init__(
+        self,
+        spec: SystemSpec,
+        device_types: Mapping[str, DeviceType],
+        *,
+        clock: Clock | None = None,
+        bus_factory: BusFactory | None = None,
+    ) -> None:
+        self.spec = spec
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self._bus_factory = bus_factory if bus_factory is not None else _open_bus
+        self.lifecycle = LifecycleState.UNCONFIGURED
+        self.devices: list[Device] = []
+        for index, dev_spec in enumerate(spec.devices):
+            device_type = device_types.get(dev_spec.type)
+            if device_type is None:
+                raise ConfigError(
+                    f"unknown device type {dev_spec.type!r}; expected one of "
+                    f"{sorted(device_types)} (see `canplug plugins`)",
+                    key_path=f"devices[{index}].type",
+                )
+            try:
+                self.devices.append(build_device(dev_spec, device_type))
+            except ConfigError as exc:
+                raise exc.located(key_path=f"devices[{index}]") from None
+        self._check_wire_ids()
+        self.buses: dict[str, CanBus] = {}
+        self.executors: dict[str, FrameExecutor] = {}
+        self._states: dict[str, float] = {}
+        self._state_bindings: list[tuple[str, dict[str, float], str]] = []
+        self._commands: dict[str, tuple[Device, str]] = {}
+        for device in self.devices:
+            for local, iface in device.state_specs.items():
+                full = device.interface_name(local, iface)
+                self._states[full] = device.state[local]
+                self._state_bindings.append((full, device.state, local))
+            for local, iface in device.command_specs.items():
+                self._commands[device.interface_name(local, iface)] = (device, local)
+        self._tx_delay_ns = round(spec.tx.inter_frame_delay_us * 1e3)
+        self._tx_timeout_ns = round(spec.tx.frame_timeout_ms * 1e6)
+        self._rx_budget_ns = round(spec.rx.time_budget_us * 1e3)
+        self._rx_max = spec.rx.max_frames_per_read
+        self.last_write: ExecuteResult | None = None
+        self.read_errors = 0
+        self.write_errors = 0
+
+    # ---- validation ----------------------------------------------------
+    def _check_wire_ids(self) -> None:
+        uses: dict[int, _WireUse] = {}
+        payload_nodes: dict[tuple[int, str], tuple[int, str]] = {}
+        for index, device in enumerate(self.devices):
+            for route in (device.command_route, device.feedback_route):
+                if route is None:
+                    continue
+                key = route_key(route.wire_id, route.extended)
+                # Payload-routed replies of one DBC message share a wire id by design.
+                shared = ((str(device.device_type.spec.dbc), route.codec.name, route.node_signal)
+                          if route.node_signal is not None else None)
+                use = _WireUse(device.name, route.codec.name, index, shared)
+                other = uses.get(key)
+                if other is None:
+                    uses[key] = use
+                elif shared is None or other.share_key != shared:
+                    raise ConfigError(
+                        f"wire id 0x{route.wire_id:X} collision: device {other.device!r} message "
+                        f"{other.message} and device {device.name!r} message {use.message}; "
+                        "expected every wire id on a bus to belong to one device",
+                        key_path=f"devices[{index}].node_id",
+                    )
+                if route.shared:
+                    node_key = (key, str(device.node_id))
+                    if node_key in payload_nodes:
+                        first_index, first = payload_nodes[node_key]
+                        raise ConfigError(
+                            f"duplicate node id {device.node_id}: devices {first!r} and "
+                            f"{device.name!r} both reply on wire id 0x{route.wire_id:X} "
+                            f"with {route.node_signal}={device.node_id}",
+                            key_path=f"devices[{index}].node_id",
+                        )
+                    payload_nodes[node_key] = (index, device.name)
+
+    # ---- lifecycle -----------------------------------------------------
+    def _require(self, *states: LifecycleState) -> None:
+        if self.lifecycle not in states:
+            names = " or ".join(s.value for s in states)
+            raise LifecycleError(f"expected lifecycle state {names}, found {self.lifecycle.value}")
+
+    def configure(self) -> ReturnType:
+        """Open the bus and attach observers. Raises
+        :class:`~canplug.errors.TransportError` if the bus cannot open."""
+        self._require(LifecycleState.UNCONFIGURED)
+        bus_spec = self.spec.bus
+        bus = CanBus(self._bus_factory(bus_spec), name=bus_spec.name, clock=self.clock)
+        self.buses[bus.name] = bus
+        self.executors[bus.name] = FrameExecutor(bus, self.clock)
+        for route, handler in self._rx_handlers():
+            bus.add_observer(route.wire_id, route.extended, handler)
+        self.lifecycle = LifecycleState.INACTIVE
+        return ReturnType.OK
+
+    def _rx_handlers(self) -> Iterator[tuple[Route, Callable[[can.Message, int], bool]]]:
+        demux: dict[int, tuple[Route, dict[int, Device]]] = {}
+        for device in self.devices:
+            route = device.feedback_route
+            if route is None:
+                continue
+            if not route.shared:
+                yield route, device.on_frame
+                continue
+            key = route_key(route.wire_id, route.extended)
+            demux.setdefault(key, (route, {}))[1][device.node_id] = device
+        for route, by_node in demux.values():
+            yield route, _payload_router(route, by_node)
+
+    def activate(self) -> ReturnType:
+        """Send every device's activation frames; commands flow from now on."""
+        self._require(LifecycleState.INACTIVE)
+        result = self._send_lifecycle("on_activate")
+        self.lifecycle = LifecycleState.ACTIVE
+        return result
+
+    def deactivate(self) -> ReturnType:
+        """Send every device's deactivation frames; ``write()`` sends nothing after."""
+        self._require(LifecycleState.ACTIVE)
+        result = self._send_lifecycle("on_deactivate")
+        self.lifecycle = LifecycleState.INACTIVE
+        return result
+
+    def shutdown(self) -> ReturnType:
+        """Deactivate if active, then close the bus. Safe to call twice."""
+        result = ReturnType.OK
+        if self.lifecycle is LifecycleState.ACTIVE:
+            result = self.deactivate()
+        for bus in self.buses.values():
+            bus.close()
+        self.lifecycle = LifecycleState.FINALIZED
+        return result
+
+    def __enter__(self) -> CanSystem:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.shutdown()
+
+    def _send_lifecycle(self, which: str) -> ReturnType:
+        frames = [
+            device.special_message(name)
+            for device in self.devices
+            for name in getattr(device.device_type.spec, which)
+        ]
+        return self._execute(frames)
+
+    def _execute(self, frames: list[can.Message]) -> ReturnType:
+        if not frames:
+            return ReturnType.OK
+        executor = next(iter(self.executors.values()))
+        plan = WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
+                            frame_timeout_ns=self._tx_timeout_ns)
+        self.last_write = executor.execute(plan)
+        return ReturnType.OK if self.last_write.ok else ReturnType.ERROR
+
+    # ---- cyclic --------------------------------------------------------
+    def read(self, time: float | None = None, period: float | None = None) -> ReturnType:
+        """Drain received frames into the cache and refresh the state interfaces.
+
+        Never blocks. ``time`` and ``period`` (seconds) are accepted for
+        ros2_control parity; freshness uses the system's own monotonic clock.
+        Returns ``ERROR`` when a bus reported a receive failure.
+        """
+        self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
+        ok = True
+        for bus in self.buses.values():
+            bus.poll_rx(self._rx_max, self._rx_budget_ns)
+            ok = ok and bus.healthy
+        states = self._states
+        for full, values, local in self._state_bindings:
+            states[full] = values[local]
+        if not ok:
+            self.read_errors += 1
+        return ReturnType.OK if ok else ReturnType.ERROR
+
+    def write(self, time: float | None = None, period: float | None = None) -> ReturnType:
+        """Encode the staged commands into a plan and send it.
+
+        A device whose commands are unset or not finite sends nothing this cycle.
+        Outside the active state nothing is sent. ``period`` (seconds), when
+        given, bounds the plan: frames not started within it are skipped.
+        """
+        self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
+        if self.lifecycle is not LifecycleState.ACTIVE:
+            return ReturnType.OK
+        frames = [msg for device in self.devices if (msg := device.encode_command()) is not None]
+        if not frames:
+            return ReturnType.OK
+        executor = next(iter(self.executors.values()))
+        deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
+        plan = WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
+                            frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline)
+        self.last_write = executor.execute(plan)
+        if not self.last_write.ok:
+            self.write_errors += 1
+            return ReturnType.ERROR
+        return ReturnType.OK
+
+    # ---- interfaces ----------------------------------------------------
+    @property
+    def state_interface_names(self) -> list[str]:
+        """All state interfaces, ``<joint>/position`` style."""
+        return list(self._states)
+
+    @property
+    def command_interface_names(self) -> list[str]:
+        """All command interfaces, ``<joint>/position`` style."""
+        return list(self._commands)
+
+    def get_state(self, name: str) -> float:
+        """Value of a state interface as of the last ``read()`` (NaN before feedback)."""
+        try:
+            return self._states[name]
+        except KeyError:
+            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}") from None
+
+    def set_command(self, name: str, value: float) -> None:
+        """Set a command interface; NaN clears it (the device then sends nothing)."""
+        try:
+            device, local = self._commands[name]
+        except KeyError:
+            raise KeyError(f"no command interface {name!r}; known: {sorted(self._commands)}") from None
+        device.stage(local, float(value))
+
+    def get_command(self, name: str) -> float:
+        """Current value of a command interface."""
+        device, local = self._commands[name]
+        return device.commands[local]
+
+    def device(self, name: str) -> Device:
+        """The run-time device called ``name``."""
+        for device in self.devices:
+            if device.name == name:
+                return device
+        raise KeyError(f"no device {name!r}")
+
+    # ---- snapshot ------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        """A JSON-ready picture of devices, joints and buses right now."""
+        now = self.clock.now_ns()
+        devices: dict[str, Any] = {}
+        joints: dict[str, dict[str, Any]] = {}
+        buses_ok = all(bus.healthy for bus in self.buses.values())
+        for device in self.devices:
+            age = device.age_ns(now)
+            health = device.health(now)
+            entry: dict[str, Any] = {
+                "type": device.device_type.name,
+                "joint": device.joint,
+                "node_id": device.node_id,
+                "health": health.value,
+                "age_s": None if age is None else age / 1e9,
+                "has_fresh_rx": health is Health.OK,
+                "transport_healthy": buses_ok,
+                "rx": device.rx,
+                "tx": device.tx,
+                "missed": device.missed,
+                "clamped": device.clamped,
+            }
+            joint = joints.setdefault(device.joint, {})
+            for local, iface in device.state_specs.items():
+                value = _json_float(device.state[local])
+                if iface.scope == "joint":
+                    joint[local] = value
+                else:
+                    entry[local] = value
+            for local, iface in device.command_specs.items():
+                if iface.scope == "joint":
+                    joint[f"command_{local}"] = _json_float(device.commands[local])
+            devices[device.name] = entry
+        buses = {
+            name: {**bus.counters.as_dict(), "healthy": bus.healthy, "last_error": bus.last_error}
+            for name, bus in self.buses.items()
+        }
+        return {"lifecycle": self.lifecycle.value, "devices": devices, "joints": joints, "buses": buses}
+
+
+def _json_float(value: float) -> float | None:
+    return None if value != value else value  # NaN is not JSON
+
+
+def _payload_router(route: Route, by_node: dict[int, Device]) -> Callable[[can.Message, int], bool]:
+    codec = route.codec
+    signal = route.node_signal
+    assert signal is not None
+
+    def handle(msg: can.Message, now_ns: int) -> bool:
+        node = codec.extract(msg.data, signal)
+        if node is None:
+            raise FrameError(f"{codec.name}: {len(msg.data)} bytes do not hold {signal!r}")
+        device = by_node.get(int(node))
+        if device is None:
+            return False
+        return device.on_frame(msg, now_ns)
+
+    return handle

@@ -1,0 +1,94 @@
+"""canplug plugin: CubeMars / T-motor AK-series actuators in MIT mode.
+
+Registered through the ``canplug`` entry-point group like any third-party
+plugin. One DBC (``cubemars_ak_mit.dbc``) serves every model; the models
+differ only in their velocity and torque ranges, given as signal ranges.
+"""
+
+from __future__ import annotations
+
+from canplug import (
+    AddressingSpec,
+    DeviceType,
+    DeviceTypeSpec,
+    InterfaceSpec,
+    MessageSpec,
+    PolicySpec,
+    SignalRange,
+    hookimpl,
+)
+from canplug_dbc import dbc_path
+
+__all__ = ["MODELS", "mit_device_type", "canplug_device_types"]
+
+MODELS: dict[str, tuple[float, float]] = {
+    # model: (max |velocity| rad/s, max |torque| N m), AK driver manual
+    "ak80_9": (50.0, 18.0),
+    "ak60_6": (45.0, 15.0),
+    "ak10_9": (50.0, 65.0),
+    "ak70_10": (50.0, 25.0),
+}
+
+_POSITION = SignalRange(minimum=-12.5, maximum=12.5)
+_KP = SignalRange(minimum=0.0, maximum=500.0)
+_KD = SignalRange(minimum=0.0, maximum=5.0)
+
+ENTER_MOTOR_MODE = "FFFFFFFFFFFFFFFC"
+EXIT_MOTOR_MODE = "FFFFFFFFFFFFFFFD"
+SET_ZERO = "FFFFFFFFFFFFFFFE"
+
+
+def mit_device_type(model: str) -> DeviceType:
+    """The device type ``cubemars_<model>`` with that model's ranges."""
+    v_max, t_max = MODELS[model]
+    velocity = SignalRange(minimum=-v_max, maximum=v_max)
+    torque = SignalRange(minimum=-t_max, maximum=t_max)
+    spec = DeviceTypeSpec(
+        name=f"cubemars_{model}",
+        description=f"CubeMars {model.upper().replace('_', '-')} actuator, MIT mode",
+        dbc=dbc_path("cubemars_ak_mit.dbc"),
+        pattern="command_response",
+        messages={
+            "command": MessageSpec(message="MIT_Command",
+                                   addressing=AddressingSpec(scheme="offset", base=0)),
+            "feedback": MessageSpec(message="MIT_Reply",
+                                    addressing=AddressingSpec(scheme="payload", signal="driver_id")),
+        },
+        state_interfaces={
+            "position": InterfaceSpec(signal="position"),
+            "velocity": InterfaceSpec(signal="velocity"),
+            "effort": InterfaceSpec(signal="torque"),
+            "temperature": InterfaceSpec(signal="temperature", scope="device", optional=True),
+            "error_code": InterfaceSpec(signal="error_code", scope="device", optional=True),
+        },
+        command_interfaces={
+            "position": InterfaceSpec(signal="p_des"),
+            "velocity": InterfaceSpec(signal="v_des", default=0.0),
+            "effort": InterfaceSpec(signal="t_ff", default=0.0),
+            "kp": InterfaceSpec(signal="kp", default=0.0),
+            "kd": InterfaceSpec(signal="kd", default=0.0),
+        },
+        signal_ranges={
+            "MIT_Command.p_des": _POSITION,
+            "MIT_Command.v_des": velocity,
+            "MIT_Command.t_ff": torque,
+            "MIT_Command.kp": _KP,
+            "MIT_Command.kd": _KD,
+            "MIT_Reply.position": _POSITION,
+            "MIT_Reply.velocity": velocity,
+            "MIT_Reply.torque": torque,
+        },
+        special_frames={"enter_motor_mode": ENTER_MOTOR_MODE, "exit_motor_mode": EXIT_MOTOR_MODE,
+                        "set_zero": SET_ZERO},
+        on_activate=("enter_motor_mode",),
+        on_deactivate=("exit_motor_mode",),
+        policy=PolicySpec(stale_timeout_ms=20.0, lost_timeout_ms=500.0),
+        sim_model="actuator",
+    )
+    return DeviceType(spec)
+
+
+@hookimpl
+def canplug_device_types() -> list[DeviceType]:
+    """Every AK model of :data:`MODELS` as a device type."""
+    return [mit_device_type(model) for model in MODELS]

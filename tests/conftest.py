@@ -1,0 +1,81 @@
+"""Shared fixtures: unique virtual channels, the plugin registry, a fake clock,
+and a system wired to an inline simulator."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from canplug import CanSystem, FakeClock, Registry, load_config_text, load_plugins
+from canplug.sim import SimNetwork, simulate_system
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+_channels = itertools.count()
+
+
+@pytest.fixture
+def channel() -> str:
+    """A virtual-bus channel name no other test uses."""
+    return f"canplug-test-{next(_channels)}"
+
+
+@pytest.fixture(scope="session")
+def registry() -> Registry:
+    """Plugins installed through entry points (the bundled cubemars plugin)."""
+    reg = load_plugins(strict=True)
+    assert "cubemars_ak80_9" in reg.device_types
+    return reg
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    """A clock that only moves when a test (or a wait) moves it."""
+    return FakeClock()
+
+
+def arm_yaml(channel: str, count: int = 4, *, rate_hz: float = 1000, extra: str = "") -> str:
+    """Config text with ``count`` AK80-9 actuators at node ids 1..count."""
+    devices = "\n".join(
+        f"  - {{name: m{i}, type: cubemars_ak80_9, node_id: {i}, joint: j{i}}}"
+        for i in range(1, count + 1)
+    )
+    return (
+        f"bus: {{interface: virtual, channel: {channel}, bitrate: 1000000}}\n"
+        f"loop: {{rate_hz: {rate_hz}}}\n"
+        f"devices:\n{devices}\n"
+        "simulate: true\n" + extra
+    )
+
+
+@pytest.fixture
+def sim_system(channel: str, clock: FakeClock, registry: Registry) -> Iterator[tuple[CanSystem, SimNetwork]]:
+    """Four simulated AK80-9 actuators, configured and active, sim pumped inline."""
+    spec = load_config_text(arm_yaml(channel))
+    system = CanSystem(spec, registry.device_types, clock=clock)
+    sim = simulate_system(system)
+    system.configure()
+    system.activate()
+    sim.pump()
+    yield system, sim
+    system.shutdown()
+    sim.close()
+
+
+@pytest.fixture
+def listener_bus(channel: str) -> Iterator[can.BusABC]:
+    """A second virtual bus on ``channel`` that records what the host sends."""
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    yield bus
+    bus.shutdown()
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    """Every frame waiting on ``bus``."""
+    out = []
+    while (msg := bus.recv(timeout=0.0)) is not None:
+        out.append(msg)
+    return out
