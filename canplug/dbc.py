@@ -204,9 +204,9 @@ class MessageCodec:
             return None
         if not self._fast:
             return self._decode_slow(bytes(data)).get(name)
-        order = "big" if sig.big_endian else "little"
         padded = bytes(data[: self.length]).ljust(self.length, b"\0")
-        return sig.from_raw((int.from_bytes(padded, order) >> sig.shift) & sig.mask)
+        word = int.from_bytes(padded, "big") if sig.big_endian else int.from_bytes(padded, "little")
+        return sig.from_raw((word >> sig.shift) & sig.mask)
 
     def _encode_slow(self, values: Mapping[str, float]) -> bytes:
         full = {s.name: 0.0 for s in self._message.signals}
@@ -220,6 +220,8 @@ class MessageCodec:
             decoded = self._message.decode(data, decode_choices=False, allow_truncated=True)
         except Exception as exc:  # cantools raises several types for bad payloads
             raise FrameError(f"{self.name}: {exc}") from None
+        if not isinstance(decoded, dict):
+            raise FrameError(f"{self.name}: cantools returned {type(decoded).__name__}, expected a dict")
         return {k: float(v) for k, v in decoded.items() if isinstance(v, int | float)}
 
 

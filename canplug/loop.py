@@ -43,7 +43,7 @@ class ControlLoop:
         controller: Controller | None = None,
         *,
         clock: Clock | None = None,
-        idle: Callable[[], None] | None = None,
+        idle: Callable[[], object] | None = None,
         window: int = 20_000,
     ) -> None:
         if not rate_hz > 0:
@@ -62,6 +62,13 @@ class ControlLoop:
         self._first_ns: int | None = None
         self._last_ns: int | None = None
         self._stop = False
+
+    @property
+    def last_cycle_s(self) -> float | None:
+        """Start of the newest cycle, in seconds since the first one began."""
+        if self._first_ns is None or self._last_ns is None:
+            return None
+        return (self._last_ns - self._first_ns) / 1e9
 
     def stop(self) -> None:
         """Ask :meth:`run` to return after the current cycle (thread-safe)."""

@@ -25,7 +25,8 @@ def _tracking_errors(tmp_path: Path, registry: Registry, cycles: int) -> dict[st
     errors: dict[str, float] = {}
     try:
         app.loop.run(cycles=cycles)
-        t = (clock.now_ns() - app.loop._first_ns) / 1e9 if app.loop._first_ns else 0.0  # type: ignore[operator]
+        t = app.loop.last_cycle_s
+        assert t is not None
         snapshot = app.snapshot()
         for joint, spec in app.controller.trajectories.items():
             # the newest feedback answers the last command, sent one period ago
