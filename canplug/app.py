@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from canplug.clock import Clock
-from canplug.config import load_config, validate_system
+from canplug.budget import BusBudget
+from canplug.config import check_budget, load_config, validate_system
 from canplug.demo import DemoController
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry
@@ -30,6 +31,7 @@ class App:
     loop: ControlLoop
     sim: SimNetwork | None
     sim_threaded: bool
+    budgets: list[BusBudget]
     _stopped: bool = False
 
     def start(self) -> None:
@@ -54,7 +56,16 @@ class App:
 
     def snapshot(self) -> dict[str, Any]:
         """Loop statistics plus the system snapshot, JSON-ready."""
-        return {"loop": self.loop.stats(), **self.system.snapshot()}
+        snapshot = {"loop": self.loop.stats(), **self.system.snapshot()}
+        elapsed = self.loop.last_cycle_s
+        for budget in self.budgets:
+            bus = snapshot["buses"].get(budget.bus)
+            if bus is not None:
+                measured = (100.0 * bus["wire_bits"] / elapsed / budget.bitrate
+                            if elapsed else None)
+                bus["load_percent_measured"] = measured
+                bus["load_percent_budget"] = budget.load_percent_nominal
+        return snapshot
 
 
 def build_app(
@@ -74,12 +85,13 @@ def build_app(
     ``sim_threaded=True`` answers from a background thread instead.
     """
     spec = load_config(path)
-    system = validate_system(spec, registry.device_types, file=str(path),
-                             text=Path(path).read_text(encoding="utf-8"),
+    text = Path(path).read_text(encoding="utf-8")
+    system = validate_system(spec, registry.device_types, file=str(path), text=text,
                              clock=clock, bus_factory=bus_factory)
+    budgets = check_budget(system, file=str(path), text=text, rate_hz=rate_hz)
     sim = simulate_system(system) if spec.simulate else None
     controller = DemoController(system, spec.controller)
     idle = sim.pump if sim is not None and not sim_threaded else None
     loop = ControlLoop(system, rate_hz if rate_hz is not None else spec.loop.rate_hz,
                        controller, idle=idle)
-    return App(spec, system, controller, loop, sim, sim_threaded)
+    return App(spec, system, controller, loop, sim, sim_threaded, budgets)

@@ -48,10 +48,17 @@ class BusCounters:
     rx_errors: int = 0
     tx: int = 0
     tx_errors: int = 0
+    wire_bits: int = 0
+    """Nominal (unstuffed) bits of every frame received or sent."""
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict (for snapshots)."""
         return asdict(self)
+
+
+def _frame_bits(msg: can.Message) -> int:
+    # Nominal classic-CAN length (see canplug.budget.frame_bits), inlined for the hot path.
+    return (67 if msg.is_extended_id else 47) + 8 * min(msg.dlc, 8)
 
 
 def open_python_can_bus(
@@ -117,6 +124,7 @@ class CanBus:
                 break
             count += 1
             counters.rx += 1
+            counters.wire_bits += _frame_bits(msg)
             now = clock.now_ns()
             if msg.is_error_frame:
                 counters.error_frames += 1
@@ -165,6 +173,7 @@ class CanBus:
             self.last_error = f"send 0x{msg.arbitration_id:X} failed: {exc}"
             return False
         self.counters.tx += 1
+        self.counters.wire_bits += _frame_bits(msg)
         self.healthy = True
         return True
 

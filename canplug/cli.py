@@ -17,7 +17,8 @@ from typing import Any, TextIO
 
 from canplug import __version__
 from canplug.app import App, build_app
-from canplug.config import load_config, validate_system
+from canplug.budget import BusBudget
+from canplug.config import check_budget, load_config, validate_system
 from canplug.errors import ConfigError, PluginError, TransportError
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry, load_plugins
@@ -103,8 +104,9 @@ def _plugins(registry: Registry, as_json: bool) -> int:
 def _check(registry: Registry, path: Path, as_json: bool) -> int:
     try:
         spec = load_config(path)
-        system = validate_system(spec, registry.device_types, file=str(path),
-                                 text=path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        system = validate_system(spec, registry.device_types, file=str(path), text=text)
+        budgets = check_budget(system, file=str(path), text=text)
     except ConfigError as exc:
         if as_json:
             print(json.dumps({"valid": False, "error": str(exc)}))
@@ -119,17 +121,44 @@ def _check(registry: Registry, path: Path, as_json: bool) -> int:
         "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
                      "joint": d.joint} for d in system.devices],
         "simulate": spec.simulate,
+        "budget": [b.as_dict() for b in budgets],
     }
+    _warn_budget(budgets)
     if as_json:
         print(json.dumps(summary))
     else:
         print(f"{path}: valid: {len(system.devices)} device(s) on bus {spec.bus.name} "
               f"({spec.bus.interface}, {spec.bus.bitrate} bit/s), loop {spec.loop.rate_hz:g} Hz")
+        for budget in budgets:
+            _print_budget(budget)
     return EXIT_OK
+
+
+def _warn_budget(budgets: list[BusBudget]) -> None:
+    for budget in budgets:
+        for warning in budget.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+
+
+def _print_budget(budget: BusBudget) -> None:
+    print(f"bus budget {budget.bus} at {budget.loop_rate_hz:g} Hz:")
+    print(f"  {'device':<16} {'dir':<3} {'message':<14} {'frames/s':>9} {'bits':>8} "
+          f"{'kbit/s nom':>11} {'kbit/s worst':>12}")
+    for flow in budget.flows:
+        print(f"  {flow.device:<16} {flow.direction:<3} {flow.message:<14} {flow.frames_per_s:>9,.0f} "
+              f"{f'{flow.bits_nominal}-{flow.bits_worst}':>8} "
+              f"{flow.frames_per_s * flow.bits_nominal / 1e3:>11,.1f} "
+              f"{flow.frames_per_s * flow.bits_worst / 1e3:>12,.1f}")
+    print(f"  total {budget.frames_per_s:,.0f} frames/s, {budget.bits_per_s_nominal / 1e3:,.1f} kbit/s "
+          f"nominal ({budget.load_percent_nominal:.1f} %), {budget.bits_per_s_worst / 1e3:,.1f} kbit/s "
+          f"worst case ({budget.load_percent_worst:.1f} %) of {budget.bitrate / 1e3:,.0f} kbit/s")
+    print(f"  per cycle: {budget.cycle_wire_time_us:.0f} µs of wire time (worst case) "
+          f"in a {budget.period_us:.0f} µs period")
 
 
 def _run(registry: Registry, args: argparse.Namespace) -> int:
     app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
+    _warn_budget(app.budgets)
     printer: _StatusPrinter = _JsonPrinter(sys.stdout) if args.json else _TablePrinter()
     try:
         app.start()

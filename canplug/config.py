@@ -16,13 +16,14 @@ import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic_core import ErrorDetails
 
+from canplug.budget import BusBudget, analyse
 from canplug.clock import Clock
 from canplug.errors import ConfigError
 from canplug.spec import DeviceType
 from canplug.sysspec import LocatedValueError, SystemSpec
 from canplug.system import BusFactory, CanSystem
 
-__all__ = ["load_config", "load_config_text", "validate_system", "format_key_path"]
+__all__ = ["load_config", "load_config_text", "validate_system", "check_budget", "format_key_path"]
 
 Loc = tuple[str | int, ...]
 
@@ -100,6 +101,21 @@ def validate_system(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
             tree = yaml.compose(text, Loader=yaml.SafeLoader)
             _, line = _locate(tree, _parse_key_path(exc.key_path), missing=False)
         raise exc.located(file=file, line=line) from None
+
+
+def check_budget(system: CanSystem, *, file: str | None = None, text: str | None = None,
+                 rate_hz: float | None = None) -> list[BusBudget]:
+    """Bus budgets of ``system``; raise :class:`ConfigError` (located at
+    ``bus.bitrate``) when a bus cannot carry its traffic even without stuffing."""
+    budgets = analyse(system, rate_hz=rate_hz)
+    for budget in budgets:
+        if budget.error is not None:
+            line = None
+            if text is not None:
+                _, line = _locate(yaml.compose(text, Loader=yaml.SafeLoader), ("bus", "bitrate"),
+                                  missing=False)
+            raise ConfigError(budget.error, file=file, line=line, key_path="bus.bitrate")
+    return budgets
 
 
 def _parse_key_path(path: str) -> Loc:

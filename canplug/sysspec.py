@@ -50,6 +50,7 @@ class BusSpec(_Strict):
     channel: str | int = "canplug"
     bitrate: int = Field(default=1_000_000, gt=0, le=8_000_000)
     options: dict[str, Any] = Field(default_factory=dict)
+    warn_load_percent: float = Field(default=70.0, gt=0, le=100)
 
     @field_validator("interface")
     @classmethod
