@@ -135,16 +135,17 @@ def analyse(system: CanSystem, *, rate_hz: float | None = None) -> list[BusBudge
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
     budget = BusBudget(bus=spec.bus.name, bitrate=spec.bus.bitrate, loop_rate_hz=rate,
                        warn_load_percent=spec.bus.warn_load_percent)
-    for device in system.devices:
+    for device, dev_spec in zip(system.devices, spec.devices, strict=True):
         pattern = device.device_type.spec.pattern
+        device_rate = rate / dev_spec.divider(spec.loop.rate_hz)
         if device.command_route is not None and pattern == "command_response":
             codec = device.command_route.codec
             budget.flows.append(Flow(device.name, "tx", codec.name, codec.length,
-                                     device.command_route.extended, rate))
+                                     device.command_route.extended, device_rate))
         if device.feedback_route is not None and pattern == "command_response":
             codec = device.feedback_route.codec
             budget.flows.append(Flow(device.name, "rx", codec.name, codec.length,
-                                     device.feedback_route.extended, rate))
+                                     device.feedback_route.extended, device_rate))
     _judge(budget)
     return [budget]
 

@@ -7,10 +7,31 @@ nanoseconds from an arbitrary origin.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import sys
 import time
 from typing import Protocol
 
-__all__ = ["Clock", "MonotonicClock", "FakeClock"]
+__all__ = ["Clock", "MonotonicClock", "FakeClock", "reduce_timer_slack"]
+
+_PR_SET_TIMERSLACK = 29
+
+
+def reduce_timer_slack(slack_ns: int = 1) -> bool:
+    """Set this process's timer slack (Linux ``prctl(PR_SET_TIMERSLACK)``,
+    unprivileged), so sleeps wake closer to their deadline (the default slack
+    is 50 µs). Returns whether it took effect; elsewhere it does nothing."""
+    if not sys.platform.startswith("linux"):
+        return False
+    libc_name = ctypes.util.find_library("c")
+    if libc_name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        return int(libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
 
 # Below this remaining time the wait spins instead of sleeping: time.sleep()
 # overshoots by tens of microseconds on Linux, a spin does not.

@@ -4,10 +4,18 @@
 each send may take, by when); :class:`FrameExecutor` carries it out. Frame
 ``i`` of a plan is due at ``start + i * inter_frame_delay``: waits aim at
 absolute deadlines, so small lateness never accumulates over a burst.
+
+Two modes. ``execute()`` (TX mode ``blocking``) sends the whole plan before
+returning, waiting between frames. ``submit()`` (TX mode ``scheduled``) sends
+what is due now and returns; the rest goes out from ``release_due()``, which
+the control loop calls in its idle time (or :class:`ScheduledTxThread` for a
+loop of the user's own). A newer plan supersedes frames of the previous one
+still unsent; they are counted, never sent late.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -16,7 +24,7 @@ import can
 from canplug.bus import CanBus
 from canplug.clock import Clock
 
-__all__ = ["WritePlan", "ExecuteResult", "FrameExecutor"]
+__all__ = ["WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +75,15 @@ class FrameExecutor:
         self.plans = 0
         self.frames_failed = 0
         self.frames_skipped = 0
+        self.frames_superseded = 0
+        self.plans_overlong = 0
+        self._lock = threading.Lock()
+        self._pending: tuple[can.Message, ...] = ()
+        self._due: list[int] = []
+        self._next = 0
+        self._pending_timeout_s = 0.0
+        self._pending_deadline: int | None = None
+        self._wakeup = threading.Condition(self._lock)
 
     def execute(self, plan: WritePlan) -> ExecuteResult:
         """Send ``plan``'s frames in order, frame ``i`` no earlier than
@@ -93,7 +110,102 @@ class FrameExecutor:
         self._account(failed, 0)
         return ExecuteResult(sent, failed, 0)
 
+    # ---- scheduled mode ------------------------------------------------
+    def submit(self, plan: WritePlan) -> ExecuteResult:
+        """Schedule ``plan`` from now, send what is due at once, and return.
+
+        Unsent frames of the previous plan are dropped and counted in
+        ``frames_superseded``. A plan whose last frame would be due after its
+        deadline is counted in ``plans_overlong``; frames past the deadline are
+        skipped when their turn comes, never sent late.
+        """
+        with self._lock:
+            now = self._clock.now_ns()
+            self.frames_superseded += len(self._pending) - self._next
+            self._pending = plan.frames
+            self._due = [now + offset for offset in plan.offsets_ns()]
+            self._next = 0
+            self._pending_timeout_s = plan.frame_timeout_ns / 1e9
+            self._pending_deadline = plan.deadline_ns
+            self.plans += 1
+            if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
+                self.plans_overlong += 1
+            result = self._release_locked(now)
+            self._wakeup.notify_all()
+            return result
+
+    def next_due_ns(self) -> int | None:
+        """When the next scheduled frame is due, or ``None`` if none is pending."""
+        with self._lock:
+            return self._due[self._next] if self._next < len(self._pending) else None
+
+    def release_due(self) -> ExecuteResult:
+        """Send every scheduled frame whose time has come."""
+        with self._lock:
+            return self._release_locked(self._clock.now_ns())
+
+    def _release_locked(self, now: int) -> ExecuteResult:
+        sent = failed = skipped = 0
+        deadline = self._pending_deadline
+        while self._next < len(self._pending) and self._due[self._next] <= now:
+            frame = self._pending[self._next]
+            self._next += 1
+            if deadline is not None and now > deadline:
+                skipped += 1
+            elif self.bus.send(frame, self._pending_timeout_s):
+                sent += 1
+            else:
+                failed += 1
+            now = self._clock.now_ns()
+        self.frames_failed += failed
+        self.frames_skipped += skipped
+        return ExecuteResult(sent, failed, skipped)
+
+    def wait_for_work(self, timeout_s: float) -> None:
+        """Block until a plan is submitted or ``timeout_s`` passes (TX thread)."""
+        with self._lock:
+            if self._next >= len(self._pending):
+                self._wakeup.wait(timeout_s)
+
     def _account(self, failed: int, skipped: int) -> None:
         self.plans += 1
         self.frames_failed += failed
         self.frames_skipped += skipped
+
+
+class ScheduledTxThread:
+    """Releases a scheduled executor's frames from a background thread, for
+    users who call ``write()`` from a loop of their own.
+
+    It sleeps until each frame is due; the sleep releases the GIL, but its
+    final spin (see :class:`~canplug.clock.MonotonicClock`) holds it briefly.
+    Inside :class:`~canplug.loop.ControlLoop` no thread is needed: the loop
+    releases frames cooperatively in its idle time.
+    """
+
+    def __init__(self, executor: FrameExecutor, clock: Clock) -> None:
+        self._executor = executor
+        self._clock = clock
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="canplug-tx", daemon=True)
+
+    def start(self) -> None:
+        """Start releasing frames."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and wait for it."""
+        self._stop.set()
+        with self._executor._lock:
+            self._executor._wakeup.notify_all()
+        self._thread.join()
+
+    def _run(self) -> None:
+        executor = self._executor
+        while not self._stop.is_set():
+            due = executor.next_due_ns()
+            if due is None:
+                executor.wait_for_work(0.05)
+                continue
+            self._clock.sleep_until(due)
+            executor.release_due()

@@ -125,6 +125,15 @@ class ControlLoop:
                 self.overruns += 1
                 if after - due > period:
                     due = after  # re-anchor: never burst to catch up
+            # Scheduled TX: release paced frames in this idle time, one thread
+            # doing everything in turn (no second thread spinning on the GIL).
+            next_tx = system.next_tx_due_ns()
+            while next_tx is not None and next_tx < due:
+                clock.sleep_until(next_tx)
+                system.release_tx()
+                if idle is not None:
+                    idle()
+                next_tx = system.next_tx_due_ns()
             clock.sleep_until(due)
 
     def stats(self) -> dict[str, Any]:

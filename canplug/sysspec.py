@@ -76,8 +76,14 @@ class LoopSpec(_Strict):
 
 
 class TxSpec(_Strict):
-    """Transmit settings: pacing between frames of one write, per-frame timeout."""
+    """Transmit settings: mode, pacing between frames of one write, per-frame timeout.
 
+    ``blocking``: ``write()`` sends the whole plan, waiting between frames.
+    ``scheduled``: ``write()`` returns at once; the frames go out at their
+    offsets from the control loop's idle time (or a :class:`ScheduledTxThread`).
+    """
+
+    mode: Literal["blocking", "scheduled"] = "blocking"
     inter_frame_delay_us: float = Field(default=0.0, ge=0, le=100_000)
     frame_timeout_ms: float = Field(default=1.0, gt=0, le=10_000)
 
@@ -113,6 +119,7 @@ class DeviceSpec(_Strict):
     type: str
     node_id: int = Field(ge=0, le=0x1FFF_FFFF)
     joint: str | None = None
+    command_rate_hz: float | None = Field(default=None, gt=0)
     policy: PolicyOverride = PolicyOverride()
     command_defaults: dict[str, float] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
@@ -122,6 +129,12 @@ class DeviceSpec(_Strict):
     @classmethod
     def _check_name(cls, value: str) -> str:
         return _identifier(value)
+
+    def divider(self, loop_rate_hz: float) -> int:
+        """Send commands every ``divider`` loop cycles (1 without a command rate)."""
+        if self.command_rate_hz is None:
+            return 1
+        return max(1, round(loop_rate_hz / self.command_rate_hz))
 
     @property
     def joint_name(self) -> str:
@@ -176,6 +189,17 @@ class SystemSpec(_Strict):
                 raise _located(
                     f"expected a joint of a device ({sorted(joints)}), found {joint!r}",
                     "controller", joint,
+                )
+        for index, device in enumerate(self.devices):
+            if device.command_rate_hz is None:
+                continue
+            divider = self.loop.rate_hz / device.command_rate_hz
+            if abs(divider - round(divider)) > 1e-9 or round(divider) < 1:
+                raise _located(
+                    f"expected a command rate that divides the loop rate {self.loop.rate_hz:g} Hz "
+                    f"(e.g. {self.loop.rate_hz / max(1, round(divider)):g}), found "
+                    f"{device.command_rate_hz:g} Hz",
+                    "devices", index, "command_rate_hz",
                 )
         if self.simulate and self.bus.interface != "virtual":
             raise _located(

@@ -106,6 +106,17 @@ class CanSystem:
                 self._state_bindings.append((full, device.state, local))
             for local, iface in device.command_specs.items():
                 self._commands[device.interface_name(local, iface)] = (device, local)
+        # Rate dividers, staggered: of the devices sending every d cycles, the
+        # k-th sends on cycles where cycle % d == k % d, spreading their frames.
+        self._schedule: list[tuple[Device, int, int]] = []
+        seen: dict[int, int] = {}
+        for device, dev_spec in zip(self.devices, spec.devices, strict=True):
+            divider = dev_spec.divider(spec.loop.rate_hz)
+            phase = seen.get(divider, 0)
+            seen[divider] = phase + 1
+            self._schedule.append((device, divider, phase % divider))
+        self.cycle = 0
+        self._scheduled_tx = spec.tx.mode == "scheduled"
         self._tx_delay_ns = round(spec.tx.inter_frame_delay_us * 1e3)
         self._tx_timeout_ns = round(spec.tx.frame_timeout_ms * 1e6)
         self._rx_budget_ns = round(spec.rx.time_budget_us * 1e3)
@@ -259,18 +270,39 @@ class CanSystem:
         self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
         if self.lifecycle is not LifecycleState.ACTIVE:
             return ReturnType.OK
-        frames = [msg for device in self.devices if (msg := device.encode_command()) is not None]
+        cycle = self.cycle
+        self.cycle = cycle + 1
+        frames = [msg for device, divider, phase in self._schedule
+                  if cycle % divider == phase and (msg := device.encode_command()) is not None]
         if not frames:
             return ReturnType.OK
         executor = next(iter(self.executors.values()))
         deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
         plan = WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
                             frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline)
+        if self._scheduled_tx:
+            self.last_write = executor.submit(plan)
+            if self.last_write.failed:
+                self.write_errors += 1
+                return ReturnType.ERROR
+            return ReturnType.OK
         self.last_write = executor.execute(plan)
         if not self.last_write.ok:
             self.write_errors += 1
             return ReturnType.ERROR
         return ReturnType.OK
+
+    def next_tx_due_ns(self) -> int | None:
+        """When the next scheduled frame is due (TX mode ``scheduled``), or ``None``."""
+        dues = [d for e in self.executors.values() if (d := e.next_due_ns()) is not None]
+        return min(dues) if dues else None
+
+    def release_tx(self) -> ReturnType:
+        """Send the scheduled frames that are due; ``ERROR`` if a send failed."""
+        failed = 0
+        for executor in self.executors.values():
+            failed += executor.release_due().failed
+        return ReturnType.ERROR if failed else ReturnType.OK
 
     # ---- interfaces ----------------------------------------------------
     @property
@@ -345,7 +377,10 @@ class CanSystem:
                     joint[f"command_{local}"] = _json_float(device.commands[local])
             devices[device.name] = entry
         buses = {
-            name: {**bus.counters.as_dict(), "healthy": bus.healthy, "last_error": bus.last_error}
+            name: {**bus.counters.as_dict(), "healthy": bus.healthy, "last_error": bus.last_error,
+                   "tx_superseded": self.executors[name].frames_superseded,
+                   "tx_skipped": self.executors[name].frames_skipped,
+                   "plans_overlong": self.executors[name].plans_overlong}
             for name, bus in self.buses.items()
         }
         return {"lifecycle": self.lifecycle.value, "devices": devices, "joints": joints, "buses": buses}

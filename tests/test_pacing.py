@@ -1,0 +1,150 @@
+"""Scheduled TX, superseding, rate dividers and staggering, with a fake clock."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from canplug import (CanBus, CanSystem, ConfigError, ControlLoop, FakeClock, FrameExecutor, Registry,
+                     WritePlan, load_config_text)
+from canplug.executor import ScheduledTxThread
+
+from conftest import arm_yaml, drain
+
+
+def _frames(count: int) -> list[can.Message]:
+    return [can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=bytes([i])) for i in range(count)]
+
+
+@pytest.fixture
+def executor(channel: str, clock: FakeClock) -> Iterator[FrameExecutor]:
+    bus = CanBus(can.Bus(interface="virtual", channel=channel), name="t", clock=clock)
+    yield FrameExecutor(bus, clock)
+    bus.close()
+
+
+def test_submit_sends_due_frames_and_releases_the_rest_on_time(
+    executor: FrameExecutor, clock: FakeClock, listener_bus: can.BusABC
+) -> None:
+    start = clock.now_ns()
+    result = executor.submit(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000))
+    assert (result.sent, result.failed, result.skipped) == (1, 0, 0)
+    assert [m.arbitration_id for m in drain(listener_bus)] == [0x100]
+    assert executor.next_due_ns() == start + 100_000
+    clock.advance(50e-6)
+    assert executor.release_due().sent == 0  # not yet due
+    clock.advance(50e-6)
+    assert executor.release_due().sent == 1
+    clock.advance(250e-6)  # late: both remaining frames are due
+    assert executor.release_due().sent == 2
+    assert [m.arbitration_id for m in drain(listener_bus)] == [0x101, 0x102, 0x103]
+    assert executor.next_due_ns() is None
+
+
+def test_a_newer_plan_supersedes_unsent_frames(executor: FrameExecutor, clock: FakeClock,
+                                               listener_bus: can.BusABC) -> None:
+    executor.submit(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000))
+    clock.advance(100e-6)
+    executor.release_due()
+    executor.submit(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
+    assert executor.frames_superseded == 2
+    clock.advance(1e-3)
+    executor.release_due()
+    assert [m.arbitration_id for m in drain(listener_bus)] == [0x100, 0x101, 0x100, 0x101]
+
+
+def test_overlong_plan_is_reported_and_late_frames_skipped(executor: FrameExecutor, clock: FakeClock) -> None:
+    deadline = clock.now_ns() + 250_000
+    executor.submit(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000, deadline_ns=deadline))
+    assert executor.plans_overlong == 1
+    clock.advance(200e-6)
+    assert executor.release_due().sent == 2
+    clock.advance(100e-6)  # frame 3 is due at 300 µs, after the 250 µs deadline
+    result = executor.release_due()
+    assert (result.sent, result.skipped) == (0, 1)
+    assert executor.frames_skipped == 1
+
+
+def _system(registry: Registry, channel: str, clock: FakeClock, extra: str, count: int = 4) -> CanSystem:
+    text = arm_yaml(channel, count, extra=extra).replace("simulate: true\n", "")
+    system = CanSystem(load_config_text(text), registry.device_types, clock=clock)
+    system.configure()
+    system.activate()
+    return system
+
+
+def test_control_loop_releases_scheduled_frames_at_their_offsets(
+    registry: Registry, channel: str, clock: FakeClock, listener_bus: can.BusABC
+) -> None:
+    system = _system(registry, channel, clock, "tx: {mode: scheduled, inter_frame_delay_us: 100}\n")
+    drain(listener_bus)  # activation frames
+    sent_at: list[tuple[int, int]] = []
+    original = system.buses["can0"].send
+
+    def recording_send(msg: can.Message, timeout_s: float) -> bool:
+        sent_at.append((msg.arbitration_id, clock.now_ns()))
+        return original(msg, timeout_s)
+
+    system.buses["can0"].send = recording_send  # type: ignore[method-assign]
+    for i in range(1, 5):
+        system.set_command(f"j{i}/position", 0.1 * i)
+    loop = ControlLoop(system, 1000)
+    start = clock.now_ns()
+    loop.run(cycles=2)
+    try:
+        assert [i for i, _ in sent_at] == [1, 2, 3, 4, 1, 2, 3, 4]
+        offsets = [t - start for _, t in sent_at]
+        assert offsets == [0, 100_000, 200_000, 300_000, 1_000_000, 1_100_000, 1_200_000, 1_300_000]
+        assert loop.overruns == 0
+    finally:
+        system.shutdown()
+
+
+def test_tx_thread_releases_frames_for_a_users_own_loop(
+    registry: Registry, channel: str, listener_bus: can.BusABC
+) -> None:
+    from canplug import MonotonicClock
+
+    clock = MonotonicClock()
+    bus = CanBus(can.Bus(interface="virtual", channel=channel), name="t", clock=clock)
+    executor = FrameExecutor(bus, clock)
+    thread = ScheduledTxThread(executor, clock)
+    thread.start()
+    try:
+        executor.submit(WritePlan.of(_frames(3), inter_frame_delay_ns=200_000))
+        received = [listener_bus.recv(timeout=5.0) for _ in range(3)]
+    finally:
+        thread.stop()
+        bus.close()
+    assert [m.arbitration_id for m in received if m is not None] == [0x100, 0x101, 0x102]
+
+
+def test_rate_divider_and_staggering(registry: Registry, channel: str, clock: FakeClock,
+                                     listener_bus: can.BusABC) -> None:
+    text = arm_yaml(channel, 4).replace("simulate: true\n", "")
+    # every device at 250 Hz in a 1 kHz loop: one device per cycle, in turn
+    text = text.replace("joint: j", "command_rate_hz: 250, joint: j")
+    system = CanSystem(load_config_text(text), registry.device_types, clock=clock)
+    system.configure()
+    system.activate()
+    drain(listener_bus)
+    try:
+        for i in range(1, 5):
+            system.set_command(f"j{i}/position", 0.0)
+        per_cycle = []
+        for _ in range(8):
+            system.write()
+            per_cycle.append([m.arbitration_id for m in drain(listener_bus)])
+        assert per_cycle == [[1], [2], [3], [4], [1], [2], [3], [4]]
+    finally:
+        system.shutdown()
+
+
+def test_command_rate_must_divide_the_loop_rate(channel: str) -> None:
+    text = arm_yaml(channel, 1).replace("joint: j1", "joint: j1, command_rate_hz: 300")
+    with pytest.raises(ConfigError) as info:
+        load_config_text(text, file="x.yaml")
+    assert "x.yaml:4: devices[0].command_rate_hz: expected a command rate that divides the loop rate 1000 Hz" in str(info.value)
+    assert "found 300 Hz" in str(info.value)
