@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from canplug.clock import Clock
+from canplug.errors import ConfigError
 from canplug.budget import BusBudget
 from canplug.config import check_budget, load_config, validate_system
 from canplug.demo import DemoController
@@ -84,6 +85,8 @@ def build_app(
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
     """
+    if rate_hz is not None and not (0 < rate_hz < float("inf")):
+        raise ConfigError(f"--rate: expected a loop rate > 0 Hz, found {rate_hz:g}")
     spec = load_config(path)
     text = Path(path).read_text(encoding="utf-8")
     system = validate_system(spec, registry.device_types, file=str(path), text=text,

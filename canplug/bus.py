@@ -138,7 +138,8 @@ class CanBus:
                     counters.unknown_id += 1
                 else:
                     self._dispatch(handler, msg, now)
-            if now - start >= time_budget_ns:
+            # judged after the handler ran: a slow handler ends the drain
+            if clock.now_ns() - start >= time_budget_ns:
                 break
         return count
 

@@ -64,6 +64,8 @@ def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
         data = yaml.safe_load(text)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
+        if exc.context_mark is not None and (mark is None or mark.index >= len(text.rstrip())):
+            mark = exc.context_mark  # noticed at the end of the stream: point at what is unclosed
         problem = exc.problem or exc.context or "invalid YAML"
         raise ConfigError(f"YAML syntax error: {problem}", file=file,
                           line=mark.line + 1 if mark is not None else None) from None
@@ -78,7 +80,7 @@ def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
         return SystemSpec.model_validate(data)
     except ValidationError as exc:
         errors = exc.errors()
-        first = errors[0]
+        first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         message, loc = _describe(first)
         if len(errors) > 1:
             message += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
@@ -131,6 +133,9 @@ def _describe(error: ErrorDetails) -> tuple[str, Loc]:
     kind = error["type"]
     loc: Loc = tuple(error["loc"])
     found = error.get("input")
+    if kind == "too_short":
+        ctx0 = error.get("ctx") or {}
+        return f"expected at least {ctx0.get('min_length')} item(s), found {len(found or ())}", loc
     if kind == "missing":
         return f"missing required key {loc[-1]!r}", loc
     if kind == "extra_forbidden":

@@ -97,12 +97,14 @@ class FrameExecutor:
         sent = failed = 0
         frames = plan.frames
         for index, frame in enumerate(frames):
-            if index and delay:
-                clock.sleep_until(start + index * delay)
-            if deadline is not None and clock.now_ns() > deadline:
+            due = start + index * delay
+            if deadline is not None and (due > deadline or clock.now_ns() > deadline):
+                # never block the caller past the deadline only to skip the frame
                 skipped = len(frames) - index
                 self._account(failed, skipped)
                 return ExecuteResult(sent, failed, skipped)
+            if index and delay:
+                clock.sleep_until(due)
             if send(frame, timeout_s):
                 sent += 1
             else:

@@ -79,7 +79,7 @@ def load_plugins(
         except Exception as exc:  # an import error of any kind must not stop other plugins
             candidates.append((ep.name, _distribution(ep), None,
                                f"import of {ep.value!r} failed: {type(exc).__name__}: {exc}"))
-    candidates.extend((name, "(registered directly)", obj, None) for name, obj in extra)
+    candidates.extend((name, "registered directly", obj, None) for name, obj in extra)
     for name, dist, obj, error in candidates:
         if error is None:
             error = _register(manager, registry, name, dist, obj)

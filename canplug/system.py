@@ -19,7 +19,7 @@ import can
 from canplug.bus import CanBus, open_python_can_bus, route_key
 from canplug.clock import Clock, MonotonicClock
 from canplug.device import Device, Health, Route, build_device
-from canplug.errors import ConfigError, FrameError, LifecycleError
+from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
 from canplug.spec import DeviceType
 from canplug.sysspec import BusSpec, SystemSpec
@@ -91,6 +91,9 @@ class CanSystem:
                 )
             try:
                 self.devices.append(build_device(dev_spec, device_type))
+            except DbcError as exc:
+                raise DbcError(f"device type {dev_spec.type!r}: {exc}",
+                               key_path=f"devices[{index}].type") from None
             except ConfigError as exc:
                 raise exc.located(key_path=f"devices[{index}]") from None
         self._check_wire_ids()
