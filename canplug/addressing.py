@@ -24,6 +24,11 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
         result = (dbc_id if spec.base is None else spec.base) + node_id
     elif spec.scheme == "shift":
         assert spec.shift is not None  # guaranteed by AddressingSpec
+        if dbc_id >> spec.shift:
+            raise ConfigError(
+                f"addressing 'shift': DBC id 0x{dbc_id:X} does not fit in the low {spec.shift} "
+                f"bits (expected at most 0x{(1 << spec.shift) - 1:X}); node ids would alias"
+            )
         result = (node_id << spec.shift) | dbc_id
     else:  # fixed and payload: one wire id for every device of the type
         result = dbc_id if spec.wire_id is None else spec.wire_id

@@ -79,17 +79,24 @@ class CanBus:
     """One CAN bus: non-blocking drain, observers keyed by wire id, send with timeout.
 
     ``last_error`` holds the text of the newest transport or dispatch error.
-    The bus is ``healthy`` while its newest send and receive succeeded.
+    ``rx_healthy`` / ``tx_healthy`` say whether the newest receive / send
+    succeeded; the bus is ``healthy`` when both did.
     """
 
     def __init__(self, bus: can.BusABC, *, name: str, clock: Clock) -> None:
         self.name = name
         self.counters = BusCounters()
         self.last_error: str | None = None
-        self.healthy = True
+        self.rx_healthy = True
+        self.tx_healthy = True
         self._bus = bus
         self._clock = clock
         self._observers: dict[int, RxHandler] = {}
+
+    @property
+    def healthy(self) -> bool:
+        """Whether the newest receive and the newest send both succeeded."""
+        return self.rx_healthy and self.tx_healthy
 
     @property
     def raw(self) -> can.BusABC:
@@ -117,9 +124,10 @@ class CanBus:
                 msg = recv(timeout=0.0)
             except (can.CanError, OSError, ValueError) as exc:
                 counters.rx_errors += 1
-                self.healthy = False
+                self.rx_healthy = False
                 self.last_error = f"receive failed: {exc}"
                 break
+            self.rx_healthy = True
             if msg is None:
                 break
             count += 1
@@ -170,12 +178,12 @@ class CanBus:
             self._bus.send(msg, timeout=timeout_s)
         except (can.CanError, OSError, ValueError) as exc:
             self.counters.tx_errors += 1
-            self.healthy = False
+            self.tx_healthy = False
             self.last_error = f"send 0x{msg.arbitration_id:X} failed: {exc}"
             return False
         self.counters.tx += 1
         self.counters.wire_bits += _frame_bits(msg)
-        self.healthy = True
+        self.tx_healthy = True
         return True
 
     def close(self) -> None:

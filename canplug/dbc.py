@@ -87,15 +87,21 @@ class SignalCodec:
         """``2**length - 1``."""
         return (1 << self.length) - 1
 
-    def to_raw(self, value: float) -> int:
-        """Clamp ``value`` to [minimum, maximum] and return the rounded raw value."""
+    def to_raw(self, value: float) -> tuple[int, bool]:
+        """Clamp ``value`` to [minimum, maximum] and to what the bit field holds;
+        return the rounded raw value and whether anything was clamped."""
+        clamped = False
         if value < self.minimum:
-            value = self.minimum
+            value, clamped = self.minimum, True
         elif value > self.maximum:
-            value = self.maximum
+            value, clamped = self.maximum, True
         raw = round((value - self.offset) / self.scale)
         low, high = self.raw_bounds()
-        return low if raw < low else high if raw > high else raw
+        if raw < low:
+            return low, True
+        if raw > high:
+            return high, True
+        return raw, clamped
 
     def raw_bounds(self) -> tuple[int, int]:
         """The raw values the bit field can hold."""
@@ -157,11 +163,11 @@ class MessageCodec:
                 raise EncodeError(f"{self.name}: no signal named {name!r}")
             if not math.isfinite(value):
                 raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
-            if value < sig.minimum or value > sig.maximum:
-                clamped += 1
+            raw, was_clamped = sig.to_raw(value)
+            clamped += was_clamped
             if not self._fast:
                 continue
-            raw = sig.to_raw(value) & sig.mask
+            raw &= sig.mask
             if sig.big_endian:
                 motorola |= raw << sig.shift
             else:

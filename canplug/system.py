@@ -255,7 +255,7 @@ class CanSystem:
         ok = True
         for bus in self.buses.values():
             bus.poll_rx(self._rx_max, self._rx_budget_ns)
-            ok = ok and bus.healthy
+            ok = ok and bus.rx_healthy
         states = self._states
         for full, values, local in self._state_bindings:
             states[full] = values[local]

@@ -43,6 +43,14 @@ def test_shift_odrive_style() -> None:
     assert wire_id(spec, 0x01, 0x3F, extended=False) == (0x3F << 5) | 0x01 == 0x7E1
 
 
+def test_shift_rejects_a_dbc_id_wider_than_the_shift() -> None:
+    # With shift 5 the DBC id must fit in 5 bits; 0x2C would OR into the node
+    # field, so node 1 and node 0 would both send 0x2C (silent aliasing).
+    spec = AddressingSpec(scheme="shift", shift=5)
+    with pytest.raises(ConfigError, match="0x2C"):
+        wire_id(spec, 0x2C, 1, extended=False)
+
+
 def test_payload_shares_one_wire_id() -> None:
     spec = AddressingSpec(scheme="payload", signal="driver_id")
     assert is_shared(spec)

@@ -1,0 +1,178 @@
+"""WritePlan and FrameExecutor under a FakeClock: order, deadline-based pacing,
+deadlines, failed sends."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import pytest
+
+from canplug import CanBus, ExecuteResult, FakeClock, FrameExecutor, WritePlan
+
+
+class TimedBus(can.BusABC):
+    """Records each frame with the fake time it was sent; a send may cost time
+    and frames whose first data byte is in ``fail`` are refused."""
+
+    def __init__(self, clock: FakeClock, *, send_cost_ns: int = 0, fail: frozenset[int] = frozenset(),
+                 **kwargs: Any) -> None:
+        self.clock = clock
+        self.send_cost_ns = send_cost_ns
+        self.fail = fail
+        self.sent: list[tuple[int, int]] = []  # (time, first data byte)
+        self.timeouts: list[float | None] = []
+        super().__init__(channel="timed", **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.timeouts.append(timeout)
+        if self.send_cost_ns:
+            self.clock.set_ns(self.clock.now_ns() + self.send_cost_ns)
+        if msg.data[0] in self.fail:
+            raise can.CanOperationError("No buffer space available", error_code=105)
+        self.sent.append((self.clock.now_ns(), msg.data[0]))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, False
+
+
+@pytest.fixture
+def make_executor(clock: FakeClock) -> Iterator[Any]:
+    buses: list[CanBus] = []
+
+    def make(**kwargs: Any) -> tuple[TimedBus, FrameExecutor]:
+        raw = TimedBus(clock, **kwargs)
+        bus = CanBus(raw, name="tx", clock=clock)
+        buses.append(bus)
+        return raw, FrameExecutor(bus, clock)
+
+    yield make
+    for bus in buses:
+        bus.close()
+
+
+def _frames(count: int) -> list[can.Message]:
+    return [can.Message(arbitration_id=index + 1, is_extended_id=False, data=[index])
+            for index in range(count)]
+
+
+def test_offsets_are_multiples_of_the_delay() -> None:
+    plan = WritePlan.of(_frames(4), inter_frame_delay_ns=50_000)
+    assert plan.offsets_ns() == [0, 50_000, 100_000, 150_000]
+    assert WritePlan.of(_frames(3)).offsets_ns() == [0, 0, 0]
+    assert WritePlan.of([], inter_frame_delay_ns=10).offsets_ns() == []
+
+
+def test_plan_of_copies_into_a_tuple() -> None:
+    frames = _frames(2)
+    plan = WritePlan.of(frames, inter_frame_delay_ns=5, frame_timeout_ns=7, deadline_ns=9)
+    frames.append(_frames(1)[0])
+    assert len(plan.frames) == 2
+    assert isinstance(plan.frames, tuple)
+    assert (plan.inter_frame_delay_ns, plan.frame_timeout_ns, plan.deadline_ns) == (5, 7, 9)
+
+
+def test_frames_go_out_in_plan_order(make_executor: Any) -> None:
+    raw, executor = make_executor()
+    frames = _frames(5)[::-1]
+    result = executor.execute(WritePlan.of(frames))
+    assert result == ExecuteResult(sent=5, failed=0, skipped=0)
+    assert result.ok
+    assert [byte for _, byte in raw.sent] == [4, 3, 2, 1, 0]
+
+
+def test_waits_are_absolute_deadlines(make_executor: Any, clock: FakeClock) -> None:
+    # Each send costs 30 us; with a 100 us spacing the frames still go out at
+    # start + i * 100 us: lateness of one send is not carried into the next.
+    raw, executor = make_executor(send_cost_ns=30_000)
+    start = clock.now_ns()
+    result = executor.execute(WritePlan.of(_frames(5), inter_frame_delay_ns=100_000))
+    assert result.ok
+    assert clock.waits == [start + i * 100_000 for i in range(1, 5)]
+    assert [t for t, _ in raw.sent] == [start + i * 100_000 + 30_000 for i in range(5)]
+
+
+def test_waits_do_not_accumulate_when_sends_are_slow(make_executor: Any, clock: FakeClock) -> None:
+    # A send that costs more than the spacing: the next frame is already due, the
+    # wait targets its planned time (in the past) and the schedule catches up.
+    raw, executor = make_executor(send_cost_ns=150_000)
+    start = clock.now_ns()
+    executor.execute(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))
+    assert clock.waits == [start + 100_000, start + 200_000]
+    assert [t for t, _ in raw.sent] == [start + 150_000, start + 300_000, start + 450_000]
+
+
+def test_zero_delay_never_waits(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    start = clock.now_ns()
+    assert executor.execute(WritePlan.of(_frames(6))).sent == 6
+    assert clock.waits == []
+    assert clock.now_ns() == start
+    assert len(raw.sent) == 6
+
+
+def test_frame_timeout_is_passed_in_seconds(make_executor: Any) -> None:
+    raw, executor = make_executor()
+    executor.execute(WritePlan.of(_frames(2), frame_timeout_ns=2_500_000))
+    assert raw.timeouts == [0.0025, 0.0025]
+
+
+def test_deadline_in_the_past_skips_everything(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    result = executor.execute(WritePlan.of(_frames(3), deadline_ns=clock.now_ns() - 1))
+    assert result == ExecuteResult(sent=0, failed=0, skipped=3)
+    assert not result.ok
+    assert raw.sent == []
+    assert executor.frames_skipped == 3
+    assert executor.plans == 1
+
+
+def test_deadline_now_still_sends(make_executor: Any, clock: FakeClock) -> None:
+    _, executor = make_executor()
+    assert executor.execute(WritePlan.of(_frames(2), deadline_ns=clock.now_ns())).ok
+
+
+def test_deadline_mid_plan_skips_the_rest(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    start = clock.now_ns()
+    plan = WritePlan.of(_frames(5), inter_frame_delay_ns=100_000, deadline_ns=start + 150_000)
+    result = executor.execute(plan)
+    assert (result.sent, result.failed, result.skipped) == (2, 0, 3)
+    assert not result.ok
+    assert [byte for _, byte in raw.sent] == [0, 1]
+    assert executor.frames_skipped == 3
+
+
+def test_deadline_mid_plan_does_not_wait_past_the_deadline(make_executor: Any, clock: FakeClock) -> None:
+    # Frame 2 is due at +200 us, after the +150 us deadline: it is skipped, and
+    # the executor shall not block the caller until +200 us to find that out.
+    _, executor = make_executor()
+    start = clock.now_ns()
+    deadline = start + 150_000
+    executor.execute(WritePlan.of(_frames(5), inter_frame_delay_ns=100_000, deadline_ns=deadline))
+    assert clock.now_ns() <= deadline
+    assert all(wait <= deadline for wait in clock.waits)
+
+
+def test_failed_sends_are_counted(make_executor: Any) -> None:
+    raw, executor = make_executor(fail=frozenset({1, 3}))
+    result = executor.execute(WritePlan.of(_frames(5)))
+    assert result == ExecuteResult(sent=3, failed=2, skipped=0)
+    assert not result.ok
+    assert [byte for _, byte in raw.sent] == [0, 2, 4]
+    assert executor.frames_failed == 2
+    assert executor.bus.counters.tx_errors == 2
+    assert executor.bus.counters.tx == 3
+    result = executor.execute(WritePlan.of(_frames(2)))
+    assert result == ExecuteResult(sent=1, failed=1, skipped=0)
+    assert executor.frames_failed == 3
+    assert executor.plans == 2
+
+
+def test_empty_plan_is_ok(make_executor: Any, clock: FakeClock) -> None:
+    _, executor = make_executor()
+    result = executor.execute(WritePlan.of([], inter_frame_delay_ns=100_000))
+    assert result == ExecuteResult(0, 0, 0)
+    assert result.ok
+    assert clock.waits == []
