@@ -7,6 +7,7 @@ failure such as a bus that cannot open. Errors are one line on stderr,
 
 from __future__ import annotations
 
+import abc
 import argparse
 import json
 import math
@@ -183,15 +184,16 @@ def _run(registry: Registry, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-class _StatusPrinter:
+class _StatusPrinter(abc.ABC):
     def __enter__(self) -> _StatusPrinter:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
         return None
 
+    @abc.abstractmethod
     def show(self, snapshot: dict[str, Any], final: bool = False) -> None:
-        raise NotImplementedError
+        """Render one snapshot."""
 
 
 class _JsonPrinter(_StatusPrinter):

@@ -163,6 +163,11 @@ class FrameExecutor:
         self.frames_skipped += skipped
         return ExecuteResult(sent, failed, skipped)
 
+    def wake(self) -> None:
+        """Wake a thread blocked in :meth:`wait_for_work`."""
+        with self._lock:
+            self._wakeup.notify_all()
+
     def wait_for_work(self, timeout_s: float) -> None:
         """Block until a plan is submitted or ``timeout_s`` passes (TX thread)."""
         with self._lock:
@@ -198,8 +203,7 @@ class ScheduledTxThread:
     def stop(self) -> None:
         """Stop the thread and wait for it."""
         self._stop.set()
-        with self._executor._lock:
-            self._executor._wakeup.notify_all()
+        self._executor.wake()
         self._thread.join()
 
     def _run(self) -> None:

@@ -11,15 +11,11 @@ from pathlib import Path
 import pytest
 
 from canplug import (
-    AddressingSpec,
     CanSystem,
     ConfigError,
     DbcError,
     DeviceType,
-    DeviceTypeSpec,
     InterfaceSpec,
-    MessageSpec,
-    PolicySpec,
     Registry,
     SystemSpec,
     load_config,
@@ -27,6 +23,7 @@ from canplug import (
     validate_system,
 )
 from canplug.sysspec import DeviceSpec
+from canplug_cubemars import mit_device_type
 from canplug_dbc import dbc_path
 
 from conftest import arm_yaml
@@ -452,34 +449,14 @@ def mit_like(
     position_signal: str = "position",
 ) -> DeviceType:
     """A device type shaped like the cubemars plugin's, with parts replaceable."""
-    spec = DeviceTypeSpec(
-        name="test_mit",
-        description="test device type",
-        dbc=dbc,
-        pattern="command_response",
-        messages={
-            "command": MessageSpec(message=command,
-                                   addressing=AddressingSpec(scheme="offset", base=0)),
-            "feedback": MessageSpec(message=feedback,
-                                    addressing=AddressingSpec(scheme="payload", signal="driver_id")),
-        },
-        state_interfaces={
-            "position": InterfaceSpec(signal=position_signal),
-            "velocity": InterfaceSpec(signal="velocity"),
-            "effort": InterfaceSpec(signal="torque"),
-        },
-        command_interfaces={
-            "position": InterfaceSpec(signal="p_des"),
-            "velocity": InterfaceSpec(signal="v_des", default=0.0),
-            "effort": InterfaceSpec(signal="t_ff", default=0.0),
-            "kp": InterfaceSpec(signal="kp", default=0.0),
-            "kd": InterfaceSpec(signal="kd", default=0.0),
-        },
-        special_frames={"enter": "FFFFFFFFFFFFFFFC", "exit": "FFFFFFFFFFFFFFFD"},
-        on_activate=("enter",),
-        on_deactivate=("exit",),
-        policy=PolicySpec(stale_timeout_ms=20.0, lost_timeout_ms=500.0),
-    )
+    base = mit_device_type("ak80_9").spec
+    messages = {
+        "command": base.messages["command"].model_copy(update={"message": command}),
+        "feedback": base.messages["feedback"].model_copy(update={"message": feedback}),
+    }
+    state = {**base.state_interfaces, "position": InterfaceSpec(signal=position_signal)}
+    spec = base.model_copy(update={"name": "test_mit", "dbc": dbc, "messages": messages,
+                                   "state_interfaces": state, "signal_ranges": {}})
     return DeviceType(spec)
 
 
