@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import pytest
+
 from canplug import FakeClock, Registry
 from canplug.app import build_app
 from canplug.demo import DemoController
@@ -40,6 +42,9 @@ def _tracking_errors(tmp_path: Path, registry: Registry, cycles: int) -> dict[st
         assert snapshot["loop"]["overruns"] == 0
         bus = snapshot["buses"]["arm"]
         assert bus["malformed"] == bus["unknown_id"] == bus["tx_errors"] == 0
+        # measured load (every frame sent and received, over the run) beside the budget
+        assert bus["load_percent_budget"] == pytest.approx(88.8)
+        assert bus["load_percent_measured"] == pytest.approx(88.8, abs=1.0)
     finally:
         app.stop()
     return errors
