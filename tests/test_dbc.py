@@ -120,17 +120,10 @@ def test_mit_messages_take_the_fast_path(mit_db: Database, name: str) -> None:
 
 @settings(max_examples=300, deadline=None)
 @given(data=st.data())
-def test_mit_command_encode_bit_exact(mit_db: Database, data: st.DataObject) -> None:
-    message = mit_db.get_message_by_name("MIT_Command")
-    codec = compile_message(mit_db, "MIT_Command")
-    _assert_bit_exact_encode(codec, message, data.draw(_values_for(message)))
-
-
-@settings(max_examples=300, deadline=None)
-@given(data=st.data())
-def test_mit_reply_encode_bit_exact(mit_db: Database, data: st.DataObject) -> None:
-    message = mit_db.get_message_by_name("MIT_Reply")
-    codec = compile_message(mit_db, "MIT_Reply")
+@pytest.mark.parametrize("name", ["MIT_Command", "MIT_Reply"])
+def test_mit_encode_bit_exact(mit_db: Database, name: str, data: st.DataObject) -> None:
+    message = mit_db.get_message_by_name(name)
+    codec = compile_message(mit_db, name)
     _assert_bit_exact_encode(codec, message, data.draw(_values_for(message)))
 
 
