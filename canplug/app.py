@@ -11,7 +11,7 @@ from typing import Any
 from canplug.clock import Clock
 from canplug.errors import ConfigError
 from canplug.budget import BusBudget
-from canplug.config import check_budget, load_config, validate_system
+from canplug.config import load_system
 from canplug.demo import DemoController
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry
@@ -87,11 +87,9 @@ def build_app(
     """
     if rate_hz is not None and not (0 < rate_hz < float("inf")):
         raise ConfigError(f"--rate: expected a loop rate > 0 Hz, found {rate_hz:g}")
-    spec = load_config(path)
-    text = Path(path).read_text(encoding="utf-8")
-    system = validate_system(spec, registry.device_types, file=str(path), text=text,
-                             clock=clock, bus_factory=bus_factory)
-    budgets = check_budget(system, file=str(path), text=text, rate_hz=rate_hz)
+    loaded = load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
+                         bus_factory=bus_factory)
+    spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     sim = simulate_system(system) if spec.simulate else None
     controller = DemoController(system, spec.controller)
     idle = sim.pump if sim is not None and not sim_threaded else None

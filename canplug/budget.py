@@ -17,22 +17,12 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from canplug.bus import frame_bits
 from canplug.system import CanSystem
 
 __all__ = ["frame_bits", "Flow", "BusBudget", "analyse", "DEFAULT_WARN_LOAD_PERCENT"]
 
 DEFAULT_WARN_LOAD_PERCENT = 70.0
-
-
-def frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = False) -> int:
-    """Bits on the wire for one classic CAN data frame, interframe space included."""
-    if not 0 <= data_bytes <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, got {data_bytes}")
-    g = 54 if extended else 34
-    bits = g + 8 * data_bytes + 13
-    if worst_case:
-        bits += (g + 8 * data_bytes - 1) // 4
-    return bits
 
 
 @dataclass(frozen=True)
@@ -138,14 +128,12 @@ def analyse(system: CanSystem, *, rate_hz: float | None = None) -> list[BusBudge
     for device, dev_spec in zip(system.devices, spec.devices, strict=True):
         pattern = device.device_type.spec.pattern
         device_rate = rate / dev_spec.divider(spec.loop.rate_hz)
-        if device.command_route is not None and pattern == "command_response":
-            codec = device.command_route.codec
-            budget.flows.append(Flow(device.name, "tx", codec.name, codec.length,
-                                     device.command_route.extended, device_rate))
-        if device.feedback_route is not None and pattern == "command_response":
-            codec = device.feedback_route.codec
-            budget.flows.append(Flow(device.name, "rx", codec.name, codec.length,
-                                     device.feedback_route.extended, device_rate))
+        if pattern != "command_response":
+            continue
+        for direction, route in (("tx", device.command_route), ("rx", device.feedback_route)):
+            if route is not None:
+                budget.flows.append(Flow(device.name, direction, route.codec.name,
+                                         route.codec.length, route.extended, device_rate))
     _judge(budget)
     return [budget]
 

@@ -18,7 +18,7 @@ import can
 from canplug.clock import Clock
 from canplug.errors import FrameError, TransportError
 
-__all__ = ["RxHandler", "BusCounters", "CanBus", "open_python_can_bus", "route_key"]
+__all__ = ["RxHandler", "BusCounters", "CanBus", "frame_bits", "open_python_can_bus", "route_key"]
 
 RxHandler = Callable[[can.Message, int], bool]
 """Called with a received frame and the drain time (ns); returns ``False`` if
@@ -56,9 +56,21 @@ class BusCounters:
         return asdict(self)
 
 
-def _frame_bits(msg: can.Message) -> int:
-    # Nominal classic-CAN length (see canplug.budget.frame_bits), inlined for the hot path.
-    return (67 if msg.is_extended_id else 47) + 8 * min(msg.dlc, 8)
+def frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = False) -> int:
+    """Bits on the wire for one classic CAN data frame, interframe space included:
+    ``g + 8n + 13``, plus ``floor((g + 8n - 1) / 4)`` stuff bits in the worst case
+    (Davis et al.), ``g = 34`` for 11-bit ids and ``54`` for 29-bit ids."""
+    if not 0 <= data_bytes <= 8:
+        raise ValueError(f"classic CAN carries 0..8 data bytes, got {data_bytes}")
+    g = 54 if extended else 34
+    bits = g + 8 * data_bytes + 13
+    if worst_case:
+        bits += (g + 8 * data_bytes - 1) // 4
+    return bits
+
+
+def _wire_bits(msg: can.Message) -> int:
+    return frame_bits(min(msg.dlc, 8), extended=msg.is_extended_id)
 
 
 def open_python_can_bus(
@@ -132,7 +144,7 @@ class CanBus:
                 break
             count += 1
             counters.rx += 1
-            counters.wire_bits += _frame_bits(msg)
+            counters.wire_bits += _wire_bits(msg)
             now = clock.now_ns()
             if msg.is_error_frame:
                 counters.error_frames += 1
@@ -182,7 +194,7 @@ class CanBus:
             self.last_error = f"send 0x{msg.arbitration_id:X} failed: {exc}"
             return False
         self.counters.tx += 1
-        self.counters.wire_bits += _frame_bits(msg)
+        self.counters.wire_bits += _wire_bits(msg)
         self.tx_healthy = True
         return True
 

@@ -21,7 +21,7 @@ from canplug import __version__
 from canplug.app import App, build_app
 from canplug.budget import BusBudget
 from canplug.clock import reduce_timer_slack
-from canplug.config import check_budget, load_config, validate_system
+from canplug.config import load_system
 from canplug.errors import ConfigError, PluginError, TransportError
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry, load_plugins
@@ -111,15 +111,13 @@ def _plugins(registry: Registry, as_json: bool) -> int:
 
 def _check(registry: Registry, path: Path, as_json: bool) -> int:
     try:
-        spec = load_config(path)
-        text = path.read_text(encoding="utf-8")
-        system = validate_system(spec, registry.device_types, file=str(path), text=text)
-        budgets = check_budget(system, file=str(path), text=text)
+        loaded = load_system(path, registry.device_types)
     except ConfigError as exc:
         if as_json:
             print(json.dumps({"valid": False, "error": str(exc)}))
         _error(str(exc))
         return EXIT_BAD_INPUT
+    spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     summary = {
         "valid": True,
         "file": str(path),

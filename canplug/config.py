@@ -9,6 +9,7 @@ from __future__ import annotations
 import types
 import typing
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,16 @@ from canplug.spec import DeviceType
 from canplug.sysspec import LocatedValueError, SystemSpec
 from canplug.system import BusFactory, CanSystem
 
-__all__ = ["load_config", "load_config_text", "validate_system", "check_budget", "format_key_path"]
+__all__ = [
+    "LoadedSystem",
+    "load_config",
+    "load_config_text",
+    "load_system",
+    "read_config_text",
+    "validate_system",
+    "check_budget",
+    "format_key_path",
+]
 
 Loc = tuple[str | int, ...]
 
@@ -41,6 +51,12 @@ def format_key_path(loc: Loc) -> str:
 
 def load_config(path: str | Path) -> SystemSpec:
     """Read and validate the configuration file at ``path``."""
+    return load_config_text(read_config_text(path), file=str(path))
+
+
+def read_config_text(path: str | Path) -> str:
+    """The text of the configuration file at ``path``; :class:`ConfigError`
+    if it is missing, unreadable or not UTF-8."""
     file = str(path)
     try:
         raw = Path(path).read_bytes()
@@ -54,7 +70,7 @@ def load_config(path: str | Path) -> SystemSpec:
         line = raw[: exc.start].count(b"\n") + 1
         raise ConfigError(f"expected UTF-8 text, found byte 0x{raw[exc.start]:02x}",
                           file=file, line=line) from None
-    return load_config_text(text, file=file)
+    return text
 
 
 def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
@@ -98,10 +114,7 @@ def validate_system(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
     except ConfigError as exc:
         if exc.file is not None or file is None:
             raise
-        line = None
-        if exc.key_path and text is not None:
-            tree = yaml.compose(text, Loader=yaml.SafeLoader)
-            _, line = _locate(tree, _parse_key_path(exc.key_path), missing=False)
+        line = _line_of(text, _parse_key_path(exc.key_path)) if exc.key_path else None
         raise exc.located(file=file, line=line) from None
 
 
@@ -112,12 +125,40 @@ def check_budget(system: CanSystem, *, file: str | None = None, text: str | None
     budgets = analyse(system, rate_hz=rate_hz)
     for budget in budgets:
         if budget.error is not None:
-            line = None
-            if text is not None:
-                _, line = _locate(yaml.compose(text, Loader=yaml.SafeLoader), ("bus", "bitrate"),
-                                  missing=False)
-            raise ConfigError(budget.error, file=file, line=line, key_path="bus.bitrate")
+            raise ConfigError(budget.error, file=file, line=_line_of(text, ("bus", "bitrate")),
+                              key_path="bus.bitrate")
     return budgets
+
+
+@dataclass(frozen=True)
+class LoadedSystem:
+    """A validated configuration: its spec, the (unconfigured) system, the bus budgets."""
+
+    spec: SystemSpec
+    system: CanSystem
+    budgets: list[BusBudget]
+
+
+def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
+                rate_hz: float | None = None, clock: Clock | None = None,
+                bus_factory: BusFactory | None = None) -> LoadedSystem:
+    """Every check of ``canplug check``: read the file once, validate it, build
+    the system against ``device_types``, and judge the bus budget (at
+    ``rate_hz`` if given). Errors are :class:`ConfigError` located in the file."""
+    file = str(path)
+    text = read_config_text(path)
+    spec = load_config_text(text, file=file)
+    system = validate_system(spec, device_types, file=file, text=text, clock=clock,
+                             bus_factory=bus_factory)
+    budgets = check_budget(system, file=file, text=text, rate_hz=rate_hz)
+    return LoadedSystem(spec, system, budgets)
+
+
+def _line_of(text: str | None, loc: Loc) -> int | None:
+    if text is None:
+        return None
+    _, line = _locate(yaml.compose(text, Loader=yaml.SafeLoader), loc, missing=False)
+    return line
 
 
 def _parse_key_path(path: str) -> Loc:

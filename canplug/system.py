@@ -131,7 +131,7 @@ class CanSystem:
     # ---- validation ----------------------------------------------------
     def _check_wire_ids(self) -> None:
         uses: dict[int, _WireUse] = {}
-        payload_nodes: dict[tuple[int, str], tuple[int, str]] = {}
+        payload_nodes: dict[tuple[int, int], str] = {}
         for index, device in enumerate(self.devices):
             for route in (device.command_route, device.feedback_route):
                 if route is None:
@@ -152,16 +152,16 @@ class CanSystem:
                         key_path=f"devices[{index}].node_id",
                     )
                 if route.shared:
-                    node_key = (key, str(device.node_id))
-                    if node_key in payload_nodes:
-                        first_index, first = payload_nodes[node_key]
+                    node_key = (key, device.node_id)
+                    first = payload_nodes.get(node_key)
+                    if first is not None:
                         raise ConfigError(
                             f"duplicate node id {device.node_id}: devices {first!r} and "
                             f"{device.name!r} both reply on wire id 0x{route.wire_id:X} "
                             f"with {route.node_signal}={device.node_id}",
                             key_path=f"devices[{index}].node_id",
                         )
-                    payload_nodes[node_key] = (index, device.name)
+                    payload_nodes[node_key] = device.name
 
     # ---- lifecycle -----------------------------------------------------
     def _require(self, *states: LifecycleState) -> None:
@@ -234,13 +234,15 @@ class CanSystem:
         ]
         return self._execute(frames)
 
+    def _plan(self, frames: list[can.Message], deadline_ns: int | None = None) -> WritePlan:
+        return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
+                            frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline_ns)
+
     def _execute(self, frames: list[can.Message]) -> ReturnType:
         if not frames:
             return ReturnType.OK
         executor = next(iter(self.executors.values()))
-        plan = WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
-                            frame_timeout_ns=self._tx_timeout_ns)
-        self.last_write = executor.execute(plan)
+        self.last_write = executor.execute(self._plan(frames))
         return ReturnType.OK if self.last_write.ok else ReturnType.ERROR
 
     # ---- cyclic --------------------------------------------------------
@@ -281,15 +283,9 @@ class CanSystem:
             return ReturnType.OK
         executor = next(iter(self.executors.values()))
         deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
-        plan = WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
-                            frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline)
-        if self._scheduled_tx:
-            self.last_write = executor.submit(plan)
-            if self.last_write.failed:
-                self.write_errors += 1
-                return ReturnType.ERROR
-            return ReturnType.OK
-        self.last_write = executor.execute(plan)
+        plan = self._plan(frames, deadline)
+        # submit() sends only what is due now; its later frames are judged by release_tx()
+        self.last_write = executor.submit(plan) if self._scheduled_tx else executor.execute(plan)
         if not self.last_write.ok:
             self.write_errors += 1
             return ReturnType.ERROR
