@@ -57,7 +57,7 @@ class SleepingExecutor:
     frames_superseded = frames_skipped = plans_overlong = 0
 
 
-class _RecordingBus(can.BusABC):  # type: ignore[misc]
+class _RecordingBus(can.BusABC):
     """A bus that only records when each frame was sent."""
 
     def __init__(self) -> None:
@@ -71,9 +71,8 @@ class _RecordingBus(can.BusABC):  # type: ignore[misc]
         return None, False
 
 
-def gap_accuracy(gap_us: int, frames: int, baseline: bool) -> dict[str, float]:
+def gap_accuracy(gap_us: int, frames: int, baseline: bool, clock: MonotonicClock) -> dict[str, float]:
     raw = _RecordingBus()
-    clock = MonotonicClock()
     bus = CanBus(raw, name="rec", clock=clock)
     executor: Any = SleepingExecutor(bus) if baseline else FrameExecutor(bus, clock)
     batch = [can.Message(arbitration_id=1, data=bytes(8), is_extended_id=False) for _ in range(50)]
@@ -92,7 +91,7 @@ def gap_accuracy(gap_us: int, frames: int, baseline: bool) -> dict[str, float]:
             "cpu_percent": 100 * cpu}
 
 
-def loop_run(seconds: float, scheduled: bool) -> dict[str, float]:
+def loop_run(seconds: float, scheduled: bool, clock: MonotonicClock) -> dict[str, float]:
     registry = load_plugins(strict=True)
     devices = "\n".join(f"  - {{name: m{i}, type: cubemars_ak80_9, node_id: {i}}}" for i in range(1, 9))
     mode = "scheduled" if scheduled else "blocking"
@@ -100,7 +99,7 @@ def loop_run(seconds: float, scheduled: bool) -> dict[str, float]:
             f"loop: {{rate_hz: 1000}}\n"
             f"tx: {{mode: {mode}, inter_frame_delay_us: 100}}\n"
             f"devices:\n{devices}\n")
-    system = CanSystem(load_config_text(text), registry.device_types)
+    system = CanSystem(load_config_text(text), registry.device_types, clock=clock)
     system.configure()
     if not scheduled:
         system.executors["can0"] = SleepingExecutor(system.buses["can0"])  # type: ignore[assignment]
@@ -122,28 +121,38 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--frames", type=int, default=2000)
+    parser.add_argument("--spin-us", type=float, default=None,
+                        help="fixed spin threshold for canplug (default: adaptive)")
+    parser.add_argument("--spin-quantile", type=float, default=0.99,
+                        help="quantile of sleep lateness the adaptive threshold covers")
     args = parser.parse_args()
+    def make_clock() -> MonotonicClock:
+        fixed = None if args.spin_us is None else round(args.spin_us * 1000)
+        return MonotonicClock(fixed, spin_quantile=args.spin_quantile)
+
     # The baseline runs with the default timer slack (50 µs), as a naive
     # executor would; canplug's rows with the 1 ns slack canplug run sets.
     slack = reduce_timer_slack()
+    spin = "adaptive, quantile %g" % args.spin_quantile if args.spin_us is None else "fixed %g µs" % args.spin_us
+    print(f"canplug spin threshold: {spin}")
     print(f"timer slack: baseline default, canplug 1 ns ({'set' if slack else 'not available'}); "
           "device side: none (frames go to an unanswered virtual bus, host-side figures only)")
-    summary: dict[str, Any] = {"benchmark": "pacing", "gaps": {}, "loop": {}}
+    summary: dict[str, Any] = {"benchmark": "pacing", "spin": spin, "gaps": {}, "loop": {}}
     print(f"\n{'gap':>6} | {'sleep p50':>9} {'p99':>8} {'cpu':>6} | {'canplug p50':>11} {'p99':>8} {'cpu':>6} | p99 ratio")
     for gap in (50, 100, 200, 500):
         reduce_timer_slack(0)  # 0 restores the default
-        base = gap_accuracy(gap, args.frames, baseline=True)
+        base = gap_accuracy(gap, args.frames, baseline=True, clock=MonotonicClock())
         reduce_timer_slack(1)
-        ours = gap_accuracy(gap, args.frames, baseline=False)
+        ours = gap_accuracy(gap, args.frames, baseline=False, clock=make_clock())
         ratio = base["p99_us"] / ours["p99_us"] if ours["p99_us"] > 0 else float("inf")
         print(f"{gap:>4}µs | {base['p50_us']:>7.1f}µs {base['p99_us']:>6.1f}µs {base['cpu_percent']:>5.0f}% | "
               f"{ours['p50_us']:>9.1f}µs {ours['p99_us']:>6.1f}µs {ours['cpu_percent']:>5.0f}% | {ratio:>6.1f}x")
         summary["gaps"][str(gap)] = {"sleep": base, "canplug": ours, "p99_ratio": ratio}
     print(f"\n8 devices, 100 µs gaps, 1 kHz loop, {args.seconds:g} s each:")
     reduce_timer_slack(0)
-    base = loop_run(args.seconds, scheduled=False)
+    base = loop_run(args.seconds, scheduled=False, clock=MonotonicClock())
     reduce_timer_slack(1)
-    ours = loop_run(args.seconds, scheduled=True)
+    ours = loop_run(args.seconds, scheduled=True, clock=make_clock())
     for name, row in (("blocking + sleep per gap", base), ("canplug scheduled", ours)):
         print(f"  {name:<26} {row['rate_hz']:7.1f} Hz  overruns {row['overrun_percent']:5.1f} %  "
               f"period p99 {row['period_p99_us']:7.0f} µs  cpu {row['cpu_percent']:4.0f} %")

@@ -11,9 +11,10 @@ import ctypes
 import ctypes.util
 import sys
 import time
+from collections import deque
 from typing import Protocol
 
-__all__ = ["Clock", "MonotonicClock", "FakeClock", "reduce_timer_slack"]
+__all__ = ["Clock", "MonotonicClock", "SpinThreshold", "FakeClock", "reduce_timer_slack"]
 
 _PR_SET_TIMERSLACK = 29
 
@@ -33,9 +34,9 @@ def reduce_timer_slack(slack_ns: int = 1) -> bool:
     except (OSError, AttributeError):
         return False
 
-# Below this remaining time the wait spins instead of sleeping: time.sleep()
-# overshoots by tens of microseconds on Linux, a spin does not.
-_SPIN_THRESHOLD_NS = 200_000
+# Where the adaptive spin threshold starts: low, so that the first waits sleep
+# and the threshold learns this machine's sleep lateness from them.
+_INITIAL_SPIN_NS = 50_000
 
 
 class Clock(Protocol):
@@ -50,15 +51,68 @@ class Clock(Protocol):
         ...
 
 
+class SpinThreshold:
+    """How long before a deadline a wait stops sleeping and starts spinning.
+
+    ``time.sleep`` wakes late by an amount that depends on the machine (tens
+    of microseconds with a 1 ns timer slack, ~85 µs with Linux's default 50 µs
+    slack, far more on a loaded VM). A fixed threshold either spins needlessly
+    or misses deadlines; this one learns: it keeps the last ``window`` observed
+    lateness values and uses their ``quantile`` plus ``margin_ns``, bounded by
+    ``floor_ns`` and ``ceiling_ns``, recomputed every ``every`` samples.
+    A ``fixed_ns`` threshold never changes.
+    """
+
+    def __init__(
+        self,
+        *,
+        fixed_ns: int | None = None,
+        initial_ns: int = _INITIAL_SPIN_NS,
+        quantile: float = 0.99,
+        margin_ns: int = 5_000,
+        floor_ns: int = 10_000,
+        ceiling_ns: int = 1_000_000,
+        window: int = 256,
+        every: int = 32,
+    ) -> None:
+        if not 0.0 < quantile <= 1.0:
+            raise ValueError(f"SpinThreshold: expected 0 < quantile <= 1, got {quantile}")
+        self.fixed = fixed_ns is not None
+        self.value_ns = fixed_ns if fixed_ns is not None else initial_ns
+        self._quantile = quantile
+        self._margin_ns = margin_ns
+        self._floor_ns = floor_ns
+        self._ceiling_ns = ceiling_ns
+        self._samples: deque[int] = deque(maxlen=window)
+        self._every = every
+        self._pending = 0
+
+    def observe(self, lateness_ns: int) -> None:
+        """Record how late one sleep woke (negative values count as 0)."""
+        if self.fixed:
+            return
+        self._samples.append(max(0, lateness_ns))
+        self._pending += 1
+        if self._pending >= self._every:
+            self._pending = 0
+            ordered = sorted(self._samples)
+            high = ordered[min(len(ordered) - 1, int(self._quantile * len(ordered)))]
+            self.value_ns = min(self._ceiling_ns, max(self._floor_ns, high + self._margin_ns))
+
+
 class MonotonicClock:
     """The real clock: ``time.perf_counter_ns`` with a sleep-then-spin wait.
 
-    The wait sleeps until shortly before the deadline and spins for the rest,
-    so it is precise without burning a core for the whole wait.
+    The wait sleeps until the spin threshold before the deadline and spins for
+    the rest, so it is precise without burning a core for the whole wait. By
+    default the threshold adapts to the sleep lateness this machine shows
+    (:class:`SpinThreshold`): ``spin_quantile`` trades CPU for precision
+    (0.99 covers all but 1 % of sleeps; lower spins less and misses more
+    deadlines). ``spin_threshold_ns`` fixes the threshold instead.
     """
 
-    def __init__(self, spin_threshold_ns: int = _SPIN_THRESHOLD_NS) -> None:
-        self._spin_threshold_ns = spin_threshold_ns
+    def __init__(self, spin_threshold_ns: int | None = None, *, spin_quantile: float = 0.99) -> None:
+        self.spin = SpinThreshold(fixed_ns=spin_threshold_ns, quantile=spin_quantile)
 
     def now_ns(self) -> int:
         """Return ``time.perf_counter_ns()``."""
@@ -66,9 +120,12 @@ class MonotonicClock:
 
     def sleep_until(self, deadline_ns: int) -> None:
         """Sleep, then spin, until ``deadline_ns``."""
-        remaining = deadline_ns - time.perf_counter_ns()
-        if remaining > self._spin_threshold_ns:
-            time.sleep((remaining - self._spin_threshold_ns) / 1e9)
+        spin = self.spin
+        wake_at = deadline_ns - spin.value_ns
+        now = time.perf_counter_ns()
+        if wake_at > now:
+            time.sleep((wake_at - now) / 1e9)
+            spin.observe(time.perf_counter_ns() - wake_at)
         while time.perf_counter_ns() < deadline_ns:
             pass
 

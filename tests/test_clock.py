@@ -1,0 +1,60 @@
+"""Clock logic that needs no sleeping: the adaptive spin threshold and FakeClock."""
+
+from __future__ import annotations
+
+import pytest
+
+from canplug import FakeClock
+from canplug.clock import MonotonicClock, SpinThreshold
+
+
+def test_spin_threshold_learns_the_lateness_quantile() -> None:
+    spin = SpinThreshold(initial_ns=50_000, quantile=0.9, margin_ns=5_000, floor_ns=1_000,
+                         window=100, every=10)
+    for lateness in range(0, 100_000, 1_000):  # 0 .. 99 µs, uniform
+        spin.observe(lateness)
+    # the 90th of 100 sorted samples is 90 µs; plus the 5 µs margin
+    assert spin.value_ns == 95_000
+
+
+def test_spin_threshold_waits_for_enough_samples_and_clamps() -> None:
+    spin = SpinThreshold(initial_ns=50_000, floor_ns=20_000, ceiling_ns=300_000, every=4)
+    for _ in range(3):
+        spin.observe(10_000_000)
+    assert spin.value_ns == 50_000  # not recomputed before `every` samples
+    spin.observe(10_000_000)
+    assert spin.value_ns == 300_000  # a 10 ms stall is capped at the ceiling
+    for _ in range(256):
+        spin.observe(-5)  # woke early: counts as 0
+    assert spin.value_ns == 20_000  # the floor
+
+
+def test_fixed_threshold_never_moves() -> None:
+    spin = SpinThreshold(fixed_ns=200_000, every=1)
+    spin.observe(1_000_000)
+    assert spin.fixed and spin.value_ns == 200_000
+    assert MonotonicClock(123_000).spin.value_ns == 123_000
+
+
+def test_spin_threshold_rejects_a_bad_quantile() -> None:
+    with pytest.raises(ValueError, match="expected 0 < quantile <= 1, got 1.5"):
+        SpinThreshold(quantile=1.5)
+
+
+def test_monotonic_clock_sleep_until_is_never_early() -> None:
+    clock = MonotonicClock()
+    deadline = clock.now_ns() + 300_000
+    clock.sleep_until(deadline)
+    assert clock.now_ns() >= deadline  # an ordering fact, not a timing bound
+
+
+def test_fake_clock_waits_jump_forward_never_back() -> None:
+    clock = FakeClock(start_ns=1_000)
+    clock.sleep_until(500)
+    assert clock.now_ns() == 1_000
+    clock.sleep_until(2_000)
+    assert clock.now_ns() == 2_000 and clock.waits == [500, 2_000]
+    with pytest.raises(ValueError, match="may not go back"):
+        clock.set_ns(10)
+    with pytest.raises(ValueError, match="expected seconds >= 0"):
+        clock.advance(-1)
