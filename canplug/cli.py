@@ -243,7 +243,8 @@ def _render(snapshot: dict[str, Any]) -> Any:
         state = snapshot["joints"].get(joint, {})
         age = dev["age_s"]
         joints.add_row(
-            joint, name, f"[{colors[dev['health']]}]{dev['health']}[/]",
+            joint, name, f"[{colors[dev['health']]}]{dev['health']}[/]"
+            + (f" [red]{dev['fault']}[/]" if dev.get("fault") else ""),
             _fmt(None if age is None else age * 1e3, ".1f"),
             _fmt(state.get("position")), _fmt(state.get("command_position")),
             _fmt(state.get("velocity")), _fmt(state.get("effort")),

@@ -186,7 +186,7 @@ def _describe(error: ErrorDetails) -> tuple[str, Loc]:
     ctx = error.get("ctx") or {}
     cause = ctx.get("error")
     if isinstance(cause, LocatedValueError):
-        return str(cause), cause.loc
+        return str(cause), loc + cause.loc  # cause.loc is relative to the model that raised
     msg = error["msg"]
     if msg.startswith("Value error, "):
         return msg[len("Value error, "):], loc

@@ -11,28 +11,19 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import Enum
 
 import can
 
 from canplug.addressing import is_shared, wire_id
 from canplug.dbc import MessageCodec, compile_message, load_dbc
 from canplug.errors import ConfigError, FrameError
+from canplug.health import Freshness, Health
 from canplug.spec import DeviceType, InterfaceSpec, MessageSpec, PolicySpec, SignalRange
 from canplug.sysspec import DeviceSpec
 
 __all__ = ["Health", "Route", "Device", "build_device"]
 
 _NAN = math.nan
-
-
-class Health(str, Enum):
-    """Freshness of a device's feedback: ``ok`` (recent), ``stale`` (older than
-    the stale timeout), ``lost`` (older than the lost timeout, or never seen)."""
-
-    OK = "ok"
-    STALE = "stale"
-    LOST = "lost"
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,24 +67,55 @@ class Device:
         self.policy = policy
         self.command_route = command
         self.feedback_route = feedback
-        self.stale_timeout_ns = round(policy.stale_timeout_ms * 1e6)
-        self.lost_timeout_ns = round(policy.lost_timeout_ms * 1e6)
+        self.freshness = Freshness(
+            stale_timeout_ns=round(policy.stale_timeout_ms * 1e6),
+            lost_timeout_ns=round(policy.lost_timeout_ms * 1e6),
+            max_missed=policy.max_missed,
+            recover_after=policy.recover_after,
+        )
+        self.on_stale = policy.on_stale
         type_spec = device_type.spec
+        self._expects_reply = type_spec.pattern == "command_response" and feedback is not None
         self.state_specs: Mapping[str, InterfaceSpec] = type_spec.state_interfaces
         self.command_specs: Mapping[str, InterfaceSpec] = type_spec.command_interfaces
         self.state: dict[str, float] = {name: _NAN for name in self.state_specs}
-        self.stamp_ns: int | None = None
         defaults = {n: (s.default if s.default is not None else _NAN) for n, s in self.command_specs.items()}
         defaults.update(spec.command_defaults)
         self.commands: dict[str, float] = defaults
         self.last_command: dict[str, float] | None = None
+        self.zero_command: dict[str, float] = dict(type_spec.zero_command)
         self.rx = 0
         self.tx = 0
-        self.missed = 0
         self.clamped = 0
+        self.rejected = 0
+        self.duplicates = 0
+        self.out_of_order = 0
+        self.faults = 0
+        self.fault_code = 0
+        self.fault: str | None = None
         self.awaiting_reply = False
+        self._disabled = False
+        self._last_rx: tuple[float, bytes] | None = None
         self._feedback_signals = {n: s.signal for n, s in self.state_specs.items()}
         self._command_signals = {n: s.signal for n, s in self.command_specs.items()}
+        self._fault_interface = type_spec.fault_interface
+        self._fault_codes = type_spec.fault_codes
+        self._reject: dict[str, tuple[float, float]] = {}
+        if command is not None:
+            for local, mode in spec.out_of_range.items():
+                if mode == "reject":
+                    signal = command.codec.signals[self._command_signals[local]]
+                    self._reject[self._command_signals[local]] = (signal.minimum, signal.maximum)
+
+    @property
+    def stamp_ns(self) -> int | None:
+        """When the newest valid feedback was drained, or ``None``."""
+        return self.freshness.stamp_ns
+
+    @property
+    def missed(self) -> int:
+        """Expected replies that did not come."""
+        return self.freshness.counters.missed
 
     def interface_name(self, local: str, spec: InterfaceSpec) -> str:
         """The full interface name: ``<joint>/x`` or ``<device>/x``."""
@@ -105,7 +127,19 @@ class Device:
         if the payload lacks a signal a state interface needs."""
         route = self.feedback_route
         assert route is not None
-        signals = route.codec.decode(msg.data)
+        # A frame older than the newest one taken, or the very same frame again
+        # (same timestamp, same bytes), must not overwrite newer state.
+        stamp = msg.timestamp
+        data = bytes(msg.data)
+        last = self._last_rx
+        if stamp and last is not None:
+            if stamp < last[0]:
+                self.out_of_order += 1
+                return True
+            if stamp == last[0] and data == last[1]:
+                self.duplicates += 1
+                return True
+        signals = route.codec.decode(data)
         values: dict[str, float] = {}
         for local, signal in self._feedback_signals.items():
             value = signals.get(signal)
@@ -117,51 +151,96 @@ class Device:
                 )
             values[local] = value
         self.state.update(self.device_type.convert_feedback(values))
-        self.stamp_ns = now_ns
+        if self._fault_interface is not None and self._fault_interface in values:
+            self._note_fault(int(values[self._fault_interface]))
+        self._last_rx = (stamp, data)
+        self.freshness.on_good_frame(now_ns)
         self.rx += 1
         self.awaiting_reply = False
         return True
 
+    def _note_fault(self, code: int) -> None:
+        if code and code != self.fault_code:
+            self.faults += 1
+        self.fault_code = code
+        self.fault = (self._fault_codes.get(code, f"fault code {code}")) if code else None
+
     def age_ns(self, now_ns: int) -> int | None:
         """Time since the newest valid feedback, or ``None`` if none came yet."""
-        return None if self.stamp_ns is None else now_ns - self.stamp_ns
+        return self.freshness.age_ns(now_ns)
 
     def health(self, now_ns: int) -> Health:
-        """Freshness judged at ``now_ns``."""
-        age = self.age_ns(now_ns)
-        if age is None or age > self.lost_timeout_ns:
-            return Health.LOST
-        if age > self.stale_timeout_ns:
-            return Health.STALE
-        return Health.OK
+        """Advance the freshness state machine to ``now_ns`` and return it."""
+        return self.freshness.evaluate(now_ns)
 
     # ---- transmit ------------------------------------------------------
     def stage(self, local: str, value: float) -> None:
         """Set a command interface value (NaN clears it)."""
         self.commands[local] = value
 
-    def encode_command(self) -> can.Message | None:
-        """Build this cycle's command frame, or ``None`` when a command is unset
-        or not finite (then the previous command is invalidated too)."""
+    def frames_for_cycle(self) -> list[can.Message]:
+        """This cycle's frames for the device, with its ``on_stale`` policy
+        applied to the freshness state of the last ``read()``."""
+        if self.command_route is None:
+            return []
+        spec = self.device_type.spec
+        degraded = self.freshness.state is not Health.OK
+        if degraded and self.on_stale == "disable":
+            self._disabled = True
+            frames = [self.special_message(n) for n in spec.on_deactivate]
+        else:
+            frames = []
+            if self._disabled:  # recovered: enable again before commanding
+                self._disabled = False
+                frames = [self.special_message(n) for n in spec.on_activate]
+            if degraded and self.on_stale == "zero":
+                msg = self.encode({**self.commands, **self.zero_command})
+            else:
+                msg = self.encode(self.commands)
+                self.last_command = None if msg is None else dict(self.commands)
+            if msg is not None:
+                frames.append(msg)
+        if frames:
+            self._expect_reply()
+            self.tx += len(frames)
+        return frames
+
+    def encode(self, values: Mapping[str, float]) -> can.Message | None:
+        """A command frame for ``values``, or ``None`` when a value is unset or
+        not finite, or out of range on an interface configured to ``reject``."""
         route = self.command_route
         if route is None:
             return None
-        commands = self.commands
-        for value in commands.values():
+        for value in values.values():
             if not math.isfinite(value):
-                self.last_command = None
                 return None
-        converted = self.device_type.convert_command(commands)
+        converted = self.device_type.convert_command(values)
         signals = {self._command_signals[k]: v for k, v in converted.items()}
+        for signal, (low, high) in self._reject.items():
+            if not low <= signals[signal] <= high:
+                self.rejected += 1
+                return None
         data, clamped = route.codec.encode(signals)
         self.clamped += clamped
-        if self.awaiting_reply:
-            self.missed += 1
-        self.awaiting_reply = True
-        self.last_command = dict(commands)
-        self.tx += 1
         return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended,
                            data=data, check=False)
+
+    def _expect_reply(self) -> None:
+        if not self._expects_reply:
+            return
+        if self.awaiting_reply:
+            self.freshness.on_missed()
+        self.awaiting_reply = True
+
+    def safe_frames(self) -> list[can.Message]:
+        """What the command watchdog sends: the zero command, then the safe frames."""
+        frames: list[can.Message] = []
+        if self.zero_command:
+            msg = self.encode({**self.commands, **self.zero_command})
+            if msg is not None:
+                frames.append(msg)
+        frames.extend(self.special_message(n) for n in self.device_type.spec.safe_frames)
+        return frames
 
     def special_message(self, name: str) -> can.Message:
         """A raw special frame (e.g. enter motor mode) on the command wire id."""
@@ -205,10 +284,11 @@ def build_device(spec: DeviceSpec, device_type: DeviceType) -> Device:
                           f"type uses ({sorted(m.message for m in type_spec.messages.values())})")
     _check_signals(type_spec.state_interfaces, routes.get("feedback"), "state", source)
     _check_signals(type_spec.command_interfaces, routes.get("command"), "command", source)
-    unknown = set(spec.command_defaults) - set(type_spec.command_interfaces)
-    if unknown:
-        raise ConfigError(f"command_defaults: expected command interfaces of {type_spec.name} "
-                          f"({sorted(type_spec.command_interfaces)}), found {sorted(unknown)[0]!r}")
+    for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
+        unknown = set(given) - set(type_spec.command_interfaces)
+        if unknown:
+            raise ConfigError(f"{key}: expected command interfaces of {type_spec.name} "
+                              f"({sorted(type_spec.command_interfaces)}), found {sorted(unknown)[0]!r}")
     feedback = routes.get("feedback")
     if feedback is not None and feedback.node_signal is not None:
         if feedback.node_signal not in feedback.codec.signals:

@@ -136,6 +136,14 @@ class FrameExecutor:
             self._wakeup.notify_all()
             return result
 
+    def cancel(self) -> int:
+        """Drop the unsent frames of the scheduled plan (counted as superseded)."""
+        with self._lock:
+            dropped = len(self._pending) - self._next
+            self.frames_superseded += dropped
+            self._pending, self._due, self._next = (), [], 0
+            return dropped
+
     def next_due_ns(self) -> int | None:
         """When the next scheduled frame is due, or ``None`` if none is pending."""
         with self._lock:

@@ -24,6 +24,7 @@ __all__ = [
     "MessageSpec",
     "InterfaceSpec",
     "SignalRange",
+    "OnStale",
     "PolicySpec",
     "DeviceTypeSpec",
     "DeviceType",
@@ -120,11 +121,27 @@ class SignalRange(_Strict):
         return self
 
 
+OnStale = Literal["hold", "zero", "disable", "error"]
+"""What a device does while its feedback is not ``ok``: ``hold`` keeps sending
+the controller's command; ``zero`` sends the device type's zero command
+instead; ``disable`` sends its disable frames instead (a safe keep-alive the
+device may answer), and its enable frames once it recovers; ``error`` holds and
+makes ``read()`` return ``ERROR``."""
+
+
 class PolicySpec(_Strict):
-    """Freshness and transmit defaults of a device type; a device may override."""
+    """Freshness and safety defaults of a device type; a device may override.
+
+    ``max_missed``: consecutive expected replies that may be missing before the
+    device is stale (``None``: never by count). ``recover_after``: consecutive
+    good frames that bring a stale or lost device back to ok.
+    """
 
     stale_timeout_ms: float = Field(default=20.0, gt=0)
     lost_timeout_ms: float = Field(default=500.0, gt=0)
+    max_missed: int | None = Field(default=3, ge=1)
+    recover_after: int = Field(default=3, ge=1)
+    on_stale: OnStale = "hold"
 
     @model_validator(mode="after")
     def _ordered(self) -> PolicySpec:
@@ -144,6 +161,12 @@ class DeviceTypeSpec(_Strict):
     ``special_frames`` are raw payloads (hex) sent on the command message's wire
     id; ``on_activate`` / ``on_deactivate`` list the ones the lifecycle sends.
     ``sim_model`` names the simulator model (``"actuator"``), or ``None``.
+
+    Safety: ``zero_command`` (command interface values) is what policy
+    ``zero`` and the command watchdog send; ``safe_frames`` (special frame
+    names) follow it when the watchdog fires. ``fault_interface`` names the
+    state interface carrying a device-reported fault code, ``fault_codes``
+    its names (0 means no fault).
     """
 
     name: str
@@ -158,6 +181,10 @@ class DeviceTypeSpec(_Strict):
     on_activate: tuple[str, ...] = ()
     on_deactivate: tuple[str, ...] = ()
     policy: PolicySpec = PolicySpec()
+    zero_command: dict[str, float] = Field(default_factory=dict)
+    safe_frames: tuple[str, ...] = ()
+    fault_interface: str | None = None
+    fault_codes: dict[int, str] = Field(default_factory=dict)
     sim_model: str | None = None
 
     @field_validator("name")
@@ -183,7 +210,7 @@ class DeviceTypeSpec(_Strict):
             for role in ("command", "feedback"):
                 if role not in self.messages:
                     raise ValueError(f"pattern 'command_response' needs a {role!r} message")
-        for key in (*self.on_activate, *self.on_deactivate):
+        for key in (*self.on_activate, *self.on_deactivate, *self.safe_frames):
             if key not in self.special_frames:
                 raise ValueError(
                     f"lifecycle frame {key!r} is not in special_frames "
@@ -194,6 +221,13 @@ class DeviceTypeSpec(_Strict):
         for name in (*self.state_interfaces, *self.command_interfaces):
             if not _NAME.match(name):
                 raise ValueError(f"interface name: expected an identifier, got {name!r}")
+        unknown = set(self.zero_command) - set(self.command_interfaces)
+        if unknown:
+            raise ValueError(f"zero_command: expected command interfaces "
+                             f"({sorted(self.command_interfaces)}), got {sorted(unknown)}")
+        if self.fault_interface is not None and self.fault_interface not in self.state_interfaces:
+            raise ValueError(f"fault_interface: expected a state interface "
+                             f"({sorted(self.state_interfaces)}), got {self.fault_interface!r}")
         return self
 
     def special_payload(self, name: str) -> bytes:

@@ -13,7 +13,7 @@ from typing import Any, Literal
 import can
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from canplug.spec import SignalRange
+from canplug.spec import OnStale, SignalRange
 
 __all__ = [
     "LocatedValueError",
@@ -86,6 +86,9 @@ class TxSpec(_Strict):
     mode: Literal["blocking", "scheduled"] = "blocking"
     inter_frame_delay_us: float = Field(default=0.0, ge=0, le=100_000)
     frame_timeout_ms: float = Field(default=1.0, gt=0, le=10_000)
+    command_timeout_ms: float | None = Field(default=None, gt=0)
+    """Command watchdog: if ``write()`` is not called for this long, the
+    devices' zero command and safe frames are sent on their own."""
 
 
 class RxSpec(_Strict):
@@ -96,10 +99,14 @@ class RxSpec(_Strict):
 
 
 class PolicyOverride(_Strict):
-    """Per-device overrides of the device type's policy defaults."""
+    """Per-device overrides of the device type's policy defaults
+    (:class:`~canplug.spec.PolicySpec`); unset keys keep the type's value."""
 
     stale_timeout_ms: float | None = Field(default=None, gt=0)
     lost_timeout_ms: float | None = Field(default=None, gt=0)
+    max_missed: int | None = Field(default=None, ge=1)
+    recover_after: int | None = Field(default=None, ge=1)
+    on_stale: OnStale | None = None
 
 
 class SimSpec(_Strict):
@@ -110,6 +117,22 @@ class SimSpec(_Strict):
     initial_position: float = 0.0
     ambient_temperature_c: float = 25.0
     short_reply: bool = Field(default=False, description="send 6-byte replies like some firmware")
+    silent: list[tuple[float, float]] = Field(default_factory=list,
+                                              description="[start_s, end_s] windows without replies")
+    drop_every: int | None = Field(default=None, ge=2, description="drop every N-th reply")
+    fault: list[tuple[float, int]] = Field(default_factory=list,
+                                           description="[start_s, code]: report this fault code from then on")
+
+    @model_validator(mode="after")
+    def _windows(self) -> SimSpec:
+        for index, (start, end) in enumerate(self.silent):
+            if not 0 <= start < end:
+                raise _located(f"expected 0 <= start_s < end_s, found [{start}, {end}]",
+                               "silent", index)
+        for index, (_, code) in enumerate(self.fault):
+            if not 0 <= code <= 255:
+                raise _located(f"expected a fault code 0..255, found {code}", "fault", index)
+        return self
 
 
 class DeviceSpec(_Strict):
@@ -122,6 +145,7 @@ class DeviceSpec(_Strict):
     command_rate_hz: float | None = Field(default=None, gt=0)
     policy: PolicyOverride = PolicyOverride()
     command_defaults: dict[str, float] = Field(default_factory=dict)
+    out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
     sim: SimSpec = SimSpec()
 

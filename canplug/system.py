@@ -9,6 +9,7 @@ command interfaces, then ``write(time, period)``.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from enum import Enum
@@ -18,9 +19,10 @@ import can
 
 from canplug.bus import CanBus, open_python_can_bus, route_key
 from canplug.clock import Clock, MonotonicClock
-from canplug.device import Device, Health, Route, build_device
+from canplug.device import Device, Route, build_device
 from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
+from canplug.health import Health
 from canplug.spec import DeviceType
 from canplug.sysspec import BusSpec, SystemSpec
 
@@ -75,6 +77,7 @@ class CanSystem:
         *,
         clock: Clock | None = None,
         bus_factory: BusFactory | None = None,
+        watchdog_thread: bool = True,
     ) -> None:
         self.spec = spec
         self.clock: Clock = clock if clock is not None else MonotonicClock()
@@ -127,6 +130,14 @@ class CanSystem:
         self.last_write: ExecuteResult | None = None
         self.read_errors = 0
         self.write_errors = 0
+        self._tx_lock = threading.Lock()
+        timeout = spec.tx.command_timeout_ms
+        self._command_timeout_ns = None if timeout is None else round(timeout * 1e6)
+        self.last_write_ns = 0
+        self.watchdog_tripped = False
+        self.watchdog_trips = 0
+        self._watchdog: _WatchdogThread | None = None
+        self._watchdog_thread = watchdog_thread
 
     # ---- validation ----------------------------------------------------
     def _check_wire_ids(self) -> None:
@@ -200,12 +211,19 @@ class CanSystem:
         """Send every device's activation frames; commands flow from now on."""
         self._require(LifecycleState.INACTIVE)
         result = self._send_lifecycle("on_activate")
+        self.last_write_ns = self.clock.now_ns()
         self.lifecycle = LifecycleState.ACTIVE
+        if self._command_timeout_ns is not None and self._watchdog_thread:
+            self._watchdog = _WatchdogThread(self, self._command_timeout_ns / 4e9)
+            self._watchdog.start()
         return result
 
     def deactivate(self) -> ReturnType:
         """Send every device's deactivation frames; ``write()`` sends nothing after."""
         self._require(LifecycleState.ACTIVE)
+        if self._watchdog is not None:
+            self._watchdog.stop()
+            self._watchdog = None
         result = self._send_lifecycle("on_deactivate")
         self.lifecycle = LifecycleState.INACTIVE
         return result
@@ -226,13 +244,16 @@ class CanSystem:
     def __exit__(self, *exc_info: object) -> None:
         self.shutdown()
 
-    def _send_lifecycle(self, which: str) -> ReturnType:
-        frames = [
+    def _lifecycle_frames(self, which: str) -> list[can.Message]:
+        return [
             device.special_message(name)
             for device in self.devices
             for name in getattr(device.device_type.spec, which)
         ]
-        return self._execute(frames)
+
+    def _send_lifecycle(self, which: str) -> ReturnType:
+        with self._tx_lock:
+            return self._execute(self._lifecycle_frames(which))
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None) -> WritePlan:
         return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
@@ -251,13 +272,19 @@ class CanSystem:
 
         Never blocks. ``time`` and ``period`` (seconds) are accepted for
         ros2_control parity; freshness uses the system's own monotonic clock.
-        Returns ``ERROR`` when a bus reported a receive failure.
+        Judges every device's freshness (see :mod:`canplug.health`). Returns
+        ``ERROR`` when a bus reported a receive failure, or a device whose
+        ``on_stale`` policy is ``error`` is not ``ok``.
         """
         self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
         ok = True
         for bus in self.buses.values():
             bus.poll_rx(self._rx_max, self._rx_budget_ns)
             ok = ok and bus.rx_healthy
+        now = self.clock.now_ns()
+        for device in self.devices:
+            if device.health(now) is not Health.OK and device.on_stale == "error":
+                ok = False
         states = self._states
         for full, values, local in self._state_bindings:
             states[full] = values[local]
@@ -277,19 +304,47 @@ class CanSystem:
             return ReturnType.OK
         cycle = self.cycle
         self.cycle = cycle + 1
-        frames = [msg for device, divider, phase in self._schedule
-                  if cycle % divider == phase and (msg := device.encode_command()) is not None]
-        if not frames:
-            return ReturnType.OK
-        executor = next(iter(self.executors.values()))
-        deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
-        plan = self._plan(frames, deadline)
-        # submit() sends only what is due now; its later frames are judged by release_tx()
-        self.last_write = executor.submit(plan) if self._scheduled_tx else executor.execute(plan)
+        with self._tx_lock:
+            self.last_write_ns = self.clock.now_ns()
+            frames: list[can.Message] = []
+            if self.watchdog_tripped:
+                # the watchdog sent safe frames (e.g. exit motor mode): enable again
+                self.watchdog_tripped = False
+                frames = self._lifecycle_frames("on_activate")
+            for device, divider, phase in self._schedule:
+                if cycle % divider == phase:
+                    frames.extend(device.frames_for_cycle())
+            if not frames:
+                return ReturnType.OK
+            executor = next(iter(self.executors.values()))
+            deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
+            plan = self._plan(frames, deadline)
+            # submit() sends only what is due now; its later frames are judged by release_tx()
+            self.last_write = executor.submit(plan) if self._scheduled_tx else executor.execute(plan)
         if not self.last_write.ok:
             self.write_errors += 1
             return ReturnType.ERROR
         return ReturnType.OK
+
+    def check_watchdog(self) -> bool:
+        """Fire the command watchdog if ``write()`` has not been called for
+        ``tx.command_timeout_ms``: send every device's zero command and safe
+        frames, once, from the caller's thread. Returns whether it fired.
+        The next ``write()`` sends the activation frames again."""
+        if self._command_timeout_ns is None or self.lifecycle is not LifecycleState.ACTIVE:
+            return False
+        with self._tx_lock:
+            now = self.clock.now_ns()
+            if self.watchdog_tripped or now - self.last_write_ns <= self._command_timeout_ns:
+                return False
+            self.watchdog_tripped = True
+            self.watchdog_trips += 1
+            executor = next(iter(self.executors.values()))
+            executor.cancel()
+            frames = [f for device in self.devices for f in device.safe_frames()]
+            if frames:
+                self.last_write = executor.execute(self._plan(frames))
+            return True
 
     def next_tx_due_ns(self) -> int | None:
         """When the next scheduled frame is due (TX mode ``scheduled``), or ``None``."""
@@ -357,14 +412,24 @@ class CanSystem:
                 "node_id": device.node_id,
                 "health": health.value,
                 "age_s": None if age is None else age / 1e9,
-                "has_fresh_rx": health is Health.OK,
+                # as the design article's has_fresh_rx: by age alone (health adds
+                # missed replies and hysteresis)
+                "has_fresh_rx": age is not None and age <= device.freshness.stale_timeout_ns,
                 "transport_healthy": buses_ok,
                 "rx": device.rx,
                 "tx": device.tx,
                 "missed": device.missed,
+                **{k: v for k, v in device.freshness.counters.as_dict().items() if k != "missed"},
+                "on_stale": device.on_stale,
                 "clamped": device.clamped,
+                "rejected": device.rejected,
+                "duplicates": device.duplicates,
+                "out_of_order": device.out_of_order,
+                "fault": device.fault,
+                "faults": device.faults,
             }
             joint = joints.setdefault(device.joint, {})
+            joint["age_s"] = entry["age_s"]
             for local, iface in device.state_specs.items():
                 value = _json_float(device.state[local])
                 if iface.scope == "joint":
@@ -377,6 +442,9 @@ class CanSystem:
             devices[device.name] = entry
         buses = {
             name: {**bus.counters.as_dict(), "healthy": bus.healthy, "last_error": bus.last_error,
+                   "transport_healthy": bus.healthy,
+                   "has_fresh_rx": all(d["has_fresh_rx"] for d in devices.values()),
+                   "watchdog_trips": self.watchdog_trips,
                    "tx_superseded": self.executors[name].frames_superseded,
                    "tx_skipped": self.executors[name].frames_skipped,
                    "plans_overlong": self.executors[name].plans_overlong}
@@ -404,3 +472,25 @@ def _payload_router(route: Route, by_node: dict[int, Device]) -> Callable[[can.M
         return device.on_frame(msg, now_ns)
 
     return handle
+
+
+class _WatchdogThread:
+    """Calls :meth:`CanSystem.check_watchdog` every ``interval_s`` (blocked in
+    an Event wait, so it costs the control loop nothing)."""
+
+    def __init__(self, system: CanSystem, interval_s: float) -> None:
+        self._system = system
+        self._interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="canplug-watchdog", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval_s):
+            self._system.check_watchdog()

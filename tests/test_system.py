@@ -221,8 +221,10 @@ def test_silent_device_goes_stale_then_lost(sim_system: tuple[CanSystem, SimNetw
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     system, sim = sim_system
     m2 = system.device("m2")
-    assert m2.stale_timeout_ns == 20_000_000
-    assert m2.lost_timeout_ns == 500_000_000
+    assert m2.freshness.stale_timeout_ns == 20_000_000
+    assert m2.freshness.lost_timeout_ns == 500_000_000
+    # this test is about the timeouts; staleness by missed replies is in test_health.py
+    m2.freshness.max_missed = None
     _set_positions(system, ALL_JOINTS)
     for _ in range(3):
         _cycle(system, clock, sim)

@@ -11,6 +11,11 @@ Contract with the device type: command interfaces named ``position``,
 ``velocity``, ``kp``, ``kd``, ``effort``; state interfaces among
 ``position``, ``velocity``, ``effort``, ``temperature``, ``error_code``;
 special frames ``enter_motor_mode``, ``exit_motor_mode``, ``set_zero``.
+
+Faults on a schedule (``sim:`` of a device, times in seconds since the
+simulator started): ``silent`` windows in which the device neither applies nor
+answers frames (as if unplugged), ``drop_every`` N-th reply lost, ``fault``
+codes reported in the reply from a given time on.
 """
 
 from __future__ import annotations
@@ -98,15 +103,39 @@ class SimActuator:
             temperature_c=sim.ambient_temperature_c,
         )
         self.short_reply = sim.short_reply
+        self._silent = sorted(sim.silent)
+        self._drop_every = sim.drop_every
+        self._faults = sorted(sim.fault)
+        self.origin_ns = 0
+        """Time zero of the fault schedule (set by the network when it starts)."""
+        self.replies_dropped = 0
+        self.frames_ignored = 0
         self.enabled = False
         self.zero_offset = 0.0
         self.command: dict[str, float] | None = None
         self.commands_received = 0
         self.replies_sent = 0
         self._last_ns: int | None = None
+        self._replies = 0
+
+    def fault_code(self, t_s: float) -> int:
+        """The fault code the schedule reports at ``t_s`` (0: none)."""
+        code = 0
+        for start, scheduled in self._faults:
+            if start <= t_s:
+                code = scheduled
+        return code
+
+    def is_silent(self, t_s: float) -> bool:
+        """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
+        return any(start <= t_s < end for start, end in self._silent)
 
     def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
-        """Apply one received frame at ``now_ns`` and return the reply."""
+        """Apply one received frame at ``now_ns`` and return the reply, if any."""
+        t_s = (now_ns - self.origin_ns) / 1e9
+        if self.is_silent(t_s):
+            self.frames_ignored += 1  # unplugged: neither applied nor answered
+            return None
         if self._last_ns is not None:
             self.physics.advance((now_ns - self._last_ns) / 1e9, self.command, self.enabled)
         self._last_ns = now_ns
@@ -126,9 +155,13 @@ class SimActuator:
             self.command = {n: signals[s] for n, s in self._command_signals.items()}
             self.command["position"] += self.zero_offset
             self.commands_received += 1
-        return self.reply()
+        self._replies += 1
+        if self._drop_every is not None and self._replies % self._drop_every == 0:
+            self.replies_dropped += 1
+            return None
+        return self.reply(self.fault_code(t_s))
 
-    def reply(self) -> can.Message:
+    def reply(self, fault_code: int = 0) -> can.Message:
         """The feedback frame for the current state."""
         p = self.physics
         quantities = {
@@ -136,7 +169,7 @@ class SimActuator:
             "velocity": p.velocity,
             "effort": p.torque,
             "temperature": round(p.temperature_c),
-            "error_code": 0.0,
+            "error_code": float(fault_code),
         }
         signals = {self._state_signals[n]: v for n, v in quantities.items() if n in self._state_signals}
         if self._feedback.node_signal is not None:

@@ -27,6 +27,9 @@ class SimNetwork:
         self.devices = list(devices)
         self._by_id = {route_key(d.wire_id, d.extended): d for d in self.devices}
         self._clock = clock
+        origin = clock.now_ns()
+        for device in self.devices:
+            device.origin_ns = origin  # time zero of the fault schedules
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()

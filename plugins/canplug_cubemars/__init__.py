@@ -19,7 +19,7 @@ from canplug import (
 )
 from canplug_dbc import dbc_path
 
-__all__ = ["MODELS", "mit_device_type", "canplug_device_types"]
+__all__ = ["MODELS", "FAULT_CODES", "mit_device_type", "canplug_device_types"]
 
 MODELS: dict[str, tuple[float, float]] = {
     # model: (max |velocity| rad/s, max |torque| N m), AK driver manual
@@ -32,6 +32,16 @@ MODELS: dict[str, tuple[float, float]] = {
 _POSITION = SignalRange(minimum=-12.5, maximum=12.5)
 _KP = SignalRange(minimum=0.0, maximum=500.0)
 _KD = SignalRange(minimum=0.0, maximum=5.0)
+
+FAULT_CODES: dict[int, str] = {
+    # MIT reply byte 7 (AK driver manual)
+    1: "over-temperature",
+    2: "over-current",
+    3: "over-voltage",
+    4: "under-voltage",
+    5: "encoder",
+    6: "phase-current unbalance",
+}
 
 ENTER_MOTOR_MODE = "FFFFFFFFFFFFFFFC"
 EXIT_MOTOR_MODE = "FFFFFFFFFFFFFFFD"
@@ -83,6 +93,11 @@ def mit_device_type(model: str) -> DeviceType:
         on_activate=("enter_motor_mode",),
         on_deactivate=("exit_motor_mode",),
         policy=PolicySpec(stale_timeout_ms=20.0, lost_timeout_ms=500.0),
+        # zero torque: no stiffness, no damping, no feed-forward
+        zero_command={"position": 0.0, "velocity": 0.0, "kp": 0.0, "kd": 0.0, "effort": 0.0},
+        safe_frames=("exit_motor_mode",),
+        fault_interface="error_code",
+        fault_codes=FAULT_CODES,
         sim_model="actuator",
     )
     return DeviceType(spec)
