@@ -34,6 +34,7 @@ from canplug.spec import (
     InterfaceSpec,
     MessageSpec,
     PolicySpec,
+    QuerySpec,
     SignalRange,
 )
 from canplug.sysspec import DeviceSpec, SystemSpec
@@ -69,6 +70,7 @@ __all__ = [
     "MonotonicClock",
     "PluginError",
     "PolicySpec",
+    "QuerySpec",
     "Registry",
     "ReturnType",
     "SignalRange",

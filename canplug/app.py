@@ -15,7 +15,8 @@ from canplug.config import load_system
 from canplug.demo import DemoController
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry
-from canplug.sim import SimNetwork, simulate_system
+from canplug.queries import QueryScheduler
+from canplug.sim import Simulation, simulate_system
 from canplug.sysspec import SystemSpec
 from canplug.system import BusFactory, CanSystem
 
@@ -30,17 +31,26 @@ class App:
     system: CanSystem
     controller: DemoController
     loop: ControlLoop
-    sim: SimNetwork | None
+    sim: Simulation | None
     sim_threaded: bool
     budgets: list[BusBudget]
+    queries: QueryScheduler
     _stopped: bool = False
 
     def start(self) -> None:
-        """Configure and activate the system (starting the simulator first)."""
+        """Configure and activate the system (starting the simulator first),
+        then make every query due."""
         self.system.configure()
         if self.sim is not None and self.sim_threaded:
             self.sim.start()
         self.system.activate()
+        self.queries.start()
+        if self.sim is not None and not self.sim_threaded:
+            self.sim.pump()
+
+    def idle(self) -> None:
+        """The loop's idle work: queries first, then the inline simulator."""
+        self.queries.service()
         if self.sim is not None and not self.sim_threaded:
             self.sim.pump()
 
@@ -58,6 +68,8 @@ class App:
     def snapshot(self) -> dict[str, Any]:
         """Loop statistics plus the system snapshot, JSON-ready."""
         snapshot = {"loop": self.loop.stats(), **self.system.snapshot()}
+        for name, queries in self.queries.snapshot().items():
+            snapshot["devices"][name]["queries"] = queries
         elapsed = self.loop.last_cycle_s
         for budget in self.budgets:
             bus = snapshot["buses"].get(budget.bus)
@@ -92,7 +104,8 @@ def build_app(
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     sim = simulate_system(system) if spec.simulate else None
     controller = DemoController(system, spec.controller)
-    idle = sim.pump if sim is not None and not sim_threaded else None
-    loop = ControlLoop(system, rate_hz if rate_hz is not None else spec.loop.rate_hz,
-                       controller, idle=idle)
-    return App(spec, system, controller, loop, sim, sim_threaded, budgets)
+    loop = ControlLoop(system, rate_hz if rate_hz is not None else spec.loop.rate_hz, controller)
+    app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system))
+    if app.queries.active or (sim is not None and not sim_threaded):
+        loop.idle = app.idle
+    return app

@@ -120,22 +120,44 @@ class BusBudget:
 
 
 def analyse(system: CanSystem, *, rate_hz: float | None = None) -> list[BusBudget]:
-    """Budget of every bus of ``system`` at its loop rate (or ``rate_hz``)."""
+    """Budget of every bus of ``system`` at its loop rate (or ``rate_hz``).
+
+    Command-response devices send and receive at their command rate;
+    broadcast messages count at their DBC cycle time; queries at their rate,
+    request and response (queries asked once are not periodic and not counted).
+    """
     spec = system.spec
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
-    budget = BusBudget(bus=spec.bus.name, bitrate=spec.bus.bitrate, loop_rate_hz=rate,
-                       warn_load_percent=spec.bus.warn_load_percent)
+    budgets = {b.name: BusBudget(bus=b.name, bitrate=b.bitrate, loop_rate_hz=rate,
+                                 warn_load_percent=b.warn_load_percent) for b in spec.bus_specs}
     for device, dev_spec in zip(system.devices, spec.devices, strict=True):
+        flows = budgets[device.bus].flows
         pattern = device.device_type.spec.pattern
-        device_rate = rate / dev_spec.divider(spec.loop.rate_hz)
-        if pattern != "command_response":
-            continue
-        for direction, route in (("tx", device.command_route), ("rx", device.feedback_route)):
-            if route is not None:
-                budget.flows.append(Flow(device.name, direction, route.codec.name,
-                                         route.codec.length, route.extended, device_rate))
-    _judge(budget)
-    return [budget]
+        if pattern == "command_response":
+            device_rate = rate / dev_spec.divider(spec.loop.rate_hz)
+            for direction, route in (("tx", device.command_route), ("rx", device.feedback_route)):
+                if route is not None:
+                    flows.append(Flow(device.name, direction, route.codec.name,
+                                      route.codec.length, route.extended, device_rate))
+        for stream in device.streams:
+            cycle_ms = stream.route.codec.cycle_time_ms
+            if stream.query is None and stream.route is not device.feedback_route and cycle_ms:
+                flows.append(Flow(device.name, "rx", stream.route.codec.name,
+                                  stream.route.codec.length, stream.route.extended, 1e3 / cycle_ms))
+        for query in device.queries:
+            if query.spec.rate_hz is None:
+                continue
+            request = query.request if query.request is not None else query.stream.route
+            # a remote frame carries no data bytes
+            flows.append(Flow(device.name, "tx", f"{query.spec.name} request",
+                              0 if query.request is None else request.codec.length,
+                              request.extended, query.spec.rate_hz))
+            response = query.stream.route
+            flows.append(Flow(device.name, "rx", f"{query.spec.name} response",
+                              response.codec.length, response.extended, query.spec.rate_hz))
+    for budget in budgets.values():
+        _judge(budget)
+    return list(budgets.values())
 
 
 def _judge(budget: BusBudget) -> None:

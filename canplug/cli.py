@@ -122,8 +122,10 @@ def _check(registry: Registry, path: Path, as_json: bool) -> int:
         "valid": True,
         "file": str(path),
         "loop_rate_hz": spec.loop.rate_hz,
-        "bus": {"name": spec.bus.name, "interface": spec.bus.interface, "channel": spec.bus.channel,
-                "bitrate": spec.bus.bitrate},
+        "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
+                   "bitrate": b.bitrate} for b in spec.bus_specs],
+        "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
+                "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
         "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
                      "joint": d.joint} for d in system.devices],
         "simulate": spec.simulate,
@@ -133,8 +135,9 @@ def _check(registry: Registry, path: Path, as_json: bool) -> int:
     if as_json:
         print(json.dumps(summary))
     else:
-        print(f"{path}: valid: {len(system.devices)} device(s) on bus {spec.bus.name} "
-              f"({spec.bus.interface}, {spec.bus.bitrate} bit/s), loop {spec.loop.rate_hz:g} Hz")
+        buses = ", ".join(f"{b.name} ({b.interface}, {b.bitrate} bit/s)" for b in spec.bus_specs)
+        print(f"{path}: valid: {len(system.devices)} device(s) on bus{'es' if len(spec.bus_specs) > 1 else ''} "
+              f"{buses}, loop {spec.loop.rate_hz:g} Hz")
         for budget in budgets:
             _print_budget(budget)
     return EXIT_OK

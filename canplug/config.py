@@ -20,7 +20,7 @@ from pydantic_core import ErrorDetails
 from canplug.budget import BusBudget, analyse
 from canplug.clock import Clock
 from canplug.errors import ConfigError
-from canplug.spec import DeviceType
+from canplug.spec import DeviceType, DeviceTypeSpec
 from canplug.sysspec import LocatedValueError, SystemSpec
 from canplug.system import BusFactory, CanSystem
 
@@ -28,6 +28,7 @@ __all__ = [
     "LoadedSystem",
     "load_config",
     "load_config_text",
+    "load_device_type_file",
     "load_system",
     "read_config_text",
     "validate_system",
@@ -75,6 +76,16 @@ def read_config_text(path: str | Path) -> str:
 
 def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
     """Validate configuration ``text``; ``file`` is only used in messages."""
+    return _validate_yaml(SystemSpec, text, file, empty="expected a mapping with at least "
+                          "'devices', found an empty file")
+
+
+_M = typing.TypeVar("_M", bound=BaseModel)
+
+
+def _validate_yaml(model: type[_M], text: str, file: str, *, empty: str,
+                   context: Mapping[str, Any] | None = None) -> _M:
+    """Parse ``text`` (safe YAML) into ``model``; one located ConfigError on failure."""
     try:
         tree = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
@@ -88,20 +99,32 @@ def load_config_text(text: str, *, file: str = "<string>") -> SystemSpec:
     except yaml.YAMLError as exc:
         raise ConfigError(f"YAML error: {exc}", file=file) from None
     if data is None:
-        raise ConfigError("expected a mapping with at least 'devices', found an empty file", file=file)
+        raise ConfigError(empty, file=file)
     if not isinstance(data, dict):
         raise ConfigError(f"expected a mapping at the top level, found {type(data).__name__}",
                           file=file, line=1)
     try:
-        return SystemSpec.model_validate(data)
+        return model.model_validate(data, context=context)
     except ValidationError as exc:
         errors = exc.errors()
         first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
-        message, loc = _describe(first)
+        message, loc = _describe(first, model)
         if len(errors) > 1:
             message += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
         path, line = _locate(tree, loc, missing=first["type"] == "missing")
         raise ConfigError(message, file=file, line=line, key_path=format_key_path(path)) from None
+
+
+def load_device_type_file(path: str | Path) -> DeviceType:
+    """A device type written as YAML (the fields of
+    :class:`~canplug.spec.DeviceTypeSpec`), with no Python: its ``dbc`` is
+    relative to the YAML file. Errors name the file, line and key path."""
+    file = Path(path)
+    text = read_config_text(file)
+    spec = _validate_yaml(DeviceTypeSpec, text, str(file),
+                          empty="expected a device type mapping, found an empty file")
+    dbc = spec.dbc if spec.dbc.is_absolute() else (file.parent / spec.dbc).resolve()
+    return DeviceType(spec.model_copy(update={"dbc": dbc}))
 
 
 def validate_system(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
@@ -148,7 +171,18 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
     file = str(path)
     text = read_config_text(path)
     spec = load_config_text(text, file=file)
-    system = validate_system(spec, device_types, file=file, text=text, clock=clock,
+    types = dict(device_types)
+    for index, name in enumerate(spec.device_types):
+        type_file = Path(name) if Path(name).is_absolute() else Path(path).parent / name
+        device_type = load_device_type_file(type_file)
+        if device_type.name in types:
+            raise ConfigError(
+                f"device type {device_type.name!r} of {type_file} is already provided "
+                "(by a plugin or an earlier file); expected a new name",
+                file=file, line=_line_of(text, ("device_types", index)),
+                key_path=f"device_types[{index}]")
+        types[device_type.name] = device_type
+    system = validate_system(spec, types, file=file, text=text, clock=clock,
                              bus_factory=bus_factory)
     budgets = check_budget(system, file=file, text=text, rate_hz=rate_hz)
     return LoadedSystem(spec, system, budgets)
@@ -170,7 +204,7 @@ def _parse_key_path(path: str) -> Loc:
     return tuple(loc)
 
 
-def _describe(error: ErrorDetails) -> tuple[str, Loc]:
+def _describe(error: ErrorDetails, model: type[BaseModel] = SystemSpec) -> tuple[str, Loc]:
     kind = error["type"]
     loc: Loc = tuple(error["loc"])
     found = error.get("input")
@@ -180,7 +214,7 @@ def _describe(error: ErrorDetails) -> tuple[str, Loc]:
     if kind == "missing":
         return f"missing required key {loc[-1]!r}", loc
     if kind == "extra_forbidden":
-        allowed = _allowed_keys(loc[:-1])
+        allowed = _allowed_keys(loc[:-1], model)
         hint = f"; expected one of {allowed}" if allowed else ""
         return f"unknown key {loc[-1]!r}{hint}", loc
     ctx = error.get("ctx") or {}
@@ -195,9 +229,9 @@ def _describe(error: ErrorDetails) -> tuple[str, Loc]:
     return f"{msg}, found {found!r}", loc
 
 
-def _allowed_keys(loc: Loc) -> list[str]:
-    """Field names of the model at ``loc`` inside :class:`SystemSpec`."""
-    current: Any = SystemSpec
+def _allowed_keys(loc: Loc, root: type[BaseModel]) -> list[str]:
+    """Field names of the model at ``loc`` inside ``root``."""
+    current: Any = root
     for part in loc:
         current = _step(current, part)
         if current is None:

@@ -81,11 +81,18 @@ class SignalCodec:
     minimum: float
     maximum: float
     last_byte: int
+    # derived from length and signed, stored because the hot path reads them
+    mask: int = 0
+    raw_low: int = 0
+    raw_high: int = 0
+    sign_bit: int = 0
 
-    @property
-    def mask(self) -> int:
-        """``2**length - 1``."""
-        return (1 << self.length) - 1
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__  # frozen: derived fields are filled in once, here
+        set_(self, "mask", (1 << self.length) - 1)
+        set_(self, "raw_low", -(1 << (self.length - 1)) if self.signed else 0)
+        set_(self, "raw_high", (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1)
+        set_(self, "sign_bit", 1 << (self.length - 1) if self.signed else 0)
 
     def to_raw(self, value: float) -> tuple[int, bool]:
         """Clamp ``value`` to [minimum, maximum] and to what the bit field holds;
@@ -96,22 +103,19 @@ class SignalCodec:
         elif value > self.maximum:
             value, clamped = self.maximum, True
         raw = round((value - self.offset) / self.scale)
-        low, high = self.raw_bounds()
-        if raw < low:
-            return low, True
-        if raw > high:
-            return high, True
+        if raw < self.raw_low:
+            return self.raw_low, True
+        if raw > self.raw_high:
+            return self.raw_high, True
         return raw, clamped
 
     def raw_bounds(self) -> tuple[int, int]:
         """The raw values the bit field can hold."""
-        if self.signed:
-            return -(1 << (self.length - 1)), (1 << (self.length - 1)) - 1
-        return 0, (1 << self.length) - 1
+        return self.raw_low, self.raw_high
 
     def from_raw(self, raw: int) -> float:
         """Physical value of an (unsigned bit-field) raw value."""
-        if self.signed and raw >> (self.length - 1):
+        if raw & self.sign_bit:
             raw -= 1 << self.length
         return raw * self.scale + self.offset
 
@@ -130,6 +134,7 @@ class MessageCodec:
         self.frame_id: int = message.frame_id
         self.is_extended: bool = bool(message.is_extended_frame)
         self.length: int = message.length
+        self.cycle_time_ms: float | None = float(message.cycle_time) if message.cycle_time else None
         self._message = message
         self._fast = not message.is_multiplexed() and not any(
             s.is_float for s in message.signals

@@ -1,6 +1,11 @@
 """A device at run time: its codecs and wire ids, the latest-state cache,
 freshness, and command staging.
 
+A device receives one or more messages, each an :class:`RxStream` with its
+own freshness: the feedback of a command-response device, each broadcast
+message of a sensor, each query's response. The device's health is the worst
+of its streams.
+
 Feedback is timestamped with the time the host drained it. It is the newest
 state the device reported, not necessarily the state after the last command
 was applied: firmware may answer with a measurement taken before it.
@@ -9,21 +14,26 @@ was applied: firmware may answer with a measurement taken before it.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import can
 
 from canplug.addressing import is_shared, wire_id
 from canplug.dbc import MessageCodec, compile_message, load_dbc
 from canplug.errors import ConfigError, FrameError
-from canplug.health import Freshness, Health
-from canplug.spec import DeviceType, InterfaceSpec, MessageSpec, PolicySpec, SignalRange
+from canplug.health import Freshness, FreshnessCounters, Health
+from canplug.spec import DeviceType, InterfaceSpec, MessageSpec, PolicySpec, QuerySpec, SignalRange
 from canplug.sysspec import DeviceSpec
 
-__all__ = ["Health", "Route", "Device", "build_device"]
+__all__ = ["Health", "Route", "RxStream", "Query", "Device", "build_device"]
 
 _NAN = math.nan
+_NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
+_WORST = {Health.OK: 0, Health.STALE: 1, Health.LOST: 2}
+
+QueryListener = Callable[["Device", str, int], None]
+"""Told (device, query name, drain time) when a query's response arrives."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,13 +52,38 @@ class Route:
         return self.node_signal is not None
 
 
+@dataclass(eq=False)
+class RxStream:
+    """One kind of frame a device receives: a message (or one query's answers
+    in it), the state interfaces it feeds (local name -> signal), its
+    freshness, and for query responses the signal values that must match."""
+
+    name: str
+    route: Route
+    freshness: Freshness
+    signals: dict[str, str] = field(default_factory=dict)
+    optional: frozenset[str] = frozenset()
+    match: dict[str, float] = field(default_factory=dict)
+    query: str | None = None
+    rx: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class Query:
+    """A compiled query: its spec, the request route (``None`` for a remote
+    frame on the response id) and the stream its answers feed."""
+
+    spec: QuerySpec
+    request: Route | None
+    stream: RxStream
+
+
 class Device:
     """One device instance: cache, freshness and commands.
 
     State interface values live in :attr:`state` keyed by the local interface
-    name (``position``); :attr:`stamp_ns` is when the newest valid feedback was
-    drained. Commands are staged by local name and persist until set again,
-    like ros2_control command interfaces; ``NaN`` means "not set".
+    name (``position``). Commands are staged by local name and persist until
+    set again, like ros2_control command interfaces; ``NaN`` means "not set".
     """
 
     def __init__(
@@ -58,24 +93,30 @@ class Device:
         device_type: DeviceType,
         policy: PolicySpec,
         command: Route | None,
-        feedback: Route | None,
+        streams: list[RxStream],
+        queries: list[Query],
+        bus: str,
     ) -> None:
         self.name = spec.name
         self.node_id = spec.node_id
         self.joint = spec.joint_name
+        self.bus = bus
         self.device_type = device_type
         self.policy = policy
         self.command_route = command
-        self.feedback_route = feedback
-        self.freshness = Freshness(
-            stale_timeout_ns=round(policy.stale_timeout_ms * 1e6),
-            lost_timeout_ns=round(policy.lost_timeout_ms * 1e6),
-            max_missed=policy.max_missed,
-            recover_after=policy.recover_after,
+        self.streams = streams
+        self.queries = queries
+        type_spec = device_type.spec
+        self.feedback_route = next(
+            (s.route for s in streams if s.name == type_spec.messages["feedback"].message), None
+        ) if "feedback" in type_spec.messages else None
+        # The stream whose replies a command expects (command-response only).
+        self.reply_stream = (
+            next(s for s in streams if s.route is self.feedback_route)
+            if type_spec.pattern == "command_response" and self.feedback_route is not None else None
         )
         self.on_stale = policy.on_stale
-        type_spec = device_type.spec
-        self._expects_reply = type_spec.pattern == "command_response" and feedback is not None
+        self.health_state = Health.LOST
         self.state_specs: Mapping[str, InterfaceSpec] = type_spec.state_interfaces
         self.command_specs: Mapping[str, InterfaceSpec] = type_spec.command_interfaces
         self.state: dict[str, float] = {name: _NAN for name in self.state_specs}
@@ -84,19 +125,19 @@ class Device:
         self.commands: dict[str, float] = defaults
         self.last_command: dict[str, float] | None = None
         self.zero_command: dict[str, float] = dict(type_spec.zero_command)
+        self.query_listener: QueryListener | None = None
         self.rx = 0
         self.tx = 0
         self.clamped = 0
         self.rejected = 0
         self.duplicates = 0
         self.out_of_order = 0
+        self.unmatched = 0
         self.faults = 0
         self.fault_code = 0
         self.fault: str | None = None
         self.awaiting_reply = False
         self._disabled = False
-        self._last_rx: tuple[float, bytes] | None = None
-        self._feedback_signals = {n: s.signal for n, s in self.state_specs.items()}
         self._command_signals = {n: s.signal for n, s in self.command_specs.items()}
         self._fault_interface = type_spec.fault_interface
         self._fault_codes = type_spec.fault_codes
@@ -108,56 +149,108 @@ class Device:
                     self._reject[self._command_signals[local]] = (signal.minimum, signal.maximum)
 
     @property
+    def freshness(self) -> Freshness:
+        """The freshness of the device's main stream (its feedback, else its first)."""
+        return (self.reply_stream or self.streams[0]).freshness
+
+    @property
     def stamp_ns(self) -> int | None:
-        """When the newest valid feedback was drained, or ``None``."""
+        """When the newest frame of the main stream was drained, or ``None``."""
         return self.freshness.stamp_ns
 
     @property
     def missed(self) -> int:
-        """Expected replies that did not come."""
-        return self.freshness.counters.missed
+        """Expected replies (and failed queries) that did not come."""
+        return sum(s.freshness.counters.missed for s in self.streams)
+
+    def counters(self) -> FreshnessCounters:
+        """Freshness events summed over the device's streams."""
+        total = FreshnessCounters()
+        for stream in self.streams:
+            c = stream.freshness.counters
+            total.missed += c.missed
+            total.stale_events += c.stale_events
+            total.lost_events += c.lost_events
+            total.recoveries += c.recoveries
+        return total
+
+    def routes(self) -> list[Route]:
+        """Every route the device uses: command, received messages, query requests."""
+        out = [self.command_route] if self.command_route is not None else []
+        out.extend(s.route for s in self.streams)
+        out.extend(q.request for q in self.queries if q.request is not None)
+        return out
+
+    @property
+    def has_joint(self) -> bool:
+        """Whether any of the device's interfaces is joint-scoped."""
+        return any(i.scope == "joint" for i in (*self.state_specs.values(), *self.command_specs.values()))
 
     def interface_name(self, local: str, spec: InterfaceSpec) -> str:
         """The full interface name: ``<joint>/x`` or ``<device>/x``."""
         return f"{self.joint if spec.scope == 'joint' else self.name}/{local}"
 
     # ---- receive -------------------------------------------------------
-    def on_frame(self, msg: can.Message, now_ns: int) -> bool:
-        """Decode a feedback frame into the cache. Raises :class:`FrameError`
-        if the payload lacks a signal a state interface needs."""
-        route = self.feedback_route
-        assert route is not None
-        # A frame older than the newest one taken, or the very same frame again
-        # (same timestamp, same bytes), must not overwrite newer state.
-        stamp = msg.timestamp
-        data = bytes(msg.data)
-        last = self._last_rx
-        if stamp and last is not None:
-            if stamp < last[0]:
-                self.out_of_order += 1
-                return True
-            if stamp == last[0] and data == last[1]:
-                self.duplicates += 1
-                return True
-        signals = route.codec.decode(data)
-        values: dict[str, float] = {}
-        for local, signal in self._feedback_signals.items():
-            value = signals.get(signal)
-            if value is None:
-                if self.state_specs[local].optional:
-                    continue  # optional in short frames: keep the previous value
-                raise FrameError(
-                    f"{self.name}: {route.codec.name} of {len(msg.data)} bytes lacks signal {signal!r}"
-                )
-            values[local] = value
-        self.state.update(self.device_type.convert_feedback(values))
-        if self._fault_interface is not None and self._fault_interface in values:
-            self._note_fault(int(values[self._fault_interface]))
-        self._last_rx = (stamp, data)
-        self.freshness.on_good_frame(now_ns)
-        self.rx += 1
-        self.awaiting_reply = False
-        return True
+    def rx_routes(self) -> list[tuple[Route, Callable[[can.Message, int], bool]]]:
+        """Each distinct route the device receives on, with its frame handler."""
+        by_route: dict[int, tuple[Route, list[RxStream]]] = {}
+        for stream in self.streams:
+            by_route.setdefault(id(stream.route), (stream.route, []))[1].append(stream)
+        return [(route, self._handler(route, streams)) for route, streams in by_route.values()]
+
+    def _handler(self, route: Route, streams: list[RxStream]) -> Callable[[can.Message, int], bool]:
+        codec = route.codec
+        last: list[tuple[float, bytes] | None] = [None]
+        convert = self.device_type.convert_feedback
+        state = self.state
+
+        def handle(msg: can.Message, now_ns: int) -> bool:
+            stamp = msg.timestamp
+            data = bytes(msg.data)
+            signals = codec.decode(data)
+            # Validate first: a malformed frame is malformed, however it is stamped.
+            taken: list[tuple[RxStream, dict[str, float]]] = []
+            for stream in streams:
+                if stream.match and any(signals.get(k) != v for k, v in stream.match.items()):
+                    continue
+                values: dict[str, float] = {}
+                for local, signal in stream.signals.items():
+                    value = signals.get(signal)
+                    if value is None:
+                        if local in stream.optional:
+                            continue  # optional in short frames: keep the previous value
+                        raise FrameError(
+                            f"{self.name}: {codec.name} of {len(data)} bytes lacks signal {signal!r}"
+                        )
+                    values[local] = value
+                taken.append((stream, values))
+            # A frame older than the newest one taken, or the very same frame again
+            # (same timestamp, same bytes), must not overwrite newer state.
+            previous = last[0]
+            if stamp and previous is not None:
+                if stamp < previous[0]:
+                    self.out_of_order += 1
+                    return True
+                if stamp == previous[0] and data == previous[1]:
+                    self.duplicates += 1
+                    return True
+            last[0] = (stamp, data)
+            self.rx += 1
+            if not taken:
+                self.unmatched += 1  # e.g. the answer to a register nobody asked for
+            for stream, values in taken:
+                state.update(convert(values))
+                if self._fault_interface is not None and self._fault_interface in values:
+                    self._note_fault(int(values[self._fault_interface]))
+                stream.freshness.on_good_frame(now_ns)
+                stream.rx += 1
+                if stream is self.reply_stream:
+                    self.awaiting_reply = False
+                if stream.query is not None and self.query_listener is not None:
+                    self.query_listener(self, stream.query, now_ns)
+            return True
+
+        return handle
 
     def _note_fault(self, code: int) -> None:
         if code and code != self.fault_code:
@@ -166,12 +259,30 @@ class Device:
         self.fault = (self._fault_codes.get(code, f"fault code {code}")) if code else None
 
     def age_ns(self, now_ns: int) -> int | None:
-        """Time since the newest valid feedback, or ``None`` if none came yet."""
-        return self.freshness.age_ns(now_ns)
+        """Age of the stalest stream's newest frame, or ``None`` if a stream
+        has not received anything yet."""
+        ages = [s.freshness.age_ns(now_ns) for s in self.streams]
+        if not ages or any(a is None for a in ages):
+            return None
+        return max(a for a in ages if a is not None)
+
+    def has_fresh_rx(self, now_ns: int) -> bool:
+        """Every stream's newest frame is younger than its stale timeout."""
+        for stream in self.streams:
+            age = stream.freshness.age_ns(now_ns)
+            if age is None or age > stream.freshness.stale_timeout_ns:
+                return False
+        return bool(self.streams)
 
     def health(self, now_ns: int) -> Health:
-        """Advance the freshness state machine to ``now_ns`` and return it."""
-        return self.freshness.evaluate(now_ns)
+        """Advance every stream's state machine to ``now_ns``; return the worst."""
+        worst = Health.OK
+        for stream in self.streams:
+            state = stream.freshness.evaluate(now_ns)
+            if _WORST[state] > _WORST[worst]:
+                worst = state
+        self.health_state = worst
+        return worst
 
     # ---- transmit ------------------------------------------------------
     def stage(self, local: str, value: float) -> None:
@@ -180,11 +291,11 @@ class Device:
 
     def frames_for_cycle(self) -> list[can.Message]:
         """This cycle's frames for the device, with its ``on_stale`` policy
-        applied to the freshness state of the last ``read()``."""
+        applied to the health judged by the last ``read()``."""
         if self.command_route is None:
             return []
         spec = self.device_type.spec
-        degraded = self.freshness.state is not Health.OK
+        degraded = self.health_state is not Health.OK
         if degraded and self.on_stale == "disable":
             self._disabled = True
             frames = [self.special_message(n) for n in spec.on_deactivate]
@@ -226,10 +337,11 @@ class Device:
                            data=data, check=False)
 
     def _expect_reply(self) -> None:
-        if not self._expects_reply:
+        stream = self.reply_stream
+        if stream is None:
             return
         if self.awaiting_reply:
-            self.freshness.on_missed()
+            stream.freshness.on_missed()
         self.awaiting_reply = True
 
     def safe_frames(self) -> list[can.Message]:
@@ -249,6 +361,20 @@ class Device:
         return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended,
                            data=self.device_type.spec.special_payload(name))
 
+    def query_message(self, query: Query) -> can.Message:
+        """The request frame of ``query``: a data frame, or a remote frame on
+        the response's wire id."""
+        if query.request is None:
+            response = query.stream.route
+            return can.Message(arbitration_id=response.wire_id, is_extended_id=response.extended,
+                               is_remote_frame=True, dlc=response.codec.length)
+        route = query.request
+        values = dict(query.spec.payload)
+        if route.node_signal is not None:
+            values[route.node_signal] = float(self.node_id)
+        data, _ = route.codec.encode(values)
+        return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended, data=data)
+
 
 def _route(spec: MessageSpec, codec: MessageCodec, node_id: int) -> Route:
     return Route(
@@ -259,58 +385,161 @@ def _route(spec: MessageSpec, codec: MessageCodec, node_id: int) -> Route:
     )
 
 
-def build_device(spec: DeviceSpec, device_type: DeviceType) -> Device:
-    """Compile a device's codecs and routes from its device type and config.
+class _Compiler:
+    """Compiles one device's messages once each, with their signal ranges."""
+
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType) -> None:
+        type_spec = device_type.spec
+        self.db = load_dbc(type_spec.dbc)
+        self.source = str(type_spec.dbc)
+        self.node_id = spec.node_id
+        self.ranges: dict[str, dict[str, SignalRange]] = {}
+        for key, rng in {**type_spec.signal_ranges, **spec.signal_ranges}.items():
+            message, _, signal = key.partition(".")
+            if not signal:
+                raise ConfigError(f"signal range key: expected 'Message.signal', found {key!r}")
+            self.ranges.setdefault(message, {})[signal] = rng
+        self.routes: dict[str, Route] = {}
+
+    def route(self, msg_spec: MessageSpec) -> Route:
+        name = msg_spec.message
+        if name not in self.routes:
+            codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
+            route = _route(msg_spec, codec, self.node_id)
+            if route.node_signal is not None and route.node_signal not in codec.signals:
+                raise ConfigError(f"addressing signal {route.node_signal!r} is not a signal of "
+                                  f"{codec.name} in {self.source}")
+            self.routes[name] = route
+        return self.routes[name]
+
+    def check_ranges(self) -> None:
+        unknown = sorted(set(self.ranges) - set(self.routes))
+        if unknown:
+            raise ConfigError(f"signal range for message {unknown[0]!r}: expected a message the "
+                              f"device type uses ({sorted(self.routes)})")
+
+
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0") -> Device:
+    """Compile a device's codecs, routes and streams from its device type and config.
 
     Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
     faults) naming what is missing.
     """
     type_spec = device_type.spec
-    db = load_dbc(type_spec.dbc)
-    source = str(type_spec.dbc)
-    ranges: dict[str, dict[str, SignalRange]] = {}
-    for key, rng in {**type_spec.signal_ranges, **spec.signal_ranges}.items():
-        message, _, signal = key.partition(".")
-        if not signal:
-            raise ConfigError(f"signal range key: expected 'Message.signal', found {key!r}")
-        ranges.setdefault(message, {})[signal] = rng
-    routes: dict[str, Route] = {}
-    for role, msg_spec in type_spec.messages.items():
-        codec = compile_message(db, msg_spec.message, ranges.pop(msg_spec.message, {}), source=source)
-        routes[role] = _route(msg_spec, codec, spec.node_id)
-    if ranges:
-        name = next(iter(ranges))
-        raise ConfigError(f"signal range for message {name!r}: expected a message the device "
-                          f"type uses ({sorted(m.message for m in type_spec.messages.values())})")
-    _check_signals(type_spec.state_interfaces, routes.get("feedback"), "state", source)
-    _check_signals(type_spec.command_interfaces, routes.get("command"), "command", source)
+    comp = _Compiler(spec, device_type)
+    policy = type_spec.policy.model_copy(
+        update={k: v for k, v in spec.policy.model_dump().items() if v is not None}
+    )
+    policy = PolicySpec.model_validate(policy.model_dump())  # re-check the ordering rule
+    stale_ns = round(policy.stale_timeout_ms * 1e6)
+    lost_ns = round(policy.lost_timeout_ms * 1e6)
+
+    command = comp.route(type_spec.messages["command"]) if "command" in type_spec.messages else None
+    streams: list[RxStream] = []
+    if "feedback" in type_spec.messages:
+        route = comp.route(type_spec.messages["feedback"])
+        streams.append(RxStream(route.codec.name, route, Freshness(
+            stale_timeout_ns=stale_ns, lost_timeout_ns=lost_ns,
+            max_missed=policy.max_missed, recover_after=policy.recover_after)))
+    for msg_spec in type_spec.broadcasts:
+        route = comp.route(msg_spec)
+        cycle_ms = route.codec.cycle_time_ms
+        if msg_spec.stale_timeout_ms is not None:
+            stale = round(msg_spec.stale_timeout_ms * 1e6)
+        elif cycle_ms is not None:
+            stale = round(msg_spec.stale_after_cycles * cycle_ms * 1e6)
+        else:
+            stale = stale_ns
+        streams.append(RxStream(route.codec.name, route, Freshness(
+            stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, 5 * stale),
+            max_missed=None, recover_after=policy.recover_after)))
+    queries: list[Query] = []
+    for query in type_spec.queries:
+        response = comp.route(query.response)
+        request = comp.route(query.request) if query.request is not None else None
+        for name in (*query.match,):
+            if name not in response.codec.signals:
+                raise ConfigError(f"query {query.name!r}: match signal {name!r} is not in "
+                                  f"{response.codec.name} of {comp.source}")
+        if request is not None:
+            for name in query.payload:
+                if name not in request.codec.signals:
+                    raise ConfigError(f"query {query.name!r}: payload signal {name!r} is not in "
+                                      f"{request.codec.name} of {comp.source}")
+        if query.rate_hz is None:
+            stale, lost = _NEVER_NS, _NEVER_NS
+        else:
+            period = 1e9 / query.rate_hz
+            attempt = query.timeout_ms * 1e6 * (query.retries + 1)
+            stale = round(max(3 * period, period + attempt))
+            lost = max(lost_ns, 5 * stale)
+        stream = RxStream(query.name, response, Freshness(
+            stale_timeout_ns=stale, lost_timeout_ns=lost, max_missed=policy.max_missed,
+            recover_after=1), match=dict(query.match), query=query.name)
+        streams.append(stream)
+        queries.append(Query(query, request, stream))
+    comp.check_ranges()
+    _assign_interfaces(type_spec.state_interfaces, streams, comp.source)
+    _check_commands(type_spec.command_interfaces, command, comp.source)
     for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
         unknown = set(given) - set(type_spec.command_interfaces)
         if unknown:
             raise ConfigError(f"{key}: expected command interfaces of {type_spec.name} "
                               f"({sorted(type_spec.command_interfaces)}), found {sorted(unknown)[0]!r}")
-    feedback = routes.get("feedback")
-    if feedback is not None and feedback.node_signal is not None:
-        if feedback.node_signal not in feedback.codec.signals:
-            raise ConfigError(f"addressing signal {feedback.node_signal!r} is not a signal of "
-                              f"{feedback.codec.name} in {source}")
-    policy = type_spec.policy.model_copy(
-        update={k: v for k, v in spec.policy.model_dump().items() if v is not None}
-    )
-    policy = PolicySpec.model_validate(policy.model_dump())  # re-check the ordering rule
-    return Device(spec=spec, device_type=device_type, policy=policy,
-                  command=routes.get("command"), feedback=feedback)
+    return Device(spec=spec, device_type=device_type, policy=policy, command=command,
+                  streams=streams, queries=queries, bus=bus)
 
 
-def _check_signals(interfaces: Mapping[str, InterfaceSpec], route: Route | None,
-                   kind: str, source: str) -> None:
+def _assign_interfaces(interfaces: Mapping[str, InterfaceSpec], streams: list[RxStream],
+                       source: str) -> None:
+    """Attach every state interface to the stream(s) whose frames feed it."""
+    if interfaces and not streams:
+        raise ConfigError("state interfaces need a feedback, broadcast or query response message")
+    for name, iface in interfaces.items():
+        if iface.query is not None:
+            chosen = [s for s in streams if s.query == iface.query]
+            if not chosen:
+                raise ConfigError(f"state interface {name!r}: expected a query of the device type "
+                                  f"({sorted(s.query for s in streams if s.query)}), found {iface.query!r}")
+        elif iface.message is not None:
+            chosen = [s for s in streams if s.route.codec.name == iface.message]
+            if not chosen:
+                raise ConfigError(f"state interface {name!r}: expected a message the device receives "
+                                  f"({sorted({s.route.codec.name for s in streams})}), "
+                                  f"found {iface.message!r}")
+        else:
+            chosen = [s for s in streams if iface.signal in s.route.codec.signals]
+            messages = {s.route.codec.name for s in chosen}
+            if len(messages) > 1:
+                raise ConfigError(f"state interface {name!r}: signal {iface.signal!r} is in several "
+                                  f"messages ({sorted(messages)}); say which with 'message'")
+            if not chosen:
+                # the message of the first stream is the one users expect to be named
+                first = streams[0].route.codec
+                raise ConfigError(
+                    f"state interface {name!r}: expected signal {iface.signal!r} in "
+                    f"{first.name} of {source}, found only {sorted(first.signals)}"
+                )
+        for stream in chosen:
+            if iface.signal not in stream.route.codec.signals:
+                codec = stream.route.codec
+                raise ConfigError(
+                    f"state interface {name!r}: expected signal {iface.signal!r} in "
+                    f"{codec.name} of {source}, found only {sorted(codec.signals)}"
+                )
+            stream.signals[name] = iface.signal
+            if iface.optional:
+                stream.optional = stream.optional | {name}
+
+
+def _check_commands(interfaces: Mapping[str, InterfaceSpec], route: Route | None, source: str) -> None:
     if not interfaces:
         return
     if route is None:
-        raise ConfigError(f"{kind} interfaces need a {'feedback' if kind == 'state' else 'command'} message")
+        raise ConfigError("command interfaces need a command message")
     for name, iface in interfaces.items():
         if iface.signal not in route.codec.signals:
             raise ConfigError(
-                f"{kind} interface {name!r}: expected signal {iface.signal!r} in "
+                f"command interface {name!r}: expected signal {iface.signal!r} in "
                 f"{route.codec.name} of {source}, found only {sorted(route.codec.signals)}"
             )

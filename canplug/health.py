@@ -58,6 +58,7 @@ class Freshness:
         self.consecutive_missed = 0
         self.counters = FreshnessCounters()
         self._good_run = 0
+        self._missed_peak = 0
         self._ever_ok = False
 
     def age_ns(self, now_ns: int) -> int | None:
@@ -74,17 +75,20 @@ class Freshness:
         """An expected reply did not come."""
         self.counters.missed += 1
         self.consecutive_missed += 1
+        # kept until evaluate(): the next reply may arrive before it is judged
+        self._missed_peak = max(self._missed_peak, self.consecutive_missed)
         self._good_run = 0
 
     def evaluate(self, now_ns: int) -> Health:
         """Advance the state machine to ``now_ns`` and return the state."""
         age = self.age_ns(now_ns)
+        missed, self._missed_peak = self._missed_peak, self.consecutive_missed
         if age is None or age > self.stale_timeout_ns:
             self._good_run = 0  # a run of good frames must be a fresh one
         if age is None or age > self.lost_timeout_ns:
             target = Health.LOST
         elif age > self.stale_timeout_ns or (
-            self.max_missed is not None and self.consecutive_missed >= self.max_missed
+            self.max_missed is not None and missed >= self.max_missed
         ):
             target = Health.STALE
         else:

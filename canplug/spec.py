@@ -22,6 +22,7 @@ __all__ = [
     "Scope",
     "AddressingSpec",
     "MessageSpec",
+    "QuerySpec",
     "InterfaceSpec",
     "SignalRange",
     "OnStale",
@@ -83,10 +84,50 @@ class AddressingSpec(_Strict):
 
 
 class MessageSpec(_Strict):
-    """A DBC message playing a role for a device type, and its addressing."""
+    """A DBC message playing a role for a device type, and its addressing.
+
+    For a broadcast message, ``stale_after_cycles`` sets its stale timeout in
+    multiples of its DBC cycle time (``GenMsgCycleTime``), or
+    ``stale_timeout_ms`` sets it outright.
+    """
 
     message: str
     addressing: AddressingSpec
+    stale_after_cycles: float = Field(default=3.0, gt=1)
+    stale_timeout_ms: float | None = Field(default=None, gt=0)
+
+
+class QuerySpec(_Strict):
+    """A query-response exchange, run by the query scheduler outside the
+    control path.
+
+    The request is a data frame of ``request`` (its signals set from
+    ``payload``), or with ``remote: true`` a remote (RTR) frame on the wire
+    id of ``response``. The answer is the first ``response`` frame whose
+    signals equal ``match`` (e.g. the register asked for) within
+    ``timeout_ms``; otherwise the query is retried up to ``retries`` times,
+    then counted as failed. ``rate_hz`` repeats it; ``None`` asks once, at
+    activation.
+    """
+
+    name: str
+    request: MessageSpec | None = None
+    remote: bool = False
+    payload: dict[str, float] = Field(default_factory=dict)
+    response: MessageSpec
+    match: dict[str, float] = Field(default_factory=dict)
+    rate_hz: float | None = Field(default=None, gt=0, le=1000)
+    timeout_ms: float = Field(default=50.0, gt=0)
+    retries: int = Field(default=2, ge=0)
+
+    @model_validator(mode="after")
+    def _request_kind(self) -> QuerySpec:
+        if self.remote == (self.request is not None):
+            raise ValueError("a query is either remote: true (an RTR frame on the response's id) "
+                             "or has a 'request' message, not both or neither")
+        if self.remote and self.payload:
+            raise ValueError("a remote query carries no payload")
+        return self
 
 
 class InterfaceSpec(_Strict):
@@ -103,6 +144,12 @@ class InterfaceSpec(_Strict):
     scope: Scope = "joint"
     default: float | None = None
     optional: bool = False
+    message: str | None = None
+    """For state interfaces: the DBC message carrying ``signal``, when the
+    device receives several (default: the only one that has the signal)."""
+    query: str | None = None
+    """For state interfaces: the query whose response feeds it (when several
+    queries share one response message, as register reads do)."""
 
 
 class SignalRange(_Strict):
@@ -173,7 +220,10 @@ class DeviceTypeSpec(_Strict):
     description: str = ""
     dbc: Path
     pattern: Pattern
-    messages: dict[Role, MessageSpec]
+    messages: dict[Role, MessageSpec] = Field(default_factory=dict)
+    broadcasts: tuple[MessageSpec, ...] = ()
+    queries: tuple[QuerySpec, ...] = ()
+    max_queries_in_flight: int = Field(default=1, ge=1)
     state_interfaces: dict[str, InterfaceSpec] = Field(default_factory=dict)
     command_interfaces: dict[str, InterfaceSpec] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
@@ -210,6 +260,13 @@ class DeviceTypeSpec(_Strict):
             for role in ("command", "feedback"):
                 if role not in self.messages:
                     raise ValueError(f"pattern 'command_response' needs a {role!r} message")
+        if self.pattern == "broadcast" and not self.broadcasts:
+            raise ValueError("pattern 'broadcast' needs at least one message in 'broadcasts'")
+        if self.pattern == "query_response" and not self.queries:
+            raise ValueError("pattern 'query_response' needs at least one query in 'queries'")
+        names = [q.name for q in self.queries]
+        if len(set(names)) != len(names):
+            raise ValueError(f"query names must be unique, got {names}")
         for key in (*self.on_activate, *self.on_deactivate, *self.safe_frames):
             if key not in self.special_frames:
                 raise ValueError(

@@ -142,6 +142,7 @@ class DeviceSpec(_Strict):
     type: str
     node_id: int = Field(ge=0, le=0x1FFF_FFFF)
     joint: str | None = None
+    bus: str | None = None
     command_rate_hz: float | None = Field(default=None, gt=0)
     policy: PolicyOverride = PolicyOverride()
     command_defaults: dict[str, float] = Field(default_factory=dict)
@@ -180,15 +181,61 @@ class TrajectorySpec(_Strict):
 
 
 class SystemSpec(_Strict):
-    """A whole configuration file."""
+    """A whole configuration file.
 
-    bus: BusSpec = BusSpec()
+    One bus (``bus``) or several (``buses``, each named; every device then
+    says which with ``bus``). :attr:`bus_specs` is the list either way.
+    """
+
+    bus: BusSpec | None = None
+    buses: list[BusSpec] = Field(default_factory=list)
     loop: LoopSpec = LoopSpec()
     tx: TxSpec = TxSpec()
     rx: RxSpec = RxSpec()
     devices: list[DeviceSpec] = Field(min_length=1)
     controller: dict[str, TrajectorySpec] = Field(default_factory=dict)
     simulate: bool = False
+    device_types: list[str] = Field(default_factory=list)
+    """YAML device-type files (relative to the configuration file), for device
+    types that need no Python."""
+
+    @property
+    def bus_specs(self) -> list[BusSpec]:
+        """Every bus of the system, in configuration order."""
+        if self.buses:
+            return list(self.buses)
+        return [self.bus if self.bus is not None else BusSpec()]
+
+    def bus_of(self, device: DeviceSpec) -> str:
+        """The name of the bus ``device`` is on."""
+        return device.bus if device.bus is not None else self.bus_specs[0].name
+
+    @model_validator(mode="after")
+    def _buses(self) -> SystemSpec:
+        if self.bus is not None and self.buses:
+            raise _located("expected either 'bus' or 'buses', found both", "buses")
+        seen: set[str] = set()
+        for index, bus in enumerate(self.buses):
+            if bus.name in seen:
+                raise _located(f"duplicate bus name {bus.name!r}", "buses", index, "name")
+            seen.add(bus.name)
+        names = [b.name for b in self.bus_specs]
+        for index, device in enumerate(self.devices):
+            if device.bus is None and len(names) > 1:
+                raise _located(f"missing 'bus': with several buses each device names one of {names}",
+                               "devices", index)
+            if device.bus is not None and device.bus not in names:
+                raise _located(f"expected a bus of this configuration ({names}), found {device.bus!r}",
+                               "devices", index, "bus")
+        if self.simulate:
+            for index, bus in enumerate(self.bus_specs):
+                if bus.interface != "virtual":
+                    raise _located(
+                        f"simulate: true runs simulated devices on python-can's virtual bus; "
+                        f"expected interface 'virtual', found {bus.interface!r}",
+                        *(("buses", index) if self.buses else ("bus",)), "interface",
+                    )
+        return self
 
     @model_validator(mode="after")
     def _unique(self) -> SystemSpec:
@@ -225,12 +272,6 @@ class SystemSpec(_Strict):
                     f"{device.command_rate_hz:g} Hz",
                     "devices", index, "command_rate_hz",
                 )
-        if self.simulate and self.bus.interface != "virtual":
-            raise _located(
-                f"simulate: true runs simulated devices on python-can's virtual bus; "
-                f"expected interface 'virtual', found {self.bus.interface!r}",
-                "bus", "interface",
-            )
         return self
 
 

@@ -93,7 +93,7 @@ class CanSystem:
                     key_path=f"devices[{index}].type",
                 )
             try:
-                self.devices.append(build_device(dev_spec, device_type))
+                self.devices.append(build_device(dev_spec, device_type, bus=spec.bus_of(dev_spec)))
             except DbcError as exc:
                 raise DbcError(f"device type {dev_spec.type!r}: {exc}",
                                key_path=f"devices[{index}].type") from None
@@ -141,13 +141,12 @@ class CanSystem:
 
     # ---- validation ----------------------------------------------------
     def _check_wire_ids(self) -> None:
-        uses: dict[int, _WireUse] = {}
-        payload_nodes: dict[tuple[int, int], str] = {}
+        uses: dict[tuple[str, int], _WireUse] = {}
+        payload_nodes: dict[tuple[str, int, int], str] = {}
         for index, device in enumerate(self.devices):
-            for route in (device.command_route, device.feedback_route):
-                if route is None:
-                    continue
-                key = route_key(route.wire_id, route.extended)
+            routes = {id(r): r for r in device.routes()}.values()  # a route may serve twice
+            for route in routes:
+                key = (device.bus, route_key(route.wire_id, route.extended))
                 # Payload-routed replies of one DBC message share a wire id by design.
                 shared = ((str(device.device_type.spec.dbc), route.codec.name, route.node_signal)
                           if route.node_signal is not None else None)
@@ -159,11 +158,11 @@ class CanSystem:
                     raise ConfigError(
                         f"wire id 0x{route.wire_id:X} collision: device {other.device!r} message "
                         f"{other.message} and device {device.name!r} message {use.message}; "
-                        "expected every wire id on a bus to belong to one device",
+                        f"expected every wire id on a bus to belong to one device (bus {device.bus})",
                         key_path=f"devices[{index}].node_id",
                     )
                 if route.shared:
-                    node_key = (key, device.node_id)
+                    node_key = (*key, device.node_id)
                     first = payload_nodes.get(node_key)
                     if first is not None:
                         raise ConfigError(
@@ -181,31 +180,37 @@ class CanSystem:
             raise LifecycleError(f"expected lifecycle state {names}, found {self.lifecycle.value}")
 
     def configure(self) -> ReturnType:
-        """Open the bus and attach observers. Raises
-        :class:`~canplug.errors.TransportError` if the bus cannot open."""
+        """Open every bus and attach observers. Raises
+        :class:`~canplug.errors.TransportError` if a bus cannot open (the
+        buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
-        bus_spec = self.spec.bus
-        bus = CanBus(self._bus_factory(bus_spec), name=bus_spec.name, clock=self.clock)
-        self.buses[bus.name] = bus
-        self.executors[bus.name] = FrameExecutor(bus, self.clock)
-        for route, handler in self._rx_handlers():
-            bus.add_observer(route.wire_id, route.extended, handler)
+        try:
+            for bus_spec in self.spec.bus_specs:
+                bus = CanBus(self._bus_factory(bus_spec), name=bus_spec.name, clock=self.clock)
+                self.buses[bus.name] = bus
+                self.executors[bus.name] = FrameExecutor(bus, self.clock)
+        except Exception:
+            for bus in self.buses.values():
+                bus.close()
+            self.buses.clear()
+            self.executors.clear()
+            raise
+        for bus_name, wire_key, route, handler in self._rx_handlers():
+            self.buses[bus_name].add_observer(route.wire_id, route.extended, handler)
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
 
-    def _rx_handlers(self) -> Iterator[tuple[Route, Callable[[can.Message, int], bool]]]:
-        demux: dict[int, tuple[Route, dict[int, Device]]] = {}
+    def _rx_handlers(self) -> Iterator[tuple[str, int, Route, Callable[[can.Message, int], bool]]]:
+        demux: dict[tuple[str, int], tuple[Route, dict[int, Callable[[can.Message, int], bool]]]] = {}
         for device in self.devices:
-            route = device.feedback_route
-            if route is None:
-                continue
-            if not route.shared:
-                yield route, device.on_frame
-                continue
-            key = route_key(route.wire_id, route.extended)
-            demux.setdefault(key, (route, {}))[1][device.node_id] = device
-        for route, by_node in demux.values():
-            yield route, _payload_router(route, by_node)
+            for route, handler in device.rx_routes():
+                key = route_key(route.wire_id, route.extended)
+                if not route.shared:
+                    yield device.bus, key, route, handler
+                    continue
+                demux.setdefault((device.bus, key), (route, {}))[1][device.node_id] = handler
+        for (bus_name, key), (route, by_node) in demux.items():
+            yield bus_name, key, route, _payload_router(route, by_node)
 
     def activate(self) -> ReturnType:
         """Send every device's activation frames; commands flow from now on."""
@@ -244,12 +249,12 @@ class CanSystem:
     def __exit__(self, *exc_info: object) -> None:
         self.shutdown()
 
-    def _lifecycle_frames(self, which: str) -> list[can.Message]:
-        return [
-            device.special_message(name)
-            for device in self.devices
-            for name in getattr(device.device_type.spec, which)
-        ]
+    def _lifecycle_frames(self, which: str) -> dict[str, list[can.Message]]:
+        frames: dict[str, list[can.Message]] = {}
+        for device in self.devices:
+            for name in getattr(device.device_type.spec, which):
+                frames.setdefault(device.bus, []).append(device.special_message(name))
+        return frames
 
     def _send_lifecycle(self, which: str) -> ReturnType:
         with self._tx_lock:
@@ -259,12 +264,20 @@ class CanSystem:
         return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
                             frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline_ns)
 
-    def _execute(self, frames: list[can.Message]) -> ReturnType:
-        if not frames:
-            return ReturnType.OK
-        executor = next(iter(self.executors.values()))
-        self.last_write = executor.execute(self._plan(frames))
-        return ReturnType.OK if self.last_write.ok else ReturnType.ERROR
+    def _execute(self, frames: dict[str, list[can.Message]], *, scheduled: bool = False,
+                 deadline_ns: int | None = None) -> ReturnType:
+        """Send each bus's frames as one plan on that bus's executor."""
+        ok = True
+        for bus_name, bus_frames in frames.items():
+            if not bus_frames:
+                continue
+            executor = self.executors[bus_name]
+            plan = self._plan(bus_frames, deadline_ns)
+            # submit() sends only what is due now; its later frames are judged by release_tx()
+            result = executor.submit(plan) if scheduled else executor.execute(plan)
+            self.last_write = result
+            ok = ok and result.ok
+        return ReturnType.OK if ok else ReturnType.ERROR
 
     # ---- cyclic --------------------------------------------------------
     def read(self, time: float | None = None, period: float | None = None) -> ReturnType:
@@ -306,25 +319,23 @@ class CanSystem:
         self.cycle = cycle + 1
         with self._tx_lock:
             self.last_write_ns = self.clock.now_ns()
-            frames: list[can.Message] = []
+            frames: dict[str, list[can.Message]] = {}
             if self.watchdog_tripped:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
                 frames = self._lifecycle_frames("on_activate")
             for device, divider, phase in self._schedule:
                 if cycle % divider == phase:
-                    frames.extend(device.frames_for_cycle())
+                    out = device.frames_for_cycle()
+                    if out:
+                        frames.setdefault(device.bus, []).extend(out)
             if not frames:
                 return ReturnType.OK
-            executor = next(iter(self.executors.values()))
             deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
-            plan = self._plan(frames, deadline)
-            # submit() sends only what is due now; its later frames are judged by release_tx()
-            self.last_write = executor.submit(plan) if self._scheduled_tx else executor.execute(plan)
-        if not self.last_write.ok:
+            result = self._execute(frames, scheduled=self._scheduled_tx, deadline_ns=deadline)
+        if result is not ReturnType.OK:
             self.write_errors += 1
-            return ReturnType.ERROR
-        return ReturnType.OK
+        return result
 
     def check_watchdog(self) -> bool:
         """Fire the command watchdog if ``write()`` has not been called for
@@ -339,11 +350,12 @@ class CanSystem:
                 return False
             self.watchdog_tripped = True
             self.watchdog_trips += 1
-            executor = next(iter(self.executors.values()))
-            executor.cancel()
-            frames = [f for device in self.devices for f in device.safe_frames()]
-            if frames:
-                self.last_write = executor.execute(self._plan(frames))
+            frames: dict[str, list[can.Message]] = {}
+            for device in self.devices:
+                frames.setdefault(device.bus, []).extend(device.safe_frames())
+            for executor in self.executors.values():
+                executor.cancel()
+            self._execute(frames)
             return True
 
     def next_tx_due_ns(self) -> int | None:
@@ -402,10 +414,9 @@ class CanSystem:
         now = self.clock.now_ns()
         devices: dict[str, Any] = {}
         joints: dict[str, dict[str, Any]] = {}
-        buses_ok = all(bus.healthy for bus in self.buses.values())
         for device in self.devices:
             age = device.age_ns(now)
-            health = device.health(now)
+            health = device.health_state  # as judged by the last read(): a snapshot changes nothing
             entry: dict[str, Any] = {
                 "type": device.device_type.name,
                 "joint": device.joint,
@@ -414,12 +425,13 @@ class CanSystem:
                 "age_s": None if age is None else age / 1e9,
                 # as the design article's has_fresh_rx: by age alone (health adds
                 # missed replies and hysteresis)
-                "has_fresh_rx": age is not None and age <= device.freshness.stale_timeout_ns,
-                "transport_healthy": buses_ok,
+                "has_fresh_rx": device.has_fresh_rx(now),
+                "transport_healthy": bus.healthy if (bus := self.buses.get(device.bus)) else False,
+                "bus": device.bus,
                 "rx": device.rx,
                 "tx": device.tx,
                 "missed": device.missed,
-                **{k: v for k, v in device.freshness.counters.as_dict().items() if k != "missed"},
+                **{k: v for k, v in device.counters().as_dict().items() if k != "missed"},
                 "on_stale": device.on_stale,
                 "clamped": device.clamped,
                 "rejected": device.rejected,
@@ -428,8 +440,20 @@ class CanSystem:
                 "fault": device.fault,
                 "faults": device.faults,
             }
-            joint = joints.setdefault(device.joint, {})
-            joint["age_s"] = entry["age_s"]
+            if len(device.streams) > 1:
+                entry["messages"] = {
+                    stream.name: {
+                        "health": stream.freshness.state.value,
+                        "age_s": None if (a := stream.freshness.age_ns(now)) is None else a / 1e9,
+                        "rx": stream.rx,
+                        "missed": stream.freshness.counters.missed,
+                    }
+                    for stream in device.streams
+                }
+            joint: dict[str, Any] = {}
+            if device.has_joint:
+                joint = joints.setdefault(device.joint, {})
+                joint["age_s"] = entry["age_s"]
             for local, iface in device.state_specs.items():
                 value = _json_float(device.state[local])
                 if iface.scope == "joint":
@@ -443,7 +467,8 @@ class CanSystem:
         buses = {
             name: {**bus.counters.as_dict(), "healthy": bus.healthy, "last_error": bus.last_error,
                    "transport_healthy": bus.healthy,
-                   "has_fresh_rx": all(d["has_fresh_rx"] for d in devices.values()),
+                   "has_fresh_rx": all(d["has_fresh_rx"] for d in devices.values()
+                                       if d["bus"] == name),
                    "watchdog_trips": self.watchdog_trips,
                    "tx_superseded": self.executors[name].frames_superseded,
                    "tx_skipped": self.executors[name].frames_skipped,
@@ -457,7 +482,8 @@ def _json_float(value: float) -> float | None:
     return None if value != value else value  # NaN is not JSON
 
 
-def _payload_router(route: Route, by_node: dict[int, Device]) -> Callable[[can.Message, int], bool]:
+def _payload_router(route: Route, by_node: dict[int, Callable[[can.Message, int], bool]]
+                    ) -> Callable[[can.Message, int], bool]:
     codec = route.codec
     signal = route.node_signal
     assert signal is not None
@@ -466,10 +492,10 @@ def _payload_router(route: Route, by_node: dict[int, Device]) -> Callable[[can.M
         node = codec.extract(msg.data, signal)
         if node is None:
             raise FrameError(f"{codec.name}: {len(msg.data)} bytes do not hold {signal!r}")
-        device = by_node.get(int(node))
-        if device is None:
+        handler = by_node.get(int(node))
+        if handler is None:
             return False
-        return device.on_frame(msg, now_ns)
+        return handler(msg, now_ns)
 
     return handle
 

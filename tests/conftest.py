@@ -11,7 +11,7 @@ import can
 import pytest
 
 from canplug import CanSystem, FakeClock, Registry, load_config_text, load_plugins
-from canplug.sim import SimNetwork, simulate_system
+from canplug.sim import Simulation, simulate_system
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 _channels = itertools.count()
@@ -52,7 +52,7 @@ def arm_yaml(channel: str, count: int = 4, *, rate_hz: float = 1000, extra: str 
 
 
 @pytest.fixture
-def sim_system(channel: str, clock: FakeClock, registry: Registry) -> Iterator[tuple[CanSystem, SimNetwork]]:
+def sim_system(channel: str, clock: FakeClock, registry: Registry) -> Iterator[tuple[CanSystem, Simulation]]:
     """Four simulated AK80-9 actuators, configured and active, sim pumped inline."""
     spec = load_config_text(arm_yaml(channel))
     system = CanSystem(spec, registry.device_types, clock=clock)

@@ -10,7 +10,7 @@ import can
 import pytest
 
 from canplug import CanSystem, ConfigError, FakeClock, LifecycleError, Registry, ReturnType, load_config_text
-from canplug.sim import SimNetwork, simulate_system
+from canplug.sim import Simulation, simulate_system
 from canplug.system import LifecycleState
 
 from conftest import arm_yaml, drain
@@ -174,7 +174,7 @@ def test_unknown_interface_names_known_ones(fresh_system: CanSystem) -> None:
 
 # ---- read ----------------------------------------------------------------
 
-def test_read_copies_feedback_into_state_interfaces(sim_system: tuple[CanSystem, SimNetwork]) -> None:
+def test_read_copies_feedback_into_state_interfaces(sim_system: tuple[CanSystem, Simulation]) -> None:
     system, sim = sim_system
     positions = [0.5, -1.0, 2.0, -3.25]
     for actuator, position in zip(sim.devices, positions, strict=True):
@@ -196,7 +196,7 @@ def test_read_copies_feedback_into_state_interfaces(sim_system: tuple[CanSystem,
     assert snapshot["devices"]["m1"]["temperature"] == 47.0
 
 
-def test_state_interfaces_only_change_on_read(sim_system: tuple[CanSystem, SimNetwork]) -> None:
+def test_state_interfaces_only_change_on_read(sim_system: tuple[CanSystem, Simulation]) -> None:
     system, sim = sim_system
     system.read()
     before = system.get_state("j1/position")
@@ -209,7 +209,7 @@ def test_state_interfaces_only_change_on_read(sim_system: tuple[CanSystem, SimNe
     assert abs(system.get_state("j1/position") - 1.5) <= POSITION_LSB / 2
 
 
-def _cycle(system: CanSystem, clock: FakeClock, sim: SimNetwork | None) -> None:
+def _cycle(system: CanSystem, clock: FakeClock, sim: Simulation | None) -> None:
     clock.advance(0.001)
     system.read()
     system.write()
@@ -217,7 +217,7 @@ def _cycle(system: CanSystem, clock: FakeClock, sim: SimNetwork | None) -> None:
         sim.pump()
 
 
-def test_silent_device_goes_stale_then_lost(sim_system: tuple[CanSystem, SimNetwork], clock: FakeClock,
+def test_silent_device_goes_stale_then_lost(sim_system: tuple[CanSystem, Simulation], clock: FakeClock,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
     system, sim = sim_system
     m2 = system.device("m2")
@@ -254,7 +254,7 @@ def test_silent_device_goes_stale_then_lost(sim_system: tuple[CanSystem, SimNetw
     assert all(system.device(n).missed == 0 for n in ("m1", "m3", "m4"))
 
 
-def test_missed_counts_commands_without_reply(sim_system: tuple[CanSystem, SimNetwork],
+def test_missed_counts_commands_without_reply(sim_system: tuple[CanSystem, Simulation],
                                              clock: FakeClock) -> None:
     system, sim = sim_system
     _set_positions(system, ALL_JOINTS)
@@ -319,7 +319,7 @@ def test_read_recovers_after_a_transient_receive_failure(channel: str, clock: Fa
 
 # ---- payload routing -------------------------------------------------------
 
-def test_reply_for_unknown_driver_id_is_counted_unknown(sim_system: tuple[CanSystem, SimNetwork],
+def test_reply_for_unknown_driver_id_is_counted_unknown(sim_system: tuple[CanSystem, Simulation],
                                                        listener_bus: can.BusABC) -> None:
     system, _ = sim_system
     system.read()
@@ -334,7 +334,7 @@ def test_reply_for_unknown_driver_id_is_counted_unknown(sim_system: tuple[CanSys
     assert all(device.rx == 1 for device in system.devices)
 
 
-def test_reply_too_short_for_the_node_id_is_malformed(sim_system: tuple[CanSystem, SimNetwork],
+def test_reply_too_short_for_the_node_id_is_malformed(sim_system: tuple[CanSystem, Simulation],
                                                       listener_bus: can.BusABC) -> None:
     system, _ = sim_system
     system.read()
@@ -347,7 +347,7 @@ def test_reply_too_short_for_the_node_id_is_malformed(sim_system: tuple[CanSyste
     assert after["last_error"] == "malformed frame 0x0: MIT_Reply: 0 bytes do not hold 'driver_id'"
 
 
-def test_reply_lacking_required_signals_is_malformed(sim_system: tuple[CanSystem, SimNetwork],
+def test_reply_lacking_required_signals_is_malformed(sim_system: tuple[CanSystem, Simulation],
                                                      listener_bus: can.BusABC) -> None:
     system, _ = sim_system
     system.read()
@@ -362,7 +362,7 @@ def test_reply_lacking_required_signals_is_malformed(sim_system: tuple[CanSystem
     assert system.device("m1").rx == 1
 
 
-def test_reply_is_routed_by_driver_id(sim_system: tuple[CanSystem, SimNetwork],
+def test_reply_is_routed_by_driver_id(sim_system: tuple[CanSystem, Simulation],
                                       listener_bus: can.BusABC) -> None:
     system, _ = sim_system
     system.read()
@@ -378,7 +378,7 @@ def test_reply_is_routed_by_driver_id(sim_system: tuple[CanSystem, SimNetwork],
 
 # ---- snapshot ------------------------------------------------------------
 
-def test_snapshot_shape(sim_system: tuple[CanSystem, SimNetwork], clock: FakeClock) -> None:
+def test_snapshot_shape(sim_system: tuple[CanSystem, Simulation], clock: FakeClock) -> None:
     system, _ = sim_system
     system.read()
     clock.advance(0.005)

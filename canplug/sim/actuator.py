@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import can
 
+from canplug.bus import route_key
 from canplug.device import Device
 from canplug.errors import ConfigError
 from canplug.sysspec import SimSpec
@@ -130,8 +131,22 @@ class SimActuator:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
         return any(start <= t_s < end for start, end in self._silent)
 
+    def listen_keys(self) -> list[int]:
+        """Route keys of the frames this device answers."""
+        return [route_key(self.wire_id, self.extended)]
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        """An actuator sends nothing on its own."""
+        return []
+
+    def next_tick_ns(self) -> int | None:
+        """An actuator has no timer."""
+        return None
+
     def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
         """Apply one received frame at ``now_ns`` and return the reply, if any."""
+        if msg.is_remote_frame:
+            return None
         t_s = (now_ns - self.origin_ns) / 1e9
         if self.is_silent(t_s):
             self.frames_ignored += 1  # unplugged: neither applied nor answered
