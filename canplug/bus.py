@@ -9,6 +9,8 @@ malformed and skipped, never raised into the control loop.
 
 from __future__ import annotations
 
+import errno
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -18,7 +20,8 @@ import can
 from canplug.clock import Clock
 from canplug.errors import FrameError, TransportError
 
-__all__ = ["RxHandler", "BusCounters", "CanBus", "frame_bits", "open_python_can_bus", "route_key"]
+__all__ = ["RxHandler", "BusCounters", "BusEvent", "CanBus", "Reopen", "frame_bits", "is_fatal",
+           "is_transient", "open_python_can_bus", "route_key"]
 
 RxHandler = Callable[[can.Message, int], bool]
 """Called with a received frame and the drain time (ns); returns ``False`` if
@@ -48,6 +51,9 @@ class BusCounters:
     rx_errors: int = 0
     tx: int = 0
     tx_errors: int = 0
+    tx_retries: int = 0
+    reopens: int = 0
+    reopen_failures: int = 0
     wire_bits: int = 0
     """Nominal (unstuffed) bits of every frame received or sent."""
 
@@ -70,7 +76,56 @@ def frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = Fa
 
 
 def _wire_bits(msg: can.Message) -> int:
-    return frame_bits(min(msg.dlc, 8), extended=msg.is_extended_id)
+    # a remote frame's DLC asks for data; the frame itself carries none
+    data = 0 if msg.is_remote_frame or msg.is_error_frame else min(msg.dlc, 8)
+    return frame_bits(data, extended=msg.is_extended_id)
+
+
+_FATAL_ERRNOS = frozenset({errno.EBADF, errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EPIPE})
+_FATAL_WORDS = ("closed", "shut down", "shutdown", "not open", "no such device", "network is down")
+_TRANSIENT_WORDS = ("buffer full", "no buffer space", "enobufs", "timed out", "timeout", "busy")
+
+
+def _error_code(exc: BaseException) -> int | None:
+    code = getattr(exc, "error_code", None)
+    if code is None:
+        code = getattr(exc, "errno", None)
+    return code if isinstance(code, int) else None
+
+
+def is_transient(exc: BaseException) -> bool:
+    """A send error worth retrying: the TX queue is full or the send timed out
+    (SocketCAN's ENOBUFS, python-can's CanTimeoutError, "transmit buffer full")."""
+    if isinstance(exc, can.CanTimeoutError | TimeoutError):
+        return True
+    if _error_code(exc) in (errno.ENOBUFS, errno.EAGAIN, errno.EBUSY):
+        return True
+    return any(word in str(exc).lower() for word in _TRANSIENT_WORDS)
+
+
+def is_fatal(exc: BaseException) -> bool:
+    """An error that means the bus is gone (closed, adapter unplugged, interface down)."""
+    if _error_code(exc) in _FATAL_ERRNOS:
+        return True
+    return any(word in str(exc).lower() for word in _FATAL_WORDS)
+
+
+@dataclass(frozen=True, slots=True)
+class BusEvent:
+    """Something that happened to a bus: ``bus_down``, ``bus_up``,
+    ``reopen_failed``, ``bus_state``, ``error_frame``."""
+
+    t_ns: int
+    kind: str
+    detail: str
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready."""
+        return {"t_ns": self.t_ns, "kind": self.kind, "detail": self.detail}
+
+
+Reopen = Callable[[], can.BusABC]
+"""Opens the python-can bus again after it was lost."""
 
 
 def open_python_can_bus(
@@ -95,24 +150,91 @@ class CanBus:
     succeeded; the bus is ``healthy`` when both did.
     """
 
-    def __init__(self, bus: can.BusABC, *, name: str, clock: Clock) -> None:
+    def __init__(self, bus: can.BusABC, *, name: str, clock: Clock, reopen: Reopen | None = None,
+                 backoff_initial_s: float = 0.1, backoff_max_s: float = 5.0) -> None:
         self.name = name
         self.counters = BusCounters()
         self.last_error: str | None = None
         self.rx_healthy = True
         self.tx_healthy = True
-        self._bus = bus
+        self.up = True
+        self.events: deque[BusEvent] = deque(maxlen=64)
+        self._bus: can.BusABC | None = bus
         self._clock = clock
         self._observers: dict[int, RxHandler] = {}
+        self._reopen = reopen
+        self._backoff_initial_ns = round(backoff_initial_s * 1e9)
+        self._backoff_max_ns = round(backoff_max_s * 1e9)
+        self._backoff_ns = self._backoff_initial_ns
+        self._next_attempt_ns = 0
+        self._state: can.BusState | None = None
+        self._next_state_check_ns = 0
+        self._rx_error_run = 0
 
     @property
     def healthy(self) -> bool:
-        """Whether the newest receive and the newest send both succeeded."""
-        return self.rx_healthy and self.tx_healthy
+        """Whether the bus is up and its newest receive and send both succeeded."""
+        return self.up and self.rx_healthy and self.tx_healthy
+
+    def _event(self, kind: str, detail: str) -> None:
+        self.events.append(BusEvent(self._clock.now_ns(), kind, detail))
+
+    def _lost(self, detail: str) -> None:
+        """The bus is gone: close what is left and plan a reopen."""
+        if not self.up:
+            return
+        self.up = False
+        self.rx_healthy = self.tx_healthy = False
+        self.last_error = detail
+        self._event("bus_down", detail)
+        self._close_quietly()
+        self._backoff_ns = self._backoff_initial_ns
+        self._next_attempt_ns = self._clock.now_ns() + self._backoff_ns
+
+    def _close_quietly(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError, ValueError):
+                pass  # it is gone already; nothing more to release
+
+    def maintain(self) -> None:
+        """Reopen a lost bus when its backoff has passed (exponential, capped),
+        and note bus-state changes (error active / passive / bus off) as events.
+        Called by :meth:`poll_rx`; cheap when nothing is due."""
+        now = self._clock.now_ns()
+        if not self.up:
+            if self._reopen is None or now < self._next_attempt_ns:
+                return
+            try:
+                self._bus = self._reopen()
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                self.counters.reopen_failures += 1
+                self._backoff_ns = min(2 * self._backoff_ns, self._backoff_max_ns)
+                self._next_attempt_ns = now + self._backoff_ns
+                self._event("reopen_failed", f"{exc}; next try in {self._backoff_ns / 1e9:g} s")
+                return
+            self.up = True
+            self.rx_healthy = self.tx_healthy = True
+            self.counters.reopens += 1
+            self._rx_error_run = 0
+            self._event("bus_up", "reopened")
+            return
+        if now >= self._next_state_check_ns and self._bus is not None:
+            self._next_state_check_ns = now + 100_000_000  # some drivers make this a query
+            try:
+                state = self._bus.state
+            except (can.CanError, OSError, ValueError, NotImplementedError):
+                return
+            if state != self._state:
+                if self._state is not None:
+                    self._event("bus_state", state.name)
+                self._state = state
 
     @property
-    def raw(self) -> can.BusABC:
-        """The python-can bus underneath."""
+    def raw(self) -> can.BusABC | None:
+        """The python-can bus underneath (``None`` while the bus is lost)."""
         return self._bus
 
     def add_observer(self, arbitration_id: int, extended: bool, handler: RxHandler) -> None:
@@ -125,9 +247,13 @@ class CanBus:
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
         whichever comes first, without waiting for new frames. Returns the count."""
+        self.maintain()
+        bus = self._bus
+        if not self.up or bus is None:
+            return 0
         clock = self._clock
         start = clock.now_ns()
-        recv = self._bus.recv
+        recv = bus.recv
         observers = self._observers
         counters = self.counters
         count = 0
@@ -138,8 +264,12 @@ class CanBus:
                 counters.rx_errors += 1
                 self.rx_healthy = False
                 self.last_error = f"receive failed: {exc}"
+                self._rx_error_run += 1
+                if is_fatal(exc) or self._rx_error_run >= 3:
+                    self._lost(f"receive failed: {exc}")
                 break
             self.rx_healthy = True
+            self._rx_error_run = 0
             if msg is None:
                 break
             count += 1
@@ -148,6 +278,7 @@ class CanBus:
             now = clock.now_ns()
             if msg.is_error_frame:
                 counters.error_frames += 1
+                self._event("error_frame", f"0x{msg.arbitration_id:X} {bytes(msg.data).hex()}")
             elif msg.is_remote_frame:
                 counters.remote += 1
             else:
@@ -184,20 +315,39 @@ class CanBus:
         """Send one frame; return whether the host TX path accepted it.
 
         A success means the frame entered the host transmit path, not that the
-        device applied it. Failures are counted, never raised.
+        device applied it. Transient errors (TX queue full, timeout) are
+        retried until ``timeout_s`` has passed; then, or on any other error,
+        the frame is counted as failed, never raised. An error that means
+        the bus is gone marks it lost (see :meth:`maintain`).
         """
-        try:
-            self._bus.send(msg, timeout=timeout_s)
-        except (can.CanError, OSError, ValueError) as exc:
-            self.counters.tx_errors += 1
-            self.tx_healthy = False
-            self.last_error = f"send 0x{msg.arbitration_id:X} failed: {exc}"
-            return False
+        clock = self._clock
+        deadline = clock.now_ns() + round(timeout_s * 1e9)
+        while True:
+            bus = self._bus
+            if not self.up or bus is None:
+                self.counters.tx_errors += 1
+                return False
+            try:
+                bus.send(msg, timeout=max(0.0, (deadline - clock.now_ns()) / 1e9))
+                break
+            except (can.CanError, OSError, ValueError) as exc:
+                now = clock.now_ns()
+                if is_transient(exc) and now < deadline:
+                    self.counters.tx_retries += 1
+                    clock.sleep_until(min(deadline, now + 50_000))
+                    continue
+                self.counters.tx_errors += 1
+                self.tx_healthy = False
+                self.last_error = f"send 0x{msg.arbitration_id:X} failed: {exc}"
+                if is_fatal(exc):
+                    self._lost(self.last_error)
+                return False
         self.counters.tx += 1
         self.counters.wire_bits += _wire_bits(msg)
         self.tx_healthy = True
         return True
 
     def close(self) -> None:
-        """Shut the python-can bus down (idempotent)."""
-        self._bus.shutdown()
+        """Shut the python-can bus down (idempotent); no reopen after this."""
+        self._reopen = None
+        self._close_quietly()

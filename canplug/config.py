@@ -94,12 +94,15 @@ def _validate_yaml(model: type[_M], text: str, file: str, *, empty: str,
         if exc.context_mark is not None and (mark is None or mark.index >= len(text.rstrip())):
             mark = exc.context_mark  # noticed at the end of the stream: point at what is unclosed
         problem = exc.problem or exc.context or "invalid YAML"
+        if exc.context and exc.problem and not exc.context.startswith("while "):
+            problem = f"{exc.context}, {exc.problem}"  # e.g. a second document in the stream
         raise ConfigError(f"YAML syntax error: {problem}", file=file,
                           line=mark.line + 1 if mark is not None else None) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"YAML error: {exc}", file=file) from None
     if data is None:
         raise ConfigError(empty, file=file)
+    _reject_duplicate_keys(tree, (), file)
     if not isinstance(data, dict):
         raise ConfigError(f"expected a mapping at the top level, found {type(data).__name__}",
                           file=file, line=1)
@@ -113,6 +116,23 @@ def _validate_yaml(model: type[_M], text: str, file: str, *, empty: str,
             message += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
         path, line = _locate(tree, loc, missing=first["type"] == "missing")
         raise ConfigError(message, file=file, line=line, key_path=format_key_path(path)) from None
+
+
+def _reject_duplicate_keys(node: yaml.Node | None, loc: Loc, file: str) -> None:
+    """YAML lets a later key silently win; a config must not."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            key = str(key_node.value)
+            line = key_node.start_mark.line + 1
+            if key in seen:
+                raise ConfigError(f"duplicate key {key!r} (first on line {seen[key]})",
+                                  file=file, line=line, key_path=format_key_path((*loc, key)))
+            seen[key] = line
+            _reject_duplicate_keys(value_node, (*loc, key), file)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _reject_duplicate_keys(item, (*loc, index), file)
 
 
 def load_device_type_file(path: str | Path) -> DeviceType:
@@ -267,25 +287,37 @@ def _step(annotation: Any, part: str | int) -> Any:
 
 def _locate(tree: yaml.Node | None, loc: Loc, *, missing: bool) -> tuple[Loc, int | None]:
     """Follow ``loc`` through the composed YAML; return the part of it that
-    exists in the file (plus a missing key's name) and the line it is on."""
+    exists in the file (plus a missing key's name) and the line it is on.
+    A mapping key may itself contain dots (``MIT_Command.v_des``): when a part
+    is not a key, the dotted join of it and the following parts is tried."""
     node = tree
     found: list[str | int] = []
     line = tree.start_mark.line + 1 if tree is not None else None
-    for part in loc:
+    index = 0
+    while index < len(loc):
+        part = loc[index]
         child: yaml.Node | None = None
         key_line: int | None = None
+        used = 1
         if isinstance(node, yaml.MappingNode):
-            for key_node, value_node in node.value:
-                if isinstance(key_node, yaml.ScalarNode) and key_node.value == str(part):
-                    child, key_line = value_node, key_node.start_mark.line + 1
+            keys = {str(k.value): (k, v) for k, v in node.value if isinstance(k, yaml.ScalarNode)}
+            for width in range(1, len(loc) - index + 1):
+                parts = loc[index:index + width]
+                if not all(isinstance(p, str) for p in parts):
+                    break
+                candidate = ".".join(str(p) for p in parts)
+                if candidate in keys:
+                    key_node, child = keys[candidate]
+                    key_line, used, part = key_node.start_mark.line + 1, width, candidate
                     break
         elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
             child = node.value[part]
             key_line = child.start_mark.line + 1
         if child is None:
-            if missing and part == loc[-1]:
+            if missing and index == len(loc) - 1:
                 found.append(part)
             break
         found.append(part)
         node, line = child, key_line
+        index += used
     return tuple(found), line

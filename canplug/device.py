@@ -16,14 +16,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
+from pydantic import ValidationError
 
 from canplug.addressing import is_shared, wire_id
 from canplug.dbc import MessageCodec, compile_message, load_dbc
-from canplug.errors import ConfigError, FrameError
+from canplug.errors import ConfigError, DbcError, FrameError
 from canplug.health import Freshness, FreshnessCounters, Health
-from canplug.spec import DeviceType, InterfaceSpec, MessageSpec, PolicySpec, QuerySpec, SignalRange
+from canplug.spec import (DeviceType, DeviceTypeSpec, InterfaceSpec, MessageSpec, PolicySpec,
+                          QuerySpec, SignalRange)
 from canplug.sysspec import DeviceSpec
 
 __all__ = ["Health", "Route", "RxStream", "Query", "Device", "build_device"]
@@ -394,29 +397,59 @@ class _Compiler:
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
         self.ranges: dict[str, dict[str, SignalRange]] = {}
-        for key, rng in {**type_spec.signal_ranges, **spec.signal_ranges}.items():
-            message, _, signal = key.partition(".")
-            if not signal:
-                raise ConfigError(f"signal range key: expected 'Message.signal', found {key!r}")
-            self.ranges.setdefault(message, {})[signal] = rng
+        used = _messages_of(type_spec)
+        # the device type's ranges are the plugin's business; the config's are the user's,
+        # and their errors carry the key path of the config
+        for origin, given in (("type", type_spec.signal_ranges), ("config", spec.signal_ranges)):
+            for key, rng in given.items():
+                path = f"signal_ranges.{key}" if origin == "config" else None
+                message, _, signal = key.partition(".")
+                if not signal:
+                    raise ConfigError(f"signal range key: expected 'Message.signal', found {key!r}",
+                                      key_path=path)
+                if message not in used:
+                    raise ConfigError(f"signal range for message {message!r}: expected a message the "
+                                      f"device type uses ({sorted(used)}), found {message!r}",
+                                      key_path=path)
+                signals = sorted(s.name for s in self._message(message).signals)
+                if signal not in signals:
+                    raise ConfigError(f"expected a signal of {message} (one of {signals}), "
+                                      f"found {signal!r}", key_path=path)
+                self.ranges.setdefault(message, {})[signal] = rng
         self.routes: dict[str, Route] = {}
+
+    def _message(self, name: str) -> Any:
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError:
+            known = sorted(m.name for m in self.db.messages)
+            raise DbcError(f"expected a message named {name!r} in the DBC, found only {known}",
+                           file=self.source) from None
 
     def route(self, msg_spec: MessageSpec) -> Route:
         name = msg_spec.message
         if name not in self.routes:
             codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
-            route = _route(msg_spec, codec, self.node_id)
+            try:
+                route = _route(msg_spec, codec, self.node_id)
+            except ConfigError as exc:
+                raise exc.located(key_path="node_id") from None
             if route.node_signal is not None and route.node_signal not in codec.signals:
                 raise ConfigError(f"addressing signal {route.node_signal!r} is not a signal of "
                                   f"{codec.name} in {self.source}")
             self.routes[name] = route
         return self.routes[name]
 
-    def check_ranges(self) -> None:
-        unknown = sorted(set(self.ranges) - set(self.routes))
-        if unknown:
-            raise ConfigError(f"signal range for message {unknown[0]!r}: expected a message the "
-                              f"device type uses ({sorted(self.routes)})")
+
+def _messages_of(type_spec: DeviceTypeSpec) -> set[str]:
+    """Every DBC message a device type names."""
+    names = {m.message for m in type_spec.messages.values()}
+    names.update(m.message for m in type_spec.broadcasts)
+    for query in type_spec.queries:
+        names.add(query.response.message)
+        if query.request is not None:
+            names.add(query.request.message)
+    return names
 
 
 def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0") -> Device:
@@ -427,10 +460,15 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0"
     """
     type_spec = device_type.spec
     comp = _Compiler(spec, device_type)
-    policy = type_spec.policy.model_copy(
-        update={k: v for k, v in spec.policy.model_dump().items() if v is not None}
-    )
-    policy = PolicySpec.model_validate(policy.model_dump())  # re-check the ordering rule
+    merged = {**type_spec.policy.model_dump(),
+              **{k: v for k, v in spec.policy.model_dump().items() if v is not None}}
+    try:
+        policy = PolicySpec.model_validate(merged)  # the type's defaults and the overrides together
+    except ValidationError as exc:
+        message = exc.errors()[0]["msg"].removeprefix("Value error, ")
+        if spec.policy.stale_timeout_ms is None:
+            message += " (stale_timeout_ms is the device type's default)"
+        raise ConfigError(message, key_path="policy.lost_timeout_ms") from None
     stale_ns = round(policy.stale_timeout_ms * 1e6)
     lost_ns = round(policy.lost_timeout_ms * 1e6)
 
@@ -478,14 +516,15 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0"
             recover_after=1), match=dict(query.match), query=query.name)
         streams.append(stream)
         queries.append(Query(query, request, stream))
-    comp.check_ranges()
     _assign_interfaces(type_spec.state_interfaces, streams, comp.source)
     _check_commands(type_spec.command_interfaces, command, comp.source)
     for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
         unknown = set(given) - set(type_spec.command_interfaces)
         if unknown:
-            raise ConfigError(f"{key}: expected command interfaces of {type_spec.name} "
-                              f"({sorted(type_spec.command_interfaces)}), found {sorted(unknown)[0]!r}")
+            name = sorted(unknown)[0]
+            raise ConfigError(f"expected command interfaces of {type_spec.name} "
+                              f"({sorted(type_spec.command_interfaces)}), found {name!r}",
+                              key_path=f"{key}.{name}")
     return Device(spec=spec, device_type=device_type, policy=policy, command=command,
                   streams=streams, queries=queries, bus=bus)
 

@@ -78,7 +78,7 @@ def load_plugins(
             candidates.append((ep.name, _distribution(ep), ep.load(), None))
         except Exception as exc:  # an import error of any kind must not stop other plugins
             candidates.append((ep.name, _distribution(ep), None,
-                               f"import of {ep.value!r} failed: {type(exc).__name__}: {exc}"))
+                               f"import of {ep.value!r} failed: {type(exc).__name__}: {_one_line(exc)}"))
     candidates.extend((name, "registered directly", obj, None) for name, obj in extra)
     for name, dist, obj, error in candidates:
         if error is None:
@@ -88,6 +88,11 @@ def load_plugins(
     if strict and registry.failures:
         raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's text on one line (pydantic's span several)."""
+    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
 
 
 def _register(manager: pluggy.PluginManager, registry: Registry, name: str, dist: str,
@@ -106,7 +111,7 @@ def _register(manager: pluggy.PluginManager, registry: Registry, name: str, dist
             result = impl.function()
         except Exception as exc:  # a plugin's bug is reported, not fatal
             manager.unregister(name=name)
-            return f"canplug_device_types raised {type(exc).__name__}: {exc}"
+            return f"canplug_device_types raised {type(exc).__name__}: {_one_line(exc)}"
         if not isinstance(result, list | tuple):
             manager.unregister(name=name)
             return f"canplug_device_types: expected a list of DeviceType, got {type(result).__name__}"

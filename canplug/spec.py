@@ -45,7 +45,7 @@ _HEX = re.compile(r"^([0-9A-Fa-f]{2}){0,64}$")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class AddressingSpec(_Strict):

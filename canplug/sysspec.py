@@ -17,6 +17,7 @@ from canplug.spec import OnStale, SignalRange
 
 __all__ = [
     "LocatedValueError",
+    "FaultInjectionSpec",
     "BusSpec",
     "LoopSpec",
     "TxSpec",
@@ -32,13 +33,32 @@ _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _identifier(value: str) -> str:
     if not _NAME.match(value):
         raise ValueError(f"expected an identifier ([A-Za-z_][A-Za-z0-9_]*), found {value!r}")
     return value
+
+
+class FaultInjectionSpec(_Strict):
+    """Faults injected into a bus on a schedule (seconds since it was configured):
+    ``down`` windows (the bus is gone: every call fails and reopening fails),
+    ``send_errors`` windows (each send fails with "transmit buffer full"),
+    ``recv_errors`` windows (each receive fails)."""
+
+    down: list[tuple[float, float]] = Field(default_factory=list)
+    send_errors: list[tuple[float, float]] = Field(default_factory=list)
+    recv_errors: list[tuple[float, float]] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _windows(self) -> FaultInjectionSpec:
+        for key in ("down", "send_errors", "recv_errors"):
+            for index, (start, end) in enumerate(getattr(self, key)):
+                if not 0 <= start < end:
+                    raise _located(f"expected 0 <= start_s < end_s, found [{start}, {end}]", key, index)
+        return self
 
 
 class BusSpec(_Strict):
@@ -51,6 +71,9 @@ class BusSpec(_Strict):
     bitrate: int = Field(default=1_000_000, gt=0, le=8_000_000)
     options: dict[str, Any] = Field(default_factory=dict)
     warn_load_percent: float = Field(default=70.0, gt=0, le=100)
+    reopen_backoff_s: tuple[float, float] = (0.1, 5.0)
+    """First and longest wait between attempts to reopen a lost bus (doubling)."""
+    inject: FaultInjectionSpec | None = None
 
     @field_validator("interface")
     @classmethod
@@ -140,7 +163,7 @@ class DeviceSpec(_Strict):
 
     name: str
     type: str
-    node_id: int = Field(ge=0, le=0x1FFF_FFFF)
+    node_id: int = Field(ge=0, le=0x1FFF_FFFF, strict=True)  # `true` is not node 1
     joint: str | None = None
     bus: str | None = None
     command_rate_hz: float | None = Field(default=None, gt=0)
@@ -268,7 +291,7 @@ class SystemSpec(_Strict):
             if abs(divider - round(divider)) > 1e-9 or round(divider) < 1:
                 raise _located(
                     f"expected a command rate that divides the loop rate {self.loop.rate_hz:g} Hz "
-                    f"(e.g. {self.loop.rate_hz / max(1, round(divider)):g}), found "
+                    f"(e.g. {self.loop.rate_hz / max(1, round(divider)):.10g}), found "
                     f"{device.command_rate_hz:g} Hz",
                     "devices", index, "command_rate_hz",
                 )

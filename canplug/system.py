@@ -22,6 +22,7 @@ from canplug.clock import Clock, MonotonicClock
 from canplug.device import Device, Route, build_device
 from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
+from canplug.faults import FaultSchedule, FaultyBus
 from canplug.health import Health
 from canplug.spec import DeviceType
 from canplug.sysspec import BusSpec, SystemSpec
@@ -98,10 +99,13 @@ class CanSystem:
                 raise DbcError(f"device type {dev_spec.type!r}: {exc}",
                                key_path=f"devices[{index}].type") from None
             except ConfigError as exc:
-                raise exc.located(key_path=f"devices[{index}]") from None
+                # device-level key paths are relative to the device's entry
+                path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
+                raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
         self._check_wire_ids()
         self.buses: dict[str, CanBus] = {}
         self.executors: dict[str, FrameExecutor] = {}
+        self.fault_schedules: dict[str, FaultSchedule] = {}
         self._states: dict[str, float] = {}
         self._state_bindings: list[tuple[str, dict[str, float], str]] = []
         self._commands: dict[str, tuple[Device, str]] = {}
@@ -186,7 +190,10 @@ class CanSystem:
         self._require(LifecycleState.UNCONFIGURED)
         try:
             for bus_spec in self.spec.bus_specs:
-                bus = CanBus(self._bus_factory(bus_spec), name=bus_spec.name, clock=self.clock)
+                opener = self._opener(bus_spec)
+                first, longest = bus_spec.reopen_backoff_s
+                bus = CanBus(opener(), name=bus_spec.name, clock=self.clock, reopen=opener,
+                             backoff_initial_s=first, backoff_max_s=longest)
                 self.buses[bus.name] = bus
                 self.executors[bus.name] = FrameExecutor(bus, self.clock)
         except Exception:
@@ -199,6 +206,18 @@ class CanSystem:
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler)
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
+
+    def _opener(self, bus_spec: BusSpec) -> Callable[[], can.BusABC]:
+        """How to open (and later reopen) a bus, with its fault injection if any."""
+        factory = self._bus_factory
+        inject = bus_spec.inject
+        if inject is None:
+            return lambda: factory(bus_spec)
+        schedule = FaultSchedule(self.clock, origin_ns=self.clock.now_ns(), down=inject.down,
+                                 send_error_windows=inject.send_errors,
+                                 recv_error_windows=inject.recv_errors)
+        self.fault_schedules[bus_spec.name] = schedule
+        return lambda: FaultyBus(factory(bus_spec), schedule)
 
     def _rx_handlers(self) -> Iterator[tuple[str, int, Route, Callable[[can.Message, int], bool]]]:
         demux: dict[tuple[str, int], tuple[Route, dict[int, Callable[[can.Message, int], bool]]]] = {}
@@ -469,6 +488,8 @@ class CanSystem:
                    "transport_healthy": bus.healthy,
                    "has_fresh_rx": all(d["has_fresh_rx"] for d in devices.values()
                                        if d["bus"] == name),
+                   "up": bus.up,
+                   "events": [e.as_dict() for e in list(bus.events)[-10:]],
                    "watchdog_trips": self.watchdog_trips,
                    "tx_superseded": self.executors[name].frames_superseded,
                    "tx_skipped": self.executors[name].frames_skipped,

@@ -235,7 +235,12 @@ def test_send_failure_is_counted_not_raised(flaky: tuple[FlakyBus, CanBus]) -> N
     assert bus.last_error is not None
     assert bus.last_error.startswith("send 0x141 failed: ")
     assert "Transmit buffer full" in bus.last_error
-    assert raw.timeouts == [0.002]
+    # "buffer full" is transient: retried every 50 µs until the 2 ms deadline,
+    # each attempt given only the time left
+    assert raw.timeouts[0] == pytest.approx(0.002)
+    assert len(raw.timeouts) == bus.counters.tx_retries + 1 == 41
+    assert raw.timeouts == sorted(raw.timeouts, reverse=True)
+    assert bus.up  # a full queue is not a lost bus
 
 
 def test_send_success_after_failure_restores_health(flaky: tuple[FlakyBus, CanBus]) -> None:

@@ -1,0 +1,2 @@
+devices:
+	- {name: m1, type: cubemars_ak80_9, node_id: 1}

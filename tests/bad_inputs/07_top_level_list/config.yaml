@@ -1,0 +1,2 @@
+- {name: m1, type: cubemars_ak80_9, node_id: 1}
+- {name: m2, type: cubemars_ak80_9, node_id: 2}

@@ -1,0 +1,1 @@
+cubemars_ak80_9

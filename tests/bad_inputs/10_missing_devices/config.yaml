@@ -1,0 +1,2 @@
+bus: {interface: virtual, channel: canplug-bad-input, bitrate: 1000000}
+loop: {rate_hz: 500}

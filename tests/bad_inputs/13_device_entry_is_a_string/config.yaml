@@ -1,0 +1,3 @@
+bus: {interface: virtual, channel: canplug-bad-input, bitrate: 1000000}
+devices:
+  - cubemars_ak80_9

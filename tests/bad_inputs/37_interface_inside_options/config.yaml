@@ -1,0 +1,5 @@
+bus:
+  interface: virtual
+  options: {interface: socketcan}
+devices:
+  - {name: m1, type: cubemars_ak80_9, node_id: 1, joint: j1}

@@ -1,0 +1,4 @@
+bus: {interface: virtual, channel: canplug-bad-input, bitrate: 1000000}
+loop: {rate_hz: 1000}
+devices:
+  - {name: m1, type: cubemars_ak80_9, node_id: 1, command_rate_hz: 300}
