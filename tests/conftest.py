@@ -17,6 +17,25 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 _channels = itertools.count()
 
 
+@pytest.fixture(autouse=True)
+def no_leaks() -> Iterator[None]:
+    """Every test closes what it opens: no virtual bus left on a channel, no
+    canplug thread left running (simulator, TX, watchdog, queries)."""
+    import threading
+
+    import can.interfaces.virtual as virtual
+
+    before = {name: len(queues) for name, queues in virtual.channels.items()}
+    yield
+    with virtual.channels_lock:
+        open_now = {name: len(queues) for name, queues in virtual.channels.items()}
+    leaked = {name: count - before.get(name, 0) for name, count in open_now.items()
+              if count > before.get(name, 0)}
+    threads = [t.name for t in threading.enumerate() if t.name.startswith("canplug-") and t.is_alive()]
+    assert not leaked, f"virtual buses left open: {leaked}"
+    assert not threads, f"threads left running: {threads}"
+
+
 @pytest.fixture
 def channel() -> str:
     """A virtual-bus channel name no other test uses."""
