@@ -82,7 +82,9 @@ class Freshness:
     def evaluate(self, now_ns: int) -> Health:
         """Advance the state machine to ``now_ns`` and return the state."""
         age = self.age_ns(now_ns)
-        missed, self._missed_peak = self._missed_peak, self.consecutive_missed
+        # the longest run of misses since the last judgement, even if a reply ended it since
+        missed = max(self._missed_peak, self.consecutive_missed)
+        self._missed_peak = 0
         if age is None or age > self.stale_timeout_ns:
             self._good_run = 0  # a run of good frames must be a fresh one
         if age is None or age > self.lost_timeout_ns:

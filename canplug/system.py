@@ -456,6 +456,7 @@ class CanSystem:
                 "rejected": device.rejected,
                 "duplicates": device.duplicates,
                 "out_of_order": device.out_of_order,
+                "unmatched": device.unmatched,
                 "fault": device.fault,
                 "faults": device.faults,
             }
