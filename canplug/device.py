@@ -25,8 +25,8 @@ from canplug.addressing import is_shared, wire_id
 from canplug.dbc import MessageCodec, compile_message, load_dbc
 from canplug.errors import ConfigError, DbcError, FrameError
 from canplug.health import Freshness, FreshnessCounters, Health
-from canplug.spec import (DeviceType, DeviceTypeSpec, InterfaceSpec, MessageSpec, PolicySpec,
-                          QuerySpec, SignalRange)
+from canplug.spec import (DeviceType, DeviceTypeSpec, InterfaceSpec, LifecycleEvent, MessageSpec,
+                          PolicySpec, QuerySpec, SignalRange)
 from canplug.sysspec import DeviceSpec
 
 __all__ = ["Health", "Route", "RxStream", "Query", "Device", "build_device"]
@@ -297,16 +297,15 @@ class Device:
         applied to the health judged by the last ``read()``."""
         if self.command_route is None:
             return []
-        spec = self.device_type.spec
         degraded = self.health_state is not Health.OK
         if degraded and self.on_stale == "disable":
             self._disabled = True
-            frames = [self.special_message(n) for n in spec.on_deactivate]
+            frames = self.lifecycle_messages("deactivate")
         else:
             frames = []
             if self._disabled:  # recovered: enable again before commanding
                 self._disabled = False
-                frames = [self.special_message(n) for n in spec.on_activate]
+                frames = self.lifecycle_messages("activate")
             if degraded and self.on_stale == "zero":
                 msg = self.encode({**self.commands, **self.zero_command})
             else:
@@ -354,8 +353,16 @@ class Device:
             msg = self.encode({**self.commands, **self.zero_command})
             if msg is not None:
                 frames.append(msg)
-        frames.extend(self.special_message(n) for n in self.device_type.spec.safe_frames)
+        frames.extend(self.lifecycle_messages("safe"))
         return frames
+
+    def lifecycle_messages(self, event: LifecycleEvent) -> list[can.Message]:
+        """The device type's raw frames for ``event``, on the command wire id."""
+        route = self.command_route
+        if route is None:
+            return []
+        return [can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended, data=payload)
+                for payload in self.device_type.lifecycle_payloads(event, self.node_id)]
 
     def special_message(self, name: str) -> can.Message:
         """A raw special frame (e.g. enter motor mode) on the command wire id."""

@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -20,6 +20,7 @@ __all__ = [
     "Pattern",
     "Role",
     "Scope",
+    "LifecycleEvent",
     "AddressingSpec",
     "MessageSpec",
     "QuerySpec",
@@ -39,6 +40,19 @@ Role = Literal["command", "feedback"]
 
 Scope = Literal["joint", "device"]
 """Whether an interface is named ``<joint>/x`` or ``<device>/x``."""
+
+LifecycleEvent = Literal["activate", "deactivate", "safe"]
+"""When a device type's raw lifecycle frames are sent."""
+
+
+class MessageCodecLike(Protocol):
+    """What :meth:`DeviceType.node_id_of` may use of a message codec."""
+
+    def extract(self, data: bytes | bytearray, name: str) -> float | None:
+        """Physical value of one signal, or ``None`` if ``data`` is too short."""
+        ...
+
+
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _HEX = re.compile(r"^([0-9A-Fa-f]{2}){0,64}$")
@@ -316,6 +330,25 @@ class DeviceType:
     def convert_feedback(self, values: Mapping[str, float]) -> Mapping[str, float]:
         """Map state interface values decoded from feedback to joint units."""
         return values
+
+    def lifecycle_payloads(self, event: LifecycleEvent, node_id: int) -> list[bytes]:
+        """Raw payloads sent on the device's command wire id for ``event``:
+        ``activate`` (``activate()``, and on recovery under policy
+        ``disable``), ``deactivate`` (``deactivate()``, policy ``disable``),
+        ``safe`` (the command watchdog, after the zero command). By default the
+        special frames the spec names in ``on_activate``, ``on_deactivate`` and
+        ``safe_frames``; override for frames that depend on the node id."""
+        names = {"activate": self.spec.on_activate, "deactivate": self.spec.on_deactivate,
+                 "safe": self.spec.safe_frames}[event]
+        return [self.spec.special_payload(name) for name in names]
+
+    def node_id_of(self, data: bytes, codec: MessageCodecLike, signal: str) -> int | None:
+        """Which node sent ``data`` on a wire id shared by many devices
+        (``payload`` addressing). By default the value of ``signal``; override
+        for a node id packed in a way a DBC signal cannot say. ``None`` when
+        the payload is too short to tell."""
+        value = codec.extract(data, signal)
+        return None if value is None else int(value)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.spec.name!r})"

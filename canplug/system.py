@@ -24,7 +24,7 @@ from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
 from canplug.faults import FaultSchedule, FaultyBus
 from canplug.health import Health
-from canplug.spec import DeviceType
+from canplug.spec import DeviceType, LifecycleEvent
 from canplug.sysspec import BusSpec, SystemSpec
 
 __all__ = ["ReturnType", "LifecycleState", "BusFactory", "CanSystem"]
@@ -220,21 +220,25 @@ class CanSystem:
         return lambda: FaultyBus(factory(bus_spec), schedule)
 
     def _rx_handlers(self) -> Iterator[tuple[str, int, Route, Callable[[can.Message, int], bool]]]:
-        demux: dict[tuple[str, int], tuple[Route, dict[int, Callable[[can.Message, int], bool]]]] = {}
+        demux: dict[tuple[str, int],
+                    tuple[Route, DeviceType, dict[int, Callable[[can.Message, int], bool]]]] = {}
         for device in self.devices:
             for route, handler in device.rx_routes():
                 key = route_key(route.wire_id, route.extended)
                 if not route.shared:
                     yield device.bus, key, route, handler
                     continue
-                demux.setdefault((device.bus, key), (route, {}))[1][device.node_id] = handler
-        for (bus_name, key), (route, by_node) in demux.items():
-            yield bus_name, key, route, _payload_router(route, by_node)
+                # devices sharing a wire id share the DBC message (checked in
+                # _check_wire_ids); the first one's type tells nodes apart
+                entry = demux.setdefault((device.bus, key), (route, device.device_type, {}))
+                entry[2][device.node_id] = handler
+        for (bus_name, key), (route, device_type, by_node) in demux.items():
+            yield bus_name, key, route, _payload_router(route, device_type, by_node)
 
     def activate(self) -> ReturnType:
         """Send every device's activation frames; commands flow from now on."""
         self._require(LifecycleState.INACTIVE)
-        result = self._send_lifecycle("on_activate")
+        result = self._send_lifecycle("activate")
         self.last_write_ns = self.clock.now_ns()
         self.lifecycle = LifecycleState.ACTIVE
         if self._command_timeout_ns is not None and self._watchdog_thread:
@@ -248,7 +252,7 @@ class CanSystem:
         if self._watchdog is not None:
             self._watchdog.stop()
             self._watchdog = None
-        result = self._send_lifecycle("on_deactivate")
+        result = self._send_lifecycle("deactivate")
         self.lifecycle = LifecycleState.INACTIVE
         return result
 
@@ -268,16 +272,17 @@ class CanSystem:
     def __exit__(self, *exc_info: object) -> None:
         self.shutdown()
 
-    def _lifecycle_frames(self, which: str) -> dict[str, list[can.Message]]:
+    def _lifecycle_frames(self, event: LifecycleEvent) -> dict[str, list[can.Message]]:
         frames: dict[str, list[can.Message]] = {}
         for device in self.devices:
-            for name in getattr(device.device_type.spec, which):
-                frames.setdefault(device.bus, []).append(device.special_message(name))
+            out = device.lifecycle_messages(event)
+            if out:
+                frames.setdefault(device.bus, []).extend(out)
         return frames
 
-    def _send_lifecycle(self, which: str) -> ReturnType:
+    def _send_lifecycle(self, event: LifecycleEvent) -> ReturnType:
         with self._tx_lock:
-            return self._execute(self._lifecycle_frames(which))
+            return self._execute(self._lifecycle_frames(event))
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None) -> WritePlan:
         return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
@@ -342,7 +347,7 @@ class CanSystem:
             if self.watchdog_tripped:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
-                frames = self._lifecycle_frames("on_activate")
+                frames = self._lifecycle_frames("activate")
             for device, divider, phase in self._schedule:
                 if cycle % divider == phase:
                     out = device.frames_for_cycle()
@@ -504,17 +509,19 @@ def _json_float(value: float) -> float | None:
     return None if value != value else value  # NaN is not JSON
 
 
-def _payload_router(route: Route, by_node: dict[int, Callable[[can.Message, int], bool]]
+def _payload_router(route: Route, device_type: DeviceType,
+                    by_node: dict[int, Callable[[can.Message, int], bool]]
                     ) -> Callable[[can.Message, int], bool]:
     codec = route.codec
     signal = route.node_signal
     assert signal is not None
+    node_id_of = device_type.node_id_of
 
     def handle(msg: can.Message, now_ns: int) -> bool:
-        node = codec.extract(msg.data, signal)
+        node = node_id_of(bytes(msg.data), codec, signal)
         if node is None:
             raise FrameError(f"{codec.name}: {len(msg.data)} bytes do not hold {signal!r}")
-        handler = by_node.get(int(node))
+        handler = by_node.get(node)
         if handler is None:
             return False
         return handler(msg, now_ns)
