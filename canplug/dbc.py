@@ -158,27 +158,44 @@ class MessageCodec:
         Raises :class:`EncodeError` for a value that is not a finite number or a
         name that is not a signal of the message.
         """
+        signals = self.signals
+        if not self._fast:
+            clamped = 0
+            for name, value in values.items():
+                sig = signals.get(name)
+                if sig is None:
+                    raise EncodeError(f"{self.name}: no signal named {name!r}")
+                if not math.isfinite(value):
+                    raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
+                clamped += sig.to_raw(value)[1]
+            return self._encode_slow(values), clamped
         clamped = 0
         intel = 0
         motorola = 0
-        signals = self.signals
+        isfinite = math.isfinite
         for name, value in values.items():
             sig = signals.get(name)
             if sig is None:
                 raise EncodeError(f"{self.name}: no signal named {name!r}")
-            if not math.isfinite(value):
+            if not isfinite(value):
                 raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
-            raw, was_clamped = sig.to_raw(value)
-            clamped += was_clamped
-            if not self._fast:
-                continue
+            # SignalCodec.to_raw, inlined: this loop runs for every signal of every command
+            limited = False
+            if value < sig.minimum:
+                value, limited = sig.minimum, True
+            elif value > sig.maximum:
+                value, limited = sig.maximum, True
+            raw = round((value - sig.offset) / sig.scale)
+            if raw < sig.raw_low:
+                raw, limited = sig.raw_low, True
+            elif raw > sig.raw_high:
+                raw, limited = sig.raw_high, True
+            clamped += limited
             raw &= sig.mask
             if sig.big_endian:
                 motorola |= raw << sig.shift
             else:
                 intel |= raw << sig.shift
-        if not self._fast:
-            return self._encode_slow(values), clamped
         n = self.length
         if motorola:
             intel |= int.from_bytes(motorola.to_bytes(n, "big"), "little")
