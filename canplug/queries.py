@@ -20,6 +20,7 @@ import threading
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from canplug.background import PeriodicThread
 from canplug.clock import Clock
 from canplug.device import Device, Query
 from canplug.system import CanSystem
@@ -182,25 +183,9 @@ class QueryScheduler:
         return out
 
 
-class QueryThread:
-    """Services a :class:`QueryScheduler` from a background thread (for loops
-    of the user's own); it sleeps in an Event wait between services."""
+class QueryThread(PeriodicThread):
+    """A background thread servicing ``scheduler`` every ``interval_s``, for
+    loops of the user's own (:class:`~canplug.loop.ControlLoop` needs none)."""
 
     def __init__(self, scheduler: QueryScheduler, interval_s: float = 0.002) -> None:
-        self._scheduler = scheduler
-        self._interval_s = interval_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="canplug-queries", daemon=True)
-
-    def start(self) -> None:
-        """Start servicing."""
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop and wait for the thread."""
-        self._stop.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._interval_s):
-            self._scheduler.service()
+        super().__init__("queries", interval_s, scheduler.service)

@@ -17,6 +17,7 @@ from typing import Any
 
 import can
 
+from canplug.background import PeriodicThread
 from canplug.bus import CanBus, open_python_can_bus, route_key
 from canplug.clock import Clock, MonotonicClock
 from canplug.device import Device, Route, build_device
@@ -140,7 +141,7 @@ class CanSystem:
         self.last_write_ns = 0
         self.watchdog_tripped = False
         self.watchdog_trips = 0
-        self._watchdog: _WatchdogThread | None = None
+        self._watchdog: PeriodicThread | None = None
         self._watchdog_thread = watchdog_thread
 
     # ---- validation ----------------------------------------------------
@@ -242,7 +243,8 @@ class CanSystem:
         self.last_write_ns = self.clock.now_ns()
         self.lifecycle = LifecycleState.ACTIVE
         if self._command_timeout_ns is not None and self._watchdog_thread:
-            self._watchdog = _WatchdogThread(self, self._command_timeout_ns / 4e9)
+            self._watchdog = PeriodicThread("watchdog", self._command_timeout_ns / 4e9,
+                                            self.check_watchdog)
             self._watchdog.start()
         return result
 
@@ -527,25 +529,3 @@ def _payload_router(route: Route, device_type: DeviceType,
         return handler(msg, now_ns)
 
     return handle
-
-
-class _WatchdogThread:
-    """Calls :meth:`CanSystem.check_watchdog` every ``interval_s`` (blocked in
-    an Event wait, so it costs the control loop nothing)."""
-
-    def __init__(self, system: CanSystem, interval_s: float) -> None:
-        self._system = system
-        self._interval_s = interval_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="canplug-watchdog", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._interval_s):
-            self._system.check_watchdog()
