@@ -1,0 +1,51 @@
+"""Background threads: PeriodicThread, and the QueryThread built on it."""
+
+from __future__ import annotations
+
+import threading
+
+import can
+import pytest
+
+from canplug import CanSystem, Registry, load_config_text
+from canplug.background import PeriodicThread
+from canplug.queries import QueryScheduler, QueryThread
+
+
+def test_periodic_thread_calls_until_stopped() -> None:
+    calls = threading.Semaphore(0)
+    thread = PeriodicThread("test", 0.001, calls.release)
+    thread.start()
+    try:
+        assert all(calls.acquire(timeout=5.0) for _ in range(3))  # it keeps calling
+    finally:
+        thread.stop()
+    assert not any(t.name == "canplug-test" for t in threading.enumerate())
+
+
+def test_periodic_thread_rejects_a_bad_interval() -> None:
+    with pytest.raises(ValueError, match="expected interval_s > 0, got 0"):
+        PeriodicThread("x", 0, lambda: None)
+
+
+def test_query_thread_sends_queries_for_a_users_own_loop(registry: Registry, channel: str,
+                                                         listener_bus: can.BusABC) -> None:
+    text = (f"bus: {{interface: virtual, channel: {channel}}}\n"
+            "devices:\n  - {name: power, type: canplug_power_board, node_id: 1}\n")
+    system = CanSystem(load_config_text(text), registry.device_types)
+    system.configure()
+    system.activate()
+    scheduler = QueryScheduler(system)
+    scheduler.start()
+    thread = QueryThread(scheduler, 0.001)
+    thread.start()
+    try:
+        frames = [listener_bus.recv(timeout=5.0) for _ in range(2)]
+    finally:
+        thread.stop()
+        system.shutdown()
+    kinds = [(f.arbitration_id, f.is_remote_frame) for f in frames if f is not None]
+    # nobody answers: the status query (a remote frame on PWR_Status, 0x401), then its
+    # retry after the 20 ms timeout, while the firmware query waits (one in flight)
+    assert kinds == [(0x401, True), (0x401, True)]
+    assert scheduler.counters("power", "status").retries >= 1
