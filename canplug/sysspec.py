@@ -71,6 +71,9 @@ class BusSpec(_Strict):
     bitrate: int = Field(default=1_000_000, gt=0, le=8_000_000)
     options: dict[str, Any] = Field(default_factory=dict)
     warn_load_percent: float = Field(default=70.0, gt=0, le=100)
+    max_frames_per_cycle: int | None = Field(default=None, ge=1)
+    """Per-cycle frame budget of ``write()`` on this bus: devices due beyond it
+    wait for the next cycle, first in line then (counted as deferred)."""
     reopen_backoff_s: tuple[float, float] = (0.1, 5.0)
     """First and longest wait between attempts to reopen a lost bus (doubling)."""
     inject: FaultInjectionSpec | None = None

@@ -127,6 +127,11 @@ class CanSystem:
             seen[divider] = phase + 1
             self._schedule.append((device, divider, phase % divider))
         self.cycle = 0
+        self._frame_budget = {b.name: b.max_frames_per_cycle for b in spec.bus_specs
+                              if b.max_frames_per_cycle is not None}
+        self._deferred: set[Device] = set()
+        self._first_in_line: dict[str, Device] = {}
+        self.frames_deferred = {b.name: 0 for b in spec.bus_specs}
         self._scheduled_tx = spec.tx.mode == "scheduled"
         self._tx_delay_ns = round(spec.tx.inter_frame_delay_us * 1e3)
         self._tx_timeout_ns = round(spec.tx.frame_timeout_ms * 1e6)
@@ -350,11 +355,27 @@ class CanSystem:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
                 frames = self._lifecycle_frames("activate")
+            due: dict[str, list[Device]] = {}
             for device, divider, phase in self._schedule:
-                if cycle % divider == phase:
-                    out = device.frames_for_cycle()
-                    if out:
-                        frames.setdefault(device.bus, []).extend(out)
+                if cycle % divider == phase or device in self._deferred:
+                    due.setdefault(device.bus, []).append(device)
+            self._deferred.clear()
+            for bus_name, devices in due.items():
+                budget = self._frame_budget.get(bus_name)
+                start = self._first_in_line.pop(bus_name, None)
+                if start in devices:  # round robin: who waited goes first
+                    at = devices.index(start)
+                    devices = devices[at:] + devices[:at]
+                out = frames.setdefault(bus_name, [])
+                for index, device in enumerate(devices):
+                    if budget is not None and len(out) >= budget:
+                        # over the bus's per-cycle budget: these wait for the next cycle
+                        self._deferred.update(devices[index:])
+                        self._first_in_line[bus_name] = device
+                        self.frames_deferred[bus_name] += len(devices) - index
+                        break
+                    out.extend(device.frames_for_cycle())
+            frames = {name: out for name, out in frames.items() if out}
             if not frames:
                 return ReturnType.OK
             deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
@@ -497,6 +518,7 @@ class CanSystem:
                    "has_fresh_rx": all(d["has_fresh_rx"] for d in devices.values()
                                        if d["bus"] == name),
                    "up": bus.up,
+                   "deferred": self.frames_deferred.get(name, 0),
                    "events": [e.as_dict() for e in list(bus.events)[-10:]],
                    "watchdog_trips": self.watchdog_trips,
                    "tx_superseded": self.executors[name].frames_superseded,

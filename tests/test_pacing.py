@@ -148,3 +148,27 @@ def test_command_rate_must_divide_the_loop_rate(channel: str) -> None:
         load_config_text(text, file="x.yaml")
     assert "x.yaml:4: devices[0].command_rate_hz: expected a command rate that divides the loop rate 1000 Hz" in str(info.value)
     assert "found 300 Hz" in str(info.value)
+
+
+def test_per_cycle_frame_budget_defers_devices_fairly(registry: Registry, channel: str,
+                                                      clock: FakeClock, listener_bus: can.BusABC) -> None:
+    text = arm_yaml(channel, 4).replace("simulate: true\n", "").replace(
+        "bitrate: 1000000}", "bitrate: 1000000, max_frames_per_cycle: 3}")
+    system = CanSystem(load_config_text(text), registry.device_types, clock=clock,
+                       watchdog_thread=False)
+    system.configure()
+    system.activate()
+    drain(listener_bus)
+    try:
+        for i in range(1, 5):
+            system.set_command(f"j{i}/position", 0.0)
+        per_cycle = []
+        for _ in range(3):
+            system.write()
+            per_cycle.append([m.arbitration_id for m in drain(listener_bus)])
+        # 4 devices due, 3 fit: the 4th goes first next cycle, and so on round the ring
+        assert per_cycle == [[1, 2, 3], [4, 1, 2], [3, 4, 1]]
+        assert system.frames_deferred["can0"] == 3
+        assert system.snapshot()["buses"]["can0"]["deferred"] == 3
+    finally:
+        system.shutdown()
