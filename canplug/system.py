@@ -355,26 +355,7 @@ class CanSystem:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
                 frames = self._lifecycle_frames("activate")
-            due: dict[str, list[Device]] = {}
-            for device, divider, phase in self._schedule:
-                if cycle % divider == phase or device in self._deferred:
-                    due.setdefault(device.bus, []).append(device)
-            self._deferred.clear()
-            for bus_name, devices in due.items():
-                budget = self._frame_budget.get(bus_name)
-                start = self._first_in_line.pop(bus_name, None)
-                if start in devices:  # round robin: who waited goes first
-                    at = devices.index(start)
-                    devices = devices[at:] + devices[:at]
-                out = frames.setdefault(bus_name, [])
-                for index, device in enumerate(devices):
-                    if budget is not None and len(out) >= budget:
-                        # over the bus's per-cycle budget: these wait for the next cycle
-                        self._deferred.update(devices[index:])
-                        self._first_in_line[bus_name] = device
-                        self.frames_deferred[bus_name] += len(devices) - index
-                        break
-                    out.extend(device.frames_for_cycle())
+            self._add_cycle_frames(cycle, frames)
             frames = {name: out for name, out in frames.items() if out}
             if not frames:
                 return ReturnType.OK
@@ -383,6 +364,30 @@ class CanSystem:
         if result is not ReturnType.OK:
             self.write_errors += 1
         return result
+
+    def _add_cycle_frames(self, cycle: int, frames: dict[str, list[can.Message]]) -> None:
+        """Append this cycle's device frames per bus: devices whose rate divider
+        says so (staggered), within each bus's per-cycle frame budget."""
+        due: dict[str, list[Device]] = {}
+        for device, divider, phase in self._schedule:
+            if cycle % divider == phase or device in self._deferred:
+                due.setdefault(device.bus, []).append(device)
+        self._deferred.clear()
+        for bus_name, devices in due.items():
+            budget = self._frame_budget.get(bus_name)
+            start = self._first_in_line.pop(bus_name, None)
+            if start in devices:  # round robin: who waited goes first
+                at = devices.index(start)
+                devices = devices[at:] + devices[:at]
+            out = frames.setdefault(bus_name, [])
+            for index, device in enumerate(devices):
+                if budget is not None and len(out) >= budget:
+                    # over the bus's per-cycle budget: these wait for the next cycle
+                    self._deferred.update(devices[index:])
+                    self._first_in_line[bus_name] = device
+                    self.frames_deferred[bus_name] += len(devices) - index
+                    break
+                out.extend(device.frames_for_cycle())
 
     def check_watchdog(self) -> bool:
         """Fire the command watchdog if ``write()`` has not been called for
