@@ -365,3 +365,21 @@ def test_strict_with_good_plugins_loads() -> None:
                             extra=[("good", plugin_module("good", [good_type()]))])
     assert list(registry.device_types) == ["good_actuator"]
     assert registry.failures == []
+
+
+def test_run_on_hardware_that_is_not_there_is_a_clear_runtime_error(tmp_path: Path) -> None:
+    # socketcan stays a real code path, selected by config; where the kernel has no
+    # AF_CAN (or no can0), opening fails and canplug says so, exit status 1
+    config = tmp_path / "hw.yaml"
+    config.write_text("bus: {interface: socketcan, channel: can0}\n"
+                      "devices:\n  - {name: m1, type: cubemars_ak80_9, node_id: 1}\n",
+                      encoding="utf-8")
+    result = subprocess.run([sys.executable, "-m", "canplug", "run", str(config), "--duration", "0.1"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    if result.returncode == 0:
+        pytest.skip("this machine has a working can0")
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1
+    assert errors[0].startswith("error: cannot open CAN bus interface='socketcan' channel='can0': ")
