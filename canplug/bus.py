@@ -10,6 +10,7 @@ malformed and skipped, never raised into the control loop.
 from __future__ import annotations
 
 import errno
+import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -168,6 +169,10 @@ class CanBus:
         self._backoff_ns = self._backoff_initial_ns
         self._next_attempt_ns = 0
         self._state: can.BusState | None = None
+        self.lock = threading.RLock()
+        """Held while an observer runs; hold it to read what observers write."""
+        self._rx_thread: threading.Thread | None = None
+        self._rx_stop = threading.Event()
         self._next_state_check_ns = 0
         self._rx_error_run = 0
 
@@ -248,51 +253,94 @@ class CanBus:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
         whichever comes first, without waiting for new frames. Returns the count."""
         self.maintain()
-        bus = self._bus
-        if not self.up or bus is None:
-            return 0
         clock = self._clock
         start = clock.now_ns()
-        recv = bus.recv
-        observers = self._observers
-        counters = self.counters
         count = 0
         while count < max_frames:
-            try:
-                msg = recv(timeout=0.0)
-            except (can.CanError, OSError, ValueError) as exc:
-                counters.rx_errors += 1
-                self.rx_healthy = False
-                self.last_error = f"receive failed: {exc}"
-                self._rx_error_run += 1
-                if is_fatal(exc) or self._rx_error_run >= 3:
-                    self._lost(f"receive failed: {exc}")
-                break
-            self.rx_healthy = True
-            self._rx_error_run = 0
+            msg = self._receive(0.0)
             if msg is None:
                 break
             count += 1
+            self._take(msg)
+            # judged after the handler ran: a slow handler ends the drain
+            if clock.now_ns() - start >= time_budget_ns:
+                break
+        return count
+
+    def _receive(self, timeout_s: float) -> can.Message | None:
+        """One frame (waiting up to ``timeout_s``), or ``None``; errors are
+        counted, and three in a row, or a fatal one, lose the bus."""
+        bus = self._bus
+        if not self.up or bus is None:
+            return None
+        try:
+            msg = bus.recv(timeout=timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.counters.rx_errors += 1
+            self.rx_healthy = False
+            self.last_error = f"receive failed: {exc}"
+            self._rx_error_run += 1
+            if is_fatal(exc) or self._rx_error_run >= 3:
+                self._lost(f"receive failed: {exc}")
+            return None
+        self.rx_healthy = True
+        self._rx_error_run = 0
+        return msg
+
+    def _take(self, msg: can.Message) -> None:
+        """Count one received frame and hand it to its observer, under :attr:`lock`."""
+        counters = self.counters
+        with self.lock:
             counters.rx += 1
             counters.wire_bits += _wire_bits(msg)
-            now = clock.now_ns()
             if msg.is_error_frame:
                 counters.error_frames += 1
                 self._event("error_frame", f"0x{msg.arbitration_id:X} {bytes(msg.data).hex()}")
             elif msg.is_remote_frame:
                 counters.remote += 1
             else:
-                handler = observers.get(
+                handler = self._observers.get(
                     msg.arbitration_id | _EXTENDED_FLAG if msg.is_extended_id else msg.arbitration_id
                 )
                 if handler is None:
                     counters.unknown_id += 1
                 else:
-                    self._dispatch(handler, msg, now)
-            # judged after the handler ran: a slow handler ends the drain
-            if clock.now_ns() - start >= time_budget_ns:
-                break
-        return count
+                    self._dispatch(handler, msg, self._clock.now_ns())
+
+    # ---- RX thread mode ---------------------------------------------------
+    def start_rx_thread(self) -> None:
+        """Receive from a background thread instead of :meth:`poll_rx`: it
+        blocks in ``recv`` (releasing the GIL), hands every frame to its
+        observer under :attr:`lock`, and reopens a lost bus. Hold the lock to
+        read what the observers write."""
+        if self._rx_thread is not None:
+            return
+        self._rx_stop.clear()
+        self._rx_thread = threading.Thread(target=self._rx_run, name=f"canplug-rx-{self.name}",
+                                           daemon=True)
+        self._rx_thread.start()
+
+    def stop_rx_thread(self) -> None:
+        """Stop the receive thread, if any, and wait for it."""
+        thread, self._rx_thread = self._rx_thread, None
+        if thread is not None:
+            self._rx_stop.set()
+            thread.join()
+
+    @property
+    def rx_threaded(self) -> bool:
+        """Whether a receive thread is running."""
+        return self._rx_thread is not None
+
+    def _rx_run(self) -> None:
+        while not self._rx_stop.is_set():
+            self.maintain()
+            if not self.up:
+                self._rx_stop.wait(0.01)  # lost: the backoff decides when to try again
+                continue
+            msg = self._receive(0.01)
+            if msg is not None:
+                self._take(msg)
 
     def _dispatch(self, handler: RxHandler, msg: can.Message, now: int) -> None:
         counters = self.counters
@@ -348,6 +396,8 @@ class CanBus:
         return True
 
     def close(self) -> None:
-        """Shut the python-can bus down (idempotent); no reopen after this."""
+        """Stop the receive thread, shut the python-can bus down (idempotent);
+        no reopen after this."""
         self._reopen = None
+        self.stop_rx_thread()
         self._close_quietly()

@@ -97,13 +97,14 @@ class QueryScheduler:
         if not self._entries:
             return 0
         sent = 0
+        failed: list[_Entry] = []
         with self._lock:
             now = self._clock.now_ns()
             in_flight: dict[str, int] = {}
             for entry in self._entries:
                 if entry.sent_ns is not None:
                     if now - entry.sent_ns > entry.timeout_ns:
-                        sent += self._expire(entry, now)
+                        sent += self._expire(entry, now, failed)
                 if entry.sent_ns is not None:
                     in_flight[entry.device.name] = in_flight.get(entry.device.name, 0) + 1
             for entry in self._entries:
@@ -115,6 +116,12 @@ class QueryScheduler:
                     if self._send(entry, now):
                         sent += 1
                         in_flight[name] = in_flight.get(name, 0) + 1
+        # A failure is a miss of the query's stream. The stream is the receive
+        # path's (under the bus lock, which is taken before ours there): mark it
+        # after letting go of our lock, never while holding it.
+        for entry in failed:
+            with self._system.buses[entry.device.bus].lock:
+                entry.query.stream.freshness.on_missed()
         return sent
 
     def _send(self, entry: _Entry, now: int) -> bool:
@@ -134,13 +141,13 @@ class QueryScheduler:
                 entry.next_due_ns = due if due > now else now + period  # fell behind: no burst
         return True
 
-    def _expire(self, entry: _Entry, now: int) -> int:
+    def _expire(self, entry: _Entry, now: int, failed: list[_Entry]) -> int:
         if entry.attempts <= entry.query.spec.retries:
             entry.counters.retries += 1
             entry.sent_ns = None
             return 1 if self._send(entry, now) else 0
         entry.counters.failed += 1
-        entry.query.stream.freshness.on_missed()
+        failed.append(entry)
         entry.sent_ns = None
         if entry.period_ns is None:
             entry.next_due_ns = now + _RETRY_ONCE_AFTER_NS

@@ -118,8 +118,15 @@ class TxSpec(_Strict):
 
 
 class RxSpec(_Strict):
-    """Receive settings: how much one ``read()`` may drain."""
+    """Receive settings.
 
+    ``poll``: ``read()`` drains each bus, non-blocking, at most
+    ``max_frames_per_read`` frames or ``time_budget_us``. ``thread``: a thread
+    per bus receives as frames arrive and updates the cache under a lock;
+    ``read()`` only takes a snapshot.
+    """
+
+    mode: Literal["poll", "thread"] = "poll"
     max_frames_per_read: int = Field(default=1000, gt=0)
     time_budget_us: float = Field(default=500.0, gt=0)
 

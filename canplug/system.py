@@ -108,13 +108,16 @@ class CanSystem:
         self.executors: dict[str, FrameExecutor] = {}
         self.fault_schedules: dict[str, FaultSchedule] = {}
         self._states: dict[str, float] = {}
-        self._state_bindings: list[tuple[str, dict[str, float], str]] = []
         self._commands: dict[str, tuple[Device, str]] = {}
+        # per bus: its devices and their state bindings, read under the bus's lock
+        self._per_bus: list[tuple[str, list[Device], list[tuple[str, dict[str, float], str]]]] = [
+            (b.name, [d for d in self.devices if d.bus == b.name], []) for b in spec.bus_specs]
         for device in self.devices:
             for local, iface in device.state_specs.items():
                 full = device.interface_name(local, iface)
                 self._states[full] = device.state[local]
-                self._state_bindings.append((full, device.state, local))
+                next(b for b in self._per_bus if b[0] == device.bus)[2].append(
+                    (full, device.state, local))
             for local, iface in device.command_specs.items():
                 self._commands[device.interface_name(local, iface)] = (device, local)
         # Rate dividers, staggered: of the devices sending every d cycles, the
@@ -210,6 +213,9 @@ class CanSystem:
             raise
         for bus_name, wire_key, route, handler in self._rx_handlers():
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler)
+        if self.spec.rx.mode == "thread":
+            for bus in self.buses.values():
+                bus.start_rx_thread()
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
 
@@ -323,15 +329,18 @@ class CanSystem:
         self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
         ok = True
         for bus in self.buses.values():
-            bus.poll_rx(self._rx_max, self._rx_budget_ns)
+            if not bus.rx_threaded:
+                bus.poll_rx(self._rx_max, self._rx_budget_ns)
             ok = ok and bus.rx_healthy
         now = self.clock.now_ns()
-        for device in self.devices:
-            if device.health(now) is not Health.OK and device.on_stale == "error":
-                ok = False
         states = self._states
-        for full, values, local in self._state_bindings:
-            states[full] = values[local]
+        for bus_name, devices, bindings in self._per_bus:
+            with self.buses[bus_name].lock:  # a receive thread may be writing the cache
+                for device in devices:
+                    if device.health(now) is not Health.OK and device.on_stale == "error":
+                        ok = False
+                for full, values, local in bindings:
+                    states[full] = values[local]
         if not ok:
             self.read_errors += 1
         return ReturnType.OK if ok else ReturnType.ERROR
@@ -374,20 +383,26 @@ class CanSystem:
                 due.setdefault(device.bus, []).append(device)
         self._deferred.clear()
         for bus_name, devices in due.items():
-            budget = self._frame_budget.get(bus_name)
-            start = self._first_in_line.pop(bus_name, None)
-            if start in devices:  # round robin: who waited goes first
-                at = devices.index(start)
-                devices = devices[at:] + devices[:at]
-            out = frames.setdefault(bus_name, [])
-            for index, device in enumerate(devices):
-                if budget is not None and len(out) >= budget:
-                    # over the bus's per-cycle budget: these wait for the next cycle
-                    self._deferred.update(devices[index:])
-                    self._first_in_line[bus_name] = device
-                    self.frames_deferred[bus_name] += len(devices) - index
-                    break
-                out.extend(device.frames_for_cycle())
+            with self.buses[bus_name].lock:  # frames_for_cycle reads what receiving writes
+                self._add_bus_frames(bus_name, devices, frames)
+
+    def _add_bus_frames(self, bus_name: str, devices: list[Device],
+                        frames: dict[str, list[can.Message]]) -> None:
+        """The frames of one bus's due devices, within its frame budget (round robin)."""
+        budget = self._frame_budget.get(bus_name)
+        start = self._first_in_line.pop(bus_name, None)
+        if start in devices:  # round robin: who waited goes first
+            at = devices.index(start)
+            devices = devices[at:] + devices[:at]
+        out = frames.setdefault(bus_name, [])
+        for index, device in enumerate(devices):
+            if budget is not None and len(out) >= budget:
+                # over the bus's per-cycle budget: these wait for the next cycle
+                self._deferred.update(devices[index:])
+                self._first_in_line[bus_name] = device
+                self.frames_deferred[bus_name] += len(devices) - index
+                break
+            out.extend(device.frames_for_cycle())
 
     def check_watchdog(self) -> bool:
         """Fire the command watchdog if ``write()`` has not been called for
