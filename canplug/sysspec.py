@@ -127,6 +127,11 @@ class RxSpec(_Strict):
     """
 
     mode: Literal["poll", "thread"] = "poll"
+    switch_interval_us: float | None = Field(default=100.0, gt=0)
+    """With ``thread``: the interpreter's thread switch interval while the
+    system is configured (``sys.setswitchinterval``; Python's default is
+    5000 µs, too long for a receive thread to keep up while the loop spins).
+    ``None`` leaves it alone."""
     max_frames_per_read: int = Field(default=1000, gt=0)
     time_budget_us: float = Field(default=500.0, gt=0)
 

@@ -9,6 +9,7 @@ command interfaces, then ``write(time, period)``.
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -151,6 +152,7 @@ class CanSystem:
         self.watchdog_trips = 0
         self._watchdog: PeriodicThread | None = None
         self._watchdog_thread = watchdog_thread
+        self._saved_switch_interval: float | None = None
 
     # ---- validation ----------------------------------------------------
     def _check_wire_ids(self) -> None:
@@ -214,6 +216,11 @@ class CanSystem:
         for bus_name, wire_key, route, handler in self._rx_handlers():
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler)
         if self.spec.rx.mode == "thread":
+            interval = self.spec.rx.switch_interval_us
+            if interval is not None:
+                # the receive threads must get the GIL while the loop spins on a deadline
+                self._saved_switch_interval = sys.getswitchinterval()
+                sys.setswitchinterval(interval / 1e6)
             for bus in self.buses.values():
                 bus.start_rx_thread()
         self.lifecycle = LifecycleState.INACTIVE
@@ -276,6 +283,9 @@ class CanSystem:
             result = self.deactivate()
         for bus in self.buses.values():
             bus.close()
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
         self.lifecycle = LifecycleState.FINALIZED
         return result
 

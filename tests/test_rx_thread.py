@@ -75,3 +75,17 @@ def test_system_in_rx_thread_mode_runs_the_loop(registry: Registry, channel: str
     finally:
         system.shutdown()
         sim.close()
+
+
+def test_thread_mode_sets_and_restores_the_switch_interval(registry: Registry, channel: str) -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    text = arm_yaml(channel, 1).replace("simulate: true\n", "rx: {mode: thread, switch_interval_us: 250}\n")
+    system = CanSystem(load_config_text(text), registry.device_types)
+    system.configure()
+    try:
+        assert sys.getswitchinterval() == 0.00025
+    finally:
+        system.shutdown()
+    assert sys.getswitchinterval() == before
