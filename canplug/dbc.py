@@ -109,10 +109,6 @@ class SignalCodec:
             return self.raw_high, True
         return raw, clamped
 
-    def raw_bounds(self) -> tuple[int, int]:
-        """The raw values the bit field can hold."""
-        return self.raw_low, self.raw_high
-
     def from_raw(self, raw: int) -> float:
         """Physical value of an (unsigned bit-field) raw value."""
         if raw & self.sign_bit:

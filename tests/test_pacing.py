@@ -121,23 +121,36 @@ def test_tx_thread_releases_frames_for_a_users_own_loop(
     assert [m.arbitration_id for m in received if m is not None] == [0x100, 0x101, 0x102]
 
 
+def _commanded_system(registry: Registry, text: str, clock: FakeClock,
+                      listener_bus: can.BusABC) -> CanSystem:
+    """An active system (no simulator) with a position command on every joint."""
+    system = CanSystem(load_config_text(text), registry.device_types, clock=clock,
+                       watchdog_thread=False)
+    system.configure()
+    system.activate()
+    drain(listener_bus)  # the activation frames
+    for device in system.devices:
+        system.set_command(f"{device.joint}/position", 0.0)
+    return system
+
+
+def _ids_per_write(system: CanSystem, listener_bus: can.BusABC, writes: int) -> list[list[int]]:
+    """The wire ids each of ``writes`` calls of write() put on the bus."""
+    out = []
+    for _ in range(writes):
+        system.write()
+        out.append([m.arbitration_id for m in drain(listener_bus)])
+    return out
+
+
 def test_rate_divider_and_staggering(registry: Registry, channel: str, clock: FakeClock,
                                      listener_bus: can.BusABC) -> None:
     text = arm_yaml(channel, 4).replace("simulate: true\n", "")
     # every device at 250 Hz in a 1 kHz loop: one device per cycle, in turn
     text = text.replace("joint: j", "command_rate_hz: 250, joint: j")
-    system = CanSystem(load_config_text(text), registry.device_types, clock=clock)
-    system.configure()
-    system.activate()
-    drain(listener_bus)
+    system = _commanded_system(registry, text, clock, listener_bus)
     try:
-        for i in range(1, 5):
-            system.set_command(f"j{i}/position", 0.0)
-        per_cycle = []
-        for _ in range(8):
-            system.write()
-            per_cycle.append([m.arbitration_id for m in drain(listener_bus)])
-        assert per_cycle == [[1], [2], [3], [4], [1], [2], [3], [4]]
+        assert _ids_per_write(system, listener_bus, 8) == [[1], [2], [3], [4], [1], [2], [3], [4]]
     finally:
         system.shutdown()
 
@@ -154,20 +167,10 @@ def test_per_cycle_frame_budget_defers_devices_fairly(registry: Registry, channe
                                                       clock: FakeClock, listener_bus: can.BusABC) -> None:
     text = arm_yaml(channel, 4).replace("simulate: true\n", "").replace(
         "bitrate: 1000000}", "bitrate: 1000000, max_frames_per_cycle: 3}")
-    system = CanSystem(load_config_text(text), registry.device_types, clock=clock,
-                       watchdog_thread=False)
-    system.configure()
-    system.activate()
-    drain(listener_bus)
+    system = _commanded_system(registry, text, clock, listener_bus)
     try:
-        for i in range(1, 5):
-            system.set_command(f"j{i}/position", 0.0)
-        per_cycle = []
-        for _ in range(3):
-            system.write()
-            per_cycle.append([m.arbitration_id for m in drain(listener_bus)])
         # 4 devices due, 3 fit: the 4th goes first next cycle, and so on round the ring
-        assert per_cycle == [[1, 2, 3], [4, 1, 2], [3, 4, 1]]
+        assert _ids_per_write(system, listener_bus, 3) == [[1, 2, 3], [4, 1, 2], [3, 4, 1]]
         assert system.frames_deferred["can0"] == 3
         assert system.snapshot()["buses"]["can0"]["deferred"] == 3
     finally:
