@@ -1,9 +1,12 @@
 """Write plans and the executor that sends them.
 
 ``write()`` builds a :class:`WritePlan` (what to send, how far apart, how long
-each send may take, by when); :class:`FrameExecutor` carries it out. Frame
-``i`` of a plan is due at ``start + i * inter_frame_delay``: waits aim at
-absolute deadlines, so small lateness never accumulates over a burst.
+each send may take, by when); :class:`FrameExecutor` carries it out. The
+inter-frame delay is a minimum spacing, the receiver's protection: frame ``i``
+is due at ``start + i * inter_frame_delay`` and never less than one delay after
+frame ``i - 1`` began to send. Waits aim at absolute deadlines, so the time a
+send takes is not added to the spacing; a wait that wakes late shifts the rest
+of the plan later instead of bursting the frames it delayed to catch up.
 
 Two modes. ``execute()`` (TX mode ``blocking``) sends the whole plan before
 returning, waiting between frames. ``submit()`` (TX mode ``scheduled``) sends
@@ -83,21 +86,23 @@ class FrameExecutor:
         self._next = 0
         self._pending_timeout_s = 0.0
         self._pending_deadline: int | None = None
+        self._pending_delay = 0
         self._wakeup = threading.Condition(self._lock)
 
     def execute(self, plan: WritePlan) -> ExecuteResult:
         """Send ``plan``'s frames in order, frame ``i`` no earlier than
-        ``start + i * inter_frame_delay``."""
+        ``start + i * inter_frame_delay`` nor than one delay after frame
+        ``i - 1`` began to send."""
         clock = self._clock
         send = self.bus.send
         timeout_s = plan.frame_timeout_ns / 1e9
         delay = plan.inter_frame_delay_ns
         deadline = plan.deadline_ns
-        start = clock.now_ns()
+        start = ready = clock.now_ns()
         sent = failed = 0
         frames = plan.frames
         for index, frame in enumerate(frames):
-            due = start + index * delay
+            due = max(start + index * delay, ready + delay) if index else start
             if deadline is not None and (due > deadline or clock.now_ns() > deadline):
                 # never block the caller past the deadline only to skip the frame
                 skipped = len(frames) - index
@@ -105,6 +110,7 @@ class FrameExecutor:
                 return ExecuteResult(sent, failed, skipped)
             if index and delay:
                 clock.sleep_until(due)
+                ready = clock.now_ns()
             if send(frame, timeout_s):
                 sent += 1
             else:
@@ -119,7 +125,8 @@ class FrameExecutor:
         Unsent frames of the previous plan are dropped and counted in
         ``frames_superseded``. A plan whose last frame would be due after its
         deadline is counted in ``plans_overlong``; frames past the deadline are
-        skipped when their turn comes, never sent late.
+        skipped when their turn comes, never sent late. Frames released late
+        still keep the spacing: one goes out, the next is due a delay later.
         """
         with self._lock:
             now = self._clock.now_ns()
@@ -129,6 +136,7 @@ class FrameExecutor:
             self._next = 0
             self._pending_timeout_s = plan.frame_timeout_ns / 1e9
             self._pending_deadline = plan.deadline_ns
+            self._pending_delay = plan.inter_frame_delay_ns
             self.plans += 1
             if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
                 self.plans_overlong += 1
@@ -157,15 +165,20 @@ class FrameExecutor:
     def _release_locked(self, now: int) -> ExecuteResult:
         sent = failed = skipped = 0
         deadline = self._pending_deadline
-        while self._next < len(self._pending) and self._due[self._next] <= now:
+        due = self._due
+        while self._next < len(self._pending) and due[self._next] <= now:
             frame = self._pending[self._next]
             self._next += 1
             if deadline is not None and now > deadline:
                 skipped += 1
-            elif self.bus.send(frame, self._pending_timeout_s):
-                sent += 1
             else:
-                failed += 1
+                if self._next < len(due):
+                    # late or not, the next frame keeps its distance from this one
+                    due[self._next] = max(due[self._next], now + self._pending_delay)
+                if self.bus.send(frame, self._pending_timeout_s):
+                    sent += 1
+                else:
+                    failed += 1
             now = self._clock.now_ns()
         self.frames_failed += failed
         self.frames_skipped += skipped

@@ -93,14 +93,45 @@ def test_waits_are_absolute_deadlines(make_executor: Any, clock: FakeClock) -> N
     assert [t for t, _ in raw.sent] == [start + i * 100_000 + 30_000 for i in range(5)]
 
 
-def test_waits_do_not_accumulate_when_sends_are_slow(make_executor: Any, clock: FakeClock) -> None:
-    # A send that costs more than the spacing: the next frame is already due, the
-    # wait targets its planned time (in the past) and the schedule catches up.
+def test_slow_sends_are_not_added_to_the_spacing(make_executor: Any, clock: FakeClock) -> None:
+    # A send that costs more than the spacing: the next frame is already due and
+    # goes at once; the one after is due a delay after that one began to send.
     raw, executor = make_executor(send_cost_ns=150_000)
     start = clock.now_ns()
     executor.execute(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))
-    assert clock.waits == [start + 100_000, start + 200_000]
+    assert clock.waits == [start + 100_000, start + 250_000]
     assert [t for t, _ in raw.sent] == [start + 150_000, start + 300_000, start + 450_000]
+
+
+class LateClock(FakeClock):
+    """A fake clock whose waits wake ``late_ns`` after the deadline, for the
+    waits listed in ``late_waits`` (by index)."""
+
+    def __init__(self, late_ns: int, late_waits: set[int]) -> None:
+        super().__init__()
+        self.late_ns = late_ns
+        self.late_waits = late_waits
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        late = self.late_ns if len(self.waits) in self.late_waits else 0
+        super().sleep_until(deadline_ns)
+        self.set_ns(max(self.now_ns(), deadline_ns + late))
+
+
+def test_a_late_wake_shifts_the_rest_instead_of_bursting() -> None:
+    # The wait before frame 1 wakes 250 us late. Frames 2 and 3, whose planned
+    # times have passed by then, still go a full delay apart.
+    clock = LateClock(250_000, {0})
+    raw = TimedBus(clock)
+    bus = CanBus(raw, name="tx", clock=clock)
+    try:
+        start = clock.now_ns()
+        result = FrameExecutor(bus, clock).execute(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000))
+        assert result.ok
+        times = [t - start for t, _ in raw.sent]
+        assert times == [0, 350_000, 450_000, 550_000]
+    finally:
+        bus.close()
 
 
 def test_zero_delay_never_waits(make_executor: Any, clock: FakeClock) -> None:

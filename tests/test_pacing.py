@@ -37,8 +37,11 @@ def test_submit_sends_due_frames_and_releases_the_rest_on_time(
     assert executor.release_due().sent == 0  # not yet due
     clock.advance(50e-6)
     assert executor.release_due().sent == 1
-    clock.advance(250e-6)  # late: both remaining frames are due
-    assert executor.release_due().sent == 2
+    clock.advance(250e-6)  # late: both remaining frames are due, but only one goes
+    assert executor.release_due().sent == 1
+    assert executor.next_due_ns() == clock.now_ns() + 100_000  # the spacing is kept
+    clock.advance(100e-6)
+    assert executor.release_due().sent == 1
     assert [m.arbitration_id for m in drain(listener_bus)] == [0x101, 0x102, 0x103]
     assert executor.next_due_ns() is None
 
@@ -59,8 +62,9 @@ def test_overlong_plan_is_reported_and_late_frames_skipped(executor: FrameExecut
     deadline = clock.now_ns() + 250_000
     executor.submit(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000, deadline_ns=deadline))
     assert executor.plans_overlong == 1
-    clock.advance(200e-6)
-    assert executor.release_due().sent == 2
+    for _ in range(2):
+        clock.advance(100e-6)
+        assert executor.release_due().sent == 1
     clock.advance(100e-6)  # frame 3 is due at 300 µs, after the 250 µs deadline
     result = executor.release_due()
     assert (result.sent, result.skipped) == (0, 1)
