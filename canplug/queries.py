@@ -33,7 +33,16 @@ _SEND_TIMEOUT_S = 0.0  # never wait for room in the TX path: try again next serv
 
 @dataclass(slots=True)
 class QueryCounters:
-    """What happened to one query."""
+    """What happened to one query.
+
+    ``sent``: request frames sent, retries included; ``answered``: answers in
+    time; ``retries``: requests sent again after a timeout; ``failed``: rounds
+    whose every attempt timed out; ``late``: answers after their timeout (or
+    never asked for); ``send_errors``: requests the TX path refused (tried
+    again at the next service); ``skipped``: rounds of a periodic query never
+    asked because, when they fell due, the device's in-flight limit was taken
+    (another query retrying, say) until the next round was due too.
+    """
 
     sent: int = 0
     answered: int = 0
@@ -41,6 +50,7 @@ class QueryCounters:
     failed: int = 0
     late: int = 0
     send_errors: int = 0
+    skipped: int = 0
 
 
 @dataclass(eq=False)
@@ -137,8 +147,13 @@ class QueryScheduler:
             if period is None:
                 entry.next_due_ns = None
             else:
-                due = (entry.next_due_ns or now) + period
-                entry.next_due_ns = due if due > now else now + period  # fell behind: no burst
+                scheduled = entry.next_due_ns if entry.next_due_ns is not None else now
+                due = scheduled + period
+                if due > now:
+                    entry.next_due_ns = due
+                else:  # fell behind by whole rounds: skip them (counted), never burst
+                    entry.counters.skipped += (now - scheduled) // period
+                    entry.next_due_ns = now + period
         return True
 
     def _expire(self, entry: _Entry, now: int, failed: list[_Entry]) -> int:

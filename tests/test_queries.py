@@ -160,7 +160,8 @@ def make_rig(tmp_path: Path, channel: str, clock: FakeClock, registry: Registry,
 
 
 def _counters(**given: int) -> dict[str, int]:
-    return {**{k: 0 for k in ("sent", "answered", "retries", "failed", "late", "send_errors")}, **given}
+    return {**{k: 0 for k in ("sent", "answered", "retries", "failed", "late", "send_errors", "skipped")},
+            **given}
 
 
 # ---- the frames on the wire --------------------------------------------------------------
@@ -313,6 +314,19 @@ def test_unanswered_status_is_retried_after_its_timeout_then_failed(make_rig: Ri
     status = next(s for s in power.streams if s.name == "status")
     assert status.freshness.counters.missed == 3
     assert power.missed == 3
+
+
+def test_rounds_missed_while_another_query_holds_the_slot_are_counted(make_rig: RigFactory) -> None:
+    rig = make_rig()
+    rig.answer_firmware = lambda k: None  # firmware is never answered: 4 attempts of 50 ms
+    rig.run(320)
+    # status at 0, answered in cycle 1, which frees the slot for firmware: sent at 1,
+    # retried at 52, 103, 154, failed at 205. Status was due at 100 and waited for the
+    # slot until 205: the round due at 200 was never asked.
+    assert rig.sends("firmware") == [1, 52, 103, 154]
+    assert rig.sends("status") == [0, 205, 305]
+    assert rig.counters("status") == QueryCounters(sent=3, answered=3, skipped=1)
+    assert rig.counters("firmware") == QueryCounters(sent=4, retries=3, failed=1)
 
 
 def test_answer_to_the_retry_counts_as_answered(make_rig: RigFactory) -> None:
