@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from canplug.clock import Clock
+from canplug.clock import Clock, MonotonicClock
 from canplug.errors import ConfigError
 from canplug.budget import BusBudget
 from canplug.config import load_system
@@ -16,6 +16,7 @@ from canplug.demo import DemoController
 from canplug.loop import ControlLoop
 from canplug.plugins import Registry
 from canplug.queries import QueryScheduler
+from canplug.realtime import RealtimeSettings
 from canplug.sim import Simulation, simulate_system
 from canplug.sysspec import SystemSpec
 from canplug.system import BusFactory, CanSystem
@@ -35,11 +36,15 @@ class App:
     sim_threaded: bool
     budgets: list[BusBudget]
     queries: QueryScheduler
+    realtime: RealtimeSettings
     _stopped: bool = False
 
-    def start(self) -> None:
+    def start(self) -> list[str]:
         """Configure and activate the system (starting the simulator first),
-        then make every query due."""
+        make every query due, then apply the ``timing`` OS settings to the
+        calling thread, the one that will run the loop (canplug's background
+        threads, started before, keep the normal policy). Returns the warnings
+        for settings the OS refused."""
         self.system.configure()
         if self.sim is not None and self.sim_threaded:
             self.sim.start()
@@ -47,6 +52,7 @@ class App:
         self.queries.start()
         if self.sim is not None and not self.sim_threaded:
             self.sim.pump()
+        return self.realtime.apply()
 
     def idle(self) -> None:
         """The loop's idle work: queries first, then the inline simulator."""
@@ -62,12 +68,18 @@ class App:
         try:
             self.system.shutdown()
         finally:
+            self.realtime.release()
             if self.sim is not None:
                 self.sim.close()
 
     def snapshot(self) -> dict[str, Any]:
         """Loop statistics plus the system snapshot, JSON-ready."""
         snapshot = {"loop": self.loop.stats(), **self.system.snapshot()}
+        clock = self.system.clock
+        snapshot["timing"] = {
+            "spin_threshold_us": clock.spin.value_ns / 1e3 if isinstance(clock, MonotonicClock) else None,
+            **self.realtime.as_dict(),
+        }
         for name, queries in self.queries.snapshot().items():
             snapshot["devices"][name]["queries"] = queries
         elapsed = self.loop.last_cycle_s
@@ -105,7 +117,8 @@ def build_app(
     sim = simulate_system(system) if spec.simulate else None
     controller = DemoController(system, spec.controller)
     loop = ControlLoop(system, rate_hz if rate_hz is not None else spec.loop.rate_hz, controller)
-    app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system))
+    app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
+              RealtimeSettings(spec.timing))
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     return app

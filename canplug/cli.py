@@ -20,7 +20,6 @@ from typing import Any, TextIO
 from canplug import __version__
 from canplug.app import App, build_app
 from canplug.budget import BusBudget
-from canplug.clock import reduce_timer_slack
 from canplug.config import load_system
 from canplug.errors import ConfigError, PluginError, TransportError
 from canplug.loop import ControlLoop
@@ -168,10 +167,10 @@ def _print_budget(budget: BusBudget) -> None:
 def _run(registry: Registry, args: argparse.Namespace) -> int:
     app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
     _warn_budget(app.budgets)
-    reduce_timer_slack()
     printer: _StatusPrinter = _JsonPrinter(sys.stdout) if args.json else _TablePrinter()
     try:
-        app.start()
+        for warning in app.start():
+            print(f"warning: {warning}", file=sys.stderr)
         with printer:
             try:
                 app.loop.run(duration_s=args.duration, status_interval_s=args.status_interval,

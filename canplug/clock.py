@@ -61,6 +61,10 @@ class SpinThreshold:
     lateness values and uses their ``quantile`` plus ``margin_ns``, bounded by
     ``floor_ns`` and ``ceiling_ns``, recomputed every ``every`` samples.
     A ``fixed_ns`` threshold never changes.
+
+    The ceiling matters on shared machines: a VM's rare stalls of hundreds of
+    microseconds would otherwise pull a high quantile up until every wait
+    spins for most of its length, and spinning cannot prevent such a stall.
     """
 
     def __init__(
@@ -68,15 +72,17 @@ class SpinThreshold:
         *,
         fixed_ns: int | None = None,
         initial_ns: int = _INITIAL_SPIN_NS,
-        quantile: float = 0.99,
+        quantile: float = 0.9,
         margin_ns: int = 5_000,
         floor_ns: int = 10_000,
-        ceiling_ns: int = 1_000_000,
+        ceiling_ns: int = 200_000,
         window: int = 256,
         every: int = 32,
     ) -> None:
         if not 0.0 < quantile <= 1.0:
             raise ValueError(f"SpinThreshold: expected 0 < quantile <= 1, got {quantile}")
+        if ceiling_ns < floor_ns:
+            raise ValueError(f"SpinThreshold: expected ceiling_ns >= floor_ns ({floor_ns}), got {ceiling_ns}")
         self.fixed = fixed_ns is not None
         self.value_ns = fixed_ns if fixed_ns is not None else initial_ns
         self._quantile = quantile
@@ -107,12 +113,15 @@ class MonotonicClock:
     the rest, so it is precise without burning a core for the whole wait. By
     default the threshold adapts to the sleep lateness this machine shows
     (:class:`SpinThreshold`): ``spin_quantile`` trades CPU for precision
-    (0.99 covers all but 1 % of sleeps; lower spins less and misses more
-    deadlines). ``spin_threshold_ns`` fixes the threshold instead.
+    (0.9, the default, covers nine sleeps in ten; 0.99 all but one in a
+    hundred and spins longer), ``spin_ceiling_ns`` bounds it.
+    ``spin_threshold_ns`` fixes the threshold instead.
     """
 
-    def __init__(self, spin_threshold_ns: int | None = None, *, spin_quantile: float = 0.99) -> None:
-        self.spin = SpinThreshold(fixed_ns=spin_threshold_ns, quantile=spin_quantile)
+    def __init__(self, spin_threshold_ns: int | None = None, *, spin_quantile: float = 0.9,
+                 spin_ceiling_ns: int = 200_000) -> None:
+        self.spin = SpinThreshold(fixed_ns=spin_threshold_ns, quantile=spin_quantile,
+                                  ceiling_ns=spin_ceiling_ns)
 
     def now_ns(self) -> int:
         """Return ``time.perf_counter_ns()``."""

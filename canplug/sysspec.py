@@ -22,6 +22,7 @@ __all__ = [
     "LoopSpec",
     "TxSpec",
     "RxSpec",
+    "TimingSpec",
     "PolicyOverride",
     "SimSpec",
     "DeviceSpec",
@@ -136,6 +137,40 @@ class RxSpec(_Strict):
     time_budget_us: float = Field(default=500.0, gt=0)
 
 
+class TimingSpec(_Strict):
+    """How precise waits are, and what the process asks of the OS for it.
+
+    Waits sleep until a spin threshold before their deadline, then spin. The
+    threshold adapts to the sleep lateness observed (``spin_quantile`` of it,
+    at most ``spin_max_us``) unless ``spin_us`` fixes it. The rest are Linux
+    real-time settings, held while the engine runs and undone after; one that
+    the OS refuses is reported (a warning, and ``timing`` in the snapshot),
+    never fatal.
+    """
+
+    spin_quantile: float = Field(default=0.9, gt=0, le=1)
+    """Share of sleeps the adaptive threshold covers: higher is more precise
+    and spins longer."""
+    spin_us: float | None = Field(default=None, ge=0, le=10_000)
+    """A fixed spin threshold instead of the adaptive one."""
+    spin_max_us: float = Field(default=200.0, gt=0, le=10_000)
+    """Ceiling of the adaptive threshold, so a machine's rare long stalls do not
+    make every wait spin."""
+    timer_slack_ns: int | None = Field(default=1, ge=1)
+    """Process timer slack (``prctl(PR_SET_TIMERSLACK)``, unprivileged); ``None``
+    keeps the OS default (50 µs)."""
+    cpu_latency_us: int | None = Field(default=None, ge=0)
+    """Hold a PM QoS CPU wake-up latency request (``/dev/cpu_dma_latency``)
+    while running: 0 keeps the CPUs out of deep idle states so timed wake-ups
+    come sooner, at the cost of power. Needs root or write access to the device."""
+    priority: int | None = Field(default=None, ge=1, le=99)
+    """Run the control loop's thread under ``SCHED_FIFO`` at this priority
+    (ros2_control uses 50). Needs root or ``CAP_SYS_NICE`` / an rtprio limit."""
+    lock_memory: bool = False
+    """``mlockall`` the process so no page fault stalls the loop. Needs root or
+    a memlock limit."""
+
+
 class PolicyOverride(_Strict):
     """Per-device overrides of the device type's policy defaults
     (:class:`~canplug.spec.PolicySpec`); unset keys keep the type's value."""
@@ -230,6 +265,7 @@ class SystemSpec(_Strict):
     loop: LoopSpec = LoopSpec()
     tx: TxSpec = TxSpec()
     rx: RxSpec = RxSpec()
+    timing: TimingSpec = TimingSpec()
     devices: list[DeviceSpec] = Field(min_length=1)
     controller: dict[str, TrajectorySpec] = Field(default_factory=dict)
     simulate: bool = False

@@ -27,7 +27,7 @@ from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
 from canplug.faults import FaultSchedule, FaultyBus
 from canplug.health import Health
 from canplug.spec import DeviceType, LifecycleEvent
-from canplug.sysspec import BusSpec, SystemSpec
+from canplug.sysspec import BusSpec, SystemSpec, TimingSpec
 
 __all__ = ["ReturnType", "LifecycleState", "BusFactory", "CanSystem"]
 
@@ -65,6 +65,13 @@ class _WireUse:
     share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
 
 
+def clock_for(timing: TimingSpec) -> MonotonicClock:
+    """The real clock with ``timing``'s spin threshold settings."""
+    fixed = None if timing.spin_us is None else round(timing.spin_us * 1000)
+    return MonotonicClock(fixed, spin_quantile=timing.spin_quantile,
+                          spin_ceiling_ns=round(timing.spin_max_us * 1000))
+
+
 class CanSystem:
     """A set of CAN devices behind ``read()`` / ``write()``.
 
@@ -83,7 +90,7 @@ class CanSystem:
         watchdog_thread: bool = True,
     ) -> None:
         self.spec = spec
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.clock: Clock = clock if clock is not None else clock_for(spec.timing)
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
         self.devices: list[Device] = []

@@ -1,0 +1,161 @@
+"""Real-time process settings for the control loop (Linux), held and undone.
+
+What a ros2_control node asks of the OS before its loop, from Python: a 1 ns
+timer slack, a PM QoS CPU wake-up latency request, ``SCHED_FIFO`` for the
+loop's thread, and locked memory. Each setting is optional (``timing:`` in the
+configuration, :class:`~canplug.sysspec.TimingSpec`); one the OS refuses is
+reported as a warning and in :meth:`RealtimeSettings.as_dict`, never fatal:
+the loop still runs, less precisely, and the user sees why.
+
+Why each helps (measured on the project's VM in ``docs/performance.md``):
+the timer slack lets a sleep wake within ~30 µs instead of ~85 µs; the PM QoS
+request keeps an idle CPU polling instead of halting, so a wake-up needs no
+exit from a deep idle state (median ~30 µs to ~18 µs here, far more on bare
+metal with C6 states); ``SCHED_FIFO`` puts the loop ahead of every normal
+task; locked memory keeps page faults out of the loop.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import struct
+import sys
+from typing import Any
+
+from canplug.clock import reduce_timer_slack
+from canplug.sysspec import TimingSpec
+
+__all__ = ["CPU_LATENCY_DEVICE", "RealtimeSettings"]
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+"""Linux PM QoS interface: a request holds while the file stays open."""
+
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+_DEFAULT_TIMER_SLACK_NS = 0  # prctl: 0 restores the thread's default slack
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name is not None else None
+
+
+class RealtimeSettings:
+    """Applies a :class:`TimingSpec`'s OS settings to this process and thread,
+    and restores the previous state on :meth:`release`.
+
+    Use as a context manager around the loop, from the thread that runs it
+    (the scheduling policy is per thread; threads started afterwards inherit
+    it). ``applied`` maps each requested setting to what took effect;
+    ``warnings`` says what the OS refused and how to allow it.
+    """
+
+    def __init__(self, spec: TimingSpec, *, latency_device: str = CPU_LATENCY_DEVICE) -> None:
+        self.spec = spec
+        self.latency_device = latency_device
+        self.applied: dict[str, Any] = {}
+        self.warnings: list[str] = []
+        self._latency_fd: int | None = None
+        self._previous_policy: tuple[int, int] | None = None
+        self._slack_set = False
+        self._locked = False
+
+    def __enter__(self) -> RealtimeSettings:
+        self.apply()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.release()
+
+    def apply(self) -> list[str]:
+        """Apply every requested setting; return the warnings for those refused."""
+        spec = self.spec
+        if spec.timer_slack_ns is not None:
+            self._slack_set = reduce_timer_slack(spec.timer_slack_ns)
+            self._note("timer_slack_ns", spec.timer_slack_ns if self._slack_set else None,
+                       "prctl(PR_SET_TIMERSLACK) is not available on this OS")
+        if spec.cpu_latency_us is not None:
+            self._hold_cpu_latency(spec.cpu_latency_us)
+        if spec.priority is not None:
+            self._set_priority(spec.priority)
+        if spec.lock_memory:
+            self._lock_memory()
+        return list(self.warnings)
+
+    def release(self) -> None:
+        """Undo what :meth:`apply` did (idempotent)."""
+        if self._latency_fd is not None:
+            os.close(self._latency_fd)  # closing the file withdraws the request
+            self._latency_fd = None
+        if self._previous_policy is not None:
+            policy, priority = self._previous_policy
+            self._previous_policy = None
+            try:
+                os.sched_setscheduler(0, policy, os.sched_param(priority))
+            except OSError:
+                pass  # dropping back to a normal policy needs no privilege; nothing left to do
+        if self._locked:
+            libc = _libc()
+            if libc is not None:
+                libc.munlockall()
+            self._locked = False
+        if self._slack_set:
+            reduce_timer_slack(_DEFAULT_TIMER_SLACK_NS)
+            self._slack_set = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """What was asked and what took effect, for the snapshot."""
+        return {"applied": dict(self.applied), "warnings": list(self.warnings)}
+
+    # ---- one setting each -------------------------------------------------
+    def _note(self, key: str, value: Any, refusal: str) -> None:
+        self.applied[key] = value
+        if value is None:
+            self.warnings.append(f"timing.{key}: not applied: {refusal}")
+
+    def _hold_cpu_latency(self, latency_us: int) -> None:
+        try:
+            fd = os.open(self.latency_device, os.O_WRONLY)
+        except OSError as exc:
+            self._note("cpu_latency_us", None,
+                       f"cannot open {self.latency_device} ({exc.strerror}); needs root or write access "
+                       "(e.g. a udev rule)")
+            return
+        try:
+            os.write(fd, struct.pack("=i", latency_us))
+        except OSError as exc:
+            os.close(fd)
+            self._note("cpu_latency_us", None, f"writing {self.latency_device} failed ({exc.strerror})")
+            return
+        self._latency_fd = fd
+        self._note("cpu_latency_us", latency_us, "")
+
+    def _set_priority(self, priority: int) -> None:
+        if not hasattr(os, "sched_setscheduler"):
+            self._note("priority", None, "SCHED_FIFO is not available on this OS")
+            return
+        previous = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:
+            self._note("priority", None,
+                       f"SCHED_FIFO {priority} refused ({exc.strerror}); needs root, CAP_SYS_NICE or "
+                       "an rtprio limit (/etc/security/limits.conf)")
+            return
+        self._previous_policy = previous
+        self._note("priority", priority, "")
+
+    def _lock_memory(self) -> None:
+        libc = _libc() if sys.platform.startswith("linux") else None
+        if libc is None:
+            self._note("lock_memory", None, "mlockall is not available on this OS")
+            return
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            err = ctypes.get_errno()
+            self._note("lock_memory", None,
+                       f"mlockall refused ({os.strerror(err)}); needs root, CAP_IPC_LOCK or a memlock limit")
+            return
+        self._locked = True
+        self._note("lock_memory", True, "")
