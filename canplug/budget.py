@@ -6,6 +6,23 @@ in the worst case of bit stuffing (Davis et al., "Controller Area Network
 (CAN) schedulability analysis"), with ``g = 34`` for 11-bit ids and ``54`` for
 29-bit ids and ``n`` data bytes. An 8-byte standard frame is 111 to 135 bits.
 
+CAN FD frames (ISO 11898-1:2015) have two phases. The arbitration phase, at
+the nominal bitrate, is ``A + 13`` bits: ``A = 17`` for 11-bit ids (SOF, 11 id
+bits, RRS, IDE, FDF, res, BRS) or ``36`` for 29-bit ids (SOF, 11, SRR, IDE,
+18, RRS, FDF, res, BRS), and 13 = CRC delimiter, ACK slot, ACK delimiter,
+7 EOF, 3 IFS (BRS and the CRC delimiter counted at the nominal rate, the
+conservative side). The data phase, at the data bitrate when the frame
+switches bitrate (BRS) and at the nominal one otherwise, is ESI 1 + DLC 4 +
+``8n`` + stuff count 4 + CRC (17 bits if ``n <= 16``, else 21) + the CRC's
+fixed stuff bits (6 for CRC-17, 7 for CRC-21). Worst-case dynamic stuffing
+(SOF to the end of the data field) adds ``floor((A - 1) / 4)`` bits to the
+arbitration phase and ``floor((A + 5 + 8n - 1) / 4) - floor((A - 1) / 4)``
+to the data phase. So that a load stays a share of the bus's time, an FD
+frame counts in nominal bit times: ``arbitration + data * bitrate /
+data_bitrate``. An 11-bit id, 64-byte frame at 1 / 5 Mbit/s is 30 + 549 bits,
+30 µs + 109.8 µs = 139.8 nominal bit times; worst case 34 + 678 bits,
+34 µs + 135.6 µs = 169.6. Classic frames on an FD bus stay classic.
+
 Above 100 % nominal load the traffic cannot physically fit: the configuration
 is refused with the numbers and the ways out. Above 100 % worst case, or above
 the warning threshold of nominal load, it is accepted with a warning.
@@ -17,17 +34,26 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from canplug.bus import frame_bits
+from canplug.bus import FdFrameBits, fd_frame_bits, frame_bit_times, frame_bits, frame_time_ns
+from canplug.device import Route
+from canplug.sysspec import BusSpec
 from canplug.system import CanSystem
 
-__all__ = ["frame_bits", "Flow", "BusBudget", "analyse", "DEFAULT_WARN_LOAD_PERCENT"]
+__all__ = ["frame_bits", "fd_frame_bits", "frame_bit_times", "frame_time_ns", "FdFrameBits", "Flow",
+           "BusBudget", "analyse", "DEFAULT_WARN_LOAD_PERCENT"]
 
 DEFAULT_WARN_LOAD_PERCENT = 70.0
 
 
 @dataclass(frozen=True)
 class Flow:
-    """One periodic stream of frames: a device's commands (``tx``) or replies (``rx``)."""
+    """One periodic stream of frames: a device's commands (``tx``) or replies (``rx``).
+
+    ``fd`` marks CAN FD frames; ``bitrate`` and ``data_bitrate`` are the bus's
+    rates when they switch bitrate (BRS), ``None`` otherwise. Bits are nominal
+    bit times (:func:`~canplug.bus.frame_bit_times`): whole bits for classic
+    frames and FD frames without a switch.
+    """
 
     device: str
     direction: str
@@ -35,21 +61,31 @@ class Flow:
     data_bytes: int
     extended: bool
     frames_per_s: float
+    fd: bool = False
+    bitrate: int | None = None
+    data_bitrate: int | None = None
 
     @property
-    def bits_nominal(self) -> int:
-        """Bits per frame without stuffing."""
-        return frame_bits(self.data_bytes, extended=self.extended)
+    def bits_nominal(self) -> float:
+        """Bits per frame without stuffing (nominal bit times)."""
+        return frame_bit_times(self.data_bytes, extended=self.extended, fd=self.fd,
+                               bitrate=self.bitrate, data_bitrate=self.data_bitrate)
 
     @property
-    def bits_worst(self) -> int:
-        """Bits per frame with worst-case stuffing."""
-        return frame_bits(self.data_bytes, extended=self.extended, worst_case=True)
+    def bits_worst(self) -> float:
+        """Bits per frame with worst-case stuffing (nominal bit times)."""
+        return frame_bit_times(self.data_bytes, extended=self.extended, worst_case=True, fd=self.fd,
+                               bitrate=self.bitrate, data_bitrate=self.data_bitrate)
 
 
 @dataclass
 class BusBudget:
-    """The load of one bus, nominal and worst case, with its verdict."""
+    """The load of one bus, nominal and worst case, with its verdict.
+
+    On a CAN FD bus (``fd``) bits are nominal bit times, so loads stay a
+    share of the bus's time against ``bitrate``; ``data_bitrate`` is the FD
+    data-phase bitrate, if any.
+    """
 
     bus: str
     bitrate: int
@@ -58,6 +94,18 @@ class BusBudget:
     flows: list[Flow] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     error: str | None = None
+    fd: bool = False
+    data_bitrate: int | None = None
+
+    @property
+    def rate_text(self) -> str:
+        """The bus's rates for people: ``1,000 kbit/s``, or with CAN FD
+        ``1,000 kbit/s, CAN FD data 5,000 kbit/s``."""
+        text = f"{self.bitrate / 1e3:,.0f} kbit/s"
+        if self.fd:
+            text += (", CAN FD" if self.data_bitrate is None
+                     else f", CAN FD data {self.data_bitrate / 1e3:,.0f} kbit/s")
+        return text
 
     @property
     def frames_per_s(self) -> float:
@@ -100,6 +148,8 @@ class BusBudget:
         return {
             "bus": self.bus,
             "bitrate": self.bitrate,
+            "fd": self.fd,
+            "data_bitrate": self.data_bitrate,
             "loop_rate_hz": self.loop_rate_hz,
             "frames_per_s": self.frames_per_s,
             "bits_per_s_nominal": self.bits_per_s_nominal,
@@ -128,36 +178,48 @@ def analyse(system: CanSystem, *, rate_hz: float | None = None) -> list[BusBudge
     """
     spec = system.spec
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
+    buses = {b.name: b for b in spec.bus_specs}
     budgets = {b.name: BusBudget(bus=b.name, bitrate=b.bitrate, loop_rate_hz=rate,
-                                 warn_load_percent=b.warn_load_percent) for b in spec.bus_specs}
+                                 warn_load_percent=b.warn_load_percent, fd=b.fd,
+                                 data_bitrate=b.data_bitrate) for b in spec.bus_specs}
     for device, dev_spec in zip(system.devices, spec.devices, strict=True):
         flows = budgets[device.bus].flows
+        bus = buses[device.bus]
         pattern = device.device_type.spec.pattern
         if pattern == "command_response":
             device_rate = rate / dev_spec.divider(spec.loop.rate_hz)
             for direction, route in (("tx", device.command_route), ("rx", device.feedback_route)):
                 if route is not None:
-                    flows.append(Flow(device.name, direction, route.codec.name,
-                                      route.codec.length, route.extended, device_rate))
+                    flows.append(_flow(device.name, direction, route.codec.name, route, bus, device_rate))
         for stream in device.streams:
             cycle_ms = stream.route.codec.cycle_time_ms
             if stream.query is None and stream.route is not device.feedback_route and cycle_ms:
-                flows.append(Flow(device.name, "rx", stream.route.codec.name,
-                                  stream.route.codec.length, stream.route.extended, 1e3 / cycle_ms))
+                flows.append(_flow(device.name, "rx", stream.route.codec.name, stream.route, bus,
+                                   1e3 / cycle_ms))
         for query in device.queries:
             if query.spec.rate_hz is None:
                 continue
-            request = query.request if query.request is not None else query.stream.route
-            # a remote frame carries no data bytes
-            flows.append(Flow(device.name, "tx", f"{query.spec.name} request",
-                              0 if query.request is None else request.codec.length,
-                              request.extended, query.spec.rate_hz))
-            response = query.stream.route
-            flows.append(Flow(device.name, "rx", f"{query.spec.name} response",
-                              response.codec.length, response.extended, query.spec.rate_hz))
+            name = f"{query.spec.name} request"
+            if query.request is None:
+                # a remote frame (always classic) carries no data bytes
+                flows.append(Flow(device.name, "tx", name, 0, query.stream.route.extended,
+                                  query.spec.rate_hz))
+            else:
+                flows.append(_flow(device.name, "tx", name, query.request, bus, query.spec.rate_hz))
+            flows.append(_flow(device.name, "rx", f"{query.spec.name} response", query.stream.route,
+                               bus, query.spec.rate_hz))
     for budget in budgets.values():
         _judge(budget)
     return list(budgets.values())
+
+
+def _flow(device: str, direction: str, message: str, route: Route, bus: BusSpec,
+          frames_per_s: float) -> Flow:
+    """The flow of ``route``'s frames, in its frame format on ``bus``."""
+    switch = route.fd and route.bitrate_switch
+    return Flow(device, direction, message, route.codec.length, route.extended, frames_per_s,
+                fd=route.fd, bitrate=bus.bitrate if switch else None,
+                data_bitrate=bus.data_bitrate if switch else None)
 
 
 def _judge(budget: BusBudget) -> None:
@@ -166,7 +228,7 @@ def _judge(budget: BusBudget) -> None:
     head = (f"bus {budget.bus}: {budget.frames_per_s:,.0f} frames/s, "
             f"{budget.bits_per_s_nominal / 1e3:,.0f} kbit/s nominal ({nominal:.0f} %), "
             f"{budget.bits_per_s_worst / 1e3:,.0f} kbit/s worst case ({worst:.0f} %) "
-            f"of {budget.bitrate / 1e3:,.0f} kbit/s")
+            f"of {budget.rate_text}")
     if nominal > 100.0:
         per_cycle_bits = budget.bits_per_s_nominal / budget.loop_rate_hz
         max_rate = budget.bitrate / per_cycle_bits

@@ -122,7 +122,8 @@ def _check(registry: Registry, path: Path, as_json: bool) -> int:
         "file": str(path),
         "loop_rate_hz": spec.loop.rate_hz,
         "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
-                   "bitrate": b.bitrate} for b in spec.bus_specs],
+                   "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
+                  for b in spec.bus_specs],
         "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
                 "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
         "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
@@ -134,7 +135,10 @@ def _check(registry: Registry, path: Path, as_json: bool) -> int:
     if as_json:
         print(json.dumps(summary))
     else:
-        buses = ", ".join(f"{b.name} ({b.interface}, {b.bitrate} bit/s)" for b in spec.bus_specs)
+        buses = ", ".join(
+            f"{b.name} ({b.interface}, {b.bitrate} bit/s"
+            + (f", CAN FD{f' data {b.data_bitrate} bit/s' if b.data_bitrate else ''}" if b.fd else "")
+            + ")" for b in spec.bus_specs)
         print(f"{path}: valid: {len(system.devices)} device(s) on bus{'es' if len(spec.bus_specs) > 1 else ''} "
               f"{buses}, loop {spec.loop.rate_hz:g} Hz")
         for budget in budgets:
@@ -150,16 +154,16 @@ def _warn_budget(budgets: list[BusBudget]) -> None:
 
 def _print_budget(budget: BusBudget) -> None:
     print(f"bus budget {budget.bus} at {budget.loop_rate_hz:g} Hz:")
-    print(f"  {'device':<16} {'dir':<3} {'message':<14} {'frames/s':>9} {'bits':>8} "
+    print(f"  {'device':<16} {'dir':<3} {'message':<14} {'frames/s':>9} {'bits':>11} "
           f"{'kbit/s nom':>11} {'kbit/s worst':>12}")
     for flow in budget.flows:
         print(f"  {flow.device:<16} {flow.direction:<3} {flow.message:<14} {flow.frames_per_s:>9,.0f} "
-              f"{f'{flow.bits_nominal}-{flow.bits_worst}':>8} "
+              f"{f'{flow.bits_nominal}-{flow.bits_worst}':>11} "
               f"{flow.frames_per_s * flow.bits_nominal / 1e3:>11,.1f} "
               f"{flow.frames_per_s * flow.bits_worst / 1e3:>12,.1f}")
     print(f"  total {budget.frames_per_s:,.0f} frames/s, {budget.bits_per_s_nominal / 1e3:,.1f} kbit/s "
           f"nominal ({budget.load_percent_nominal:.1f} %), {budget.bits_per_s_worst / 1e3:,.1f} kbit/s "
-          f"worst case ({budget.load_percent_worst:.1f} %) of {budget.bitrate / 1e3:,.0f} kbit/s")
+          f"worst case ({budget.load_percent_worst:.1f} %) of {budget.rate_text}")
     print(f"  per cycle: {budget.cycle_wire_time_us:.0f} µs of wire time (worst case) "
           f"in a {budget.period_us:.0f} µs period")
 

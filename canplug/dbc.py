@@ -9,6 +9,11 @@ path does not cover (multiplexed, IEEE float signals) fall back to cantools.
 Encoding rounds to the nearest raw value (ties to even, as Python's ``round``
 and cantools do) after clamping to the signal's range; many drivers truncate
 instead, which biases every command by up to one step.
+
+A message is a CAN FD frame (:attr:`MessageCodec.is_fd`) when the DBC says so
+(``BA_ "VFrameFormat" BO_ <id> 14;``, ``StandardCAN_FD``, or ``15``,
+``ExtendedCAN_FD``) or when it is longer than 8 bytes; its length must then be
+a CAN FD payload size (0..8, 12, 16, 20, 24, 32, 48 or 64 bytes).
 """
 
 from __future__ import annotations
@@ -27,7 +32,10 @@ from cantools.database.can import Database, Message, Signal
 from canplug.errors import DbcError, EncodeError, FrameError
 from canplug.spec import SignalRange
 
-__all__ = ["load_dbc", "SignalCodec", "MessageCodec", "compile_message"]
+__all__ = ["CAN_FD_LENGTHS", "load_dbc", "SignalCodec", "MessageCodec", "compile_message"]
+
+CAN_FD_LENGTHS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+"""The payload sizes a CAN FD frame can carry (its DLC codes 0..15)."""
 
 _LINE = re.compile(r"line (\d+)")
 
@@ -130,6 +138,13 @@ class MessageCodec:
         self.frame_id: int = message.frame_id
         self.is_extended: bool = bool(message.is_extended_frame)
         self.length: int = message.length
+        self.is_fd: bool = bool(message.is_fd) or message.length > 8
+        """Whether the message travels as a CAN FD frame: its DBC ``VFrameFormat``
+        says ``StandardCAN_FD`` / ``ExtendedCAN_FD``, or it is longer than 8 bytes."""
+        if self.is_fd and self.length not in CAN_FD_LENGTHS:
+            sizes = ", ".join(map(str, CAN_FD_LENGTHS[9:]))
+            raise DbcError(f"message {self.name}: expected a CAN FD payload size (0..8, {sizes} "
+                           f"bytes), found {self.length}")
         self.cycle_time_ms: float | None = float(message.cycle_time) if message.cycle_time else None
         self._message = message
         self._fast = not message.is_multiplexed() and not any(

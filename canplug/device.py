@@ -27,7 +27,7 @@ from canplug.errors import ConfigError, DbcError, FrameError
 from canplug.health import Freshness, FreshnessCounters, Health
 from canplug.spec import (DeviceType, DeviceTypeSpec, InterfaceSpec, LifecycleEvent, MessageSpec,
                           PolicySpec, QuerySpec, SignalRange)
-from canplug.sysspec import DeviceSpec
+from canplug.sysspec import BusSpec, DeviceSpec
 
 __all__ = ["Health", "Route", "RxStream", "Query", "Device", "build_device"]
 
@@ -41,18 +41,28 @@ QueryListener = Callable[["Device", str, int], None]
 
 @dataclass(frozen=True, slots=True)
 class Route:
-    """Where a device's message travels: its codec, wire id, and whether the
-    wire id is shared by every device of the type (payload addressing)."""
+    """Where a device's message travels: its codec, wire id, whether the
+    wire id is shared by every device of the type (payload addressing), and
+    its frame format: CAN FD (``fd``, the DBC message's), switching to the
+    bus's data bitrate (``bitrate_switch``) or not."""
 
     codec: MessageCodec
     wire_id: int
     extended: bool
     node_signal: str | None
+    fd: bool = False
+    bitrate_switch: bool = False
 
     @property
     def shared(self) -> bool:
         """Whether devices are told apart by a payload signal, not by the id."""
         return self.node_signal is not None
+
+    def frame(self, data: bytes) -> can.Message:
+        """A data frame of this route carrying ``data``, in the route's frame
+        format (classic, or CAN FD with or without a bitrate switch)."""
+        return can.Message(arbitration_id=self.wire_id, is_extended_id=self.extended, data=data,
+                           is_fd=self.fd, bitrate_switch=self.bitrate_switch, check=False)
 
 
 @dataclass(eq=False)
@@ -335,8 +345,7 @@ class Device:
                 return None
         data, clamped = route.codec.encode(signals)
         self.clamped += clamped
-        return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended,
-                           data=data, check=False)
+        return route.frame(data)
 
     def _expect_reply(self) -> None:
         stream = self.reply_stream
@@ -357,19 +366,19 @@ class Device:
         return frames
 
     def lifecycle_messages(self, event: LifecycleEvent) -> list[can.Message]:
-        """The device type's raw frames for ``event``, on the command wire id."""
+        """The device type's raw frames for ``event``, on the command wire id
+        (in the command message's frame format)."""
         route = self.command_route
         if route is None:
             return []
-        return [can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended, data=payload)
-                for payload in self.device_type.lifecycle_payloads(event, self.node_id)]
+        return [route.frame(payload) for payload in self.device_type.lifecycle_payloads(event, self.node_id)]
 
     def special_message(self, name: str) -> can.Message:
-        """A raw special frame (e.g. enter motor mode) on the command wire id."""
+        """A raw special frame (e.g. enter motor mode) on the command wire id
+        (in the command message's frame format)."""
         route = self.command_route
         assert route is not None  # DeviceTypeSpec guarantees a command message
-        return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended,
-                           data=self.device_type.spec.special_payload(name))
+        return route.frame(self.device_type.spec.special_payload(name))
 
     def query_message(self, query: Query) -> can.Message:
         """The request frame of ``query``: a data frame, or a remote frame on
@@ -383,23 +392,27 @@ class Device:
         if route.node_signal is not None:
             values[route.node_signal] = float(self.node_id)
         data, _ = route.codec.encode(values)
-        return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended, data=data)
+        return route.frame(data)
 
 
-def _route(spec: MessageSpec, codec: MessageCodec, node_id: int) -> Route:
+def _route(spec: MessageSpec, codec: MessageCodec, node_id: int, *, bitrate_switch: bool) -> Route:
     return Route(
         codec=codec,
         wire_id=wire_id(spec.addressing, codec.frame_id, node_id, extended=codec.is_extended),
         extended=codec.is_extended,
         node_signal=spec.addressing.signal if is_shared(spec.addressing) else None,
+        fd=codec.is_fd,
+        bitrate_switch=codec.is_fd and bitrate_switch,
     )
 
 
 class _Compiler:
     """Compiles one device's messages once each, with their signal ranges."""
 
-    def __init__(self, spec: DeviceSpec, device_type: DeviceType) -> None:
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
         type_spec = device_type.spec
+        self.bus = bus
+        self.type_name = type_spec.name
         self.db = load_dbc(type_spec.dbc)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
@@ -437,8 +450,13 @@ class _Compiler:
         name = msg_spec.message
         if name not in self.routes:
             codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
+            if codec.is_fd and not self.bus.fd:
+                raise ConfigError(
+                    f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
+                    f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
+                    f"{self.bus.name!r} with fd: false", key_path="type")
             try:
-                route = _route(msg_spec, codec, self.node_id)
+                route = _route(msg_spec, codec, self.node_id, bitrate_switch=self.bus.bitrate_switch)
             except ConfigError as exc:
                 raise exc.located(key_path="node_id") from None
             if route.node_signal is not None and route.node_signal not in codec.signals:
@@ -459,14 +477,21 @@ def _messages_of(type_spec: DeviceTypeSpec) -> set[str]:
     return names
 
 
-def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0") -> Device:
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0") -> Device:
     """Compile a device's codecs, routes and streams from its device type and config.
 
+    ``bus`` is the bus the device is on: its :class:`~canplug.sysspec.BusSpec`
+    (whether it is CAN FD, with a bitrate switch), or only its name for a
+    classic CAN bus. The device's CAN FD messages go out as FD frames, with
+    the bitrate switch when the bus has a faster data bitrate.
+
     Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
-    faults) naming what is missing.
+    faults) naming what is missing, or a CAN FD message on a classic bus
+    (key path ``type``).
     """
     type_spec = device_type.spec
-    comp = _Compiler(spec, device_type)
+    bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
+    comp = _Compiler(spec, device_type, bus_spec)
     merged = {**type_spec.policy.model_dump(),
               **{k: v for k, v in spec.policy.model_dump().items() if v is not None}}
     try:
@@ -502,6 +527,10 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0"
     for query in type_spec.queries:
         response = comp.route(query.response)
         request = comp.route(query.request) if query.request is not None else None
+        if request is None and response.fd:
+            raise ConfigError(f"query {query.name!r}: expected a request message, found remote: true "
+                              f"for {response.codec.name}, a CAN FD frame (CAN FD has no remote "
+                              f"frames) in {comp.source}")
         for name in (*query.match,):
             if name not in response.codec.signals:
                 raise ConfigError(f"query {query.name!r}: match signal {name!r} is not in "
@@ -533,7 +562,7 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str = "can0"
                               f"({sorted(type_spec.command_interfaces)}), found {name!r}",
                               key_path=f"{key}.{name}")
     return Device(spec=spec, device_type=device_type, policy=policy, command=command,
-                  streams=streams, queries=queries, bus=bus)
+                  streams=streams, queries=queries, bus=bus_spec.name)
 
 
 def _assign_interfaces(interfaces: Mapping[str, InterfaceSpec], streams: list[RxStream],

@@ -64,12 +64,23 @@ class FaultInjectionSpec(_Strict):
 
 class BusSpec(_Strict):
     """A CAN bus, opened with python-can: ``interface``, ``channel``, ``bitrate``,
-    plus any other python-can keyword arguments under ``options``."""
+    plus any other python-can keyword arguments under ``options``.
+
+    ``fd: true`` makes it a CAN FD bus (opened with python-can's ``fd=True``):
+    DBC messages marked CAN FD, or longer than 8 bytes, are allowed on it and
+    go out as FD frames; classic messages stay classic frames. ``data_bitrate``
+    (python-can's ``data_bitrate=...``) is the FD data-phase bitrate; when it
+    is above ``bitrate``, FD frames switch to it (BRS)."""
 
     name: str = "can0"
     interface: str = "virtual"
     channel: str | int = "canplug"
     bitrate: int = Field(default=1_000_000, gt=0, le=8_000_000)
+    """Nominal (arbitration-phase) bitrate, bit/s."""
+    fd: bool = False
+    """Whether the bus is CAN FD."""
+    data_bitrate: int | None = Field(default=None, gt=0, le=12_000_000)
+    """CAN FD data-phase bitrate, bit/s (at least ``bitrate``; only with ``fd``)."""
     options: dict[str, Any] = Field(default_factory=dict)
     warn_load_percent: float = Field(default=70.0, gt=0, le=100)
     max_frames_per_cycle: int | None = Field(default=None, ge=1)
@@ -90,10 +101,27 @@ class BusSpec(_Strict):
     @field_validator("options")
     @classmethod
     def _no_duplicates(cls, value: dict[str, Any]) -> dict[str, Any]:
-        for key in ("interface", "channel", "bitrate"):
+        for key in ("interface", "channel", "bitrate", "fd", "data_bitrate"):
             if key in value:
                 raise ValueError(f"{key!r} belongs beside 'options', not inside it")
         return value
+
+    @model_validator(mode="after")
+    def _fd(self) -> BusSpec:
+        if self.data_bitrate is not None:
+            if not self.fd:
+                raise _located(f"data_bitrate is the CAN FD data-phase bitrate: expected fd: true "
+                               f"beside it, found fd: false (data_bitrate {self.data_bitrate})",
+                               "data_bitrate")
+            if self.data_bitrate < self.bitrate:
+                raise _located(f"expected a data bitrate of at least the bitrate {self.bitrate}, "
+                               f"found {self.data_bitrate}", "data_bitrate")
+        return self
+
+    @property
+    def bitrate_switch(self) -> bool:
+        """Whether CAN FD frames switch to a faster data bitrate (BRS)."""
+        return self.fd and self.data_bitrate is not None and self.data_bitrate > self.bitrate
 
 
 class LoopSpec(_Strict):

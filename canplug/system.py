@@ -54,7 +54,8 @@ BusFactory = Callable[[BusSpec], can.BusABC]
 
 def _open_bus(spec: BusSpec) -> can.BusABC:
     return open_python_can_bus(interface=spec.interface, channel=spec.channel,
-                               bitrate=spec.bitrate, options=dict(spec.options))
+                               bitrate=spec.bitrate, options=dict(spec.options),
+                               fd=spec.fd, data_bitrate=spec.data_bitrate)
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,7 +104,8 @@ class CanSystem:
                     key_path=f"devices[{index}].type",
                 )
             try:
-                self.devices.append(build_device(dev_spec, device_type, bus=spec.bus_of(dev_spec)))
+                bus_spec = next(b for b in spec.bus_specs if b.name == spec.bus_of(dev_spec))
+                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec))
             except DbcError as exc:
                 raise DbcError(f"device type {dev_spec.type!r}: {exc}",
                                key_path=f"devices[{index}].type") from None
@@ -211,7 +213,8 @@ class CanSystem:
                 opener = self._opener(bus_spec)
                 first, longest = bus_spec.reopen_backoff_s
                 bus = CanBus(opener(), name=bus_spec.name, clock=self.clock, reopen=opener,
-                             backoff_initial_s=first, backoff_max_s=longest)
+                             backoff_initial_s=first, backoff_max_s=longest,
+                             bitrate=bus_spec.bitrate, data_bitrate=bus_spec.data_bitrate)
                 self.buses[bus.name] = bus
                 self.executors[bus.name] = FrameExecutor(bus, self.clock)
         except Exception:

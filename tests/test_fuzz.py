@@ -37,7 +37,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canplug import CanSystem, FakeClock, Registry, ReturnType, load_config_text
-from canplug.bus import frame_bits
+from canplug.bus import fd_frame_bits, frame_bits
 
 from conftest import arm_yaml, drain
 
@@ -99,8 +99,12 @@ class Model:
 
     def classify(self, msg: can.Message) -> str:
         # remote and error frames carry no data field, whatever their DLC
-        data = 0 if msg.is_remote_frame or msg.is_error_frame else min(msg.dlc, 8)
-        self.wire_bits += frame_bits(data, extended=msg.is_extended_id)
+        if msg.is_remote_frame or msg.is_error_frame:
+            self.wire_bits += frame_bits(0, extended=msg.is_extended_id)
+        elif msg.is_fd:  # the bus is classic CAN: no data bitrate, both phases at the bitrate
+            self.wire_bits += sum(fd_frame_bits(msg.dlc, extended=msg.is_extended_id))
+        else:
+            self.wire_bits += frame_bits(min(msg.dlc, 8), extended=msg.is_extended_id)
         kind = self._kind(msg)
         self.counts[kind] += 1
         return kind

@@ -193,5 +193,4 @@ class SimActuator:
         if self.short_reply:
             data = data[:6]
         self.replies_sent += 1
-        return can.Message(arbitration_id=self._feedback.wire_id,
-                           is_extended_id=self._feedback.extended, data=data)
+        return self._feedback.frame(data)

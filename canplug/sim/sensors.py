@@ -93,7 +93,7 @@ class _SimBoard:
             signals[route.node_signal] = float(self.node_id)
         data, _ = route.codec.encode(signals)
         self.frames_sent += 1
-        return can.Message(arbitration_id=route.wire_id, is_extended_id=route.extended, data=data)
+        return route.frame(data)
 
 
 class SimImu(_SimBoard):
