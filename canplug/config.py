@@ -163,13 +163,16 @@ def validate_system(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
 
 def check_budget(system: CanSystem, *, file: str | None = None, text: str | None = None,
                  rate_hz: float | None = None) -> list[BusBudget]:
-    """Bus budgets of ``system``; raise :class:`ConfigError` (located at
-    ``bus.bitrate``) when a bus cannot carry its traffic even without stuffing."""
+    """Bus budgets of ``system``; raise :class:`ConfigError` (located at the
+    bus's ``bitrate``: ``bus.bitrate`` or ``buses[i].bitrate``) when a bus
+    cannot carry its traffic even without stuffing."""
     budgets = analyse(system, rate_hz=rate_hz)
+    names = [b.name for b in system.spec.buses]
     for budget in budgets:
         if budget.error is not None:
-            raise ConfigError(budget.error, file=file, line=_line_of(text, ("bus", "bitrate")),
-                              key_path="bus.bitrate")
+            loc: Loc = ("buses", names.index(budget.bus), "bitrate") if names else ("bus", "bitrate")
+            raise ConfigError(budget.error, file=file, line=_line_of(text, loc),
+                              key_path=format_key_path(loc))
     return budgets
 
 

@@ -77,3 +77,19 @@ def test_warning_threshold_is_configurable(registry: Registry, channel: str) -> 
     (budget,) = check_budget(system)
     assert round(budget.load_percent_nominal, 1) == 66.6
     assert any("above the 60 % warning threshold" in w for w in budget.warnings)
+
+
+def test_an_over_budget_bus_of_several_is_located_at_its_own_bitrate(registry: Registry, channel: str) -> None:
+    devices = "\n".join(f"  - {{name: m{i}, type: cubemars_ak80_9, node_id: {i}, joint: j{i}, bus: "
+                        f"{'front' if i == 1 else 'rear'}}}" for i in range(1, 10))
+    text = ("buses:\n"
+            f"  - {{name: front, interface: virtual, channel: {channel}-f}}\n"
+            f"  - name: rear\n"
+            f"    interface: virtual\n"
+            f"    channel: {channel}-r\n"
+            f"    bitrate: 1000000\n"
+            f"devices:\n{devices}\n")
+    system = CanSystem(load_config_text(text), registry.device_types)
+    with pytest.raises(ConfigError) as info:
+        check_budget(system, file="robot.yaml", text=text)
+    assert str(info.value).startswith("robot.yaml:6: buses[1].bitrate: bus rear: 16,000 frames/s")
