@@ -34,9 +34,12 @@ def reduce_timer_slack(slack_ns: int = 1) -> bool:
     except (OSError, AttributeError):
         return False
 
-# Where the adaptive spin threshold starts: low, so that the first waits sleep
-# and the threshold learns this machine's sleep lateness from them.
-_INITIAL_SPIN_NS = 50_000
+# Where the adaptive spin threshold starts: at its floor, so that the first
+# waits sleep and the threshold learns this machine's sleep lateness from them.
+# It only learns from waits longer than itself: started higher than the
+# lateness, waits shorter than the start would never sleep, never teach it,
+# and spin in full for good.
+_INITIAL_SPIN_NS = 10_000
 
 
 class Clock(Protocol):
@@ -89,6 +92,8 @@ class SpinThreshold:
         self._margin_ns = margin_ns
         self._floor_ns = floor_ns
         self._ceiling_ns = ceiling_ns
+        self.observed = 0
+        """How many sleeps it has learned from."""
         self._samples: deque[int] = deque(maxlen=window)
         self._every = every
         self._pending = 0
@@ -97,6 +102,7 @@ class SpinThreshold:
         """Record how late one sleep woke (negative values count as 0)."""
         if self.fixed:
             return
+        self.observed += 1
         self._samples.append(max(0, lateness_ns))
         self._pending += 1
         if self._pending >= self._every:

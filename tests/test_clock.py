@@ -58,3 +58,14 @@ def test_fake_clock_waits_jump_forward_never_back() -> None:
         clock.set_ns(10)
     with pytest.raises(ValueError, match="expected seconds >= 0"):
         clock.advance(-1)
+
+
+def test_short_waits_teach_the_default_threshold() -> None:
+    # The threshold learns only from waits longer than itself; it starts at its
+    # floor, so even a burst of 30 µs waits sleeps first and teaches it (a start
+    # above the waits would spin through every one of them forever).
+    clock = MonotonicClock()
+    assert clock.spin.value_ns == 10_000
+    for _ in range(40):
+        clock.sleep_until(clock.now_ns() + 30_000)
+    assert clock.spin.observed >= 32
