@@ -7,6 +7,9 @@ buses:
   - {name: rear,  interface: virtual, channel: canplug-quad-rear,  bitrate: 1000000}
 loop:
   rate_hz: 1000
+# Prompt wake-ups: keep idle CPUs out of deep sleep states while running (needs
+# root or write access to /dev/cpu_dma_latency; if refused, a warning and on).
+timing: {cpu_latency_us: 0}
 devices:
   - {name: fl_hip,  type: cubemars_ak70_10, bus: front, node_id: 1, joint: fl_hip}
   - {name: fl_knee, type: cubemars_ak80_9,  bus: front, node_id: 2, joint: fl_knee}
