@@ -158,3 +158,30 @@ def test_the_app_applies_timing_at_start_and_reports_it(tmp_path: Path, registry
         assert len(warnings) == 1 and str(missing) in warnings[0]
     finally:
         app.stop()
+
+
+@linux_only
+def test_settings_the_os_refuses_are_warnings_and_nothing_is_left_applied() -> None:
+    # Run as an unprivileged user for a moment (the effective uid only, so root
+    # comes back after): every privileged setting is then really refused.
+    if os.geteuid() != 0:
+        pytest.skip("needs root to drop to an unprivileged user and back")
+    import resource  # Unix only
+    before = os.sched_getscheduler(0)
+    settings = RealtimeSettings(TimingSpec(cpu_latency_us=0, priority=10, lock_memory=True,
+                                           timer_slack_ns=None))
+    memlock = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, memlock[1]))  # whatever the machine's limit
+    os.seteuid(65534)  # nobody
+    try:
+        warnings = settings.apply()
+        settings.release()
+    finally:
+        os.seteuid(0)
+        resource.setrlimit(resource.RLIMIT_MEMLOCK, memlock)
+    assert settings.applied == {"cpu_latency_us": None, "priority": None, "lock_memory": None}
+    assert [w.split(":")[0] for w in warnings] == ["timing.cpu_latency_us", "timing.priority",
+                                                    "timing.lock_memory"]
+    assert "SCHED_FIFO 10 refused" in warnings[1] and "mlockall refused" in warnings[2]
+    assert os.sched_getscheduler(0) == before
+    assert _vm_locked_kib() == 0
