@@ -30,7 +30,7 @@ import yaml
 
 from canplug import load_plugins
 from canplug.app import build_app
-from canplug.clock import reduce_timer_slack
+from canplug.health import Health
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "quadruped.yaml"
 SILENT_DEVICE = "fl_knee"
@@ -80,8 +80,9 @@ def main() -> int:
     parser.add_argument("--sample-every", type=float, default=5.0, help="seconds between memory samples")
     parser.add_argument("--max-growth-mib", type=float, default=20.0,
                         help="allowed RSS growth from the first sample after warm-up to the end")
+    parser.add_argument("--settle-s", type=float, default=1.0,
+                        help="after the run, keep cycling up to this long until every device is ok")
     args = parser.parse_args()
-    reduce_timer_slack()
     with tempfile.TemporaryDirectory() as tmp:
         app = build_app(soak_config(args, Path(tmp)), load_plugins(strict=True))
         samples: list[tuple[float, float]] = []
@@ -96,9 +97,20 @@ def main() -> int:
                 samples.append((elapsed, rss_mib()))
                 next_sample += args.sample_every
 
-        app.start()
+        app.start()  # applies the config's timing settings (1 ns timer slack...)
+        settle_s: float | None = None
         try:
             app.loop.run(duration_s=args.duration, on_status=on_status, status_interval_s=0.5)
+            # The end checks judge recovery from the scheduled faults, not whether the
+            # VM stalled in the last tens of milliseconds: a host stall then leaves a
+            # device stale until recover_after good frames came (~40 ms for the IMU's
+            # 50 Hz stream). Cycle on, bounded, until every device is ok; a device that
+            # really does not recover stays not ok and fails the check.
+            settle_start = time.monotonic()
+            while (any(d.health_state is not Health.OK for d in app.system.devices)
+                   and time.monotonic() - settle_start < args.settle_s):
+                app.loop.run(cycles=10)
+            settle_s = time.monotonic() - settle_start
         except Exception:  # the point of a soak: report anything that escapes
             escaped.append(traceback.format_exc())
         finally:
@@ -144,6 +156,8 @@ def main() -> int:
           f"recoveries {silent['recoveries']} (silences scheduled: {expected_silences})")
     print(f"memory growth after warm-up: {growth:+.1f} MiB (bound {args.max_growth_mib:g})")
     print(f"exceptions: escaped {len(escaped)}, caught in dispatch {dispatch_errors}")
+    settled = "n/a" if settle_s is None else f"{settle_s * 1e3:.1f} ms"
+    print(f"settled at the end in {settled} (bound {args.settle_s:g} s)")
     for text in escaped:
         print(text, file=sys.stderr)
     for name, ok in checks.items():
@@ -151,7 +165,8 @@ def main() -> int:
     passed = all(checks.values())
     print(json.dumps({"benchmark": "soak", "duration_s": args.duration, "rss_mib": samples,
                       "rss_growth_mib": growth, "exceptions_escaped": len(escaped),
-                      "dispatch_errors": dispatch_errors, "loop": loop, "checks": checks,
+                      "dispatch_errors": dispatch_errors, "loop": loop, "settle_s": settle_s,
+                      "checks": checks,
                       "passed": passed}))
     return 0 if passed else 1
 
