@@ -141,6 +141,7 @@ class Device:
         self.query_listener: QueryListener | None = None
         self.rx = 0
         self.tx = 0
+        self.unsent = 0  # frames of this device's cycles that did not go out
         self.clamped = 0
         self.rejected = 0
         self.duplicates = 0
@@ -346,6 +347,14 @@ class Device:
         data, clamped = route.codec.encode(signals)
         self.clamped += clamped
         return route.frame(data)
+
+    def withdraw_frame(self) -> None:
+        """One of this cycle's frames was not sent after all (skipped past the
+        plan's deadline, superseded, refused by the bus): it does not count in
+        ``tx``, and no reply is owed for the cycle, so its absence is no miss."""
+        self.tx -= 1
+        self.unsent += 1
+        self.awaiting_reply = False
 
     def _expect_reply(self) -> None:
         stream = self.reply_stream

@@ -18,16 +18,21 @@ still unsent; they are counted, never sent late.
 
 from __future__ import annotations
 
+import bisect
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
 from canplug.bus import CanBus
 from canplug.clock import Clock
 
-__all__ = ["WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread"]
+__all__ = ["WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread", "UnsentListener"]
+
+UnsentListener = Callable[[Any], None]
+"""Told the owner (``WritePlan.owners``) of each frame that was not sent."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,12 +41,19 @@ class WritePlan:
 
     ``inter_frame_delay_ns`` spaces the frames; ``frame_timeout_ns`` bounds each
     send; frames not started by ``deadline_ns`` (if given) are skipped.
+    ``owners`` (optional, one per frame, ``None`` for none) says whom to tell
+    when a frame is not sent (see :attr:`FrameExecutor.on_unsent`).
     """
 
     frames: tuple[can.Message, ...]
     inter_frame_delay_ns: int = 0
     frame_timeout_ns: int = 1_000_000
     deadline_ns: int | None = None
+    owners: tuple[Any, ...] = ()
+
+    def owner(self, index: int) -> Any:
+        """The owner of frame ``index``, or ``None``."""
+        return self.owners[index] if index < len(self.owners) else None
 
     def offsets_ns(self) -> list[int]:
         """Planned send time of each frame relative to the plan's start."""
@@ -49,9 +61,12 @@ class WritePlan:
 
     @classmethod
     def of(cls, frames: Sequence[can.Message], *, inter_frame_delay_ns: int = 0,
-           frame_timeout_ns: int = 1_000_000, deadline_ns: int | None = None) -> WritePlan:
+           frame_timeout_ns: int = 1_000_000, deadline_ns: int | None = None,
+           owners: Sequence[Any] = ()) -> WritePlan:
         """Build a plan from any sequence of frames."""
-        return cls(tuple(frames), inter_frame_delay_ns, frame_timeout_ns, deadline_ns)
+        if owners and len(owners) != len(frames):
+            raise ValueError(f"WritePlan: expected one owner per frame ({len(frames)}), got {len(owners)}")
+        return cls(tuple(frames), inter_frame_delay_ns, frame_timeout_ns, deadline_ns, tuple(owners))
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,10 +85,17 @@ class ExecuteResult:
 
 
 class FrameExecutor:
-    """Sends write plans on one bus with deadline-based pacing."""
+    """Sends write plans on one bus with deadline-based pacing.
 
-    def __init__(self, bus: CanBus, clock: Clock) -> None:
+    ``on_unsent``, if set, is called with the owner of every frame that is
+    not sent: skipped past its plan's deadline, superseded by a newer plan,
+    cancelled, or refused by the bus. (The system uses it so that a device is
+    not owed a reply to a command that never left.)
+    """
+
+    def __init__(self, bus: CanBus, clock: Clock, *, on_unsent: UnsentListener | None = None) -> None:
         self.bus = bus
+        self.on_unsent = on_unsent
         self._clock = clock
         self.plans = 0
         self.frames_failed = 0
@@ -82,6 +104,7 @@ class FrameExecutor:
         self.plans_overlong = 0
         self._lock = threading.Lock()
         self._pending: tuple[can.Message, ...] = ()
+        self._pending_plan: WritePlan | None = None
         self._due: list[int] = []
         self._next = 0
         self._pending_timeout_s = 0.0
@@ -106,6 +129,8 @@ class FrameExecutor:
             if deadline is not None and (due > deadline or clock.now_ns() > deadline):
                 # never block the caller past the deadline only to skip the frame
                 skipped = len(frames) - index
+                for rest in range(index, len(frames)):
+                    self._unsent(plan, rest)
                 self._account(failed, skipped)
                 return ExecuteResult(sent, failed, skipped)
             if index and delay:
@@ -115,6 +140,7 @@ class FrameExecutor:
                 sent += 1
             else:
                 failed += 1
+                self._unsent(plan, index)
         self._account(failed, 0)
         return ExecuteResult(sent, failed, 0)
 
@@ -124,14 +150,17 @@ class FrameExecutor:
 
         Unsent frames of the previous plan are dropped and counted in
         ``frames_superseded``. A plan whose last frame would be due after its
-        deadline is counted in ``plans_overlong``; frames past the deadline are
-        skipped when their turn comes, never sent late. Frames released late
-        still keep the spacing: one goes out, the next is due a delay later.
+        deadline is counted in ``plans_overlong``, and the frames due after the
+        deadline are skipped at once (``frames_skipped``): they could never
+        go. Frames released late still keep the spacing (one goes out, the
+        next is due a delay later); one that would then start past the
+        deadline is skipped when its turn comes, never sent late.
         """
         with self._lock:
             now = self._clock.now_ns()
-            self.frames_superseded += len(self._pending) - self._next
+            self._drop_pending()
             self._pending = plan.frames
+            self._pending_plan = plan
             self._due = [now + offset for offset in plan.offsets_ns()]
             self._next = 0
             self._pending_timeout_s = plan.frame_timeout_ns / 1e9
@@ -140,6 +169,11 @@ class FrameExecutor:
             self.plans += 1
             if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
                 self.plans_overlong += 1
+                fits = bisect.bisect_right(self._due, plan.deadline_ns)
+                for index in range(fits, len(plan.frames)):
+                    self._unsent(plan, index)
+                self.frames_skipped += len(plan.frames) - fits
+                self._pending, self._due = plan.frames[:fits], self._due[:fits]
             result = self._release_locked(now)
             self._wakeup.notify_all()
             return result
@@ -147,10 +181,24 @@ class FrameExecutor:
     def cancel(self) -> int:
         """Drop the unsent frames of the scheduled plan (counted as superseded)."""
         with self._lock:
-            dropped = len(self._pending) - self._next
-            self.frames_superseded += dropped
+            dropped = self._drop_pending()
             self._pending, self._due, self._next = (), [], 0
+            self._pending_plan = None
             return dropped
+
+    def _drop_pending(self) -> int:
+        """Count the scheduled plan's unsent frames as superseded (lock held)."""
+        dropped = len(self._pending) - self._next
+        self.frames_superseded += dropped
+        if self._pending_plan is not None:
+            for index in range(self._next, len(self._pending)):
+                self._unsent(self._pending_plan, index)
+        return dropped
+
+    def _unsent(self, plan: WritePlan, index: int) -> None:
+        owner = plan.owner(index)
+        if owner is not None and self.on_unsent is not None:
+            self.on_unsent(owner)
 
     def next_due_ns(self) -> int | None:
         """When the next scheduled frame is due, or ``None`` if none is pending."""
@@ -168,9 +216,13 @@ class FrameExecutor:
         due = self._due
         while self._next < len(self._pending) and due[self._next] <= now:
             frame = self._pending[self._next]
+            index = self._next
             self._next += 1
+            plan = self._pending_plan
             if deadline is not None and now > deadline:
                 skipped += 1
+                if plan is not None:
+                    self._unsent(plan, index)
             else:
                 if self._next < len(due):
                     # late or not, the next frame keeps its distance from this one
@@ -179,6 +231,8 @@ class FrameExecutor:
                     sent += 1
                 else:
                     failed += 1
+                    if plan is not None:
+                        self._unsent(plan, index)
             now = self._clock.now_ns()
         self.frames_failed += failed
         self.frames_skipped += skipped

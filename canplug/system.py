@@ -216,7 +216,7 @@ class CanSystem:
                              backoff_initial_s=first, backoff_max_s=longest,
                              bitrate=bus_spec.bitrate, data_bitrate=bus_spec.data_bitrate)
                 self.buses[bus.name] = bus
-                self.executors[bus.name] = FrameExecutor(bus, self.clock)
+                self.executors[bus.name] = FrameExecutor(bus, self.clock, on_unsent=self._on_unsent)
         except Exception:
             for bus in self.buses.values():
                 bus.close()
@@ -317,19 +317,28 @@ class CanSystem:
         with self._tx_lock:
             return self._execute(self._lifecycle_frames(event))
 
-    def _plan(self, frames: list[can.Message], deadline_ns: int | None = None) -> WritePlan:
+    def _plan(self, frames: list[can.Message], deadline_ns: int | None = None,
+              owners: list[Device | None] | None = None) -> WritePlan:
         return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
-                            frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline_ns)
+                            frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline_ns,
+                            owners=owners or ())
+
+    def _on_unsent(self, device: Device) -> None:
+        """A device's command frame was not sent (skipped, superseded, refused)."""
+        with self.buses[device.bus].lock:  # the reply expectation is the receive path's too
+            device.withdraw_frame()
 
     def _execute(self, frames: dict[str, list[can.Message]], *, scheduled: bool = False,
-                 deadline_ns: int | None = None) -> ReturnType:
-        """Send each bus's frames as one plan on that bus's executor."""
+                 deadline_ns: int | None = None,
+                 owners: dict[str, list[Device | None]] | None = None) -> ReturnType:
+        """Send each bus's frames as one plan on that bus's executor; ``owners``
+        (per bus, one per frame) are the devices told of frames not sent."""
         ok = True
         for bus_name, bus_frames in frames.items():
             if not bus_frames:
                 continue
             executor = self.executors[bus_name]
-            plan = self._plan(bus_frames, deadline_ns)
+            plan = self._plan(bus_frames, deadline_ns, None if owners is None else owners.get(bus_name))
             # submit() sends only what is due now; its later frames are judged by release_tx()
             result = executor.submit(plan) if scheduled else executor.execute(plan)
             self.last_write = result
@@ -379,24 +388,34 @@ class CanSystem:
         self.cycle = cycle + 1
         with self._tx_lock:
             self.last_write_ns = self.clock.now_ns()
+            if self._scheduled_tx:
+                # What the last plan left unsent is superseded now, before this
+                # cycle's frames are built, so that a device whose command never
+                # left is not then judged to have missed its reply.
+                for executor in self.executors.values():
+                    executor.cancel()
             frames: dict[str, list[can.Message]] = {}
             if self.watchdog_tripped:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
                 frames = self._lifecycle_frames("activate")
-            self._add_cycle_frames(cycle, frames)
+            owners: dict[str, list[Device | None]] = {}
+            self._add_cycle_frames(cycle, frames, owners)
             frames = {name: out for name, out in frames.items() if out}
             if not frames:
                 return ReturnType.OK
             deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
-            result = self._execute(frames, scheduled=self._scheduled_tx, deadline_ns=deadline)
+            result = self._execute(frames, scheduled=self._scheduled_tx, deadline_ns=deadline,
+                                   owners=owners)
         if result is not ReturnType.OK:
             self.write_errors += 1
         return result
 
-    def _add_cycle_frames(self, cycle: int, frames: dict[str, list[can.Message]]) -> None:
+    def _add_cycle_frames(self, cycle: int, frames: dict[str, list[can.Message]],
+                          owners: dict[str, list[Device | None]]) -> None:
         """Append this cycle's device frames per bus: devices whose rate divider
-        says so (staggered), within each bus's per-cycle frame budget."""
+        says so (staggered), within each bus's per-cycle frame budget; and
+        their devices to ``owners``, frame by frame."""
         due: dict[str, list[Device]] = {}
         for device, divider, phase in self._schedule:
             if cycle % divider == phase or device in self._deferred:
@@ -404,10 +423,11 @@ class CanSystem:
         self._deferred.clear()
         for bus_name, devices in due.items():
             with self.buses[bus_name].lock:  # frames_for_cycle reads what receiving writes
-                self._add_bus_frames(bus_name, devices, frames)
+                self._add_bus_frames(bus_name, devices, frames, owners)
 
     def _add_bus_frames(self, bus_name: str, devices: list[Device],
-                        frames: dict[str, list[can.Message]]) -> None:
+                        frames: dict[str, list[can.Message]],
+                        owners: dict[str, list[Device | None]]) -> None:
         """The frames of one bus's due devices, within its frame budget (round robin)."""
         budget = self._frame_budget.get(bus_name)
         start = self._first_in_line.pop(bus_name, None)
@@ -415,6 +435,7 @@ class CanSystem:
             at = devices.index(start)
             devices = devices[at:] + devices[:at]
         out = frames.setdefault(bus_name, [])
+        tags = owners.setdefault(bus_name, [None] * len(out))  # lifecycle frames: nobody's
         for index, device in enumerate(devices):
             if budget is not None and len(out) >= budget:
                 # over the bus's per-cycle budget: these wait for the next cycle
@@ -422,7 +443,9 @@ class CanSystem:
                 self._first_in_line[bus_name] = device
                 self.frames_deferred[bus_name] += len(devices) - index
                 break
-            out.extend(device.frames_for_cycle())
+            device_frames = device.frames_for_cycle()
+            out.extend(device_frames)
+            tags.extend([device] * len(device_frames))
 
     def check_watchdog(self) -> bool:
         """Fire the command watchdog if ``write()`` has not been called for
@@ -517,6 +540,7 @@ class CanSystem:
                 "bus": device.bus,
                 "rx": device.rx,
                 "tx": device.tx,
+                "unsent": device.unsent,
                 "missed": device.missed,
                 **{k: v for k, v in device.counters().as_dict().items() if k != "missed"},
                 "on_stale": device.on_stale,

@@ -207,3 +207,34 @@ def test_empty_plan_is_ok(make_executor: Any, clock: FakeClock) -> None:
     assert result == ExecuteResult(0, 0, 0)
     assert result.ok
     assert clock.waits == []
+
+
+def test_owners_of_frames_not_sent_are_told(make_executor: Any, clock: FakeClock) -> None:
+    # frame 1 is refused by the bus, frames 3 and 4 fall past the deadline
+    raw, executor = make_executor(fail=frozenset({1}))
+    told: list[str] = []
+    executor.on_unsent = told.append
+    start = clock.now_ns()
+    plan = WritePlan.of(_frames(5), inter_frame_delay_ns=100_000, deadline_ns=start + 250_000,
+                        frame_timeout_ns=0, owners=["a", "b", None, "d", "e"])  # no retry
+    result = executor.execute(plan)
+    assert (result.sent, result.failed, result.skipped) == (2, 1, 2)
+    assert told == ["b", "d", "e"]
+
+
+def test_owners_of_superseded_and_cancelled_frames_are_told(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    told: list[str] = []
+    executor.on_unsent = told.append
+    executor.submit(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000, owners=["a", "b", "c"]))
+    assert told == []  # "a" went out at once
+    executor.submit(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000, owners=["x", "y"]))
+    assert told == ["b", "c"]
+    assert executor.cancel() == 1
+    assert told == ["b", "c", "y"]
+    assert [byte for _, byte in raw.sent] == [0, 0]
+
+
+def test_a_plan_needs_one_owner_per_frame() -> None:
+    with pytest.raises(ValueError, match="one owner per frame"):
+        WritePlan.of(_frames(2), owners=["a"])

@@ -62,10 +62,22 @@ def test_overlong_plan_is_reported_and_late_frames_skipped(executor: FrameExecut
     deadline = clock.now_ns() + 250_000
     executor.submit(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000, deadline_ns=deadline))
     assert executor.plans_overlong == 1
+    # frame 3, due at 300 µs, after the 250 µs deadline, could never go: skipped at once
+    assert executor.frames_skipped == 1
     for _ in range(2):
         clock.advance(100e-6)
         assert executor.release_due().sent == 1
-    clock.advance(100e-6)  # frame 3 is due at 300 µs, after the 250 µs deadline
+    assert executor.next_due_ns() is None
+
+
+def test_a_frame_pushed_past_the_deadline_by_a_late_release_is_skipped(
+        executor: FrameExecutor, clock: FakeClock) -> None:
+    deadline = clock.now_ns() + 250_000
+    executor.submit(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000, deadline_ns=deadline))
+    assert executor.plans_overlong == 0  # on time, it fits: 0, 100, 200 µs
+    clock.advance(180e-6)  # released 80 µs late: frame 2 is now due at 280 µs
+    assert executor.release_due().sent == 1
+    clock.advance(100e-6)
     result = executor.release_due()
     assert (result.sent, result.skipped) == (0, 1)
     assert executor.frames_skipped == 1
@@ -177,5 +189,25 @@ def test_per_cycle_frame_budget_defers_devices_fairly(registry: Registry, channe
         assert _ids_per_write(system, listener_bus, 3) == [[1, 2, 3], [4, 1, 2], [3, 4, 1]]
         assert system.frames_deferred["can0"] == 3
         assert system.snapshot()["buses"]["can0"]["deferred"] == 3
+    finally:
+        system.shutdown()
+
+
+def test_a_device_whose_command_was_skipped_owes_no_reply(
+    registry: Registry, channel: str, clock: FakeClock, listener_bus: can.BusABC
+) -> None:
+    # 4 devices 400 µs apart in a 1 ms period: m4's frame (at 1200 µs) never fits
+    # and is skipped every cycle. Nobody answers, so m1..m3 miss their replies;
+    # m4, whose command never left, is not counted as sending or missing.
+    system = _system(registry, channel, clock, "tx: {mode: scheduled, inter_frame_delay_us: 400}\n")
+    try:
+        for i in range(1, 5):
+            system.set_command(f"j{i}/position", 0.0)
+        ControlLoop(system, 1000).run(cycles=5)
+        devices = system.snapshot()["devices"]
+        for name in ("m1", "m2", "m3"):
+            assert (devices[name]["tx"], devices[name]["unsent"], devices[name]["missed"]) == (5, 0, 4), name
+        assert (devices["m4"]["tx"], devices["m4"]["unsent"], devices["m4"]["missed"]) == (0, 5, 0)
+        assert system.executors["can0"].frames_skipped == 5
     finally:
         system.shutdown()
