@@ -20,6 +20,8 @@ Part 2, the control loop: 8 devices, 100 µs inter-frame gap, 1 kHz loop, for
 ``scheduled`` (frames released in the loop's idle time) vs ``blocking`` with
 the sleep-per-gap executor inside ``write()``. The same loop with no gap is
 the reference: the loop's CPU minus the reference's is what pacing costs.
+The loop's clocks are made from ``timing`` as ``canplug run`` makes them (its
+wait for the next cycle covers 99 % of sleeps, the paced frames' waits 90 %).
 
 A shared VM's noise moves from second to second, so every figure is the
 median of ``--repeat`` runs, the variants interleaved within each repeat.
@@ -133,7 +135,8 @@ def median_row(runs: list[dict[str, float]]) -> dict[str, float]:
     return {key: statistics.median(run[key] for run in runs) for key in runs[0]}
 
 
-def loop_run(seconds: float, scheduled: bool, clock: MonotonicClock, gap_us: int = 100) -> dict[str, float]:
+def loop_run(seconds: float, scheduled: bool, timing: TimingSpec, gap_us: int = 100) -> dict[str, float]:
+    """The 8-device loop, its clocks made from ``timing`` as ``canplug run`` makes them."""
     registry = load_plugins(strict=True)
     devices = "\n".join(f"  - {{name: m{i}, type: cubemars_ak80_9, node_id: {i}}}" for i in range(1, 9))
     mode = "scheduled" if scheduled else "blocking"
@@ -141,7 +144,8 @@ def loop_run(seconds: float, scheduled: bool, clock: MonotonicClock, gap_us: int
             f"loop: {{rate_hz: 1000}}\n"
             f"tx: {{mode: {mode}, inter_frame_delay_us: {gap_us}}}\n"
             f"devices:\n{devices}\n")
-    system = CanSystem(load_config_text(text), registry.device_types, clock=clock)
+    spec = load_config_text(text).model_copy(update={"timing": timing})
+    system = CanSystem(spec, registry.device_types)
     system.configure()
     if not scheduled:
         system.executors["can0"] = SleepingExecutor(system.buses["can0"])  # type: ignore[assignment]
@@ -258,7 +262,7 @@ def main() -> None:
     for _ in range(args.repeat):
         for name, variant, scheduled, gap_us in loop_variants:
             with variant:
-                loop_runs[name].append(loop_run(args.seconds, scheduled, variant.make_clock(), gap_us))
+                loop_runs[name].append(loop_run(args.seconds, scheduled, variant.timing, gap_us))
     loop_rows = {name: median_row(values) for name, values in loop_runs.items()}
     reference = loop_rows["reference: no gap"]
     for name, row in loop_rows.items():

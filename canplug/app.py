@@ -75,9 +75,9 @@ class App:
     def snapshot(self) -> dict[str, Any]:
         """Loop statistics plus the system snapshot, JSON-ready."""
         snapshot = {"loop": self.loop.stats(), **self.system.snapshot()}
-        clock = self.system.clock
         snapshot["timing"] = {
-            "spin_threshold_us": clock.spin.value_ns / 1e3 if isinstance(clock, MonotonicClock) else None,
+            "spin_threshold_us": _spin_us(self.system.clock),
+            "cycle_spin_threshold_us": _spin_us(self.loop.clock),
             **self.realtime.as_dict(),
         }
         for name, queries in self.queries.snapshot().items():
@@ -91,6 +91,11 @@ class App:
                 bus["load_percent_measured"] = measured
                 bus["load_percent_budget"] = budget.load_percent_nominal
         return snapshot
+
+
+def _spin_us(clock: Clock) -> float | None:
+    """A real clock's current spin threshold, in µs."""
+    return clock.spin.value_ns / 1e3 if isinstance(clock, MonotonicClock) else None
 
 
 def build_app(

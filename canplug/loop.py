@@ -34,6 +34,10 @@ class ControlLoop:
     ``idle`` (optional) runs after each write, before the wait: the place for
     work that must not delay the control path, such as pumping an inline
     simulator. Period statistics cover the last ``window`` cycles.
+
+    It waits for the next cycle on ``system.cycle_clock`` and between paced
+    frames on ``system.clock`` (see ``timing`` in the configuration), or on
+    ``clock`` for both when given.
     """
 
     def __init__(
@@ -52,7 +56,9 @@ class ControlLoop:
         self.rate_hz = rate_hz
         self.period_ns = round(1e9 / rate_hz)
         self.controller = controller
-        self.clock = clock if clock is not None else system.clock
+        # the cycle wait and the paced-frame waits trade precision for CPU differently
+        self.clock = clock if clock is not None else system.cycle_clock
+        self.tx_clock = clock if clock is not None else system.clock
         self.idle = idle
         self.cycles = 0
         self.overruns = 0
@@ -84,6 +90,7 @@ class ControlLoop:
     ) -> None:
         """Run until ``duration_s`` has passed, ``cycles`` have run, or :meth:`stop`."""
         clock = self.clock
+        tx_clock = self.tx_clock
         system = self.system
         controller = self.controller
         idle = self.idle
@@ -129,7 +136,7 @@ class ControlLoop:
             # doing everything in turn (no second thread spinning on the GIL).
             next_tx = system.next_tx_due_ns()
             while next_tx is not None and next_tx < due:
-                clock.sleep_until(next_tx)
+                tx_clock.sleep_until(next_tx)
                 system.release_tx()
                 if idle is not None:
                     idle()

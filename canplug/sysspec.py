@@ -170,7 +170,9 @@ class TimingSpec(_Strict):
 
     Waits sleep until a spin threshold before their deadline, then spin. The
     threshold adapts to the sleep lateness observed (``spin_quantile`` of it,
-    at most ``spin_max_us``) unless ``spin_us`` fixes it. The rest are Linux
+    at most ``spin_max_us``) unless ``spin_us`` fixes it; the waits between
+    paced frames use these, the control loop's wait for its next cycle the
+    ``cycle_`` pair (and ``spin_us`` too, when set). The rest are Linux
     real-time settings, held while the engine runs and undone after; one that
     the OS refuses is reported (a warning, and ``timing`` in the snapshot),
     never fatal.
@@ -184,6 +186,12 @@ class TimingSpec(_Strict):
     spin_max_us: float = Field(default=200.0, gt=0, le=10_000)
     """Ceiling of the adaptive threshold, so a machine's rare long stalls do not
     make every wait spin."""
+    cycle_spin_quantile: float = Field(default=0.99, gt=0, le=1)
+    """The same for the control loop's wait until its next cycle, the wait its
+    period precision depends on: a wake-up late by more than the cycle's idle
+    time is an overrun, so by default it covers 99 % of sleeps."""
+    cycle_spin_max_us: float = Field(default=1000.0, gt=0, le=10_000)
+    """Ceiling of the cycle wait's adaptive threshold."""
     timer_slack_ns: int | None = Field(default=1, ge=1)
     """Process timer slack (``prctl(PR_SET_TIMERSLACK)``, unprivileged); ``None``
     keeps the OS default (50 µs)."""

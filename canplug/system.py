@@ -66,9 +66,14 @@ class _WireUse:
     share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
 
 
-def clock_for(timing: TimingSpec) -> MonotonicClock:
-    """The real clock with ``timing``'s spin threshold settings."""
+def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
+    """The real clock with ``timing``'s spin threshold settings: those of the
+    waits between paced frames, or with ``cycle`` those of the control loop's
+    wait for its next cycle."""
     fixed = None if timing.spin_us is None else round(timing.spin_us * 1000)
+    if cycle:
+        return MonotonicClock(fixed, spin_quantile=timing.cycle_spin_quantile,
+                              spin_ceiling_ns=round(timing.cycle_spin_max_us * 1000))
     return MonotonicClock(fixed, spin_quantile=timing.spin_quantile,
                           spin_ceiling_ns=round(timing.spin_max_us * 1000))
 
@@ -92,6 +97,8 @@ class CanSystem:
     ) -> None:
         self.spec = spec
         self.clock: Clock = clock if clock is not None else clock_for(spec.timing)
+        self.cycle_clock: Clock = clock if clock is not None else clock_for(spec.timing, cycle=True)
+        """The clock of a control loop's wait for its next cycle (same time base)."""
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
         self.devices: list[Device] = []

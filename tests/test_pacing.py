@@ -211,3 +211,37 @@ def test_a_device_whose_command_was_skipped_owes_no_reply(
         assert system.executors["can0"].frames_skipped == 5
     finally:
         system.shutdown()
+
+
+class _CycleWaits:
+    """A clock reading the same fake time, recording the waits made on it."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.clock = clock
+        self.waits: list[int] = []
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        self.waits.append(deadline_ns)
+        self.clock.sleep_until(deadline_ns)
+
+
+def test_the_loop_waits_for_cycles_and_for_paced_frames_on_their_own_clocks(
+    registry: Registry, channel: str, clock: FakeClock
+) -> None:
+    system = _system(registry, channel, clock, "tx: {mode: scheduled, inter_frame_delay_us: 100}\n")
+    try:
+        cycle_clock = _CycleWaits(clock)
+        system.cycle_clock = cycle_clock
+        for i in range(1, 5):
+            system.set_command(f"j{i}/position", 0.0)
+        start = clock.now_ns()
+        clock.waits.clear()
+        ControlLoop(system, 1000).run(cycles=2)
+        assert cycle_clock.waits == [start + 1_000_000, start + 2_000_000]
+        paced = [w - start for w in clock.waits if w not in cycle_clock.waits]
+        assert paced == [100_000, 200_000, 300_000, 1_100_000, 1_200_000, 1_300_000]
+    finally:
+        system.shutdown()

@@ -50,11 +50,16 @@ def test_timing_section_reaches_the_clock() -> None:
     assert clock.spin.value_ns == 80_000
     fixed = clock_for(TimingSpec(spin_us=12.5))
     assert fixed.spin.fixed and fixed.spin.value_ns == 12_500
+    cycle = clock_for(TimingSpec(cycle_spin_quantile=0.5, cycle_spin_max_us=300), cycle=True)
+    for _ in range(256):
+        cycle.spin.observe(1_000_000)
+    assert cycle.spin.value_ns == 300_000
 
 
 def test_defaults_bound_the_spin() -> None:
     spec = TimingSpec()
     assert (spec.spin_quantile, spec.spin_max_us, spec.timer_slack_ns) == (0.9, 200.0, 1)
+    assert (spec.cycle_spin_quantile, spec.cycle_spin_max_us) == (0.99, 1000.0)
     assert spec.cpu_latency_us is None and spec.priority is None and not spec.lock_memory
     default = MonotonicClock()
     for _ in range(256):
@@ -152,7 +157,7 @@ def test_the_app_applies_timing_at_start_and_reports_it(tmp_path: Path, registry
     try:
         app.loop.run(cycles=20)
         timing = app.snapshot()["timing"]
-        assert timing["spin_threshold_us"] == 40.0
+        assert timing["spin_threshold_us"] == timing["cycle_spin_threshold_us"] == 40.0
         assert timing["applied"]["cpu_latency_us"] is None
         assert timing["warnings"] == warnings
         assert len(warnings) == 1 and str(missing) in warnings[0]
