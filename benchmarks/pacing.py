@@ -172,7 +172,7 @@ class Variant:
         self.make_clock = make_clock
         self.baseline = baseline
         self.timing = timing if timing is not None else TimingSpec()
-        self.unavailable: str | None = None
+        self.refused: list[str] = []
 
     def __enter__(self) -> Variant:
         if self.baseline:
@@ -181,8 +181,7 @@ class Variant:
         else:
             self._settings = RealtimeSettings(self.timing)
             warnings = self._settings.apply()
-            if warnings:
-                self.unavailable = warnings[0]
+            self.refused = warnings
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -223,12 +222,15 @@ def main() -> None:
           "baseline 50 µs (default), the others 1 ns"
           + ("" if args.priority is None else f"; canplug under SCHED_FIFO {args.priority}"))
     print("device side: none (frames go to an unanswered virtual bus, host-side figures only)")
-    with variants[2] as qos:
-        pass
-    if qos.unavailable:
-        print(f"canplug+qos: skipped: {qos.unavailable}")
-        variants.remove(qos)
-    else:
+    for variant in list(variants[1:]):  # what the OS refuses, said once, before any figure
+        with variant:
+            pass
+        for warning in variant.refused:
+            print(f"{variant.name}: {warning}")
+        if variant is variants[2] and any(w.startswith("timing.cpu_latency_us") for w in variant.refused):
+            print("canplug+qos: skipped (the PM QoS request was refused)")
+            variants.remove(variant)
+    if len(variants) == 4:
         print("canplug+qos: canplug holding a PM QoS CPU latency request of 0 (timing.cpu_latency_us: 0)")
     stalls = median_row([machine_stalls(1.0 / args.repeat) for _ in range(args.repeat)])
     summary["machine"] = stalls

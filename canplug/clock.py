@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import sys
 import time
 from collections import deque
@@ -20,19 +21,31 @@ _PR_SET_TIMERSLACK = 29
 
 
 def reduce_timer_slack(slack_ns: int = 1) -> bool:
-    """Set this process's timer slack (Linux ``prctl(PR_SET_TIMERSLACK)``,
-    unprivileged), so sleeps wake closer to their deadline (the default slack
-    is 50 µs). Returns whether it took effect; elsewhere it does nothing."""
+    """Set the calling thread's timer slack (Linux ``prctl(PR_SET_TIMERSLACK)``,
+    unprivileged; threads it starts later inherit it), so sleeps wake closer
+    to their deadline (the default slack is 50 µs; 0 restores the default).
+    Returns whether it took effect; elsewhere it does nothing."""
     if not sys.platform.startswith("linux"):
         return False
-    libc_name = ctypes.util.find_library("c")
-    if libc_name is None:
+    libc = _libc()
+    if libc is None:
         return False
     try:
-        libc = ctypes.CDLL(libc_name, use_errno=True)
         return int(libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0)) == 0
-    except (OSError, AttributeError):
+    except AttributeError:
         return False
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    # looked up once: find_library may start a subprocess
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        return ctypes.CDLL(name, use_errno=True)
+    except OSError:
+        return None
 
 # Where the adaptive spin threshold starts: at its floor, so that the first
 # waits sleep and the threshold learns this machine's sleep lateness from them.

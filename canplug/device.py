@@ -152,6 +152,9 @@ class Device:
         self.fault: str | None = None
         self.awaiting_reply = False
         self._disabled = False
+        # this cycle's command and enable frames, to know which one did not go out
+        self._cycle_command: can.Message | None = None
+        self._cycle_enable: tuple[can.Message, ...] = ()
         self._command_signals = {n: s.signal for n, s in self.command_specs.items()}
         self._fault_interface = type_spec.fault_interface
         self._fault_codes = type_spec.fault_codes
@@ -308,6 +311,7 @@ class Device:
         applied to the health judged by the last ``read()``."""
         if self.command_route is None:
             return []
+        self._cycle_command, self._cycle_enable = None, ()
         degraded = self.health_state is not Health.OK
         if degraded and self.on_stale == "disable":
             self._disabled = True
@@ -317,6 +321,7 @@ class Device:
             if self._disabled:  # recovered: enable again before commanding
                 self._disabled = False
                 frames = self.lifecycle_messages("activate")
+                self._cycle_enable = tuple(frames)
             if degraded and self.on_stale == "zero":
                 msg = self.encode({**self.commands, **self.zero_command})
             else:
@@ -324,6 +329,7 @@ class Device:
                 self.last_command = None if msg is None else dict(self.commands)
             if msg is not None:
                 frames.append(msg)
+                self._cycle_command = msg
         if frames:
             self._expect_reply()
             self.tx += len(frames)
@@ -348,13 +354,18 @@ class Device:
         self.clamped += clamped
         return route.frame(data)
 
-    def withdraw_frame(self) -> None:
-        """One of this cycle's frames was not sent after all (skipped past the
-        plan's deadline, superseded, refused by the bus): it does not count in
-        ``tx``, and no reply is owed for the cycle, so its absence is no miss."""
+    def withdraw_frame(self, frame: can.Message) -> None:
+        """``frame``, one of this device's cycle frames, was not sent after all
+        (skipped past the plan's deadline, superseded, refused by the bus): it
+        does not count in ``tx``. If it was the command, no reply is owed, so
+        its absence is no miss; if it was an enable frame sent on recovery
+        from ``on_stale: disable``, the next cycle sends it again."""
         self.tx -= 1
         self.unsent += 1
-        self.awaiting_reply = False
+        if frame is self._cycle_command:
+            self.awaiting_reply = False
+        elif any(frame is f for f in self._cycle_enable):
+            self._disabled = True
 
     def _expect_reply(self) -> None:
         stream = self.reply_stream

@@ -31,8 +31,8 @@ from canplug.clock import Clock
 
 __all__ = ["WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread", "UnsentListener"]
 
-UnsentListener = Callable[[Any], None]
-"""Told the owner (``WritePlan.owners``) of each frame that was not sent."""
+UnsentListener = Callable[[Any, can.Message], None]
+"""Told the owner (``WritePlan.owners``) and the frame, for each frame not sent."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,10 +87,14 @@ class ExecuteResult:
 class FrameExecutor:
     """Sends write plans on one bus with deadline-based pacing.
 
-    ``on_unsent``, if set, is called with the owner of every frame that is
-    not sent: skipped past its plan's deadline, superseded by a newer plan,
-    cancelled, or refused by the bus. (The system uses it so that a device is
-    not owed a reply to a command that never left.)
+    The spacing holds across plans too: the first frame of a plan waits until
+    one delay after the previous plan's last frame began to send.
+
+    ``on_unsent``, if set, is called with the owner and the frame of every
+    frame that is not sent: skipped past its plan's deadline, superseded by a
+    newer plan, cancelled, or refused by the bus. (The system uses it so that
+    a device is not owed a reply to a command that never left.) It is called
+    after the executor's lock is released, from the thread that found out.
     """
 
     def __init__(self, bus: CanBus, clock: Clock, *, on_unsent: UnsentListener | None = None) -> None:
@@ -110,39 +114,59 @@ class FrameExecutor:
         self._pending_timeout_s = 0.0
         self._pending_deadline: int | None = None
         self._pending_delay = 0
+        self._last_send_ns: int | None = None
+        self._told: list[tuple[Any, can.Message]] = []
         self._wakeup = threading.Condition(self._lock)
+
+    def _first_due(self, now: int, delay: int) -> int:
+        """When a new plan's first frame may go: now, or one delay after the
+        previous frame began to send."""
+        last = self._last_send_ns
+        return now if last is None or not delay else max(now, last + delay)
 
     def execute(self, plan: WritePlan) -> ExecuteResult:
         """Send ``plan``'s frames in order, frame ``i`` no earlier than
         ``start + i * inter_frame_delay`` nor than one delay after frame
-        ``i - 1`` began to send."""
+        ``i - 1`` began to send; none starts after the plan's deadline."""
         clock = self._clock
         send = self.bus.send
         timeout_s = plan.frame_timeout_ns / 1e9
         delay = plan.inter_frame_delay_ns
         deadline = plan.deadline_ns
-        start = ready = clock.now_ns()
+        with self._lock:
+            start = self._first_due(clock.now_ns(), delay)
+        ready = start
         sent = failed = 0
         frames = plan.frames
-        for index, frame in enumerate(frames):
-            due = max(start + index * delay, ready + delay) if index else start
-            if deadline is not None and (due > deadline or clock.now_ns() > deadline):
-                # never block the caller past the deadline only to skip the frame
-                skipped = len(frames) - index
-                for rest in range(index, len(frames)):
-                    self._unsent(plan, rest)
-                self._account(failed, skipped)
-                return ExecuteResult(sent, failed, skipped)
-            if index and delay:
-                clock.sleep_until(due)
+        try:
+            for index, frame in enumerate(frames):
+                due = max(start + index * delay, ready + delay) if index else start
+                if deadline is not None and (due > deadline or clock.now_ns() > deadline):
+                    # never block the caller past the deadline only to skip the frame
+                    return self._skip_rest(plan, index, sent, failed)
+                if clock.now_ns() < due:
+                    clock.sleep_until(due)
                 ready = clock.now_ns()
-            if send(frame, timeout_s):
-                sent += 1
-            else:
-                failed += 1
-                self._unsent(plan, index)
-        self._account(failed, 0)
-        return ExecuteResult(sent, failed, 0)
+                if deadline is not None and ready > deadline:  # the wait woke too late
+                    return self._skip_rest(plan, index, sent, failed)
+                with self._lock:
+                    self._last_send_ns = ready
+                if send(frame, timeout_s):
+                    sent += 1
+                else:
+                    failed += 1
+                    self._tell(plan, index)
+            self._account(failed, 0)
+            return ExecuteResult(sent, failed, 0)
+        finally:
+            self._flush()
+
+    def _skip_rest(self, plan: WritePlan, index: int, sent: int, failed: int) -> ExecuteResult:
+        skipped = len(plan.frames) - index
+        for rest in range(index, len(plan.frames)):
+            self._tell(plan, rest)
+        self._account(failed, skipped)
+        return ExecuteResult(sent, failed, skipped)
 
     # ---- scheduled mode ------------------------------------------------
     def submit(self, plan: WritePlan) -> ExecuteResult:
@@ -151,40 +175,49 @@ class FrameExecutor:
         Unsent frames of the previous plan are dropped and counted in
         ``frames_superseded``. A plan whose last frame would be due after its
         deadline is counted in ``plans_overlong``, and the frames due after the
-        deadline are skipped at once (``frames_skipped``): they could never
-        go. Frames released late still keep the spacing (one goes out, the
-        next is due a delay later); one that would then start past the
-        deadline is skipped when its turn comes, never sent late.
+        deadline are skipped at once (``frames_skipped``, and in the result):
+        they could never go. Frames released late still keep the spacing (one
+        goes out, the next is due a delay later); one that would then start
+        past the deadline is skipped when its turn comes, never sent late.
         """
-        with self._lock:
-            now = self._clock.now_ns()
-            self._drop_pending()
-            self._pending = plan.frames
-            self._pending_plan = plan
-            self._due = [now + offset for offset in plan.offsets_ns()]
-            self._next = 0
-            self._pending_timeout_s = plan.frame_timeout_ns / 1e9
-            self._pending_deadline = plan.deadline_ns
-            self._pending_delay = plan.inter_frame_delay_ns
-            self.plans += 1
-            if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
-                self.plans_overlong += 1
-                fits = bisect.bisect_right(self._due, plan.deadline_ns)
-                for index in range(fits, len(plan.frames)):
-                    self._unsent(plan, index)
-                self.frames_skipped += len(plan.frames) - fits
-                self._pending, self._due = plan.frames[:fits], self._due[:fits]
-            result = self._release_locked(now)
-            self._wakeup.notify_all()
-            return result
+        try:
+            with self._lock:
+                self._drop_pending()
+                now = self._clock.now_ns()
+                first = self._first_due(now, plan.inter_frame_delay_ns)
+                self._pending = plan.frames
+                self._pending_plan = plan
+                self._due = [first + offset for offset in plan.offsets_ns()]
+                self._next = 0
+                self._pending_timeout_s = plan.frame_timeout_ns / 1e9
+                self._pending_deadline = plan.deadline_ns
+                self._pending_delay = plan.inter_frame_delay_ns
+                self.plans += 1
+                skipped = 0
+                if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
+                    self.plans_overlong += 1
+                    fits = bisect.bisect_right(self._due, plan.deadline_ns)
+                    for index in range(fits, len(plan.frames)):
+                        self._tell(plan, index)
+                    skipped = len(plan.frames) - fits
+                    self.frames_skipped += skipped
+                    self._pending, self._due = plan.frames[:fits], self._due[:fits]
+                result = self._release_locked(now)
+                self._wakeup.notify_all()
+            return ExecuteResult(result.sent, result.failed, result.skipped + skipped)
+        finally:
+            self._flush()
 
     def cancel(self) -> int:
         """Drop the unsent frames of the scheduled plan (counted as superseded)."""
-        with self._lock:
-            dropped = self._drop_pending()
-            self._pending, self._due, self._next = (), [], 0
-            self._pending_plan = None
-            return dropped
+        try:
+            with self._lock:
+                dropped = self._drop_pending()
+                self._pending, self._due, self._next = (), [], 0
+                self._pending_plan = None
+                return dropped
+        finally:
+            self._flush()
 
     def _drop_pending(self) -> int:
         """Count the scheduled plan's unsent frames as superseded (lock held)."""
@@ -192,13 +225,24 @@ class FrameExecutor:
         self.frames_superseded += dropped
         if self._pending_plan is not None:
             for index in range(self._next, len(self._pending)):
-                self._unsent(self._pending_plan, index)
+                self._tell(self._pending_plan, index)
         return dropped
 
-    def _unsent(self, plan: WritePlan, index: int) -> None:
+    def _tell(self, plan: WritePlan, index: int) -> None:
+        """Note that frame ``index`` of ``plan`` was not sent (told in :meth:`_flush`)."""
         owner = plan.owner(index)
         if owner is not None and self.on_unsent is not None:
-            self.on_unsent(owner)
+            self._told.append((owner, plan.frames[index]))
+
+    def _flush(self) -> None:
+        """Tell the owners of unsent frames, outside the lock (their handlers
+        take the bus's lock, which a receive thread may hold a while)."""
+        if not self._told or self.on_unsent is None:
+            return
+        with self._lock:
+            told, self._told = self._told, []
+        for owner, frame in told:
+            self.on_unsent(owner, frame)
 
     def next_due_ns(self) -> int | None:
         """When the next scheduled frame is due, or ``None`` if none is pending."""
@@ -207,8 +251,11 @@ class FrameExecutor:
 
     def release_due(self) -> ExecuteResult:
         """Send every scheduled frame whose time has come."""
-        with self._lock:
-            return self._release_locked(self._clock.now_ns())
+        try:
+            with self._lock:
+                return self._release_locked(self._clock.now_ns())
+        finally:
+            self._flush()
 
     def _release_locked(self, now: int) -> ExecuteResult:
         sent = failed = skipped = 0
@@ -222,17 +269,18 @@ class FrameExecutor:
             if deadline is not None and now > deadline:
                 skipped += 1
                 if plan is not None:
-                    self._unsent(plan, index)
+                    self._tell(plan, index)
             else:
                 if self._next < len(due):
                     # late or not, the next frame keeps its distance from this one
                     due[self._next] = max(due[self._next], now + self._pending_delay)
+                self._last_send_ns = now
                 if self.bus.send(frame, self._pending_timeout_s):
                     sent += 1
                 else:
                     failed += 1
                     if plan is not None:
-                        self._unsent(plan, index)
+                        self._tell(plan, index)
             now = self._clock.now_ns()
         self.frames_failed += failed
         self.frames_skipped += skipped
@@ -250,9 +298,10 @@ class FrameExecutor:
                 self._wakeup.wait(timeout_s)
 
     def _account(self, failed: int, skipped: int) -> None:
-        self.plans += 1
-        self.frames_failed += failed
-        self.frames_skipped += skipped
+        with self._lock:
+            self.plans += 1
+            self.frames_failed += failed
+            self.frames_skipped += skipped
 
 
 class ScheduledTxThread:

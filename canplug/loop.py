@@ -117,7 +117,8 @@ class ControlLoop:
                 self.read_errors += 1
             if controller is not None:
                 controller(t, period_s)
-            if system.write(t, period_s) is not ReturnType.OK:
+            # paced frames must start before the next cycle, which supersedes them
+            if system.write(t, period_s, deadline_ns=due + period - 1) is not ReturnType.OK:
                 self.write_errors += 1
             if idle is not None:
                 idle()

@@ -40,8 +40,9 @@ class QueryCounters:
     whose every attempt timed out; ``late``: answers after their timeout (or
     never asked for); ``send_errors``: requests the TX path refused (tried
     again at the next service); ``skipped``: rounds of a periodic query never
-    asked because, when they fell due, the device's in-flight limit was taken
-    (another query retrying, say) until the next round was due too.
+    asked because the next round fell due before this one could go: the
+    device's in-flight limit was taken (another query retrying, say), the TX
+    path refused the request (the bus down), or nobody serviced the scheduler.
     """
 
     sent: int = 0

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 import struct
 import sys
+import threading
 from typing import Any
 
 from canplug.clock import reduce_timer_slack
@@ -37,7 +39,10 @@ _MCL_FUTURE = 2
 _DEFAULT_TIMER_SLACK_NS = 0  # prctl: 0 restores the thread's default slack
 
 
+@functools.cache
 def _libc() -> ctypes.CDLL | None:
+    # looked up once: find_library may run a subprocess, which must not happen
+    # (nor inherit a real-time policy) in the middle of a run
     name = ctypes.util.find_library("c")
     return ctypes.CDLL(name, use_errno=True) if name is not None else None
 
@@ -46,10 +51,14 @@ class RealtimeSettings:
     """Applies a :class:`TimingSpec`'s OS settings to this process and thread,
     and restores the previous state on :meth:`release`.
 
-    Use as a context manager around the loop, from the thread that runs it
-    (the scheduling policy is per thread; threads started afterwards inherit
-    it). ``applied`` maps each requested setting to what took effect;
-    ``warnings`` says what the OS refused and how to allow it.
+    Use as a context manager around the loop, from the thread that runs it:
+    the scheduling policy and the timer slack are per thread. Threads started
+    afterwards inherit the timer slack but not ``SCHED_FIFO``
+    (``SCHED_RESET_ON_FORK``). ``applied`` maps each requested setting to what
+    took effect; ``warnings`` says what the OS refused and how to allow it.
+    :meth:`apply` a second time does nothing; :meth:`release` restores the
+    policy of the thread that applied it, and should be called from that
+    thread for the timer slack to be restored too.
     """
 
     def __init__(self, spec: TimingSpec, *, latency_device: str = CPU_LATENCY_DEVICE) -> None:
@@ -58,9 +67,10 @@ class RealtimeSettings:
         self.applied: dict[str, Any] = {}
         self.warnings: list[str] = []
         self._latency_fd: int | None = None
-        self._previous_policy: tuple[int, int] | None = None
+        self._previous_policy: tuple[int, int, int] | None = None  # thread id, policy, priority
         self._slack_set = False
         self._locked = False
+        self._applied = False
 
     def __enter__(self) -> RealtimeSettings:
         self.apply()
@@ -71,6 +81,9 @@ class RealtimeSettings:
 
     def apply(self) -> list[str]:
         """Apply every requested setting; return the warnings for those refused."""
+        if self._applied:
+            return list(self.warnings)
+        self._applied = True
         spec = self.spec
         if spec.timer_slack_ns is not None:
             self._slack_set = reduce_timer_slack(spec.timer_slack_ns)
@@ -86,14 +99,15 @@ class RealtimeSettings:
 
     def release(self) -> None:
         """Undo what :meth:`apply` did (idempotent)."""
+        self._applied = False
         if self._latency_fd is not None:
             os.close(self._latency_fd)  # closing the file withdraws the request
             self._latency_fd = None
         if self._previous_policy is not None:
-            policy, priority = self._previous_policy
+            thread, policy, priority = self._previous_policy
             self._previous_policy = None
             try:
-                os.sched_setscheduler(0, policy, os.sched_param(priority))
+                os.sched_setscheduler(thread, policy, os.sched_param(priority))
             except OSError:
                 pass  # dropping back to a normal policy needs no privilege; nothing left to do
         if self._locked:
@@ -125,9 +139,10 @@ class RealtimeSettings:
             return
         try:
             os.write(fd, struct.pack("=i", latency_us))
-        except OSError as exc:
+        except (OSError, struct.error) as exc:
             os.close(fd)
-            self._note("cpu_latency_us", None, f"writing {self.latency_device} failed ({exc.strerror})")
+            reason = exc.strerror if isinstance(exc, OSError) else str(exc)
+            self._note("cpu_latency_us", None, f"writing {self.latency_device} failed ({reason})")
             return
         self._latency_fd = fd
         self._note("cpu_latency_us", latency_us, "")
@@ -136,9 +151,12 @@ class RealtimeSettings:
         if not hasattr(os, "sched_setscheduler"):
             self._note("priority", None, "SCHED_FIFO is not available on this OS")
             return
-        previous = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        thread = threading.get_native_id()
+        previous = (thread, os.sched_getscheduler(thread), os.sched_getparam(thread).sched_priority)
+        # reset on fork: threads and processes started later get the normal policy back
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(thread, policy, os.sched_param(priority))
         except OSError as exc:
             self._note("priority", None,
                        f"SCHED_FIFO {priority} refused ({exc.strerror}); needs root, CAP_SYS_NICE or "

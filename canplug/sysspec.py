@@ -183,28 +183,31 @@ class TimingSpec(_Strict):
     and spins longer."""
     spin_us: float | None = Field(default=None, ge=0, le=10_000)
     """A fixed spin threshold instead of the adaptive one."""
-    spin_max_us: float = Field(default=200.0, gt=0, le=10_000)
+    spin_max_us: float = Field(default=200.0, ge=10, le=10_000)
     """Ceiling of the adaptive threshold, so a machine's rare long stalls do not
     make every wait spin."""
     cycle_spin_quantile: float = Field(default=0.99, gt=0, le=1)
     """The same for the control loop's wait until its next cycle, the wait its
     period precision depends on: a wake-up late by more than the cycle's idle
     time is an overrun, so by default it covers 99 % of sleeps."""
-    cycle_spin_max_us: float = Field(default=1000.0, gt=0, le=10_000)
+    cycle_spin_max_us: float = Field(default=1000.0, ge=10, le=10_000)
     """Ceiling of the cycle wait's adaptive threshold."""
-    timer_slack_ns: int | None = Field(default=1, ge=1)
-    """Process timer slack (``prctl(PR_SET_TIMERSLACK)``, unprivileged); ``None``
-    keeps the OS default (50 µs)."""
-    cpu_latency_us: int | None = Field(default=None, ge=0)
+    timer_slack_ns: int | None = Field(default=1, ge=1, le=1_000_000_000)
+    """Timer slack of the loop's thread (``prctl(PR_SET_TIMERSLACK)``,
+    unprivileged; threads it starts afterwards inherit it); ``None`` keeps the
+    OS default (50 µs)."""
+    cpu_latency_us: int | None = Field(default=None, ge=0, le=2_000_000_000)
     """Hold a PM QoS CPU wake-up latency request (``/dev/cpu_dma_latency``)
     while running: 0 keeps the CPUs out of deep idle states so timed wake-ups
     come sooner, at the cost of power. Needs root or write access to the device."""
     priority: int | None = Field(default=None, ge=1, le=99)
     """Run the control loop's thread under ``SCHED_FIFO`` at this priority
-    (ros2_control uses 50). Needs root or ``CAP_SYS_NICE`` / an rtprio limit."""
+    (ros2_control uses 50); threads it starts afterwards do not inherit it.
+    Needs root or ``CAP_SYS_NICE`` / an rtprio limit."""
     lock_memory: bool = False
-    """``mlockall`` the process so no page fault stalls the loop. Needs root or
-    a memlock limit."""
+    """``mlockall`` the process so no page fault stalls the loop. Needs root,
+    ``CAP_IPC_LOCK`` or an unlimited memlock limit (under a finite one, later
+    allocations beyond it fail)."""
 
 
 class PolicyOverride(_Strict):

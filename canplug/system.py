@@ -66,6 +66,14 @@ class _WireUse:
     share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
 
 
+class _Reactivation:
+    """Owner of the enable frames a write() sends after the watchdog fired: if
+    they do not go out, the next write() sends them again."""
+
+
+_REACTIVATION = _Reactivation()
+
+
 def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
     """The real clock with ``timing``'s spin threshold settings: those of the
     waits between paced frames, or with ``cycle`` those of the control loop's
@@ -289,8 +297,12 @@ class CanSystem:
         if self._watchdog is not None:
             self._watchdog.stop()
             self._watchdog = None
-        result = self._send_lifecycle("deactivate")
-        self.lifecycle = LifecycleState.INACTIVE
+        with self._tx_lock:
+            # nothing of the last plan may follow the deactivation frames
+            for executor in self.executors.values():
+                executor.cancel()
+            result = self._execute(self._lifecycle_frames("deactivate"))
+            self.lifecycle = LifecycleState.INACTIVE
         return result
 
     def shutdown(self) -> ReturnType:
@@ -325,19 +337,22 @@ class CanSystem:
             return self._execute(self._lifecycle_frames(event))
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None,
-              owners: list[Device | None] | None = None) -> WritePlan:
+              owners: list[Device | _Reactivation | None] | None = None) -> WritePlan:
         return WritePlan.of(frames, inter_frame_delay_ns=self._tx_delay_ns,
                             frame_timeout_ns=self._tx_timeout_ns, deadline_ns=deadline_ns,
                             owners=owners or ())
 
-    def _on_unsent(self, device: Device) -> None:
-        """A device's command frame was not sent (skipped, superseded, refused)."""
-        with self.buses[device.bus].lock:  # the reply expectation is the receive path's too
-            device.withdraw_frame()
+    def _on_unsent(self, owner: Device | _Reactivation, frame: can.Message) -> None:
+        """A frame of a plan was not sent (skipped, superseded, refused)."""
+        if isinstance(owner, _Reactivation):
+            self.watchdog_tripped = True  # the next write() sends the enable frames again
+            return
+        with self.buses[owner.bus].lock:  # the reply expectation is the receive path's too
+            owner.withdraw_frame(frame)
 
     def _execute(self, frames: dict[str, list[can.Message]], *, scheduled: bool = False,
                  deadline_ns: int | None = None,
-                 owners: dict[str, list[Device | None]] | None = None) -> ReturnType:
+                 owners: dict[str, list[Device | _Reactivation | None]] | None = None) -> ReturnType:
         """Send each bus's frames as one plan on that bus's executor; ``owners``
         (per bus, one per frame) are the devices told of frames not sent."""
         ok = True
@@ -381,12 +396,17 @@ class CanSystem:
             self.read_errors += 1
         return ReturnType.OK if ok else ReturnType.ERROR
 
-    def write(self, time: float | None = None, period: float | None = None) -> ReturnType:
+    def write(self, time: float | None = None, period: float | None = None, *,
+              deadline_ns: int | None = None) -> ReturnType:
         """Encode the staged commands into a plan and send it.
 
         A device whose commands are unset or not finite sends nothing this cycle.
         Outside the active state nothing is sent. ``period`` (seconds), when
         given, bounds the plan: frames not started within it are skipped.
+        ``deadline_ns`` (on this system's clock) bounds it instead: the latest
+        time a frame may start, such as just before the next cycle of the
+        caller's loop. In TX mode ``scheduled`` each ``write()`` supersedes
+        whatever the previous plans left unsent, on every bus.
         """
         self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
         if self.lifecycle is not LifecycleState.ACTIVE:
@@ -402,16 +422,19 @@ class CanSystem:
                 for executor in self.executors.values():
                     executor.cancel()
             frames: dict[str, list[can.Message]] = {}
+            owners: dict[str, list[Device | _Reactivation | None]] = {}
             if self.watchdog_tripped:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
                 frames = self._lifecycle_frames("activate")
-            owners: dict[str, list[Device | None]] = {}
+                owners = {bus: [_REACTIVATION] * len(out) for bus, out in frames.items()}
             self._add_cycle_frames(cycle, frames, owners)
             frames = {name: out for name, out in frames.items() if out}
             if not frames:
                 return ReturnType.OK
-            deadline = None if period is None else self.clock.now_ns() + round(period * 1e9)
+            deadline = deadline_ns
+            if deadline is None and period is not None:
+                deadline = self.clock.now_ns() + round(period * 1e9)
             result = self._execute(frames, scheduled=self._scheduled_tx, deadline_ns=deadline,
                                    owners=owners)
         if result is not ReturnType.OK:
@@ -419,7 +442,7 @@ class CanSystem:
         return result
 
     def _add_cycle_frames(self, cycle: int, frames: dict[str, list[can.Message]],
-                          owners: dict[str, list[Device | None]]) -> None:
+                          owners: dict[str, list[Device | _Reactivation | None]]) -> None:
         """Append this cycle's device frames per bus: devices whose rate divider
         says so (staggered), within each bus's per-cycle frame budget; and
         their devices to ``owners``, frame by frame."""
@@ -434,7 +457,7 @@ class CanSystem:
 
     def _add_bus_frames(self, bus_name: str, devices: list[Device],
                         frames: dict[str, list[can.Message]],
-                        owners: dict[str, list[Device | None]]) -> None:
+                        owners: dict[str, list[Device | _Reactivation | None]]) -> None:
         """The frames of one bus's due devices, within its frame budget (round robin)."""
         budget = self._frame_budget.get(bus_name)
         start = self._first_in_line.pop(bus_name, None)
@@ -442,7 +465,7 @@ class CanSystem:
             at = devices.index(start)
             devices = devices[at:] + devices[:at]
         out = frames.setdefault(bus_name, [])
-        tags = owners.setdefault(bus_name, [None] * len(out))  # lifecycle frames: nobody's
+        tags = owners.setdefault(bus_name, [None] * len(out))
         for index, device in enumerate(devices):
             if budget is not None and len(out) >= budget:
                 # over the bus's per-cycle budget: these wait for the next cycle

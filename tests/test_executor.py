@@ -95,11 +95,12 @@ def test_waits_are_absolute_deadlines(make_executor: Any, clock: FakeClock) -> N
 
 def test_slow_sends_are_not_added_to_the_spacing(make_executor: Any, clock: FakeClock) -> None:
     # A send that costs more than the spacing: the next frame is already due and
-    # goes at once; the one after is due a delay after that one began to send.
+    # goes at once; the one after is due a delay after that one began to send
+    # (250 µs), passed too by the time the send returns (300 µs).
     raw, executor = make_executor(send_cost_ns=150_000)
     start = clock.now_ns()
     executor.execute(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))
-    assert clock.waits == [start + 100_000, start + 250_000]
+    assert clock.waits == []  # each frame is due by the time the previous send returns
     assert [t for t, _ in raw.sent] == [start + 150_000, start + 300_000, start + 450_000]
 
 
@@ -213,7 +214,7 @@ def test_owners_of_frames_not_sent_are_told(make_executor: Any, clock: FakeClock
     # frame 1 is refused by the bus, frames 3 and 4 fall past the deadline
     raw, executor = make_executor(fail=frozenset({1}))
     told: list[str] = []
-    executor.on_unsent = told.append
+    executor.on_unsent = lambda owner, frame: told.append(owner)
     start = clock.now_ns()
     plan = WritePlan.of(_frames(5), inter_frame_delay_ns=100_000, deadline_ns=start + 250_000,
                         frame_timeout_ns=0, owners=["a", "b", None, "d", "e"])  # no retry
@@ -225,16 +226,38 @@ def test_owners_of_frames_not_sent_are_told(make_executor: Any, clock: FakeClock
 def test_owners_of_superseded_and_cancelled_frames_are_told(make_executor: Any, clock: FakeClock) -> None:
     raw, executor = make_executor()
     told: list[str] = []
-    executor.on_unsent = told.append
+    executor.on_unsent = lambda owner, frame: told.append(owner)
     executor.submit(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000, owners=["a", "b", "c"]))
     assert told == []  # "a" went out at once
     executor.submit(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000, owners=["x", "y"]))
     assert told == ["b", "c"]
-    assert executor.cancel() == 1
-    assert told == ["b", "c", "y"]
-    assert [byte for _, byte in raw.sent] == [0, 0]
+    assert executor.cancel() == 2  # "x" was to go a delay after "a"
+    assert told == ["b", "c", "x", "y"]
+    assert [byte for _, byte in raw.sent] == [0]
 
 
 def test_a_plan_needs_one_owner_per_frame() -> None:
     with pytest.raises(ValueError, match="one owner per frame"):
         WritePlan.of(_frames(2), owners=["a"])
+
+
+def test_a_wait_that_wakes_past_the_deadline_sends_nothing_more() -> None:
+    clock = LateClock(300_000, {0})  # the wait before frame 1 wakes 300 µs late
+    raw = TimedBus(clock)
+    bus = CanBus(raw, name="tx", clock=clock)
+    try:
+        start = clock.now_ns()
+        plan = WritePlan.of(_frames(3), inter_frame_delay_ns=100_000, deadline_ns=start + 250_000)
+        result = FrameExecutor(bus, clock).execute(plan)
+        assert (result.sent, result.skipped) == (1, 2)
+        assert [t - start for t, _ in raw.sent] == [0]
+    finally:
+        bus.close()
+
+
+def test_the_spacing_holds_from_one_plan_to_the_next(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    start = clock.now_ns()
+    executor.execute(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
+    executor.execute(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
+    assert [t - start for t, _ in raw.sent] == [0, 100_000, 200_000, 300_000]

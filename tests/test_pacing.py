@@ -53,8 +53,11 @@ def test_a_newer_plan_supersedes_unsent_frames(executor: FrameExecutor, clock: F
     executor.release_due()
     executor.submit(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
     assert executor.frames_superseded == 2
-    clock.advance(1e-3)
-    executor.release_due()
+    # the new plan keeps its distance from the old plan's last frame, sent just now
+    assert executor.next_due_ns() == clock.now_ns() + 100_000
+    for _ in range(2):
+        clock.advance(100e-6)
+        assert executor.release_due().sent == 1
     assert [m.arbitration_id for m in drain(listener_bus)] == [0x100, 0x101, 0x100, 0x101]
 
 
@@ -112,7 +115,8 @@ def test_control_loop_releases_scheduled_frames_at_their_offsets(
     try:
         assert [i for i, _ in sent_at] == [1, 2, 3, 4, 1, 2, 3, 4]
         offsets = [t - start for _, t in sent_at]
-        assert offsets == [0, 100_000, 200_000, 300_000, 1_000_000, 1_100_000, 1_200_000, 1_300_000]
+        # the first frame keeps its distance from the activation frames, sent at start
+        assert offsets == [100_000, 200_000, 300_000, 400_000, 1_000_000, 1_100_000, 1_200_000, 1_300_000]
         assert loop.overruns == 0
     finally:
         system.shutdown()
@@ -196,19 +200,21 @@ def test_per_cycle_frame_budget_defers_devices_fairly(registry: Registry, channe
 def test_a_device_whose_command_was_skipped_owes_no_reply(
     registry: Registry, channel: str, clock: FakeClock, listener_bus: can.BusABC
 ) -> None:
-    # 4 devices 400 µs apart in a 1 ms period: m4's frame (at 1200 µs) never fits
-    # and is skipped every cycle. Nobody answers, so m1..m3 miss their replies;
-    # m4, whose command never left, is not counted as sending or missing.
+    # 4 devices 400 µs apart in a 1 ms period (and 400 µs after the previous
+    # plan's last frame): m1 and m2 always go, m3 in some cycles, m4's frame never
+    # fits and is skipped every cycle. Nobody answers, so m1 misses every reply
+    # but the newest; m4, whose command never left, is not counted as sending
+    # it, nor as missing a reply.
     system = _system(registry, channel, clock, "tx: {mode: scheduled, inter_frame_delay_us: 400}\n")
     try:
         for i in range(1, 5):
             system.set_command(f"j{i}/position", 0.0)
         ControlLoop(system, 1000).run(cycles=5)
         devices = system.snapshot()["devices"]
-        for name in ("m1", "m2", "m3"):
-            assert (devices[name]["tx"], devices[name]["unsent"], devices[name]["missed"]) == (5, 0, 4), name
+        assert (devices["m1"]["tx"], devices["m1"]["unsent"], devices["m1"]["missed"]) == (5, 0, 4)
         assert (devices["m4"]["tx"], devices["m4"]["unsent"], devices["m4"]["missed"]) == (0, 5, 0)
-        assert system.executors["can0"].frames_skipped == 5
+        for name, device in devices.items():
+            assert device["tx"] + device["unsent"] == 5, name
     finally:
         system.shutdown()
 
@@ -242,6 +248,7 @@ def test_the_loop_waits_for_cycles_and_for_paced_frames_on_their_own_clocks(
         ControlLoop(system, 1000).run(cycles=2)
         assert cycle_clock.waits == [start + 1_000_000, start + 2_000_000]
         paced = [w - start for w in clock.waits if w not in cycle_clock.waits]
-        assert paced == [100_000, 200_000, 300_000, 1_100_000, 1_200_000, 1_300_000]
+        # after the activation frames at start: 100 µs on; cycle 2's first frame goes at write()
+        assert paced == [100_000, 200_000, 300_000, 400_000, 1_100_000, 1_200_000, 1_300_000]
     finally:
         system.shutdown()

@@ -12,11 +12,12 @@ from __future__ import annotations
 import os
 import struct
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
-from canplug import Registry, load_config_text
+from canplug import ConfigError, Registry, load_config_text
 from canplug.app import build_app
 from canplug.clock import MonotonicClock
 from canplug.realtime import CPU_LATENCY_DEVICE, RealtimeSettings
@@ -100,6 +101,12 @@ def test_cpu_latency_request_is_held_while_running() -> None:
     settings.release()  # idempotent
 
 
+def test_an_out_of_range_latency_is_refused_at_load() -> None:
+    with pytest.raises(ConfigError, match=r"timing\.cpu_latency_us: expected less than or equal to"):
+        load_config_text("timing: {cpu_latency_us: 3000000000}\n"
+                         "devices: [{name: m1, type: cubemars_ak80_9, node_id: 1}]\n")
+
+
 def test_an_unavailable_latency_device_is_a_warning(tmp_path: Path) -> None:
     missing = tmp_path / "no_such_device"
     settings = RealtimeSettings(TimingSpec(cpu_latency_us=0, timer_slack_ns=None), latency_device=str(missing))
@@ -121,8 +128,16 @@ def test_fifo_priority_is_applied_to_the_thread_and_undone() -> None:
             assert settings.applied == {"priority": None}
             assert "SCHED_FIFO 10 refused" in warnings[0]
             pytest.skip("this process may not use SCHED_FIFO")
-        assert os.sched_getscheduler(0) == os.SCHED_FIFO
+        reset_on_fork = getattr(os, "SCHED_RESET_ON_FORK", 0)
+        assert os.sched_getscheduler(0) & ~reset_on_fork == os.SCHED_FIFO
         assert os.sched_getparam(0).sched_priority == 10
+        # a thread started now (an RX thread reopened, a plugin's) gets the normal policy
+        seen: list[int] = []
+        thread = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        thread.start()
+        thread.join()
+        assert seen == [before]
+        assert settings.apply() == []  # a second apply changes nothing
     finally:
         settings.release()
     assert os.sched_getscheduler(0) == before
