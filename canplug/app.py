@@ -43,8 +43,9 @@ class App:
         """Configure and activate the system (starting the simulator first),
         make every query due, then apply the ``timing`` OS settings to the
         calling thread, the one that will run the loop (canplug's background
-        threads, started before, keep the normal policy). Returns the warnings
+        threads, started before, inherit only the timer slack, set first). Returns the warnings
         for settings the OS refused."""
+        self.realtime.apply_timer_slack()  # first: the threads started below inherit it
         self.system.configure()
         if self.sim is not None and self.sim_threaded:
             self.sim.start()

@@ -69,6 +69,7 @@ class RealtimeSettings:
         self._latency_fd: int | None = None
         self._previous_policy: tuple[int, int, int] | None = None  # thread id, policy, priority
         self._slack_set = False
+        self._slack_done = False
         self._locked = False
         self._applied = False
 
@@ -85,10 +86,7 @@ class RealtimeSettings:
             return list(self.warnings)
         self._applied = True
         spec = self.spec
-        if spec.timer_slack_ns is not None:
-            self._slack_set = reduce_timer_slack(spec.timer_slack_ns)
-            self._note("timer_slack_ns", spec.timer_slack_ns if self._slack_set else None,
-                       "prctl(PR_SET_TIMERSLACK) is not available on this OS")
+        self.apply_timer_slack()
         if spec.cpu_latency_us is not None:
             self._hold_cpu_latency(spec.cpu_latency_us)
         if spec.priority is not None:
@@ -96,6 +94,17 @@ class RealtimeSettings:
         if spec.lock_memory:
             self._lock_memory()
         return list(self.warnings)
+
+    def apply_timer_slack(self) -> None:
+        """Set only the timer slack (if asked and not yet set): before starting
+        threads, so that they inherit it; :meth:`apply` does it too."""
+        slack = self.spec.timer_slack_ns
+        if slack is None or self._slack_done:
+            return
+        self._slack_done = True
+        self._slack_set = reduce_timer_slack(slack)
+        self._note("timer_slack_ns", slack if self._slack_set else None,
+                   "prctl(PR_SET_TIMERSLACK) is not available on this OS")
 
     def release(self) -> None:
         """Undo what :meth:`apply` did (idempotent)."""
@@ -118,9 +127,11 @@ class RealtimeSettings:
         if self._slack_set:
             reduce_timer_slack(_DEFAULT_TIMER_SLACK_NS)
             self._slack_set = False
+        self._slack_done = False
 
     def as_dict(self) -> dict[str, Any]:
-        """What was asked and what took effect, for the snapshot."""
+        """What was asked and what took effect (``None``: refused), for the
+        snapshot; it stays a record of the run after :meth:`release`."""
         return {"applied": dict(self.applied), "warnings": list(self.warnings)}
 
     # ---- one setting each -------------------------------------------------
