@@ -18,8 +18,9 @@ and the floor, a pure spin (precise up to the machine's stalls, 100 % CPU).
 Part 2, the control loop: 8 devices, 100 µs inter-frame gap, 1 kHz loop, for
 ``--seconds``: achieved rate, overrun fraction and CPU with TX mode
 ``scheduled`` (frames released in the loop's idle time) vs ``blocking`` with
-the sleep-per-gap executor inside ``write()``. The same loop with no gap is
-the reference: the loop's CPU minus the reference's is what pacing costs.
+the sleep-per-gap executor inside ``write()``, and the same loop with no gap.
+The pacing CPU is what the waits between paced frames cost, metered around
+each of them (the rest is the loop's work and its wait for the next cycle).
 The loop's clocks are made from ``timing`` as ``canplug run`` makes them (its
 wait for the next cycle covers 99 % of sleeps, the paced frames' waits 90 %).
 
@@ -48,7 +49,7 @@ import can
 
 from canplug import (CanBus, CanSystem, ControlLoop, ExecuteResult, FrameExecutor, MonotonicClock,
                      WritePlan, load_config_text, load_plugins)
-from canplug.clock import reduce_timer_slack
+from canplug.clock import Clock, reduce_timer_slack
 from canplug.loop import percentile
 from canplug.realtime import RealtimeSettings
 from canplug.sysspec import TimingSpec
@@ -57,24 +58,48 @@ _channels = itertools.count()
 
 
 class SleepingExecutor:
-    """The baseline: send, then ``time.sleep(delay)``, frame after frame."""
+    """The baseline: send, then ``time.sleep(delay)``, frame after frame.
+    ``wait_cpu_ns`` is the CPU its waits cost."""
 
     def __init__(self, bus: CanBus) -> None:
         self.bus = bus
+        self.wait_cpu_ns = 0
 
     def execute(self, plan: WritePlan) -> ExecuteResult:
         delay_s = plan.inter_frame_delay_ns / 1e9
         sent = 0
         for index, frame in enumerate(plan.frames):
             if index and delay_s:
+                cpu0 = time.thread_time_ns()
                 time.sleep(delay_s)
+                self.wait_cpu_ns += time.thread_time_ns() - cpu0
             sent += self.bus.send(frame, plan.frame_timeout_ns / 1e9)
         return ExecuteResult(sent, len(plan.frames) - sent, 0)
 
     def next_due_ns(self) -> None:
         return None  # blocking: nothing is ever left scheduled
 
+    def cancel(self) -> int:
+        return 0  # nothing to cancel either
+
     frames_superseded = frames_skipped = plans_overlong = 0
+
+
+class MeteredClock:
+    """A clock that adds up the CPU its waits cost (``wait_cpu_ns``): put in
+    place of the system's clock, it meters the waits between paced frames."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self.wait_cpu_ns = 0
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        cpu0 = time.thread_time_ns()
+        self.clock.sleep_until(deadline_ns)
+        self.wait_cpu_ns += time.thread_time_ns() - cpu0
 
 
 class _RecordingBus(can.BusABC):
@@ -146,9 +171,12 @@ def loop_run(seconds: float, scheduled: bool, timing: TimingSpec, gap_us: int = 
             f"devices:\n{devices}\n")
     spec = load_config_text(text).model_copy(update={"timing": timing})
     system = CanSystem(spec, registry.device_types)
+    metered = MeteredClock(system.clock)
+    system.clock = metered  # before configure(): the executors wait on it
     system.configure()
+    sleeping = SleepingExecutor(system.buses["can0"])
     if not scheduled:
-        system.executors["can0"] = SleepingExecutor(system.buses["can0"])  # type: ignore[assignment]
+        system.executors["can0"] = sleeping  # type: ignore[assignment]
     system.activate()
     for i in range(1, 9):
         system.set_command(f"m{i}/position", 0.0)
@@ -156,11 +184,14 @@ def loop_run(seconds: float, scheduled: bool, timing: TimingSpec, gap_us: int = 
     cpu0 = time.process_time()
     wall0 = time.perf_counter()
     loop.run(duration_s=seconds)
-    cpu = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    wall = time.perf_counter() - wall0
+    cpu = (time.process_time() - cpu0) / wall
+    pacing = (metered.wait_cpu_ns + sleeping.wait_cpu_ns) / 1e9 / wall
     stats = loop.stats()
     system.shutdown()
     return {"rate_hz": stats["rate_hz"], "overrun_percent": 100 * stats["overruns"] / stats["cycles"],
-            "period_p99_us": stats["period_p99_us"], "cpu_percent": 100 * cpu}
+            "period_p99_us": stats["period_p99_us"], "cpu_percent": 100 * cpu,
+            "pacing_cpu_percent": 100 * pacing}
 
 
 class Variant:
@@ -266,13 +297,10 @@ def main() -> None:
             with variant:
                 loop_runs[name].append(loop_run(args.seconds, scheduled, variant.timing, gap_us))
     loop_rows = {name: median_row(values) for name, values in loop_runs.items()}
-    reference = loop_rows["reference: no gap"]
     for name, row in loop_rows.items():
-        pacing_cpu = row["cpu_percent"] - reference["cpu_percent"]
-        row["pacing_cpu_percent"] = pacing_cpu
-        extra = "" if name.startswith("reference") else f"  pacing cpu {pacing_cpu:+4.0f} %"
         print(f"  {name:<26} {row['rate_hz']:7.1f} Hz  overruns {row['overrun_percent']:5.1f} %  "
-              f"period p99 {row['period_p99_us']:7.0f} µs  cpu {row['cpu_percent']:4.0f} %{extra}")
+              f"period p99 {row['period_p99_us']:7.0f} µs  cpu {row['cpu_percent']:4.0f} %, "
+              f"of it in paced-frame waits {row['pacing_cpu_percent']:4.1f} %")
     rate_ratio = loop_rows["canplug scheduled"]["rate_hz"] / loop_rows["blocking + sleep per gap"]["rate_hz"]
     print(f"  rate ratio canplug / baseline: {rate_ratio:.2f}x")
     summary["loop"] = {**loop_rows, "rate_ratio": rate_ratio}
