@@ -38,7 +38,8 @@ def reduce_timer_slack(slack_ns: int = 1) -> bool:
 
 @functools.cache
 def _libc() -> ctypes.CDLL | None:
-    # looked up once: find_library may start a subprocess
+    # looked up once: find_library may start a subprocess, which must not
+    # happen (nor inherit a real-time policy) in the middle of a run
     name = ctypes.util.find_library("c")
     if name is None:
         return None

@@ -18,15 +18,13 @@ task; locked memory keeps page faults out of the loop.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
-import functools
 import os
 import struct
 import sys
 import threading
 from typing import Any
 
-from canplug.clock import reduce_timer_slack
+from canplug.clock import _libc, reduce_timer_slack  # libc, looked up once
 from canplug.sysspec import TimingSpec
 
 __all__ = ["CPU_LATENCY_DEVICE", "RealtimeSettings"]
@@ -39,12 +37,6 @@ _MCL_FUTURE = 2
 _DEFAULT_TIMER_SLACK_NS = 0  # prctl: 0 restores the thread's default slack
 
 
-@functools.cache
-def _libc() -> ctypes.CDLL | None:
-    # looked up once: find_library may run a subprocess, which must not happen
-    # (nor inherit a real-time policy) in the middle of a run
-    name = ctypes.util.find_library("c")
-    return ctypes.CDLL(name, use_errno=True) if name is not None else None
 
 
 class RealtimeSettings:
