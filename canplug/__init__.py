@@ -37,7 +37,8 @@ from canplug.spec import (
     QuerySpec,
     SignalRange,
 )
-from canplug.sysspec import DeviceSpec, SystemSpec
+from canplug.realtime import RealtimeSettings
+from canplug.sysspec import DeviceSpec, SystemSpec, TimingSpec
 from canplug.system import CanSystem, LifecycleState, ReturnType
 
 __version__ = "0.1.0"
@@ -72,9 +73,11 @@ __all__ = [
     "PolicySpec",
     "QuerySpec",
     "Registry",
+    "RealtimeSettings",
     "ReturnType",
     "SignalRange",
     "SystemSpec",
+    "TimingSpec",
     "TransportError",
     "TransportTimeout",
     "WritePlan",
