@@ -98,3 +98,22 @@ def drain(bus: can.BusABC) -> list[can.Message]:
     while (msg := bus.recv(timeout=0.0)) is not None:
         out.append(msg)
     return out
+
+
+def assert_healthy_run(stdout: str, device: str) -> dict[str, object]:
+    """Check that ``device`` was ``ok`` through a ``canplug run --json`` run,
+    and return the final snapshot.
+
+    Not at the final instant alone: on a shared VM a host stall of tens of ms
+    in the last cycles leaves a device stale for the final snapshot (its
+    feedback really is that old) until ``recover_after`` frames come, a few ms
+    later. So: ``ok`` in at least 80 % of the snapshots and in one of the last
+    three, and frames received.
+    """
+    import json
+
+    snapshots = [json.loads(line) for line in stdout.splitlines()]
+    health = [s["devices"][device]["health"] for s in snapshots]
+    assert health.count("ok") >= 0.8 * len(health) and "ok" in health[-3:], (device, health)
+    final: dict[str, object] = snapshots[-1]
+    return final

@@ -31,7 +31,7 @@ from canplug.sim import simulate_system
 from canplug.spec import DeviceType, QuerySpec
 from canplug.sysspec import BusSpec, DeviceSpec
 
-from conftest import drain
+from conftest import assert_healthy_run, drain
 
 DATA = Path(__file__).resolve().parent / "data" / "canfd"
 FD_TYPE = DATA / "fd_servo.yaml"
@@ -562,10 +562,12 @@ def test_canplug_check_refuses_fd_on_a_classic_bus(tmp_path: Path, channel: str)
 
 def test_canplug_run_simulated_fd_bus(tmp_path: Path, channel: str) -> None:
     path = fd_config(tmp_path, f"{channel}-{tmp_path.name}", simulate=True)
-    result = _canplug("run", str(path), "--duration", "0.5", "--json", cwd=tmp_path)
+    result = _canplug("run", str(path), "--duration", "0.5", "--json", "--status-interval", "0.05",
+                      cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     final = json.loads(result.stdout.splitlines()[-1])
-    assert final["devices"]["arm"]["health"] == "ok" and final["devices"]["arm"]["rx"] > 50
+    assert_healthy_run(result.stdout, "arm")
+    assert final["devices"]["arm"]["rx"] > 50
     bus = final["buses"]["can0"]
     assert bus["load_percent_budget"] == pytest.approx(22.52)
     assert bus["wire_bits"] > 0

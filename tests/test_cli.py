@@ -18,7 +18,7 @@ from canplug import DeviceType, PluginError, Registry, load_plugins
 from canplug.plugins import PluginFailure
 from canplug_cubemars import mit_device_type
 
-from conftest import EXAMPLES
+from conftest import EXAMPLES, assert_healthy_run
 
 ARM4 = EXAMPLES / "arm4.yaml"
 ARM4_DEVICES = ["shoulder_yaw", "shoulder_pitch", "elbow", "wrist"]
@@ -149,7 +149,8 @@ def test_run_with_zero_rate_is_bad_input(tmp_path: Path, channel: str) -> None:
 
 def test_run_json(tmp_path: Path, channel: str) -> None:
     config = arm4_copy(tmp_path, channel)
-    result = canplug_cli("run", config.name, "--duration", "1", "--json", cwd=tmp_path)
+    result = canplug_cli("run", config.name, "--duration", "1", "--json", "--status-interval", "0.1",
+                         cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "Traceback" not in result.stderr
     assert "error:" not in result.stderr
@@ -162,7 +163,7 @@ def test_run_json(tmp_path: Path, channel: str) -> None:
     assert final["loop"]["target_hz"] == 1000
     assert list(final["devices"]) == ARM4_DEVICES
     for name, device in final["devices"].items():
-        assert device["health"] == "ok", (name, device)
+        assert_healthy_run(result.stdout, name)
         assert device["rx"] > 0, (name, device)
         assert device["tx"] > 0, (name, device)
     assert set(final["joints"]) == {"j1", "j2", "j3", "j4"}

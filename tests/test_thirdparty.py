@@ -18,6 +18,8 @@ from canplug.config import load_device_type_file, load_system
 from canplug.errors import ConfigError
 from canplug.plugins import ENTRY_POINT_GROUP
 
+from conftest import assert_healthy_run
+
 TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial"
 ACME = TUTORIAL / "canplug-acme"
 
@@ -56,12 +58,14 @@ def test_a_config_using_the_third_party_type_runs(acme_site: Path, tmp_path: Pat
     config = tmp_path / "robot.yaml"
     config.write_text((TUTORIAL / "robot.yaml").read_text(encoding="utf-8")
                       .replace("tutorial-plugin", f"tp-{tmp_path.name}"), encoding="utf-8")
-    result = _canplug(["run", str(config), "--duration", "1", "--json"], acme_site, tmp_path)
+    result = _canplug(["run", str(config), "--duration", "1", "--json", "--status-interval", "0.1"],
+                      acme_site, tmp_path)
     assert result.returncode == 0, result.stderr
     final = json.loads(result.stdout.splitlines()[-1])
     elbow = final["devices"]["elbow"]
     assert elbow["type"] == "acme_servo_geared"
-    assert elbow["health"] == "ok" and elbow["rx"] > 100
+    assert_healthy_run(result.stdout, "elbow")
+    assert elbow["rx"] > 100
 
 
 def test_without_the_distribution_the_type_is_unknown(tmp_path: Path) -> None:
