@@ -73,6 +73,9 @@ class _Reactivation:
 
 _REACTIVATION = _Reactivation()
 
+_Owners = dict[str, list[Device | _Reactivation | None]]
+"""Per bus, the owner of each frame of a plan (``None``: nobody to tell)."""
+
 
 def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
     """The real clock with ``timing``'s spin threshold settings: those of the
@@ -352,7 +355,7 @@ class CanSystem:
 
     def _execute(self, frames: dict[str, list[can.Message]], *, scheduled: bool = False,
                  deadline_ns: int | None = None,
-                 owners: dict[str, list[Device | _Reactivation | None]] | None = None) -> ReturnType:
+                 owners: _Owners | None = None) -> ReturnType:
         """Send each bus's frames as one plan on that bus's executor; ``owners``
         (per bus, one per frame) are the devices told of frames not sent."""
         ok = True
@@ -422,7 +425,7 @@ class CanSystem:
                 for executor in self.executors.values():
                     executor.cancel()
             frames: dict[str, list[can.Message]] = {}
-            owners: dict[str, list[Device | _Reactivation | None]] = {}
+            owners: _Owners = {}
             if self.watchdog_tripped:
                 # the watchdog sent safe frames (e.g. exit motor mode): enable again
                 self.watchdog_tripped = False
@@ -442,7 +445,7 @@ class CanSystem:
         return result
 
     def _add_cycle_frames(self, cycle: int, frames: dict[str, list[can.Message]],
-                          owners: dict[str, list[Device | _Reactivation | None]]) -> None:
+                          owners: _Owners) -> None:
         """Append this cycle's device frames per bus: devices whose rate divider
         says so (staggered), within each bus's per-cycle frame budget; and
         their devices to ``owners``, frame by frame."""
@@ -457,7 +460,7 @@ class CanSystem:
 
     def _add_bus_frames(self, bus_name: str, devices: list[Device],
                         frames: dict[str, list[can.Message]],
-                        owners: dict[str, list[Device | _Reactivation | None]]) -> None:
+                        owners: _Owners) -> None:
         """The frames of one bus's due devices, within its frame budget (round robin)."""
         budget = self._frame_budget.get(bus_name)
         start = self._first_in_line.pop(bus_name, None)
