@@ -117,8 +117,9 @@ class ControlLoop:
                 self.read_errors += 1
             if controller is not None:
                 controller(t, period_s)
-            # paced frames must start before the next cycle, which supersedes them
-            if system.write(t, period_s, deadline_ns=due + period - 1) is not ReturnType.OK:
+            # Paced frames must start before the next cycle, which supersedes them;
+            # a cycle that started late still has a whole period for its frames.
+            if system.write(t, period_s, deadline_ns=max(due, now) + period - 1) is not ReturnType.OK:
                 self.write_errors += 1
             if idle is not None:
                 idle()
