@@ -117,9 +117,11 @@ class ControlLoop:
                 self.read_errors += 1
             if controller is not None:
                 controller(t, period_s)
-            # Paced frames must start before the next cycle, which supersedes them;
-            # a cycle that started late still has a whole period for its frames.
-            if system.write(t, period_s, deadline_ns=max(due, now) + period - 1) is not ReturnType.OK:
+            # Scheduled frames must start before the next cycle, which supersedes
+            # them (in a late cycle: only what is due at once). A blocking write()
+            # gets a period from its start, so a slow cycle still sends its commands.
+            deadline = max(due + period - 1, clock.now_ns()) if system.tx_scheduled else None
+            if system.write(t, period_s, deadline_ns=deadline) is not ReturnType.OK:
                 self.write_errors += 1
             if idle is not None:
                 idle()

@@ -399,6 +399,11 @@ class CanSystem:
             self.read_errors += 1
         return ReturnType.OK if ok else ReturnType.ERROR
 
+    @property
+    def tx_scheduled(self) -> bool:
+        """Whether TX mode is ``scheduled`` (frames released after ``write()`` returns)."""
+        return self._scheduled_tx
+
     def write(self, time: float | None = None, period: float | None = None, *,
               deadline_ns: int | None = None) -> ReturnType:
         """Encode the staged commands into a plan and send it.

@@ -122,3 +122,23 @@ def test_the_loop_bounds_plans_by_its_next_cycle(
         assert all(d["tx"] + d["unsent"] == 6 for d in devices.values())
     finally:
         system.shutdown()
+
+
+def test_a_slow_cycle_still_sends_its_commands_in_blocking_mode(
+        registry: Registry, channel: str, clock: FakeClock, listener_bus: can.BusABC) -> None:
+    system = _active(registry, channel, clock, count=4)
+    try:
+        drain(listener_bus)  # activation
+        cycles = []
+
+        def slow_controller(t: float, period: float) -> None:
+            cycles.append(t)
+            if len(cycles) == 2:
+                clock.advance(1.5e-3)  # this cycle's controller overruns the period
+
+        ControlLoop(system, 1000, slow_controller).run(cycles=3)
+        sent = [m.arbitration_id for m in drain(listener_bus)]
+        assert sent == [1, 2, 3, 4] * 3
+        assert system.executors["can0"].frames_skipped == 0
+    finally:
+        system.shutdown()
