@@ -107,13 +107,11 @@ class FrameExecutor:
         self.frames_superseded = 0
         self.plans_overlong = 0
         self._lock = threading.Lock()
-        self._pending: tuple[can.Message, ...] = ()
-        self._pending_plan: WritePlan | None = None
+        # the scheduled plan; _due holds the send time of each of its frames that
+        # may still go (frames the deadline rules out are cut off), _next the next
+        self._plan = WritePlan(())
         self._due: list[int] = []
         self._next = 0
-        self._pending_timeout_s = 0.0
-        self._pending_deadline: int | None = None
-        self._pending_delay = 0
         self._last_send_ns: int | None = None
         self._told: list[tuple[Any, can.Message]] = []
         self._wakeup = threading.Condition(self._lock)
@@ -185,13 +183,9 @@ class FrameExecutor:
                 self._drop_pending()
                 now = self._clock.now_ns()
                 first = self._first_due(now, plan.inter_frame_delay_ns)
-                self._pending = plan.frames
-                self._pending_plan = plan
+                self._plan = plan
                 self._due = [first + offset for offset in plan.offsets_ns()]
                 self._next = 0
-                self._pending_timeout_s = plan.frame_timeout_ns / 1e9
-                self._pending_deadline = plan.deadline_ns
-                self._pending_delay = plan.inter_frame_delay_ns
                 self.plans += 1
                 skipped = 0
                 if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
@@ -201,7 +195,7 @@ class FrameExecutor:
                         self._tell(plan, index)
                     skipped = len(plan.frames) - fits
                     self.frames_skipped += skipped
-                    self._pending, self._due = plan.frames[:fits], self._due[:fits]
+                    del self._due[fits:]
                 result = self._release_locked(now)
                 self._wakeup.notify_all()
             return ExecuteResult(result.sent, result.failed, result.skipped + skipped)
@@ -213,19 +207,17 @@ class FrameExecutor:
         try:
             with self._lock:
                 dropped = self._drop_pending()
-                self._pending, self._due, self._next = (), [], 0
-                self._pending_plan = None
+                self._due, self._next = [], 0
                 return dropped
         finally:
             self._flush()
 
     def _drop_pending(self) -> int:
         """Count the scheduled plan's unsent frames as superseded (lock held)."""
-        dropped = len(self._pending) - self._next
+        dropped = len(self._due) - self._next
         self.frames_superseded += dropped
-        if self._pending_plan is not None:
-            for index in range(self._next, len(self._pending)):
-                self._tell(self._pending_plan, index)
+        for index in range(self._next, len(self._due)):
+            self._tell(self._plan, index)
         return dropped
 
     def _tell(self, plan: WritePlan, index: int) -> None:
@@ -247,7 +239,7 @@ class FrameExecutor:
     def next_due_ns(self) -> int | None:
         """When the next scheduled frame is due, or ``None`` if none is pending."""
         with self._lock:
-            return self._due[self._next] if self._next < len(self._pending) else None
+            return self._due[self._next] if self._next < len(self._due) else None
 
     def release_due(self) -> ExecuteResult:
         """Send every scheduled frame whose time has come."""
@@ -259,28 +251,27 @@ class FrameExecutor:
 
     def _release_locked(self, now: int) -> ExecuteResult:
         sent = failed = skipped = 0
-        deadline = self._pending_deadline
+        plan = self._plan
+        deadline = plan.deadline_ns
+        timeout_s = plan.frame_timeout_ns / 1e9
         due = self._due
-        while self._next < len(self._pending) and due[self._next] <= now:
-            frame = self._pending[self._next]
+        while self._next < len(due) and due[self._next] <= now:
             index = self._next
+            frame = plan.frames[index]
             self._next += 1
-            plan = self._pending_plan
             if deadline is not None and now > deadline:
                 skipped += 1
-                if plan is not None:
-                    self._tell(plan, index)
+                self._tell(plan, index)
             else:
                 if self._next < len(due):
                     # late or not, the next frame keeps its distance from this one
-                    due[self._next] = max(due[self._next], now + self._pending_delay)
+                    due[self._next] = max(due[self._next], now + plan.inter_frame_delay_ns)
                 self._last_send_ns = now
-                if self.bus.send(frame, self._pending_timeout_s):
+                if self.bus.send(frame, timeout_s):
                     sent += 1
                 else:
                     failed += 1
-                    if plan is not None:
-                        self._tell(plan, index)
+                    self._tell(plan, index)
             now = self._clock.now_ns()
         self.frames_failed += failed
         self.frames_skipped += skipped
@@ -294,7 +285,7 @@ class FrameExecutor:
     def wait_for_work(self, timeout_s: float) -> None:
         """Block until a plan is submitted or ``timeout_s`` passes (TX thread)."""
         with self._lock:
-            if self._next >= len(self._pending):
+            if self._next >= len(self._due):
                 self._wakeup.wait(timeout_s)
 
     def _account(self, failed: int, skipped: int) -> None:
