@@ -3,8 +3,11 @@ integer shifts, bit-exact with cantools.
 
 For the hot path each message is compiled once into a :class:`MessageCodec`
 that packs and unpacks with integer shifts; its output is bit-exact with
-cantools (``tests/test_dbc.py`` checks it on random values). Messages the fast
-path does not cover (multiplexed messages) fall back to cantools. IEEE float
+cantools (``tests/test_dbc.py`` and ``tests/test_codegen.py`` check it on
+random values). A multiplexed message is compiled per multiplexer value
+(nested multiplexers too); one whose multiplexers select more frames than
+are worth generating is decoded and encoded signal by signal
+(:attr:`MessageCodec.fallback_reason` says so), never by cantools. IEEE float
 signals (32 and 64 bits) are compiled too: their limits are the DBC's
 ``[min|max]`` when it gives them (not ``[0|0]``), else every finite value,
 never the integer range of their bit field.
@@ -31,8 +34,9 @@ from typing import Any
 
 from cantools.database.can import Database, Message, Signal
 
-from canplug.codegen import (Decoder, Encoder, exact_int, exact_raw, make_decoder, make_encoder,
-                             make_extractor, make_raw_key)
+from canplug.codegen import (Decoder, Encoder, MuxNode, exact_int, exact_raw, frame_count,
+                             make_decoder, make_encoder, make_extractor, make_mux_decoder,
+                             make_mux_encoder, make_raw_key, mux_key)
 from canplug.device_type import SignalRange
 from canplug.errors import DbcError, EncodeError, FrameError
 
@@ -43,6 +47,7 @@ CAN_FD_LENGTHS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32
 
 
 _MAX_CACHED_ENCODERS = 32  # encode() generates one per set of names; past this, the loop
+_MAX_FRAMES = 256  # a multiplexed message's frames generated; beyond, signal by signal
 _FLOAT_FORMATS = {32: "<f", 64: "<d"}
 _FLOAT_MAX = {32: 3.4028234663852886e38, 64: sys.float_info.max}
 """The largest finite IEEE value of each width: a float signal's raw range."""
@@ -140,8 +145,12 @@ class MessageCodec:
     asked to send) and returns the frame payload and how many values were
     clamped; ``decode`` returns the physical value of every signal that lies
     within the received bytes (some firmware sends short frames). Integer and
-    IEEE float signals, Intel and Motorola, are compiled to shifts and masks;
-    multiplexed messages fall back to cantools.
+    IEEE float signals, Intel and Motorola, are compiled to shifts and masks.
+    A multiplexed message is compiled per multiplexer value: its decode reads
+    the multiplexer, then the frame that value selects (nested multiplexers
+    in turn), and gives what cantools' ``decode(decode_choices=False)`` gives;
+    its encode places the signals of the frame the given multiplexer value
+    selects (the values of other signals are ignored).
     """
 
     def __init__(self, message: Message, ranges: Mapping[str, SignalRange]) -> None:
@@ -157,8 +166,6 @@ class MessageCodec:
             raise DbcError(f"message {self.name}: expected a CAN FD payload size (0..8, {sizes} "
                            f"bytes), found {self.length}")
         self.cycle_time_ms: float | None = float(message.cycle_time) if message.cycle_time else None
-        self._message = message
-        self._fast = not message.is_multiplexed()
         unknown = set(ranges) - {s.name for s in message.signals}
         if unknown:
             raise DbcError(
@@ -169,13 +176,32 @@ class MessageCodec:
             s.name: _compile_signal(s, message, ranges.get(s.name))
             for s in message.signals
         }
-        self._intel = tuple(s for s in self.signals.values() if not s.big_endian)
-        self._motorola = tuple(s for s in self.signals.values() if s.big_endian)
-        self.decoder: Decoder = (
-            make_decoder(self.name, self.length, tuple(self.signals.values()), self._decode_generic)
-            if self._fast else self._decode_generic)
+        self._tree = _mux_tree(message)
+        self.is_multiplexed: bool = bool(self._tree.muxes)
+        """Whether the message is multiplexed (its frames carry different
+        signals, chosen by a multiplexer signal's value)."""
+        frames = frame_count(self._tree)
+        self.fallback_reason: str | None = None
+        """Why the message is not decoded and encoded by generated code (it
+        then is signal by signal, still bit-exact), or ``None``: what
+        ``canplug check --verbose`` reports."""
+        if frames > _MAX_FRAMES:
+            self.fallback_reason = (f"its multiplexers select {frames} distinct frames, more than "
+                                    f"the {_MAX_FRAMES} generated per message")
+        self._fast = self.fallback_reason is None
+        self._everywhere = frozenset(self._tree.signals)  # the signals of every frame
+        self.decoder: Decoder
         """The decode function itself (what :meth:`decode` calls): for the hot
         path, which calls it without the method's indirection."""
+        if not self._fast:
+            self.decoder = self._decode_generic
+        elif self.is_multiplexed:
+            self.decoder = make_mux_decoder(self.name, self.length, self.signals, self._tree,
+                                            self._decode_generic)
+        else:
+            self.decoder = make_decoder(self.name, self.length,
+                                        tuple(self.signals[n] for n in self._tree.signals),
+                                        self._decode_generic)
         self._encoders: dict[tuple[str, ...], Encoder] = {}
 
     def encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None = None,
@@ -185,7 +211,10 @@ class MessageCodec:
         called with the values positionally, or with ``keys`` with one mapping
         read at those keys (one per name). Returns ``(payload, clamped)``
         like :meth:`encode`. Raises :class:`EncodeError` for a name that is
-        not a signal of the message, or one whose scale is 0."""
+        not a signal of the message, or one whose scale is 0. Of a
+        multiplexed message it sends the frame the multiplexer's value selects
+        (fixed, given, or 0 raw when neither): :class:`EncodeError` for a value
+        that selects none, here for a fixed one, else when called."""
         signals = self.signals
         for name in (*names, *(fixed or {})):
             sig = signals.get(name)
@@ -197,58 +226,90 @@ class MessageCodec:
         if keys is not None and len(keys) != len(names):
             raise ValueError(f"{self.name}: expected one key per signal ({len(names)}), got {len(keys)}")
         if not self._fast:
-            return self._slow_encoder(names, fixed, keys)
+            return self._generic_encoder(names, fixed, keys)
+        if self.is_multiplexed:
+            return make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
         return make_encoder(self.name, self.length, signals, names, fixed, keys)
 
-    def _slow_encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None,
-                      keys: Sequence[str] | None) -> Encoder:
-        """What :meth:`encoder` gives for a message cantools encodes (multiplexed)."""
+    def _generic_encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None,
+                         keys: Sequence[str] | None) -> Encoder:
+        """What :meth:`encoder` gives for a message it does not generate code for."""
         constant = dict(fixed or {})
+        if self.is_multiplexed:
+            self._frame_of(constant, names)  # a fixed multiplexer that selects nothing: now
 
         def encode(*args: Any) -> tuple[bytes, int]:
             given = [args[0][k] for k in keys] if keys is not None else list(args)
-            data, clamped = self.encode({**dict(zip(names, given, strict=True)), **constant})
-            return data, clamped
+            return self._encode_generic({**dict(zip(names, given, strict=True)), **constant})
         return encode
 
     def encode(self, values: Mapping[str, float]) -> tuple[bytes, int]:
         """Return ``(payload, clamped)``; signals absent from ``values`` are 0 raw.
 
-        Raises :class:`EncodeError` for a value that is not a finite number or a
-        name that is not a signal of the message.
+        Raises :class:`EncodeError` for a value that is not a finite number, a
+        name that is not a signal of the message, or (multiplexed) a
+        multiplexer value that selects no frame.
         """
-        signals = self.signals
-        if not self._fast:
-            clamped = 0
-            for name, value in values.items():
-                sig = signals.get(name)
-                if sig is None:
-                    raise EncodeError(f"{self.name}: no signal named {name!r}")
-                if not math.isfinite(value):
-                    raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
-                clamped += sig.to_raw(value)[1]
-            return self._encode_slow(values), clamped
         names = tuple(values)
         encoder = self._encoders.get(names)
         if encoder is None:
-            if len(self._encoders) >= _MAX_CACHED_ENCODERS:
-                return self._encode_fast(values)
+            if not self._fast or len(self._encoders) >= _MAX_CACHED_ENCODERS:
+                return self._encode_generic(values)
             encoder = self._encoders[names] = self.encoder(names)
         return encoder(*values.values())
 
-    def _encode_fast(self, values: Mapping[str, float]) -> tuple[bytes, int]:
+    def _frame_of(self, values: Mapping[str, float], given: Iterable[str] = ()) -> frozenset[str]:
+        """The signals of the frame the multiplexers' ``values`` select (0 raw
+        for one absent); :class:`EncodeError` for a value that selects none.
+        A multiplexer among ``given`` (a value that comes later) is not
+        resolved: the signals of its every frame are included, and a frame
+        under it that selects nothing is an error only once selected."""
         signals = self.signals
-        clamped = 0
-        intel = 0
-        motorola = 0
+        later = set(given)
+        out: set[str] = set()
+
+        def walk(node: MuxNode, eager: bool) -> None:
+            out.update(node.signals)
+            for mux, branches in node.muxes:
+                sig = signals[mux]
+                if mux in later:
+                    for every in branches.values():
+                        walk(every, False)
+                    continue
+                value = values.get(mux)
+                bits = 0 if value is None else sig.to_raw(value)[0] & sig.mask
+                key = mux_key(sig, bits)
+                child = None if key is None else branches.get(key)
+                if child is None:
+                    if not eager:
+                        continue
+                    what = "is not given (0 raw)" if value is None else f"is {value!r}"
+                    raise EncodeError(f"{self.name}.{mux}: the multiplexer {what}, which selects "
+                                      f"no frame; expected one of "
+                                      f"{', '.join(map(str, sorted(branches)))}")
+                walk(child, eager)
+
+        walk(self._tree, True)
+        return frozenset(out)
+
+    def _encode_generic(self, values: Mapping[str, float]) -> tuple[bytes, int]:
+        """:meth:`encode` signal by signal (no generated code)."""
+        signals = self.signals
         isfinite = math.isfinite
-        pack = struct.pack
         for name, value in values.items():
-            sig = signals.get(name)
-            if sig is None:
+            if name not in signals:
                 raise EncodeError(f"{self.name}: no signal named {name!r}")
             if not isfinite(value):
                 raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
+        if self.is_multiplexed:
+            frame = self._frame_of(values)
+            values = {name: value for name, value in values.items() if name in frame}
+        clamped = 0
+        intel = 0
+        motorola = 0
+        pack = struct.pack
+        for name, value in values.items():
+            sig = signals[name]
             # SignalCodec.to_raw, inlined: this loop runs for every signal of every command
             limited = False
             if value < sig.minimum:
@@ -280,7 +341,8 @@ class MessageCodec:
         """Physical values of the signals inside ``data`` (a float signal may
         decode to NaN or an infinity: judging that is the caller's business).
 
-        Raises :class:`FrameError` if ``data`` is longer than the message.
+        Raises :class:`FrameError` if ``data`` is longer than the message, or
+        (multiplexed) if its multiplexer value selects no frame.
         """
         return self.decoder(data)
 
@@ -289,27 +351,39 @@ class MessageCodec:
         n = len(data)
         if n > self.length:
             raise FrameError(f"{self.name}: expected at most {self.length} bytes, got {n}")
-        if not self._fast:
-            return self._decode_slow(bytes(data))
         padded = bytes(data) + bytes(self.length - n) if n < self.length else bytes(data)
+        intel = int.from_bytes(padded, "little")
+        motorola = int.from_bytes(padded, "big")
+        signals = self.signals
         out: dict[str, float] = {}
-        if self._intel:
-            word = int.from_bytes(padded, "little")
-            for sig in self._intel:
+
+        def walk(node: MuxNode) -> None:
+            for name in node.signals:
+                sig = signals[name]
                 if sig.last_byte < n:
-                    out[sig.name] = sig.from_raw((word >> sig.shift) & sig.mask)
-        if self._motorola:
-            word = int.from_bytes(padded, "big")
-            for sig in self._motorola:
-                if sig.last_byte < n:
-                    out[sig.name] = sig.from_raw((word >> sig.shift) & sig.mask)
+                    word = motorola if sig.big_endian else intel
+                    out[name] = sig.from_raw((word >> sig.shift) & sig.mask)
+            for mux, branches in node.muxes:
+                if mux not in out:
+                    continue  # a short frame without its multiplexer: the rest is unknown
+                sig = signals[mux]
+                word = motorola if sig.big_endian else intel
+                key = mux_key(sig, (word >> sig.shift) & sig.mask)
+                child = None if key is None else branches.get(key)
+                if child is None:
+                    raise FrameError(f"{self.name}: expected multiplexer {mux} to be one of "
+                                     f"{', '.join(map(str, sorted(branches)))}, found "
+                                     f"{_number_text(out[mux])}")
+                walk(child)
+
+        walk(self._tree)
         return out
 
     def extractor(self, name: str) -> Callable[[bytes | bytearray], float | None]:
         """A generated function of a frame's bytes giving signal ``name``'s
         value, or ``None`` when the frame is too short (see :meth:`extract`)."""
         sig = self.signals[name]
-        if not self._fast:
+        if name not in self._everywhere:
             return lambda data: self.extract(data, name)
         return make_extractor(self.name, self.length, sig)
 
@@ -318,9 +392,10 @@ class MessageCodec:
         when integer signal ``name``'s raw bits are (the node id of a payload-
         routed reply, as a coalescing drain groups frames), read without a
         decode; it raises ``LookupError`` for a frame not of the message's
-        length. A float signal's key is its decoded value."""
+        length. A float signal's key is its decoded value (as is a signal of
+        some frames of a multiplexed message: ``None`` in the others)."""
         sig = self.signals[name]
-        if not self._fast or sig.is_float:
+        if name not in self._everywhere or sig.is_float:
             extract = self.extractor(name)
 
             def key(data: bytes | bytearray) -> Hashable:
@@ -331,31 +406,50 @@ class MessageCodec:
         return make_raw_key(self.name, self.length, sig)
 
     def extract(self, data: bytes | bytearray, name: str) -> float | None:
-        """Physical value of one signal, or ``None`` if ``data`` is too short."""
+        """Physical value of one signal, or ``None`` if ``data`` is too short
+        (or, multiplexed, if the signal is not in the frame ``data`` is)."""
         sig = self.signals[name]
         if sig.last_byte >= len(data):
             return None
-        if not self._fast:
-            return self._decode_slow(bytes(data)).get(name)
+        if name not in self._everywhere:
+            return self._decode_generic(bytes(data[: self.length])).get(name)
         padded = bytes(data[: self.length]).ljust(self.length, b"\0")
         word = int.from_bytes(padded, "big") if sig.big_endian else int.from_bytes(padded, "little")
         return sig.from_raw((word >> sig.shift) & sig.mask)
 
-    def _encode_slow(self, values: Mapping[str, float]) -> bytes:
-        full = {s.name: 0.0 for s in self._message.signals}
-        for name, value in values.items():
-            sig = self.signals[name]
-            full[name] = min(max(value, sig.minimum), sig.maximum)
-        return bytes(self._message.encode(full, strict=False, scaling=True))
 
-    def _decode_slow(self, data: bytes) -> dict[str, float]:
-        try:
-            decoded = self._message.decode(data, decode_choices=False, allow_truncated=True)
-        except Exception as exc:  # cantools raises several types for bad payloads
-            raise FrameError(f"{self.name}: {exc}") from None
-        if not isinstance(decoded, dict):
-            raise FrameError(f"{self.name}: cantools returned {type(decoded).__name__}, expected a dict")
-        return {k: float(v) for k, v in decoded.items() if isinstance(v, int | float)}
+def _number_text(value: float) -> str:
+    """A decoded value as an error shows it: ``5``, not ``5.0``."""
+    return str(int(value)) if isinstance(value, float) and value.is_integer() else repr(value)
+
+
+def _mux_tree(message: Message) -> MuxNode:
+    """The message's signal tree as cantools' codec builds it: the signals of
+    no multiplexer at the root; under each multiplexer signal, per value (the
+    values its signals name, and those of its value table), the signals of
+    that value, each of them possibly a multiplexer itself."""
+    by_parent: dict[str | None, list[Signal]] = {}
+    for signal in message.signals:
+        by_parent.setdefault(signal.multiplexer_signal, []).append(signal)
+
+    def node(parent: str | None, value: int | None) -> MuxNode:
+        names: list[str] = []
+        muxes: list[tuple[str, Mapping[int, MuxNode]]] = []
+        for signal in by_parent.get(parent, []):
+            if value is not None and (signal.multiplexer_ids is None
+                                      or value not in signal.multiplexer_ids):
+                continue
+            if signal.is_multiplexer:
+                values: set[int] = set()
+                for child in by_parent.get(signal.name, []):
+                    values.update(child.multiplexer_ids or ())
+                values.update(int(k) for k in (signal.conversion.choices or {}))
+                if values:
+                    muxes.append((signal.name, {v: node(signal.name, v) for v in sorted(values)}))
+            names.append(signal.name)
+        return MuxNode(tuple(names), tuple(muxes))
+
+    return node(None, None)
 
 
 def _finite(message: Message, signal: Signal, what: str, value: float) -> float:

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from canplug.errors import EncodeError
@@ -29,7 +30,8 @@ from canplug.errors import EncodeError
 if TYPE_CHECKING:
     from canplug.codec import SignalCodec
 
-__all__ = ["Decoder", "Encoder", "exact_int", "make_decoder", "make_encoder", "make_extractor"]
+__all__ = ["Decoder", "Encoder", "MuxNode", "exact_int", "frame_count", "make_decoder", "make_encoder",
+           "make_extractor", "make_mux_decoder", "make_mux_encoder", "make_raw_key", "mux_key"]
 
 Decoder = Callable[[bytes | bytearray], dict[str, float]]
 """``decode(data) -> {signal: value}`` for a full-length frame."""
@@ -147,21 +149,16 @@ def _decode_expr(sig: SignalCodec, length: int) -> str:
     return _scaled(bits, sig)
 
 
-def make_decoder(name: str, length: int, signals: Sequence[SignalCodec],
-                 fallback: Decoder) -> Decoder:
-    """The decoder of a message of ``length`` bytes: full-length frames by
-    generated code, any other length by ``fallback`` (short frames omit
-    trailing signals; a longer one is the fallback's to refuse)."""
-    lines = ["def generated(data):", f"    if len(data) != {length}:", "        return fallback(data)"]
+def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> list[str]:
+    """The body of a decode of the full-length frame ``data``: its reads,
+    then one dict literal of the signals' values."""
     layout = _struct_layout(length, signals)
     if layout is not None:  # one unpack for the whole frame
         fmt, order = layout
         fields = ", ".join(f"f{i}" for i in range(len(order)))
-        lines.append(f"    {fields}, = unpack_from({fmt!r}, data)")
         items = ", ".join(f"{s.name!r}: {_scaled(f'f{i}', s)}" for i, s in enumerate(order))
-        lines.append(f"    return {{{items}}}")
-        decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
-        return decoder
+        return [f"    {fields}, = unpack_from({fmt!r}, data)", f"    return {{{items}}}"]
+    lines = []
     if any(not s.big_endian and not (s.is_float and _byte_offset(s, length) is not None)
            for s in signals):
         lines.append("    w = from_bytes(data, 'little')")
@@ -169,8 +166,127 @@ def make_decoder(name: str, length: int, signals: Sequence[SignalCodec],
         lines.append("    m = from_bytes(data, 'big')")
     items = ", ".join(f"{s.name!r}: {_decode_expr(s, length)}" for s in signals)
     lines.append(f"    return {{{items}}}")
-    generated: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
-    return generated
+    return lines
+
+
+def make_decoder(name: str, length: int, signals: Sequence[SignalCodec],
+                 fallback: Decoder) -> Decoder:
+    """The decoder of a message of ``length`` bytes: full-length frames by
+    generated code, any other length by ``fallback`` (short frames omit
+    trailing signals; a longer one is the fallback's to refuse)."""
+    lines = ["def generated(data):", f"    if len(data) != {length}:", "        return fallback(data)",
+             *_decode_lines(length, signals)]
+    decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
+    return decoder
+
+
+@dataclass(frozen=True, slots=True)
+class MuxNode:
+    """One node of a multiplexed message's signal tree, as cantools builds it:
+    the node's own signals (message order, its multiplexers among them) and,
+    per multiplexer signal of the node, the child node of each multiplexer
+    value. A message that is not multiplexed is one node with no ``muxes``."""
+
+    signals: tuple[str, ...]
+    muxes: tuple[tuple[str, Mapping[int, MuxNode]], ...] = ()
+
+
+def frame_count(node: MuxNode) -> int:
+    """How many distinct frames (sets of signals) ``node`` can select: the
+    product, over its multiplexers, of the frames of their values."""
+    count = 1
+    for _, branches in node.muxes:
+        count *= sum(frame_count(child) for child in branches.values())
+    return count
+
+
+def mux_key(sig: SignalCodec, bits: int) -> int | None:
+    """The multiplexer value a multiplexer's raw bits select, as cantools
+    reads it: its physical value made an int (``None`` for a NaN or an
+    infinity)."""
+    try:
+        return int(sig.from_raw(bits))
+    except (ValueError, OverflowError):
+        return None
+
+
+_MUX_TABLE_BITS = 12  # a multiplexer this narrow has every raw value's key tabled
+
+
+def _mux_table(sig: SignalCodec, keys: Collection[int]) -> dict[int, int] | None:
+    """Raw bits -> multiplexer value, for every raw value that selects one of
+    ``keys``; ``None`` when the bits must be turned into a value at run time
+    (a wide multiplexer with a scale, or an IEEE float one)."""
+    if sig.is_float:
+        return None
+    if sig.length <= _MUX_TABLE_BITS:
+        table: dict[int, int] = {}
+        for bits in range(1 << sig.length):
+            key = mux_key(sig, bits)
+            if key is not None and key in keys:
+                table[bits] = key
+        return table
+    if _is_identity(sig):  # the signed raw value is the key
+        return {key & sig.mask: key for key in keys if sig.raw_low <= key <= sig.raw_high}
+    return None
+
+
+def _bits_expr(sig: SignalCodec, length: int) -> str:
+    """An expression of ``data`` (a full-length frame) giving an integer
+    field's raw bits, read from the fewest bytes that hold them (one byte
+    index for a byte-aligned byte)."""
+    if sig.big_endian:
+        first, last = length - 1 - (sig.shift + sig.length - 1) // 8, length - 1 - sig.shift // 8
+    else:
+        first, last = sig.shift // 8, (sig.shift + sig.length - 1) // 8
+    low = sig.shift % 8
+    if first == last:
+        expr = f"data[{first}]"
+    else:
+        expr = f"from_bytes(data[{first}:{last + 1}], {'big' if sig.big_endian else 'little'!r})"
+    if low:
+        expr = f"({expr} >> {low})"
+    if low + sig.length < 8 * (last - first + 1):
+        expr = f"({expr} & {sig.mask:#x})"
+    return expr
+
+
+def make_mux_decoder(name: str, length: int, signals: Mapping[str, SignalCodec], root: MuxNode,
+                     fallback: Decoder) -> Decoder:
+    """The decoder of a multiplexed message: a full-length frame's
+    multiplexer read first, its value picking (one dict lookup) the decoder
+    generated for the frame it selects, nested multiplexers in turn; what
+    cantools' ``decode(decode_choices=False)`` gives. A frame of another
+    length, or one whose multiplexer value selects nothing, goes to
+    ``fallback`` (which refuses the latter)."""
+
+    def build(acc: tuple[str, ...], queue: tuple[tuple[str, Mapping[int, MuxNode]], ...],
+              top: bool) -> Decoder:
+        lines = ["def generated(data):"]
+        if top:
+            lines += [f"    if len(data) != {length}:", "        return fallback(data)"]
+        if not queue:
+            lines += _decode_lines(length, [signals[n] for n in acc])
+            decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
+            return decoder
+        mux, branches = queue[0]
+        sig = signals[mux]
+        subs = {key: build(acc + child.signals, child.muxes + queue[1:], False)
+                for key, child in branches.items()}
+        table = _mux_table(sig, subs.keys())
+        bits = _bits_expr(sig, length)
+        if table is not None:
+            targets = {raw: subs[key] for raw, key in table.items()}
+            lines.append(f"    f = targets.get({bits})")
+        else:
+            targets = subs
+            lines.append(f"    f = targets.get(key_of(sig, {bits}))")
+        lines += ["    if f is None:", "        return fallback(data)", "    return f(data)"]
+        dispatch: Decoder = _compile("\n".join(lines) + "\n", name, {
+            "fallback": fallback, "targets": targets, "key_of": mux_key, "sig": sig})
+        return dispatch
+
+    return build(root.signals, root.muxes, True)
 
 
 def _raw_of(sig: SignalCodec, value: float) -> int:
@@ -197,58 +313,76 @@ def _raw_fits(sig: SignalCodec) -> bool:
     return min(low, high) >= sig.raw_low and max(low, high) <= sig.raw_high
 
 
+def _raw_lines(i: int, signal: str, sig: SignalCodec) -> list[str]:
+    """Lines turning value ``v<i>`` into its bit field ``r<i>`` (masked),
+    counting in ``clamped`` a value limited to the signal's range or to what
+    its bit field holds; a NaN or an infinity raises ``bad``."""
+    v, r = f"v{i}", f"r{i}"
+    low, high = sig.minimum, sig.maximum
+    lines = [f"    if {low!r} <= {v} <= {high!r}:"]
+    if sig.is_float:
+        number = v if _is_identity(sig) else f"({v} - {sig.offset!r}) / {sig.scale!r}"
+        lines.append(f"        {r} = from_bytes(pack({sig.float_format!r}, {number}), 'little')")
+    else:
+        lines.append(f"        {r} = {_rounded(v, sig)}")
+        if not _raw_fits(sig):
+            lines.append(f"        if {r} < {sig.raw_low}:")
+            lines.append(f"            {r} = {int(sig.raw_low)}")
+            lines.append("            clamped += 1")
+            lines.append(f"        elif {r} > {sig.raw_high}:")
+            lines.append(f"            {r} = {int(sig.raw_high)}")
+            lines.append("            clamped += 1")
+        if sig.signed:
+            lines.append(f"        {r} &= {sig.mask:#x}")
+    lines.append("    else:")
+    lines.append(f"        if {v} != {v} or {v} == INF or {v} == NINF:")
+    lines.append(f"            raise bad({signal!r}, {v})")
+    lines.append(f"        {r} = {_raw_of(sig, low)} if {v} < {low!r} else {_raw_of(sig, high)}")
+    lines.append("        clamped += 1")
+    return lines
+
+
+def _bad(name: str) -> Callable[[str, float], EncodeError]:
+    def bad(signal: str, value: float) -> EncodeError:
+        return EncodeError(f"{name}.{signal}: expected a finite number, got {value}")
+    return bad
+
+
 def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], names: Sequence[str],
                  fixed: Mapping[str, float] | None = None,
-                 keys: Sequence[str] | None = None) -> Encoder:
+                 keys: Sequence[str] | None = None, frame: Collection[str] | None = None) -> Encoder:
     """An encoder of the signals ``names`` (in that order) of a message of
     ``length`` bytes, the ``fixed`` signals set to constant values and every
     other signal 0 raw. It takes the values positionally, or with ``keys``
     one mapping read at those keys (one per name). Returns ``(payload,
     clamped)``: clamped counts the values limited to the signal's range or to
     what its bit field holds. Raises :class:`EncodeError` for a value that is
-    not a finite number."""
-    layout = _struct_layout(length, [signals[n] for n in (*names, *(fixed or {}))])
+    not a finite number. With ``frame`` (one frame of a multiplexed
+    message), the names and fixed signals not in it are left out: their
+    values are taken, and ignored."""
+    if frame is not None:
+        fixed = {n: v for n, v in (fixed or {}).items() if n in frame}
+    fixed = fixed or {}
+    sent = [(i, n) for i, n in enumerate(names) if frame is None or n in frame]
+    layout = _struct_layout(length, [signals[n] for n in (*(n for _, n in sent), *fixed)])
     if layout is not None:
-        return _make_packer(name, layout, signals, names, fixed or {}, keys)
+        return _make_packer(name, layout, signals, names, sent, fixed, keys)
     base_w = base_m = 0
-    for signal, value in (fixed or {}).items():
+    for signal, value in fixed.items():
         sig = signals[signal]
         if sig.big_endian:
             base_m |= _raw_of(sig, value) << sig.shift
         else:
             base_w |= _raw_of(sig, value) << sig.shift
-    params = [f"v{i}" for i in range(len(names))]
-    lines = ["def generated(values):" if keys is not None else f"def generated({', '.join(params)}):",
-             "    clamped = 0"]
+    lines = [_signature(names, keys), "    clamped = 0"]
     if keys is not None:
-        lines.extend(f"    v{i} = values[{key!r}]" for i, key in enumerate(keys))
+        lines.extend(f"    v{i} = values[{keys[i]!r}]" for i, _ in sent)
     w_terms: list[str] = [f"{base_w:#x}"] if base_w else []
     m_terms: list[str] = [f"{base_m:#x}"] if base_m else []
-    for i, signal in enumerate(names):
+    for i, signal in sent:
         sig = signals[signal]
-        v, r = f"v{i}", f"r{i}"
-        low, high = sig.minimum, sig.maximum
-        lines.append(f"    if {low!r} <= {v} <= {high!r}:")
-        if sig.is_float:
-            number = v if _is_identity(sig) else f"({v} - {sig.offset!r}) / {sig.scale!r}"
-            lines.append(f"        {r} = from_bytes(pack({sig.float_format!r}, {number}), 'little')")
-        else:
-            lines.append(f"        {r} = {_rounded(v, sig)}")
-            if not _raw_fits(sig):
-                lines.append(f"        if {r} < {sig.raw_low}:")
-                lines.append(f"            {r} = {int(sig.raw_low)}")
-                lines.append("            clamped += 1")
-                lines.append(f"        elif {r} > {sig.raw_high}:")
-                lines.append(f"            {r} = {int(sig.raw_high)}")
-                lines.append("            clamped += 1")
-            if sig.signed:
-                lines.append(f"        {r} &= {sig.mask:#x}")
-        lines.append("    else:")
-        lines.append(f"        if {v} != {v} or {v} == INF or {v} == NINF:")
-        lines.append(f"            raise bad({signal!r}, {v})")
-        lines.append(f"        {r} = {_raw_of(sig, low)} if {v} < {low!r} else {_raw_of(sig, high)}")
-        lines.append("        clamped += 1")
-        term = f"({r} << {sig.shift})" if sig.shift else r
+        lines += _raw_lines(i, signal, sig)
+        term = f"(r{i} << {sig.shift})" if sig.shift else f"r{i}"
         (m_terms if sig.big_endian else w_terms).append(term)
     w = " | ".join(w_terms) or "0"
     if m_terms:
@@ -260,12 +394,85 @@ def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], nam
             lines.append(f"    return ({m}).to_bytes({length}, 'big'), clamped")
     else:
         lines.append(f"    return ({w}).to_bytes({length}, 'little'), clamped")
-
-    def bad(signal: str, value: float) -> EncodeError:
-        return EncodeError(f"{name}.{signal}: expected a finite number, got {value}")
-
-    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": bad})
+    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": _bad(name)})
     return encoder
+
+
+def _signature(names: Sequence[str], keys: Sequence[str] | None) -> str:
+    """The ``def`` line of a generated encoder: one mapping, or one value per name."""
+    if keys is not None:
+        return "def generated(values):"
+    return f"def generated({', '.join(f'v{i}' for i in range(len(names)))}):"
+
+
+def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], root: MuxNode,
+                     names: Sequence[str], fixed: Mapping[str, float] | None = None,
+                     keys: Sequence[str] | None = None) -> Encoder:
+    """:func:`make_encoder` for a multiplexed message. A multiplexer among
+    ``fixed`` (or absent: 0 raw) selects its frame once, here; one among
+    ``names`` selects it per call: its value (limited to its range as any
+    value is) picks, with one dict lookup, the encoder generated for the
+    frame it selects. The values of signals outside the selected frame are
+    ignored (as cantools' non-strict encode ignores them). Raises
+    :class:`EncodeError` for a multiplexer value that selects no frame: a
+    constant one here, a given one when called."""
+    fixed = dict(fixed or {})
+    index = {n: i for i, n in enumerate(names)}
+    bad = _bad(name)
+
+    # a queue entry: a multiplexer still to resolve, its frames, and whether one it
+    # selects nothing with is an error now (not if it lies under a value given later)
+    Queue = tuple[tuple[str, Mapping[int, MuxNode], bool], ...]
+
+    def under(node: MuxNode, eager: bool) -> Queue:
+        return tuple((mux, branches, eager) for mux, branches in node.muxes)
+
+    def build(acc: tuple[str, ...], queue: Queue) -> Encoder:
+        if not queue:
+            return make_encoder(name, length, signals, names, fixed, keys, frame=set(acc))
+        mux, branches, eager = queue[0]
+        sig = signals[mux]
+        expected = ", ".join(map(str, sorted(branches)))
+        if mux not in index:  # constant: the frame is chosen once, here
+            key = mux_key(sig, _raw_of(sig, fixed[mux]) if mux in fixed else 0)
+            child = None if key is None else branches.get(key)
+            if child is None:
+                given = f"is {fixed[mux]!r}" if mux in fixed else "is not given (0 raw)"
+                error = (f"{name}.{mux}: the multiplexer {given}, which selects no frame; "
+                         f"expected one of {expected}")
+                if eager:
+                    raise EncodeError(error)
+
+                def refuse(*_: Any) -> tuple[bytes, int]:  # a frame a given value may never select
+                    raise EncodeError(error)
+                return refuse
+            return build(acc + child.signals, under(child, eager) + queue[1:])
+        subs = {key: build(acc + child.signals, under(child, False) + queue[1:])
+                for key, child in branches.items()}
+        i = index[mux]
+        lines = [_signature(names, keys), "    clamped = 0"]
+        if keys is not None:
+            lines.append(f"    v{i} = values[{keys[i]!r}]")
+        lines += _raw_lines(i, mux, sig)
+        table = _mux_table(sig, subs.keys())
+        if table is not None:
+            targets = {raw: subs[key] for raw, key in table.items()}
+            lines.append(f"    f = targets.get(r{i})")
+        else:
+            targets = subs
+            lines.append(f"    f = targets.get(key_of(sig, r{i}))")
+        call = "values" if keys is not None else ", ".join(f"v{j}" for j in range(len(names)))
+        lines += ["    if f is None:", f"        raise unselected(v{i})", f"    return f({call})"]
+
+        def unselected(value: float) -> EncodeError:
+            return EncodeError(f"{name}.{mux}: the multiplexer is {value!r}, which selects no "
+                               f"frame; expected one of {expected}")
+
+        dispatch: Encoder = _compile("\n".join(lines) + "\n", name, {
+            "bad": bad, "targets": targets, "key_of": mux_key, "sig": sig, "unselected": unselected})
+        return dispatch
+
+    return build(root.signals, under(root, True))
 
 
 def _check_lines(i: int, signal: str, sig: SignalCodec, number: str, low_raw: str,
@@ -285,17 +492,17 @@ def _check_lines(i: int, signal: str, sig: SignalCodec, number: str, low_raw: st
 
 
 def _make_packer(name: str, layout: tuple[str, list[SignalCodec]], signals: Mapping[str, SignalCodec],
-                 names: Sequence[str], fixed: Mapping[str, float], keys: Sequence[str] | None) -> Encoder:
-    """:func:`make_encoder` for a message ``struct`` packs in one call."""
+                 names: Sequence[str], sent: Sequence[tuple[int, str]], fixed: Mapping[str, float],
+                 keys: Sequence[str] | None) -> Encoder:
+    """:func:`make_encoder` for a message ``struct`` packs in one call
+    (``sent``: the names it places, with their index in ``names``)."""
     fmt, order = layout
-    params = [f"v{i}" for i in range(len(names))]
-    lines = ["def generated(values):" if keys is not None else f"def generated({', '.join(params)}):",
-             "    clamped = 0"]
+    lines = [_signature(names, keys), "    clamped = 0"]
     if keys is not None:
-        lines.extend(f"    v{i} = values[{key!r}]" for i, key in enumerate(keys))
+        lines.extend(f"    v{i} = values[{keys[i]!r}]" for i, _ in sent)
     field_of: dict[str, str] = {signal: repr(_number_of(signals[signal], value))
                                 for signal, value in fixed.items()}
-    for i, signal in enumerate(names):
+    for i, signal in sent:
         sig = signals[signal]
         v = f"v{i}"
         if sig.is_float:
@@ -306,11 +513,7 @@ def _make_packer(name: str, layout: tuple[str, list[SignalCodec]], signals: Mapp
                               repr(_number_of(sig, sig.maximum)))
         field_of[signal] = f"r{i}"
     lines.append(f"    return pack({fmt!r}, {', '.join(field_of[s.name] for s in order)}), clamped")
-
-    def bad(signal: str, value: float) -> EncodeError:
-        return EncodeError(f"{name}.{signal}: expected a finite number, got {value}")
-
-    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": bad})
+    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": _bad(name)})
     return encoder
 
 
@@ -337,17 +540,6 @@ def make_raw_key(name: str, length: int, sig: SignalCodec) -> Callable[[bytes | 
     if sig.is_float:
         raise ValueError(f"{name}.{sig.name}: a float signal has no raw key")
     lines = ["def generated(data):", f"    if len(data) != {length}:",
-             f"        raise LookupError({length})"]
-    if sig.big_endian:
-        first, last = length - 1 - (sig.shift + sig.length - 1) // 8, length - 1 - sig.shift // 8
-    else:
-        first, last = sig.shift // 8, (sig.shift + sig.length - 1) // 8
-    order = "big" if sig.big_endian else "little"
-    if first == last and sig.shift % 8 == 0 and sig.length == 8:
-        lines.append(f"    return data[{first}]")
-    else:
-        lines.append(f"    return (from_bytes(data[{first}:{last + 1}], {order!r}) >> {sig.shift % 8})"
-                     f" & {sig.mask:#x}")
+             f"        raise LookupError({length})", f"    return {_bits_expr(sig, length)}"]
     key: Callable[[bytes | bytearray], int] = _compile("\n".join(lines) + "\n", f"{name} key")
     return key
-

@@ -66,55 +66,62 @@ def _fits(start: int, length: int, big_endian: bool, size: int) -> bool:
     return start + length <= 8 * size
 
 
+def _random_layout(rng: random.Random, size: int, used: set[tuple[int, int]]) -> Layout | None:
+    """One random signal placed in the free cells of a ``size``-byte frame
+    (``used`` grows by its cells), or ``None`` when no room was found."""
+    is_float = rng.random() < 0.25
+    length = rng.choice((32, 64)) if is_float else rng.choice((1, 2, 7, 8, 12, 16, 20, 31, 32, 53, 54, 63, 64))
+    big = rng.random() < 0.4
+    aligned = rng.random() < 0.5
+    for _ in range(20):  # find room for it
+        start = rng.randrange(0, 8 * size)
+        if aligned:
+            start = (start // 8) * 8 + (7 if big else 0)
+        if not _fits(start, length, big, size):
+            continue
+        cells = _physical_bits(start, length, big)
+        if cells & used:
+            continue
+        break
+    else:
+        return None
+    used |= cells
+    scale = rng.choice((1.0, 1.0, 0.5, 0.1, 0.001, 2.0, -0.25, 3.7e-5))
+    offset = rng.choice((0.0, 0.0, -40.0, 12.5, 1000.0))
+    if is_float and rng.random() < 0.5:
+        scale, offset = 1.0, 0.0
+    limits = None
+    if rng.random() < 0.5:
+        span = 1e6 if is_float else abs(scale) * (2 ** min(length, 52) - 1)
+        low = offset - span * rng.random() * (0.5 if not is_float else 1.0)
+        high = low + span * rng.random()
+        limits = (low, high) if high > low else None
+    return Layout(start, length, big, rng.random() < 0.5 and not is_float or is_float,
+                  is_float, scale, offset, limits, rng.random() < 0.2 and not is_float)
+
+
+def _signal(name: str, sig: Layout, **mux: object) -> candb.Signal:
+    choices = {0: "ZERO", 1: "ONE"} if sig.choices else None
+    return candb.Signal(
+        name=name, start=sig.start, length=sig.length,
+        byte_order="big_endian" if sig.big_endian else "little_endian",
+        is_signed=sig.signed,
+        conversion=BaseConversion.factory(scale=sig.scale, offset=sig.offset, choices=choices,
+                                          is_float=sig.is_float),
+        minimum=None if sig.limits is None else sig.limits[0],
+        maximum=None if sig.limits is None else sig.limits[1], **mux)  # type: ignore[arg-type]
+
+
 @st.composite
 def messages(draw: st.DrawFn) -> tuple[candb.Message, int]:
     size = draw(st.sampled_from(LENGTHS))
     used: set[tuple[int, int]] = set()
-    signals = []
     rng = random.Random(draw(st.integers(0, 2**32)))
-    for index in range(draw(st.integers(1, 8))):
-        is_float = rng.random() < 0.25
-        length = rng.choice((32, 64)) if is_float else rng.choice((1, 2, 7, 8, 12, 16, 20, 31, 32, 53, 54, 63, 64))
-        big = rng.random() < 0.4
-        aligned = rng.random() < 0.5
-        for _ in range(20):  # find room for it
-            start = rng.randrange(0, 8 * size)
-            if aligned:
-                start = (start // 8) * 8 + (7 if big else 0)
-            if not _fits(start, length, big, size):
-                continue
-            cells = _physical_bits(start, length, big)
-            if cells & used:
-                continue
-            break
-        else:
-            continue
-        used |= cells
-        scale = rng.choice((1.0, 1.0, 0.5, 0.1, 0.001, 2.0, -0.25, 3.7e-5))
-        offset = rng.choice((0.0, 0.0, -40.0, 12.5, 1000.0))
-        if is_float and rng.random() < 0.5:
-            scale, offset = 1.0, 0.0
-        limits = None
-        if rng.random() < 0.5:
-            span = 1e6 if is_float else abs(scale) * (2 ** min(length, 52) - 1)
-            low = offset - span * rng.random() * (0.5 if not is_float else 1.0)
-            high = low + span * rng.random()
-            limits = (low, high) if high > low else None
-        signals.append(Layout(start, length, big, rng.random() < 0.5 and not is_float or is_float,
-                              is_float, scale, offset, limits, rng.random() < 0.2 and not is_float))
+    signals = [sig for sig in (_random_layout(rng, size, used) for _ in range(draw(st.integers(1, 8))))
+               if sig is not None]
     assume(signals)
-    cantools_signals = []
-    for index, sig in enumerate(signals):
-        choices = {0: "ZERO", 1: "ONE"} if sig.choices else None
-        cantools_signals.append(candb.Signal(
-            name=f"s{index}", start=sig.start, length=sig.length,
-            byte_order="big_endian" if sig.big_endian else "little_endian",
-            is_signed=sig.signed,
-            conversion=BaseConversion.factory(scale=sig.scale, offset=sig.offset, choices=choices,
-                                              is_float=sig.is_float),
-            minimum=None if sig.limits is None else sig.limits[0],
-            maximum=None if sig.limits is None else sig.limits[1]))
-    message = candb.Message(frame_id=0x123, name="Random", length=size, signals=cantools_signals,
+    message = candb.Message(frame_id=0x123, name="Random", length=size,
+                            signals=[_signal(f"s{i}", sig) for i, sig in enumerate(signals)],
                             is_fd=size > 8, strict=True)
     return message, size
 
@@ -268,3 +275,341 @@ def test_a_non_finite_value_raises_in_every_generated_encoder(bad: float) -> Non
             codec.encode({name: bad})
         with pytest.raises(EncodeError, match=f"M.{name}: expected a finite number"):
             codec.encoder([name])(bad)
+
+
+# ---------------------------------------------------------------------------
+# multiplexed messages: a multiplexer, several values each with its own random
+# signals, signals in every frame, sometimes a nested multiplexer, a second
+# multiplexer beside the first, a value table naming a value with no signals
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Path:
+    """One frame of a multiplexed message: the raw bits each multiplexer on
+    the way holds, and the names of the signals the frame carries."""
+
+    bits: tuple[tuple[Layout, int], ...]
+    signals: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class MuxCase:
+    message: candb.Message
+    size: int
+    paths: tuple[Path, ...]
+    unselected: tuple[tuple[Layout, int], ...]  # raw bits of the root multiplexer selecting nothing
+
+
+def _key(sig: Layout, raw: int) -> int:
+    """The multiplexer value raw bits hold, as cantools reads it: int(physical)."""
+    if sig.is_float:
+        width = "<f" if sig.length == 32 else "<d"
+        return int(struct.unpack(width, raw.to_bytes(sig.length // 8, "little"))[0] * sig.scale + sig.offset)
+    if sig.signed and raw & (1 << (sig.length - 1)):
+        raw -= 1 << sig.length
+    return int(raw * sig.scale + sig.offset)
+
+
+def _put(payload: bytearray, sig: Layout, raw: int) -> None:
+    """Write ``raw`` into ``sig``'s bits, cell by cell (independently of the codec)."""
+    for k in range(sig.length):
+        bit = (raw >> k) & 1
+        if sig.big_endian:
+            network = (sig.start // 8) * 8 + (7 - sig.start % 8) + (sig.length - 1 - k)
+            byte, pos = network // 8, 7 - network % 8
+        else:
+            byte, pos = (sig.start + k) // 8, (sig.start + k) % 8
+        payload[byte] = (payload[byte] & ~(1 << pos)) | (bit << pos)
+
+
+def _mux_layout(rng: random.Random, size: int, used: set[tuple[int, int]]) -> Layout | None:
+    """A multiplexer: mostly a small unsigned integer, sometimes signed, scaled,
+    16 bits wide, or an IEEE float."""
+    if rng.random() < 0.05 and size >= 4:
+        length, is_float, signed = 32, True, True
+    else:
+        length, is_float, signed = rng.choice((1, 2, 3, 4, 8, 8, 8, 12, 16)), False, rng.random() < 0.15
+    big = rng.random() < 0.4
+    for _ in range(40):
+        start = rng.randrange(0, 8 * size)
+        if rng.random() < 0.5 or is_float:
+            start = (start // 8) * 8 + (7 if big else 0)
+        if _fits(start, length, big, size) and not _physical_bits(start, length, big) & used:
+            break
+    else:
+        return None
+    used |= _physical_bits(start, length, big)
+    scale, offset = (1.0, 0.0) if rng.random() < 0.75 or is_float else rng.choice(
+        ((2.0, 0.0), (0.5, 0.0), (1.0, 3.0), (3.0, -1.0)))
+    return Layout(start, length, big, signed, is_float, scale, offset, None, False)
+
+
+def _mux_values(rng: random.Random, sig: Layout, count: int) -> dict[int, int]:
+    """Multiplexer value -> raw bits holding it, for up to ``count`` random values."""
+    out: dict[int, int] = {}
+    for _ in range(count * 4):
+        if len(out) >= count:
+            break
+        if sig.is_float:
+            raw = int.from_bytes(struct.pack("<f", float(rng.randrange(0, 40))), "little")
+        else:
+            raw = rng.randrange(0, 1 << sig.length)
+        out.setdefault(_key(sig, raw), raw)
+    return out
+
+
+def _mux_signal(name: str, sig: Layout, choices: dict[int, str] | None = None,
+                **parent: object) -> candb.Signal:
+    return candb.Signal(
+        name, sig.start, sig.length, byte_order="big_endian" if sig.big_endian else "little_endian",
+        is_signed=sig.signed, is_multiplexer=True,
+        conversion=BaseConversion.factory(scale=sig.scale, offset=sig.offset, choices=choices,
+                                          is_float=sig.is_float), **parent)  # type: ignore[arg-type]
+
+
+def _cells(sig: Layout) -> set[tuple[int, int]]:
+    return _physical_bits(sig.start, sig.length, sig.big_endian)
+
+
+@st.composite
+def mux_messages(draw: st.DrawFn) -> MuxCase:
+    size = draw(st.sampled_from(LENGTHS))
+    rng = random.Random(draw(st.integers(0, 2**32)))
+    root_used: set[tuple[int, int]] = set()
+    mux = _mux_layout(rng, size, root_used)
+    assume(mux is not None)
+    assert mux is not None
+    values = _mux_values(rng, mux, rng.randint(1, 5))
+    signals: list[candb.Signal] = []
+    every = []
+    for i in range(rng.randint(0, 3)):  # in every frame
+        sig = _random_layout(rng, size, root_used)
+        if sig is not None:
+            every.append(f"all{i}")
+            signals.append(_signal(f"all{i}", sig))
+    # each value's own signals, placed beside the frame-wide ones (they overlap each other's)
+    used_by: dict[int, set[tuple[int, int]]] = {}
+    names_of: dict[int, list[str]] = {}
+    for key in values:
+        used, names = set(root_used), []
+        for j in range(rng.randint(0, 4)):
+            sig = _random_layout(rng, size, used)
+            if sig is not None:
+                name = f"b{key}_{j}".replace("-", "n")
+                names.append(name)
+                signals.append(_signal(name, sig, multiplexer_ids=[key], multiplexer_signal="M"))
+        used_by[key], names_of[key] = used, names
+    keys = list(values)
+    if len(keys) >= 2 and rng.random() < 0.3:  # one signal in two frames
+        k1, k2 = keys[:2]
+        used = used_by[k1] | used_by[k2]
+        sig = _random_layout(rng, size, used)
+        if sig is not None:
+            signals.append(_signal("shared", sig, multiplexer_ids=[k1, k2], multiplexer_signal="M"))
+            for k in (k1, k2):
+                used_by[k] |= used
+                names_of[k].append("shared")
+    # M's frames: (multiplexer bits on the way, signal names)
+    frames: dict[int, list[tuple[tuple[tuple[Layout, int], ...], list[str]]]] = {
+        k: [(((mux, values[k]),), ["M", *every, *names_of[k]])] for k in keys}
+    if rng.random() < 0.3:  # a nested multiplexer in the first value's frame
+        k0 = keys[0]
+        inner = _mux_layout(rng, size, used_by[k0])
+        if inner is not None and not inner.is_float:
+            inner_values = _mux_values(rng, inner, rng.randint(1, 3))
+            signals.append(_mux_signal("N", inner, multiplexer_ids=[k0], multiplexer_signal="M"))
+            nested = []
+            for ik, iraw in inner_values.items():
+                used, names = set(used_by[k0]), []
+                for j in range(rng.randint(1, 3)):
+                    sig = _random_layout(rng, size, used)
+                    if sig is not None:
+                        name = f"n{ik}_{j}".replace("-", "n")
+                        names.append(name)
+                        signals.append(_signal(name, sig, multiplexer_ids=[ik], multiplexer_signal="N"))
+                if names:  # a value with no signal is no multiplexer value (nor in cantools)
+                    nested.append((((mux, values[k0]), (inner, iraw)), ["M", *every, *names_of[k0], "N",
+                                                                       *names]))
+                used_by[k0] |= used
+            if nested:
+                frames[k0] = nested
+            else:
+                signals.pop()  # N selects nothing: drop it
+    # a value with no signal of its own is a multiplexer value only if the value table names it
+    named = rng.random() < 0.2 and not mux.is_float
+    choices = {k: f"V{k}".replace("-", "n") for k in values} if named else None
+    defined = {k for k in keys if named or len(frames[k][0][1]) > 1 + len(every)}
+    if named:
+        assert choices is not None
+        for extra in range(1 << min(mux.length, 8)):
+            if _key(mux, extra) not in values and _key(mux, extra) == extra:
+                choices[extra] = "NAMED_ONLY"
+                defined.add(extra)
+                frames[extra] = [(((mux, extra),), ["M", *every])]
+                break
+    assume(defined)  # else M multiplexes nothing: not a multiplexed message
+    signals.insert(0, _mux_signal("M", mux, choices))
+    paths = [frame for k in sorted(defined) for frame in frames[k]]
+    if rng.random() < 0.15:  # a second multiplexer beside M: its frames combine with each of M's
+        taken = set(root_used).union(*used_by.values())
+        second = _mux_layout(rng, size, taken)
+        if second is not None and not second.is_float:
+            x_frames = []
+            for xk, xraw in _mux_values(rng, second, rng.randint(1, 2)).items():
+                sig = _random_layout(rng, size, taken)
+                if sig is not None:
+                    name = f"x{xk}".replace("-", "n")
+                    signals.append(_signal(name, sig, multiplexer_ids=[xk], multiplexer_signal="X"))
+                    x_frames.append(((second, xraw), [name]))
+            if x_frames:
+                signals.append(_mux_signal("X", second))
+                paths = [((*bits, x_bits), [*names, "X", *x_names])
+                         for bits, names in paths for x_bits, x_names in x_frames]
+    unselected = tuple((mux, raw) for raw in (range(1 << mux.length) if not mux.is_float and mux.length <= 8
+                                               else ()) if _key(mux, raw) not in defined)[:3]
+    message = candb.Message(frame_id=0x321, name="Muxed", length=size, signals=signals,
+                            is_fd=size > 8, strict=True)
+    return MuxCase(message, size, tuple(Path(tuple(b), tuple(n)) for b, n in paths), unselected)
+
+
+def _framed(case: MuxCase, path: Path, payload: bytes) -> bytes:
+    data = bytearray(payload)
+    for layout, raw in path.bits:
+        _put(data, layout, raw)
+    return bytes(data)
+
+
+MUX_SETTINGS = settings(max_examples=250, deadline=None,
+                        suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+
+
+def _assert_same_decode(ours: dict[str, float], theirs: dict[str, object]) -> None:
+    assert set(ours) == set(theirs), (sorted(ours), sorted(theirs))
+    for name, value in theirs.items():
+        assert _same(ours[name], value), (name, ours[name], value)
+
+
+@MUX_SETTINGS
+@given(case=mux_messages(), data=st.data())
+def test_multiplexed_decode_is_cantools_decode(case: MuxCase, data: st.DataObject) -> None:
+    codec = MessageCodec(case.message, {})
+    assert case.message.is_multiplexed()
+    assert codec.is_multiplexed and codec.fallback_reason is None
+    for path in case.paths:
+        payload = _framed(case, path, data.draw(st.binary(min_size=case.size, max_size=case.size)))
+        theirs = case.message.decode(payload, decode_choices=False)
+        assert set(theirs) == set(path.signals)  # the test's own picture of the frame is right
+        _assert_same_decode(codec.decode(payload), theirs)
+        _assert_same_decode(codec.decode(bytearray(payload)), theirs)
+        _assert_same_decode(codec._decode_generic(payload), theirs)  # the signal-by-signal path
+        for name in case.message.signals:
+            value = codec.extractor(name.name)(payload)
+            expected = theirs.get(name.name)
+            assert (value is None and expected is None) or _same(value, expected), name.name
+        cut = data.draw(st.integers(0, case.size))
+        theirs_short = case.message.decode(payload[:cut], decode_choices=False, allow_truncated=True)
+        _assert_same_decode(codec.decode(payload[:cut]), theirs_short)
+
+
+@MUX_SETTINGS
+@given(case=mux_messages(), data=st.data())
+def test_a_multiplexer_value_that_selects_nothing_is_a_frame_error(case: MuxCase,
+                                                                   data: st.DataObject) -> None:
+    from cantools.database.errors import DecodeError
+
+    from canplug.errors import FrameError
+
+    assume(case.unselected)
+    codec = MessageCodec(case.message, {})
+    for layout, raw in case.unselected:
+        payload = bytearray(data.draw(st.binary(min_size=case.size, max_size=case.size)))
+        _put(payload, layout, raw)
+        with pytest.raises(DecodeError):
+            case.message.decode(bytes(payload), decode_choices=False)
+        with pytest.raises(FrameError, match="Muxed: expected multiplexer [MX] to be one of"):
+            codec.decode(payload)
+        short = bytes(payload[:-1])  # as cantools: an error while the multiplexer is inside
+        try:
+            case.message.decode(short, decode_choices=False, allow_truncated=True)
+        except DecodeError:
+            with pytest.raises(FrameError, match="Muxed: expected multiplexer [MX] to be one of"):
+                codec.decode(short)
+        else:
+            assert "M" not in codec.decode(short)
+
+
+def _path_values(case: MuxCase, path: Path, rng: random.Random) -> dict[str, float]:
+    """Random in-range values of a frame's signals, its multiplexers at the
+    values that select it."""
+    values = {}
+    muxes = {id(layout): raw for layout, raw in path.bits}
+    for name in path.signals:
+        sig = case.message.get_signal_by_name(name)
+        if sig.is_multiplexer:
+            layout = next(layout for layout, _ in path.bits
+                          if (layout.start, layout.length) == (sig.start, sig.length))
+            raw = muxes[id(layout)]
+            if layout.is_float:
+                values[name] = struct.unpack("<f", raw.to_bytes(4, "little"))[0]
+            else:
+                signed = raw - (1 << sig.length) if sig.is_signed and raw >> (sig.length - 1) else raw
+                values[name] = signed * sig.scale + sig.offset
+        else:
+            values[name] = _value(sig, rng)
+    return values
+
+
+@MUX_SETTINGS
+@given(case=mux_messages(), seed=st.integers(0, 2**32))
+def test_multiplexed_encode_is_cantools_strict_encode(case: MuxCase, seed: int) -> None:
+    codec = MessageCodec(case.message, {})
+    rng = random.Random(seed)
+    checked = 0
+    for path in case.paths:
+        values = _path_values(case, path, rng)
+        try:
+            expected = case.message.encode(values, strict=True)
+        except Exception:  # noqa: BLE001 - a value cantools itself cannot place (raw rounding at the edge)
+            continue
+        checked += 1
+        assert codec.encode(values) == (expected, 0), (path, values)
+        assert codec._encode_generic(values) == (expected, 0)  # the signal-by-signal path
+        names = list(values)
+        assert codec.encoder(names)(*values.values()) == (expected, 0)
+        assert codec.encoder(names, keys=[f"k{n}" for n in names])(
+            {f"k{n}": v for n, v in values.items()}) == (expected, 0)
+        # the multiplexers fixed: the frame chosen once, the other values given
+        muxes = [n for n in names if case.message.get_signal_by_name(n).is_multiplexer]
+        rest = [n for n in names if n not in muxes]
+        folded = codec.encoder(rest, fixed={n: values[n] for n in muxes})
+        assert folded(*(values[n] for n in rest))[0] == expected
+        # the values of the other frames' signals are ignored (every signal given)
+        everything = {s.name: 0.0 for s in case.message.signals if codec.signals[s.name].encodable}
+        everything.update(values)
+        assert codec.encode(everything)[0] == expected
+        assert codec._encode_generic(everything)[0] == expected
+    assume(checked)
+
+
+@MUX_SETTINGS
+@given(case=mux_messages(), seed=st.integers(0, 2**32))
+def test_a_multiplexer_value_that_selects_nothing_cannot_be_encoded(case: MuxCase, seed: int) -> None:
+    from canplug.errors import EncodeError
+
+    assume(case.unselected)
+    codec = MessageCodec(case.message, {})
+    layout, raw = case.unselected[0]
+    sig = case.message.get_signal_by_name("M")
+    value = (raw - (1 << sig.length) if sig.is_signed and raw >> (sig.length - 1) else raw) * sig.scale + sig.offset
+    # a second multiplexer beside M at a value that selects a frame
+    others = {n: v for n, v in _path_values(case, case.paths[0], random.Random(seed)).items()
+              if n == "X"}
+    match = "Muxed.M: the multiplexer is .*, which selects no frame; expected one of"
+    with pytest.raises(EncodeError, match=match):
+        codec.encode({"M": value, **others})
+    with pytest.raises(EncodeError, match=match):
+        codec._encode_generic({"M": value, **others})
+    with pytest.raises(EncodeError, match=match):
+        codec.encoder(["M", *others])(value, *others.values())
+    with pytest.raises(EncodeError, match=match):
+        codec.encoder(list(others), fixed={"M": value})
