@@ -18,6 +18,8 @@ import math
 import random
 import struct
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cantools.database.can as candb
 import pytest
@@ -25,6 +27,7 @@ from cantools.database.conversion import BaseConversion
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from canplug import compile_message, load_dbc
 from canplug.codec import MessageCodec
 
 LENGTHS = (1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -284,7 +287,7 @@ def test_a_non_finite_value_raises_in_every_generated_encoder(bad: float) -> Non
 # ---------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class Path:
+class Frame:
     """One frame of a multiplexed message: the raw bits each multiplexer on
     the way holds, and the names of the signals the frame carries."""
 
@@ -296,7 +299,7 @@ class Path:
 class MuxCase:
     message: candb.Message
     size: int
-    paths: tuple[Path, ...]
+    paths: tuple[Frame, ...]
     unselected: tuple[tuple[Layout, int], ...]  # raw bits of the root multiplexer selecting nothing
 
 
@@ -469,10 +472,10 @@ def mux_messages(draw: st.DrawFn) -> MuxCase:
                                                else ()) if _key(mux, raw) not in defined)[:3]
     message = candb.Message(frame_id=0x321, name="Muxed", length=size, signals=signals,
                             is_fd=size > 8, strict=True)
-    return MuxCase(message, size, tuple(Path(tuple(b), tuple(n)) for b, n in paths), unselected)
+    return MuxCase(message, size, tuple(Frame(tuple(b), tuple(n)) for b, n in paths), unselected)
 
 
-def _framed(case: MuxCase, path: Path, payload: bytes) -> bytes:
+def _framed(case: MuxCase, path: Frame, payload: bytes) -> bytes:
     data = bytearray(payload)
     for layout, raw in path.bits:
         _put(data, layout, raw)
@@ -538,7 +541,7 @@ def test_a_multiplexer_value_that_selects_nothing_is_a_frame_error(case: MuxCase
             assert "M" not in codec.decode(short)
 
 
-def _path_values(case: MuxCase, path: Path, rng: random.Random) -> dict[str, float]:
+def _path_values(case: MuxCase, path: Frame, rng: random.Random) -> dict[str, float]:
     """Random in-range values of a frame's signals, its multiplexers at the
     values that select it."""
     values = {}
@@ -613,3 +616,122 @@ def test_a_multiplexer_value_that_selects_nothing_cannot_be_encoded(case: MuxCas
         codec.encoder(["M", *others])(value, *others.values())
     with pytest.raises(EncodeError, match=match):
         codec.encoder(list(others), fixed={"M": value})
+
+
+# ---------------------------------------------------------------------------
+# the corpus: hand-written DBC files (tests/data/dbc_corpus/), every message
+# ---------------------------------------------------------------------------
+
+CORPUS = Path(__file__).parent / "data" / "dbc_corpus"
+
+
+def _corpus() -> list[tuple[str, str]]:
+    return [(path.name, message.name) for path in sorted(CORPUS.glob("*.dbc"))
+            for message in load_dbc(path).messages]
+
+
+def _frames_of(tree: list[Any]) -> list[tuple[dict[str, int], list[str]]]:
+    """Every frame of a cantools signal tree: (multiplexer -> value, signal names)."""
+    frames: list[tuple[dict[str, int], list[str]]] = [({}, [])]
+    for node in tree:
+        if isinstance(node, str):
+            frames = [(muxes, [*names, node]) for muxes, names in frames]
+            continue
+        ((mux, branches),) = node.items()
+        options = [({mux: value, **inner}, [mux, *names]) for value, subtree in branches.items()
+                   for inner, names in _frames_of(subtree)]
+        frames = [({**a, **b}, [*x, *y]) for a, x in frames for b, y in options]
+    return frames
+
+
+def _layout_of(sig: candb.Signal) -> Layout:
+    return Layout(sig.start, sig.length, sig.byte_order == "big_endian", bool(sig.is_signed),
+                  bool(sig.is_float), float(sig.scale), float(sig.offset), None, False)
+
+
+def _mux_raw(sig: candb.Signal, value: int) -> int:
+    """The raw bits that make a multiplexer read ``value`` (cantools: int(physical))."""
+    raw = round((value - sig.offset) / sig.scale)
+    assert int(raw * sig.scale + sig.offset) == value
+    return raw & ((1 << sig.length) - 1)
+
+
+def test_the_corpus_is_varied() -> None:
+    """What the corpus is for: each kind of layout is in it."""
+    messages = [load_dbc(path).get_message_by_name(name) for path, name in
+                ((CORPUS / file, name) for file, name in _corpus())]
+    signals = [s for m in messages for s in m.signals]
+    assert any(m.is_multiplexed() for m in messages)
+    assert any(s.multiplexer_signal is not None and s.is_multiplexer for s in signals)  # nested
+    assert any(m.length == 64 and len(m.signals) >= 20 for m in messages)
+    assert {s.length for s in signals if s.is_float} == {32, 64}
+    assert any(s.is_float and s.minimum is None for s in signals)
+    assert any(s.is_float and s.minimum is not None for s in signals)
+    assert any(s.length == 64 and not s.is_float and s.is_signed for s in signals)
+    assert any(s.length == 64 and not s.is_float and not s.is_signed for s in signals)
+    assert any(s.choices for s in signals)
+    assert any(s.start % 8 not in (0, 7) for s in signals)
+    assert any(m.is_extended_frame for m in messages)
+    assert any(len({s.byte_order for s in m.signals}) == 2 for m in messages)
+
+
+@pytest.mark.parametrize(("file", "name"), _corpus())
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), seed=st.integers(0, 2**32))
+def test_every_corpus_message_is_cantools(file: str, name: str, data: st.DataObject, seed: int) -> None:
+    db = load_dbc(CORPUS / file)
+    message = db.get_message_by_name(name)
+    codec = compile_message(db, name)
+    assert codec.fallback_reason is None
+    assert codec.is_multiplexed == message.is_multiplexed()
+    rng = random.Random(seed)
+    size = message.length
+    for muxes, names in _frames_of(message.signal_tree):
+        payload = bytearray(data.draw(st.binary(min_size=size, max_size=size)))
+        for mux, value in muxes.items():
+            sig = message.get_signal_by_name(mux)
+            _put(payload, _layout_of(sig), _mux_raw(sig, value))
+        theirs = message.decode(bytes(payload), decode_choices=False)
+        assert sorted(theirs) == sorted(names)
+        _assert_same_decode(codec.decode(payload), theirs)
+        cut = data.draw(st.integers(0, size))
+        _assert_same_decode(codec.decode(payload[:cut]),
+                            message.decode(bytes(payload[:cut]), decode_choices=False, allow_truncated=True))
+        values = {n: float(muxes[n]) if n in muxes else _value(message.get_signal_by_name(n), rng)
+                  for n in names}
+        for mux, value in muxes.items():
+            sig = message.get_signal_by_name(mux)
+            values[mux] = _mux_raw(sig, value) * sig.scale + sig.offset if not sig.is_signed else value
+        try:
+            expected = message.encode(values, strict=True)
+        except Exception:  # noqa: BLE001 - a value cantools itself cannot place (raw rounding at the edge)
+            continue
+        assert codec.encode(values) == (expected, 0), values
+        rest = [n for n in names if n not in muxes]
+        assert codec.encoder(rest, fixed={m: values[m] for m in muxes})(
+            *(values[n] for n in rest)) == (expected, 0)
+
+
+def test_a_multiplexed_corpus_frame_by_hand(tmp_path: Frame) -> None:
+    """SimpleMux, frame 1: Mux 1 in byte 0, Counter 5 in bits 8..11, Mode 3 in
+    bits 16..18, Speed -1.5 (raw -150, 21 bits) in bits 19..39."""
+    from canplug.errors import EncodeError, FrameError
+
+    codec = compile_message(load_dbc(CORPUS / "multiplexed.dbc"), "SimpleMux")
+    frame = bytes.fromhex("010553fbff000000")
+    values = {"Mux": 1, "Counter": 5, "Mode": 3, "Speed": -1.5}
+    assert codec.encode(values) == (frame, 0)
+    assert codec.decode(frame) == values
+    # value 7 is named by the value table and carries no signal of its own
+    assert codec.decode(bytes.fromhex("0705000000000000")) == {"Mux": 7, "Counter": 5}
+    with pytest.raises(FrameError, match=r"^SimpleMux: expected multiplexer Mux to be one of 0, 1, 2, 7, "
+                                         r"found 3$"):
+        codec.decode(bytes.fromhex("0305000000000000"))
+    with pytest.raises(EncodeError, match=r"^SimpleMux.Mux: the multiplexer is 3, which selects no "
+                                          r"frame; expected one of 0, 1, 2, 7$"):
+        codec.encode({"Mux": 3, "Counter": 1})
+    # the values of another frame's signals are ignored; a short frame keeps what it holds
+    assert codec.encode({**values, "Temp": 20.0, "Pos": 7})[0] == frame
+    assert codec.decode(frame[:3]) == {"Mux": 1, "Counter": 5, "Mode": 3}
+    assert codec.extractor("Speed")(frame) == -1.5 and codec.extractor("Temp")(frame) is None
+    assert codec.raw_key("Counter")(frame) == 5
