@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cantools
 import cantools.database.can as candb
 import pytest
 from cantools.database.conversion import BaseConversion
@@ -735,3 +736,33 @@ def test_a_multiplexed_corpus_frame_by_hand(tmp_path: Frame) -> None:
     assert codec.decode(frame[:3]) == {"Mux": 1, "Counter": 5, "Mode": 3}
     assert codec.extractor("Speed")(frame) == -1.5 and codec.extractor("Temp")(frame) is None
     assert codec.raw_key("Counter")(frame) == 5
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data(), seed=st.integers(0, 2**32))
+def test_a_message_of_too_many_frames_goes_signal_by_signal_as_cantools_decodes(data: st.DataObject, seed: int) -> None:
+    """Three multiplexers of 8 values each select 512 frames: not generated
+    (``fallback_reason`` says why), decoded and encoded by the generic path,
+    as cantools does."""
+    from canplug.errors import FrameError
+    from test_check_verbose import huge_dbc
+
+    message = cantools.database.load_string(huge_dbc(), strict=True).get_message_by_name("Huge")
+    codec = MessageCodec(message, {})
+    assert codec.fallback_reason is not None and "512 distinct frames" in codec.fallback_reason
+    assert codec.decoder == codec._decode_generic
+    a, b, c = (data.draw(st.integers(0, 15)) for _ in range(3))
+    payload = bytearray(data.draw(st.binary(min_size=8, max_size=8)))
+    payload[0], payload[1] = a | (b << 4), (payload[1] & 0xF0) | c
+    if max(a, b, c) > 7:
+        with pytest.raises(FrameError, match="Huge: expected multiplexer [ABC] to be one of 0, 1, 2"):
+            codec.decode(payload)
+        return
+    _assert_same_decode(codec.decode(payload), message.decode(bytes(payload), decode_choices=False))
+    rng = random.Random(seed)
+    values = {"A": a, "B": b, "C": c, **{f"{n}{v}": rng.randrange(65536) for n, v in zip("ABC", (a, b, c))}}
+    expected = message.encode(values, strict=True)
+    assert codec.encode(values) == (expected, 0)
+    rest = [n for n in values if len(n) == 2]
+    assert codec.encoder(rest, fixed={"A": a, "B": b, "C": c})(*(values[n] for n in rest)) == (expected, 0)
+    assert codec.encoder(list(values), keys=list(values))(values) == (expected, 0)

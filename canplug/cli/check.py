@@ -5,16 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, error, escape, warn
 from canplug.cli.signals import Signals
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.budget import BusBudget
+    from canplug.device import Device
     from canplug.plugins import Registry
 
-__all__ = ["NAME", "configure", "run", "warn_budget", "print_budget"]
+__all__ = ["NAME", "configure", "run", "warn_budget", "print_budget", "codec_report", "print_codecs"]
 
 NAME = "check"
 
@@ -25,6 +26,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                             description="Validate a configuration: exit 0, or 2 with one error line.")
     parser.add_argument("config", type=Path)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--verbose", "-v", action="store_true",
+                        help="also say, per device type, which DBC messages are not compiled "
+                             "to generated code, and why")
     return parser
 
 
@@ -57,6 +61,10 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         "simulate": spec.simulate,
         "budget": [b.as_dict() for b in budgets],
     }
+    verbose: bool = getattr(args, "verbose", False)
+    codecs = codec_report(system.devices) if verbose else []
+    if verbose:
+        summary["codecs"] = codecs
     warn_budget(budgets)
     if as_json:
         print(json.dumps(summary))
@@ -69,7 +77,57 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                       f"bus{'es' if len(spec.bus_specs) > 1 else ''} {buses}, loop {spec.loop.rate_hz:g} Hz"))
         for budget in budgets:
             print_budget(budget)
+        for entry in codecs:
+            print_codecs(entry)
     return EXIT_OK
+
+
+def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
+    """Per device type the devices use (in order): its DBC, how many messages
+    it has, and each message not compiled to generated code, with why
+    (``used``: whether the type uses it). A message that cannot be compiled
+    at all (a DBC error) is listed with its error."""
+    from canplug.codec import MessageCodec
+    from canplug.dbc import load_dbc
+    from canplug.errors import DbcError
+
+    out: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    for device in devices:
+        device_type = device.device_type
+        if device_type.name in seen:
+            continue
+        seen.add(device_type.name)
+        spec = device_type.spec
+        db = load_dbc(spec.dbc, encoding=spec.dbc_encoding)
+        used = spec.messages_used()
+        fallbacks: list[dict[str, Any]] = []
+        for message in db.messages:
+            try:
+                reason = MessageCodec(message, {}).fallback_reason
+                if reason is not None:
+                    reason = (f"not compiled: {reason}; decoded and encoded signal by signal "
+                              f"(not by cantools)")
+            except DbcError as exc:
+                reason = f"cannot be compiled: {exc.message}"
+            if reason is not None:
+                fallbacks.append({"message": message.name, "used": message.name in used,
+                                  "reason": reason})
+        out.append({"device_type": device_type.name, "dbc": str(spec.dbc),
+                    "messages": len(db.messages), "not_compiled": fallbacks})
+    return out
+
+
+def print_codecs(entry: dict[str, Any]) -> None:
+    """One device type's codec report: a line, then one line per message not compiled."""
+    head = f"codecs of device type {entry['device_type']} ({entry['dbc']}): {entry['messages']} message(s), "
+    fallbacks = entry["not_compiled"]
+    if not fallbacks:
+        print(escape(head + "all compiled to generated code (none falls back to cantools)"))
+        return
+    print(escape(head + f"{len(fallbacks)} not compiled to generated code:"))
+    for item in fallbacks:
+        print(escape(f"  {item['message']}{' (used)' if item['used'] else ''}: {item['reason']}"))
 
 
 def warn_budget(budgets: list[BusBudget]) -> None:
