@@ -153,6 +153,14 @@ class MessageCodec:
     selects (the values of other signals are ignored).
     """
 
+    decode: Decoder
+    """``decode(data)``: the physical values of the signals inside ``data`` (a
+    float signal may decode to NaN or an infinity: judging that is the
+    caller's business). Raises :class:`FrameError` if ``data`` is longer
+    than the message, or (multiplexed) if its multiplexer value selects no
+    frame. It is the generated function itself (:attr:`decoder`), not a
+    method calling it: a frame's decode is one call."""
+
     def __init__(self, message: Message, ranges: Mapping[str, SignalRange]) -> None:
         self.name: str = message.name
         self.frame_id: int = message.frame_id
@@ -191,8 +199,7 @@ class MessageCodec:
         self._fast = self.fallback_reason is None
         self._everywhere = frozenset(self._tree.signals)  # the signals of every frame
         self.decoder: Decoder
-        """The decode function itself (what :meth:`decode` calls): for the hot
-        path, which calls it without the method's indirection."""
+        """The decode function itself (what :attr:`decode` is), for the hot path."""
         if not self._fast:
             self.decoder = self._decode_generic
         elif self.is_multiplexed:
@@ -202,7 +209,24 @@ class MessageCodec:
             self.decoder = make_decoder(self.name, self.length,
                                         tuple(self.signals[n] for n in self._tree.signals),
                                         self._decode_generic)
+        self.decode = self.decoder
         self._encoders: dict[tuple[str, ...], Encoder] = {}
+        # of every signal (of a frame), read by name: made when first used
+        self._whole: Callable[[Mapping[str, float]], tuple[bytes, int] | None] | None = None
+
+    def _whole_encoder(self) -> Callable[[Mapping[str, float]], tuple[bytes, int] | None]:
+        """What :meth:`encode` tries first: an encoder of a mapping of every
+        signal (of a multiplexed message: of the frame its multiplexers
+        select), ``None`` or ``KeyError`` for any other mapping."""
+        names = list(self.signals)
+        if not self._fast or not all(s.encodable for s in self.signals.values()):
+            return lambda values: None
+        if self.is_multiplexed:
+            whole = make_mux_encoder(self.name, self.length, self.signals, self._tree, names,
+                                     keys=names, exact=True)
+        else:
+            whole = make_encoder(self.name, self.length, self.signals, names, keys=names, exact=True)
+        return whole
 
     def encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None = None,
                 keys: Sequence[str] | None = None) -> Encoder:
@@ -250,6 +274,15 @@ class MessageCodec:
         name that is not a signal of the message, or (multiplexed) a
         multiplexer value that selects no frame.
         """
+        whole = self._whole
+        if whole is None:
+            whole = self._whole = self._whole_encoder()
+        try:  # every signal (of the frame the multiplexer selects): one generated function
+            out = whole(values)
+        except KeyError:
+            out = None  # another set of names of that many
+        if out is not None:
+            return out
         names = tuple(values)
         encoder = self._encoders.get(names)
         if encoder is None:
@@ -336,15 +369,6 @@ class MessageCodec:
         if motorola:
             intel |= int.from_bytes(motorola.to_bytes(n, "big"), "little")
         return intel.to_bytes(n, "little"), clamped
-
-    def decode(self, data: bytes | bytearray) -> dict[str, float]:
-        """Physical values of the signals inside ``data`` (a float signal may
-        decode to NaN or an infinity: judging that is the caller's business).
-
-        Raises :class:`FrameError` if ``data`` is longer than the message, or
-        (multiplexed) if its multiplexer value selects no frame.
-        """
-        return self.decoder(data)
 
     def _decode_generic(self, data: bytes | bytearray) -> dict[str, float]:
         """:meth:`decode` for any length, signal by signal (short frames)."""

@@ -3,14 +3,20 @@ out as Python source once, when the message is compiled, with its layout
 folded in (shifts, masks, sign extension, scale, offset, limits as
 constants), then compiled with ``exec``.
 
-A decode of a full-length frame is one or two ``int.from_bytes`` and an
-expression per signal, building the result dict in one literal; an
-IEEE float signal on a byte boundary is one ``struct.unpack_from``. An
-encode takes its values positionally (or from a dict, by the keys it was
-made for) and checks each against its limits with one chained comparison on
-the common path. The output is bit-exact with cantools and with the
-generic shift-and-mask code of :mod:`canplug.codec` (``tests/test_codegen.py``
-checks both on random payloads and values of a varied corpus of DBCs).
+A frame is laid out once (:func:`_plan`): the fields on byte boundaries
+that ``struct`` reads whole (8, 16, 32, 64 bits, integers or IEEE floats, in
+the frame's main byte order, every byte field in either) are one
+``unpack_from`` / ``pack``; every other field is read from the few bytes that
+hold it (a byte index, or an ``int.from_bytes`` of a slice shared by the
+fields that overlap there), so no shift ever runs on a 512-bit integer. A
+narrow integer field (up to 12 bits) decodes by indexing a table of its
+every value, computed by the very expression it replaces. A decode builds
+the result dict in one literal. An encode takes its values positionally
+(or from a mapping, by the keys it was made for) and checks each against
+its limits with one chained comparison on the common path. The output is
+bit-exact with cantools and with the generic shift-and-mask code of
+:mod:`canplug.codec` (``tests/test_codegen.py`` checks both on random
+payloads and values of random layouts and of a corpus of DBCs).
 
 Integer signals with integer scale and offset whose values a float cannot
 always hold (wider than 53 bits) decode to exact ints, as cantools does;
@@ -19,10 +25,11 @@ every other signal decodes to a float.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Callable, Collection, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from canplug.errors import EncodeError
@@ -43,7 +50,8 @@ _EXACT_INT_BITS = 53  # beyond, a float cannot hold every integer
 
 def _namespace() -> dict[str, Any]:
     return {"from_bytes": int.from_bytes, "unpack_from": struct.unpack_from, "unpack": struct.unpack,
-            "pack": struct.pack, "INF": math.inf, "NINF": -math.inf, "exact_raw": exact_raw}
+            "pack": struct.pack, "INF": math.inf, "NINF": -math.inf, "exact_raw": exact_raw,
+            "fround": float.__round__}
 
 
 def _compile(source: str, name: str, extra: Mapping[str, Any] | None = None) -> Any:
@@ -77,44 +85,29 @@ _STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): 
                  (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
 
 
-def _struct_layout(length: int, sigs: Sequence[SignalCodec]) -> tuple[str, list[SignalCodec]] | None:
-    """A ``struct`` format for ``sigs`` when each is a whole number of bytes on
-    a byte boundary (8, 16, 32 or 64 bits; integers or IEEE floats), all of one
-    byte order, not overlapping: the message is then one ``pack`` or
-    ``unpack_from`` (the other bytes are padding, zero when packed).
-    Returns the format and the signals in its order, else ``None``."""
-    if not sigs or len({s.big_endian for s in sigs}) != 1:
-        return None
-    placed: list[tuple[int, SignalCodec]] = []
-    for sig in sigs:
-        start = _byte_offset(sig, length)
-        if start is None or sig.length not in (8, 16, 32, 64) or (sig.is_float and sig.length == 8):
-            return None
-        placed.append((start, sig))
-    placed.sort(key=lambda item: item[0])
-    fmt = ">" if sigs[0].big_endian else "<"
-    at = 0
-    for start, sig in placed:
-        if start < at:
-            return None  # overlapping
-        fmt += "x" * (start - at)
-        fmt += sig.float_format[1] if sig.is_float else _STRUCT_CODES[(sig.length, sig.signed)]
-        at = start + sig.length // 8
-    if at > length:
-        return None
-    fmt += "x" * (length - at)
-    return fmt, [sig for _, sig in placed]
-
-
 def _rounded(v: str, sig: SignalCodec) -> str:
     """The raw integer of physical value ``v`` (an expression): rounded to
     nearest, ties to even; exact for a wide field of integer scale and offset
-    (an integer quotient stays an integer), as cantools does."""
+    (an integer quotient stays an integer), as cantools does. A quotient is
+    a float, so ``float.__round__`` rounds it without ``round``'s lookup."""
     if _is_identity(sig):
         return f"round({v})"
     if exact_int(sig):
         return f"exact_raw({v}, {int(sig.offset)}, {int(sig.scale)})"
-    return f"round(({v} - {sig.offset!r}) / {sig.scale!r})"
+    if sig.offset == 0.0:  # v - 0.0 is v, a negative zero included
+        return f"fround({v} / {sig.scale!r})"
+    if sig.scale == 1.0:  # x / 1.0 is x
+        return f"fround({v} - {sig.offset!r})"
+    return f"fround(({v} - {sig.offset!r}) / {sig.scale!r})"
+
+
+def _float_number(v: str, sig: SignalCodec) -> str:
+    """What an IEEE float field holds for physical value ``v``."""
+    if _is_identity(sig):
+        return v
+    if sig.offset == 0.0:
+        return f"{v} / {sig.scale!r}"
+    return f"({v} - {sig.offset!r}) / {sig.scale!r}"
 
 
 def exact_raw(value: float, offset: int, scale: int) -> int:
@@ -125,48 +118,263 @@ def exact_raw(value: float, offset: int, scale: int) -> int:
 
 
 def _scaled(raw: str, sig: SignalCodec) -> str:
-    """The physical value of a raw field expression (a Python int or float)."""
+    """The physical value of a raw field expression (a Python int, signed,
+    or the float an IEEE field holds); :func:`_physical` computes the same."""
     if exact_int(sig):
         return f"({raw} * {int(sig.scale)} + {int(sig.offset)})"
+    if sig.is_float:
+        return raw if _is_identity(sig) else f"({raw} * {sig.scale!r} + {sig.offset!r})"
     if _is_identity(sig):
-        return raw if sig.is_float else f"({raw} * 1.0)"
+        return f"({raw} * 1.0)"
+    if sig.offset == 0.0 and math.copysign(1.0, sig.offset) > 0 and sig.scale > 0:
+        return f"({raw} * {sig.scale!r})"  # + 0.0 changes nothing: the product is no -0.0
     return f"({raw} * {sig.scale!r} + {sig.offset!r})"
 
 
-def _decode_expr(sig: SignalCodec, length: int) -> str:
-    word = "m" if sig.big_endian else "w"
-    bits = f"(({word} >> {sig.shift}) & {sig.mask:#x})" if sig.shift else f"({word} & {sig.mask:#x})"
+def _physical(raw: int, sig: SignalCodec) -> float:
+    """What :func:`_scaled`'s expression gives for an integer field's signed raw value."""
+    if exact_int(sig):
+        return raw * int(sig.scale) + int(sig.offset)
+    if _is_identity(sig):
+        return raw * 1.0
+    if sig.offset == 0.0 and math.copysign(1.0, sig.offset) > 0 and sig.scale > 0:
+        return raw * sig.scale
+    return raw * sig.scale + sig.offset
+
+
+_TABLE_BITS = 12  # an integer field this narrow decodes by indexing a table of its values
+
+
+@functools.lru_cache(maxsize=256)
+def _table(length: int, signed: bool, scale: str, offset: str) -> tuple[float, ...]:
+    """Every value of a field (indexed by its raw bits; a signed field's
+    negative raw value indexes it too), shared by the fields alike."""
+    from canplug.codec import SignalCodec
+
+    sig = SignalCodec("table", False, 0, length, signed, float.fromhex(scale), float.fromhex(offset),
+                      0.0, 0.0, 0)
+    half = 1 << (length - 1)
+    return tuple(_physical(bits - (bits & half) * 2 if signed else bits, sig)
+                 for bits in range(1 << length))
+
+
+def _tabled(sig: SignalCodec) -> bool:
+    return not sig.is_float and sig.length <= _TABLE_BITS and not exact_int(sig)
+
+
+def _value_expr(bits: str, sig: SignalCodec, names: dict[str, Any], *, signed: bool = False) -> str:
+    """The physical value of field bits ``bits`` (unsigned, or ``signed``
+    already as ``struct`` reads a signed code), by table for a narrow integer
+    field (its table added to ``names``)."""
     if sig.is_float:
-        offset = _byte_offset(sig, length)
-        fmt = (">" if sig.big_endian else "<") + sig.float_format[1]
-        if offset is not None:
-            raw = f"unpack_from({fmt!r}, data, {offset})[0]"
-        else:
-            raw = f"unpack({sig.float_format!r}, {bits}.to_bytes({sig.length // 8}, 'little'))[0]"
-        return raw if _is_identity(sig) else f"({raw} * {sig.scale!r} + {sig.offset!r})"
-    if sig.signed:
+        if not signed:  # the bit pattern of an IEEE field, not its number
+            bits = f"unpack({sig.float_format!r}, {bits}.to_bytes({sig.length // 8}, 'little'))[0]"
+        return _scaled(bits, sig)
+    if _tabled(sig):
+        name = f"T{len(names)}"
+        names[name] = _table(sig.length, sig.signed, sig.scale.hex(), sig.offset.hex())
+        return f"{name}[{bits}]"
+    if sig.signed and not signed:
         bits = f"(({bits} ^ {sig.sign_bit:#x}) - {sig.sign_bit:#x})"
     return _scaled(bits, sig)
 
 
-def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> list[str]:
+def _span(sig: SignalCodec, length: int) -> tuple[int, int]:
+    """The first and last byte holding a signal's bits."""
+    if sig.big_endian:
+        return length - 1 - (sig.shift + sig.length - 1) // 8, length - 1 - sig.shift // 8
+    return sig.shift // 8, (sig.shift + sig.length - 1) // 8
+
+
+@dataclass
+class _Region:
+    """Bytes ``first..last`` read as one integer in one byte order, and the
+    signals lying there."""
+
+    big: bool
+    first: int
+    last: int
+    sigs: list[SignalCodec] = field(default_factory=list)
+
+    @property
+    def size(self) -> int:
+        return self.last - self.first + 1
+
+    def offset(self, sig: SignalCodec, length: int) -> int:
+        """Where ``sig``'s least significant bit lies in the region's integer."""
+        return sig.shift - 8 * (length - 1 - self.last) if self.big else sig.shift - 8 * self.first
+
+    def read(self, length: int) -> str:
+        if self.size == 1:
+            return f"data[{self.first}]"
+        order = "big" if self.big else "little"
+        if self.size == length:
+            return f"from_bytes(data, {order!r})"
+        return f"from_bytes(data[{self.first}:{self.last + 1}], {order!r})"
+
+    def bits(self, word: str, sig: SignalCodec, length: int) -> str:
+        """An expression of the region's integer ``word`` giving ``sig``'s bits."""
+        low = self.offset(sig, length)
+        expr = f"({word} >> {low})" if low else word
+        return expr if low + sig.length == 8 * self.size else f"({expr} & {sig.mask:#x})"
+
+
+@dataclass
+class _Plan:
+    """A frame's layout: ``struct`` reads the ``direct`` fields (byte offset,
+    signal) in byte order ``order``; each region holds the others."""
+
+    order: str
+    direct: list[tuple[int, SignalCodec]]
+    regions: list[_Region]
+
+
+def _direct_code(sig: SignalCodec, length: int) -> str | None:
+    """The ``struct`` code of a field on a byte boundary, 8..64 bits whole."""
+    if _byte_offset(sig, length) is None:
+        return None
+    if sig.is_float:
+        return sig.float_format[1]
+    return _STRUCT_CODES.get((sig.length, sig.signed))
+
+
+def _plan(length: int, sigs: Sequence[SignalCodec], *, decode: bool) -> _Plan | None:
+    """Lay out a frame's signals. The main byte order is the one most
+    direct fields have (a byte field goes in either). Other signals group
+    into regions: signals of one byte order whose bytes overlap share one.
+    An encode needs regions that share no byte (an Intel and a Motorola
+    signal in one byte cannot): ``None`` then. A decode of a classic frame
+    may rather read every integer field from one word per byte order (see
+    :func:`_decode_cost`)."""
+    eligible = [s for s in sigs if _direct_code(s, length) is not None]
+    big = sum(s.big_endian for s in eligible if s.length != 8) > sum(
+        not s.big_endian for s in eligible if s.length != 8)
+    direct: list[tuple[int, SignalCodec]] = []
+    rest: list[SignalCodec] = []
+    for sig in sigs:
+        offset = _byte_offset(sig, length)
+        if offset is not None and _direct_code(sig, length) is not None and (
+                sig.length == 8 or sig.big_endian == big):
+            direct.append((offset, sig))
+        else:
+            rest.append(sig)
+    direct.sort(key=lambda item: item[0])
+    regions: list[_Region] = []
+    for sig in sorted(rest, key=lambda s: (s.big_endian, _span(s, length))):
+        first, last = _span(sig, length)
+        if regions and regions[-1].big == sig.big_endian and first <= regions[-1].last:
+            regions[-1].last = max(regions[-1].last, last)
+        else:
+            regions.append(_Region(sig.big_endian, first, last))
+        regions[-1].sigs.append(sig)
+    plan = _Plan(">" if big else "<", direct, regions)
+    if decode and length <= 8:  # or one word per byte order, the floats read whole
+        floats = [(offset, sig) for offset, sig in direct if sig.is_float]
+        words = [_Region(order, 0, length - 1, [s for s in sigs if s.big_endian == order and all(
+            s is not f for _, f in floats)]) for order in (False, True)]
+        other = _Plan(plan.order, floats, [w for w in words if w.sigs])
+        if _decode_cost(other, length) < _decode_cost(plan, length):
+            return other
+    if not decode:
+        taken: set[int] = set()
+        for region in regions:
+            held = set(range(region.first, region.last + 1))
+            if held & taken:
+                return None
+            taken |= held
+    return plan
+
+
+def _unpacked_regions(plan: _Plan, length: int) -> list[_Region]:
+    """The regions a decode reads in its ``unpack_from`` call (there is one
+    for direct fields, or several regions of more than a byte), not alone."""
+    parts: list[_Region] = []
+    end = -1
+    for region in sorted((r for r in plan.regions if r.size != length), key=lambda r: r.first):
+        if region.first > end:  # struct reads each byte once: an Intel and a Motorola region
+            parts.append(region)  # sharing a byte cannot both be pieces
+            end = region.last
+    return parts if plan.direct or sum(r.size > 1 for r in parts) >= 2 else []
+
+
+def _piece_code(region: _Region, plan: _Plan) -> str:
+    """How ``struct`` reads or writes a region: an integer code when it is one
+    (a byte; 2, 4 or 8 bytes in the main byte order), else its bytes."""
+    if region.size == 1:
+        return "B"
+    if region.size in (2, 4, 8) and region.big == (plan.order == ">"):
+        return {2: "H", 4: "I", 8: "Q"}[region.size]
+    return f"{region.size}s"
+
+
+def _decode_cost(plan: _Plan, length: int) -> float:
+    """A decode's cost, roughly in ns on CPython 3.11: a ``struct`` call and
+    its fields, the reads of bytes (``from_bytes`` of a slice costs more than
+    of the frame, a byte index least), a shift and a mask per field read from
+    a region."""
+    unpacked = _unpacked_regions(plan, length)
+    count = len(plan.direct) + len(unpacked)
+    cost = 80.0 + 10 * count if count else 0.0
+    cost += 50 * sum(_piece_code(r, plan).endswith("s") for r in unpacked)
+    cost += sum(60 if r.size == length else 20 if r.size == 1 else 90
+                for r in plan.regions if r not in unpacked)
+    return cost + 40 * sum(len(r.sigs) for r in plan.regions)
+
+
+def _format(order: str, pieces: Sequence[tuple[int, int, str]], start: int, end: int) -> str:
+    """A ``struct`` format of ``pieces`` (byte offset, size, code) from byte
+    ``start`` to ``end``, the gaps padding."""
+    fmt, at = order, start
+    for offset, size, code in pieces:
+        if offset > at:
+            fmt += f"{offset - at}x" if offset - at > 1 else "x"
+        fmt += code
+        at = offset + size
+    if end > at:
+        fmt += f"{end - at}x" if end - at > 1 else "x"
+    return fmt
+
+
+def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> tuple[list[str], dict[str, Any]]:
     """The body of a decode of the full-length frame ``data``: its reads,
-    then one dict literal of the signals' values."""
-    layout = _struct_layout(length, signals)
-    if layout is not None:  # one unpack for the whole frame
-        fmt, order = layout
-        fields = ", ".join(f"f{i}" for i in range(len(order)))
-        items = ", ".join(f"{s.name!r}: {_scaled(f'f{i}', s)}" for i, s in enumerate(order))
-        return [f"    {fields}, = unpack_from({fmt!r}, data)", f"    return {{{items}}}"]
-    lines = []
-    if any(not s.big_endian and not (s.is_float and _byte_offset(s, length) is not None)
-           for s in signals):
-        lines.append("    w = from_bytes(data, 'little')")
-    if any(s.big_endian and not (s.is_float and _byte_offset(s, length) is not None) for s in signals):
-        lines.append("    m = from_bytes(data, 'big')")
-    items = ", ".join(f"{s.name!r}: {_decode_expr(s, length)}" for s in signals)
+    then one dict literal of the signals' values; and the names it uses
+    (tables)."""
+    plan = _plan(length, signals, decode=True)
+    assert plan is not None
+    names: dict[str, Any] = {}
+    lines: list[str] = []
+    value: dict[str, str] = {}
+    unpacked = _unpacked_regions(plan, length)
+    word = {id(region): f"r{k}" for k, region in enumerate(plan.regions)}
+    pieces: list[tuple[int, int, str, str]] = []  # byte offset, size, struct code, target
+    for i, (offset, sig) in enumerate(plan.direct):
+        pieces.append((offset, sig.length // 8, str(_direct_code(sig, length)), f"f{i}"))
+        value[sig.name] = _value_expr(f"f{i}", sig, names, signed=True)
+    after: list[str] = []
+    for region in unpacked:
+        code = _piece_code(region, plan)
+        if code.endswith("s"):
+            target = f"p{word[id(region)][1:]}"
+            order = "big" if region.big else "little"
+            after.append(f"    {word[id(region)]} = from_bytes({target}, {order!r})")
+        else:
+            target = word[id(region)]
+        pieces.append((region.first, region.size, code, target))
+    if pieces:
+        pieces.sort(key=lambda piece: piece[0])
+        start = pieces[0][0]
+        fmt = _format(plan.order, [p[:3] for p in pieces], start, pieces[-1][0] + pieces[-1][1])
+        lines.append(f"    {', '.join(p[3] for p in pieces)}, = unpack_from({fmt!r}, data"
+                     + (f", {start})" if start else ")"))
+    lines += after
+    for region in plan.regions:
+        if region not in unpacked:
+            lines.append(f"    {word[id(region)]} = {region.read(length)}")
+        for sig in region.sigs:
+            value[sig.name] = _value_expr(region.bits(word[id(region)], sig, length), sig, names)
+    items = ", ".join(f"{s.name!r}: {value[s.name]}" for s in signals)
     lines.append(f"    return {{{items}}}")
-    return lines
+    return lines, names
 
 
 def make_decoder(name: str, length: int, signals: Sequence[SignalCodec],
@@ -174,9 +382,10 @@ def make_decoder(name: str, length: int, signals: Sequence[SignalCodec],
     """The decoder of a message of ``length`` bytes: full-length frames by
     generated code, any other length by ``fallback`` (short frames omit
     trailing signals; a longer one is the fallback's to refuse)."""
+    body, names = _decode_lines(length, signals)
     lines = ["def generated(data):", f"    if len(data) != {length}:", "        return fallback(data)",
-             *_decode_lines(length, signals)]
-    decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
+             *body]
+    decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback, **names})
     return decoder
 
 
@@ -266,8 +475,9 @@ def make_mux_decoder(name: str, length: int, signals: Mapping[str, SignalCodec],
         if top:
             lines += [f"    if len(data) != {length}:", "        return fallback(data)"]
         if not queue:
-            lines += _decode_lines(length, [signals[n] for n in acc])
-            decoder: Decoder = _compile("\n".join(lines) + "\n", name, {"fallback": fallback})
+            body, names = _decode_lines(length, [signals[n] for n in acc])
+            decoder: Decoder = _compile("\n".join(lines + body) + "\n", name,
+                                        {"fallback": fallback, **names})
             return decoder
         mux, branches = queue[0]
         sig = signals[mux]
@@ -296,11 +506,13 @@ def _raw_of(sig: SignalCodec, value: float) -> int:
 
 
 def _number_of(sig: SignalCodec, value: float) -> int | float:
-    """What ``struct`` packs for an in-range physical value: the rounded raw
-    integer (signed as it is), or the float the IEEE field holds."""
-    if sig.is_float:
-        return (value - sig.offset) / sig.scale
+    """What ``struct`` packs for a physical value, limited as
+    :meth:`SignalCodec.to_raw` limits it: the rounded raw integer (signed as
+    it is), or the float the IEEE field holds."""
     raw, _ = sig.to_raw(value)
+    if sig.is_float:
+        number: float = struct.unpack(sig.float_format, raw.to_bytes(sig.length // 8, "little"))[0]
+        return number
     return raw
 
 
@@ -321,8 +533,8 @@ def _raw_lines(i: int, signal: str, sig: SignalCodec) -> list[str]:
     low, high = sig.minimum, sig.maximum
     lines = [f"    if {low!r} <= {v} <= {high!r}:"]
     if sig.is_float:
-        number = v if _is_identity(sig) else f"({v} - {sig.offset!r}) / {sig.scale!r}"
-        lines.append(f"        {r} = from_bytes(pack({sig.float_format!r}, {number}), 'little')")
+        lines.append(f"        {r} = from_bytes(pack({sig.float_format!r}, {_float_number(v, sig)}), "
+                     "'little')")
     else:
         lines.append(f"        {r} = {_rounded(v, sig)}")
         if not _raw_fits(sig):
@@ -350,7 +562,8 @@ def _bad(name: str) -> Callable[[str, float], EncodeError]:
 
 def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], names: Sequence[str],
                  fixed: Mapping[str, float] | None = None,
-                 keys: Sequence[str] | None = None, frame: Collection[str] | None = None) -> Encoder:
+                 keys: Sequence[str] | None = None, frame: Collection[str] | None = None,
+                 exact: bool = False) -> Encoder:
     """An encoder of the signals ``names`` (in that order) of a message of
     ``length`` bytes, the ``fixed`` signals set to constant values and every
     other signal 0 raw. It takes the values positionally, or with ``keys``
@@ -359,14 +572,71 @@ def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], nam
     what its bit field holds. Raises :class:`EncodeError` for a value that is
     not a finite number. With ``frame`` (one frame of a multiplexed
     message), the names and fixed signals not in it are left out: their
-    values are taken, and ignored."""
+    values are taken, and ignored. An ``exact`` encoder (by ``keys``) is
+    :meth:`MessageCodec.encode`'s fast path: it returns ``None`` for a
+    mapping of another size than the signals it sends (``KeyError`` for
+    one of their size lacking one of them)."""
     if frame is not None:
         fixed = {n: v for n, v in (fixed or {}).items() if n in frame}
     fixed = fixed or {}
     sent = [(i, n) for i, n in enumerate(names) if frame is None or n in frame]
-    layout = _struct_layout(length, [signals[n] for n in (*(n for _, n in sent), *fixed)])
-    if layout is not None:
-        return _make_packer(name, layout, signals, names, sent, fixed, keys)
+    plan = _plan(length, [signals[n] for n in (*(n for _, n in sent), *fixed)], decode=False)
+    if plan is None:
+        return _make_word_encoder(name, length, signals, names, sent, fixed, keys, exact)
+    index = {n: i for i, n in sent}
+    direct = {sig.name for _, sig in plan.direct}
+    lines = [_signature(names, keys), "    clamped = 0"]
+    if exact:
+        lines[1:1] = [f"    if len(values) != {len(sent)}:", "        return None"]
+    if keys is not None:
+        lines.extend(f"    v{i} = values[{keys[i]!r}]" for i, _ in sent)
+    for i, signal in sent:
+        sig = signals[signal]
+        if signal in direct:  # struct packs the number: the raw integer, or the float
+            number = _float_number(f"v{i}", sig) if sig.is_float else _rounded(f"v{i}", sig)
+            lines += _check_lines(i, signal, sig, number, repr(_number_of(sig, sig.minimum)),
+                                  repr(_number_of(sig, sig.maximum)))
+        else:
+            lines += _raw_lines(i, signal, sig)
+    pieces: list[tuple[int, int, str, str]] = []  # byte offset, size, struct code, value
+    for offset, sig in plan.direct:
+        value = f"r{index[sig.name]}" if sig.name in index else repr(_number_of(sig, fixed[sig.name]))
+        pieces.append((offset, sig.length // 8, str(_direct_code(sig, length)), value))
+    for region in plan.regions:
+        constant = 0
+        terms = []
+        for sig in region.sigs:
+            low = region.offset(sig, length)
+            if sig.name in index:
+                terms.append(f"(r{index[sig.name]} << {low})" if low else f"r{index[sig.name]}")
+            else:
+                constant |= _raw_of(sig, fixed[sig.name]) << low
+        word = " | ".join(([f"{constant:#x}"] if constant else []) + terms) or "0"
+        order = "big" if region.big else "little"
+        if not plan.direct and len(plan.regions) == 1 and region.size == length:
+            lines.append(f"    return ({word}).to_bytes({length}, {order!r}), clamped")
+            break
+        if region.size == 1:
+            pieces.append((region.first, 1, "B", word))
+        elif region.size in (2, 4, 8) and region.big == (plan.order == ">"):
+            pieces.append((region.first, region.size, {2: "H", 4: "I", 8: "Q"}[region.size], word))
+        else:
+            pieces.append((region.first, region.size, f"{region.size}s",
+                           f"({word}).to_bytes({region.size}, {order!r})"))
+    else:
+        pieces.sort(key=lambda piece: piece[0])
+        fmt = _format(plan.order, [p[:3] for p in pieces], 0, length)
+        lines.append(f"    return pack({fmt!r}{''.join(', ' + p[3] for p in pieces)}), clamped")
+    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": _bad(name)})
+    return encoder
+
+
+def _make_word_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
+                       names: Sequence[str], sent: Sequence[tuple[int, str]],
+                       fixed: Mapping[str, float], keys: Sequence[str] | None,
+                       exact: bool) -> Encoder:
+    """:func:`make_encoder` for a frame whose Intel and Motorola signals
+    share a byte: every field shifted into one integer per byte order."""
     base_w = base_m = 0
     for signal, value in fixed.items():
         sig = signals[signal]
@@ -375,6 +645,8 @@ def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], nam
         else:
             base_w |= _raw_of(sig, value) << sig.shift
     lines = [_signature(names, keys), "    clamped = 0"]
+    if exact:
+        lines[1:1] = [f"    if len(values) != {len(sent)}:", "        return None"]
     if keys is not None:
         lines.extend(f"    v{i} = values[{keys[i]!r}]" for i, _ in sent)
     w_terms: list[str] = [f"{base_w:#x}"] if base_w else []
@@ -385,15 +657,9 @@ def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], nam
         term = f"(r{i} << {sig.shift})" if sig.shift else f"r{i}"
         (m_terms if sig.big_endian else w_terms).append(term)
     w = " | ".join(w_terms) or "0"
-    if m_terms:
-        m = " | ".join(m_terms)
-        if w_terms:
-            lines.append(f"    return ({w} | from_bytes(({m}).to_bytes({length}, 'big'), 'little'))"
-                         f".to_bytes({length}, 'little'), clamped")
-        else:
-            lines.append(f"    return ({m}).to_bytes({length}, 'big'), clamped")
-    else:
-        lines.append(f"    return ({w}).to_bytes({length}, 'little'), clamped")
+    m = " | ".join(m_terms) or "0"
+    lines.append(f"    return ({w} | from_bytes(({m}).to_bytes({length}, 'big'), 'little'))"
+                 f".to_bytes({length}, 'little'), clamped")
     encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": _bad(name)})
     return encoder
 
@@ -407,13 +673,14 @@ def _signature(names: Sequence[str], keys: Sequence[str] | None) -> str:
 
 def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], root: MuxNode,
                      names: Sequence[str], fixed: Mapping[str, float] | None = None,
-                     keys: Sequence[str] | None = None) -> Encoder:
+                     keys: Sequence[str] | None = None, exact: bool = False) -> Encoder:
     """:func:`make_encoder` for a multiplexed message. A multiplexer among
     ``fixed`` (or absent: 0 raw) selects its frame once, here; one among
     ``names`` selects it per call: its value (limited to its range as any
     value is) picks, with one dict lookup, the encoder generated for the
     frame it selects. The values of signals outside the selected frame are
-    ignored (as cantools' non-strict encode ignores them). Raises
+    ignored (as cantools' non-strict encode ignores them); ``exact``, each
+    frame's encoder takes a mapping of that frame's signals only. Raises
     :class:`EncodeError` for a multiplexer value that selects no frame: a
     constant one here, a given one when called."""
     fixed = dict(fixed or {})
@@ -429,7 +696,7 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
 
     def build(acc: tuple[str, ...], queue: Queue) -> Encoder:
         if not queue:
-            return make_encoder(name, length, signals, names, fixed, keys, frame=set(acc))
+            return make_encoder(name, length, signals, names, fixed, keys, frame=set(acc), exact=exact)
         mux, branches, eager = queue[0]
         sig = signals[mux]
         expected = ", ".join(map(str, sorted(branches)))
@@ -491,43 +758,17 @@ def _check_lines(i: int, signal: str, sig: SignalCodec, number: str, low_raw: st
     return lines
 
 
-def _make_packer(name: str, layout: tuple[str, list[SignalCodec]], signals: Mapping[str, SignalCodec],
-                 names: Sequence[str], sent: Sequence[tuple[int, str]], fixed: Mapping[str, float],
-                 keys: Sequence[str] | None) -> Encoder:
-    """:func:`make_encoder` for a message ``struct`` packs in one call
-    (``sent``: the names it places, with their index in ``names``)."""
-    fmt, order = layout
-    lines = [_signature(names, keys), "    clamped = 0"]
-    if keys is not None:
-        lines.extend(f"    v{i} = values[{keys[i]!r}]" for i, _ in sent)
-    field_of: dict[str, str] = {signal: repr(_number_of(signals[signal], value))
-                                for signal, value in fixed.items()}
-    for i, signal in sent:
-        sig = signals[signal]
-        v = f"v{i}"
-        if sig.is_float:
-            number = v if _is_identity(sig) else f"({v} - {sig.offset!r}) / {sig.scale!r}"
-        else:
-            number = _rounded(v, sig)
-        lines += _check_lines(i, signal, sig, number, repr(_number_of(sig, sig.minimum)),
-                              repr(_number_of(sig, sig.maximum)))
-        field_of[signal] = f"r{i}"
-    lines.append(f"    return pack({fmt!r}, {', '.join(field_of[s.name] for s in order)}), clamped")
-    encoder: Encoder = _compile("\n".join(lines) + "\n", name, {"bad": _bad(name)})
-    return encoder
-
-
 def make_extractor(name: str, length: int, sig: SignalCodec) -> Callable[[bytes | bytearray], Any]:
     """A function of a frame's bytes giving one signal's value (as a full
     decode would), or ``None`` when the frame is too short to hold it: the
     node id of a payload-routed reply, read before anything else."""
+    names: dict[str, Any] = {}
+    value = _value_expr(_bits_expr(sig, length), sig, names)
     lines = ["def generated(data):", f"    if len(data) <= {sig.last_byte}:", "        return None",
              f"    if len(data) != {length}:",
-             f"        data = bytes(data[:{length}]).ljust({length}, b'\\0')"]
-    lines.append(f"    {'m' if sig.big_endian else 'w'} = from_bytes(data, "
-                 f"{'big' if sig.big_endian else 'little'!r})")
-    lines.append(f"    return {_decode_expr(sig, length)}")
-    extractor: Callable[[bytes | bytearray], Any] = _compile("\n".join(lines) + "\n", name)
+             f"        data = bytes(data[:{length}]).ljust({length}, b'\\0')",
+             f"    return {value}"]
+    extractor: Callable[[bytes | bytearray], Any] = _compile("\n".join(lines) + "\n", name, names)
     return extractor
 
 
