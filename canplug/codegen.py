@@ -297,14 +297,48 @@ def _unpacked_regions(plan: _Plan, length: int) -> list[_Region]:
     return parts if plan.direct or sum(r.size > 1 for r in parts) >= 2 else []
 
 
-def _piece_code(region: _Region, plan: _Plan) -> str:
-    """How ``struct`` reads or writes a region: an integer code when it is one
-    (a byte; 2, 4 or 8 bytes in the main byte order), else its bytes."""
+def _pieces(region: _Region, plan: _Plan) -> list[tuple[int, int, str]]:
+    """How ``struct`` reads or writes a region: (byte offset, size, code)
+    pieces, integers where they can be (a byte; bytes in the main byte order
+    as 8, 4, 2 and 1-byte codes; the two bytes of a region in the other
+    order), else the region's bytes as one string."""
     if region.size == 1:
-        return "B"
-    if region.size in (2, 4, 8) and region.big == (plan.order == ">"):
-        return {2: "H", 4: "I", 8: "Q"}[region.size]
-    return f"{region.size}s"
+        return [(region.first, 1, "B")]
+    if region.big == (plan.order == ">"):
+        out = []
+        at = region.first
+        while at <= region.last:
+            size = next(n for n in (8, 4, 2, 1) if at + n <= region.last + 1)
+            out.append((at, size, {8: "Q", 4: "I", 2: "H", 1: "B"}[size]))
+            at += size
+        return out
+    if region.size == 2:
+        return [(region.first, 1, "B"), (region.first + 1, 1, "B")]
+    return [(region.first, region.size, f"{region.size}s")]
+
+
+def _joined(region: _Region, pieces: Sequence[tuple[int, int, str]], names: Sequence[str]) -> str:
+    """The region's integer from its pieces (named ``names``)."""
+    if pieces[0][2].endswith("s"):
+        return f"from_bytes({names[0]}, {'big' if region.big else 'little'!r})"
+    terms = []
+    for (offset, size, _), name in zip(pieces, names, strict=True):
+        low = 8 * (region.last + 1 - offset - size) if region.big else 8 * (offset - region.first)
+        terms.append(f"({name} << {low})" if low else name)
+    return " | ".join(terms)
+
+
+def _split(region: _Region, pieces: Sequence[tuple[int, int, str]], word: str) -> list[str]:
+    """The pieces' values from the region's integer ``word`` (an encode)."""
+    if pieces[0][2].endswith("s"):
+        return [f"{word}.to_bytes({region.size}, {'big' if region.big else 'little'!r})"]
+    out = []
+    for offset, size, _ in pieces:
+        low = 8 * (region.last + 1 - offset - size) if region.big else 8 * (offset - region.first)
+        expr = f"({word} >> {low})" if low else word
+        top = low + 8 * size == 8 * region.size
+        out.append(expr if top else f"({expr} & {(1 << 8 * size) - 1:#x})")
+    return out
 
 
 def _decode_cost(plan: _Plan, length: int) -> float:
@@ -313,9 +347,10 @@ def _decode_cost(plan: _Plan, length: int) -> float:
     of the frame, a byte index least), a shift and a mask per field read from
     a region."""
     unpacked = _unpacked_regions(plan, length)
-    count = len(plan.direct) + len(unpacked)
+    pieces = [_pieces(r, plan) for r in unpacked]
+    count = len(plan.direct) + sum(map(len, pieces))
     cost = 80.0 + 10 * count if count else 0.0
-    cost += 50 * sum(_piece_code(r, plan).endswith("s") for r in unpacked)
+    cost += sum(50 if p[0][2].endswith("s") else 15 * (len(p) - 1) for p in pieces)
     cost += sum(60 if r.size == length else 20 if r.size == 1 else 90
                 for r in plan.regions if r not in unpacked)
     return cost + 40 * sum(len(r.sigs) for r in plan.regions)
@@ -335,10 +370,13 @@ def _format(order: str, pieces: Sequence[tuple[int, int, str]], start: int, end:
     return fmt
 
 
+_COPY_SIGNALS = 16  # from this many signals, copying a dict beats building one (CPython 3.11)
+
+
 def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> tuple[list[str], dict[str, Any]]:
     """The body of a decode of the full-length frame ``data``: its reads,
-    then one dict literal of the signals' values; and the names it uses
-    (tables)."""
+    then one dict literal of the signals' values (or, for many, a copy of a
+    dict of their names filled in); and the names it uses (tables)."""
     plan = _plan(length, signals, decode=True)
     assert plan is not None
     names: dict[str, Any] = {}
@@ -352,14 +390,13 @@ def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> tuple[list[str
         value[sig.name] = _value_expr(f"f{i}", sig, names, signed=True)
     after: list[str] = []
     for region in unpacked:
-        code = _piece_code(region, plan)
-        if code.endswith("s"):
-            target = f"p{word[id(region)][1:]}"
-            order = "big" if region.big else "little"
-            after.append(f"    {word[id(region)]} = from_bytes({target}, {order!r})")
-        else:
-            target = word[id(region)]
-        pieces.append((region.first, region.size, code, target))
+        parts = _pieces(region, plan)
+        if len(parts) == 1 and not parts[0][2].endswith("s"):
+            pieces.append((*parts[0], word[id(region)]))
+            continue
+        targets = [f"p{word[id(region)][1:]}_{j}" for j in range(len(parts))]
+        pieces += [(*part, target) for part, target in zip(parts, targets, strict=True)]
+        after.append(f"    {word[id(region)]} = {_joined(region, parts, targets)}")
     if pieces:
         pieces.sort(key=lambda piece: piece[0])
         start = pieces[0][0]
@@ -372,6 +409,12 @@ def _decode_lines(length: int, signals: Sequence[SignalCodec]) -> tuple[list[str
             lines.append(f"    {word[id(region)]} = {region.read(length)}")
         for sig in region.sigs:
             value[sig.name] = _value_expr(region.bits(word[id(region)], sig, length), sig, names)
+    if len(signals) >= _COPY_SIGNALS:  # a copy of a dict of these keys, its values replaced
+        names["new"] = dict.fromkeys(s.name for s in signals).copy
+        lines.append("    d = new()")
+        lines += [f"    d[{s.name!r}] = {value[s.name]}" for s in signals]
+        lines.append("    return d")
+        return lines, names
     items = ", ".join(f"{s.name!r}: {value[s.name]}" for s in signals)
     lines.append(f"    return {{{items}}}")
     return lines, names
@@ -616,13 +659,14 @@ def make_encoder(name: str, length: int, signals: Mapping[str, SignalCodec], nam
         if not plan.direct and len(plan.regions) == 1 and region.size == length:
             lines.append(f"    return ({word}).to_bytes({length}, {order!r}), clamped")
             break
-        if region.size == 1:
-            pieces.append((region.first, 1, "B", word))
-        elif region.size in (2, 4, 8) and region.big == (plan.order == ">"):
-            pieces.append((region.first, region.size, {2: "H", 4: "I", 8: "Q"}[region.size], word))
-        else:
-            pieces.append((region.first, region.size, f"{region.size}s",
-                           f"({word}).to_bytes({region.size}, {order!r})"))
+        parts = _pieces(region, plan)
+        if len(parts) > 1 and not (terms and not constant and len(terms) == 1 and " " not in word):
+            k = len(pieces)
+            lines.append(f"    w{k} = {word}")
+            word = f"w{k}"
+        elif parts[0][2].endswith("s"):
+            word = f"({word})"
+        pieces += [(*part, value) for part, value in zip(parts, _split(region, parts, word), strict=True)]
     else:
         pieces.sort(key=lambda piece: piece[0])
         fmt = _format(plan.order, [p[:3] for p in pieces], 0, length)

@@ -121,7 +121,7 @@ def messages(draw: st.DrawFn) -> tuple[candb.Message, int]:
     size = draw(st.sampled_from(LENGTHS))
     used: set[tuple[int, int]] = set()
     rng = random.Random(draw(st.integers(0, 2**32)))
-    signals = [sig for sig in (_random_layout(rng, size, used) for _ in range(draw(st.integers(1, 8))))
+    signals = [sig for sig in (_random_layout(rng, size, used) for _ in range(draw(st.integers(1, 24))))
                if sig is not None]
     assume(signals)
     message = candb.Message(frame_id=0x123, name="Random", length=size,
