@@ -24,6 +24,7 @@ import time
 import can
 
 from canplug import CanSystem, MonotonicClock, load_config_text, load_dbc, load_plugins
+from _provenance import provenance  # benchmarks/_provenance.py
 
 DEVICES = 8
 _channels = itertools.count()
@@ -103,6 +104,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
+    print(provenance())
     payloads = _payloads()
     runs: dict[str, list[float]] = {"hand": [], "default": [], "raised": []}
     longest: list[float] = []

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from canplug import compile_message, load_dbc, load_plugins
+from _provenance import provenance  # benchmarks/_provenance.py
 
 CLASSES_DBC = Path(__file__).resolve().parent / "codec_classes.dbc"
 
@@ -88,6 +89,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=5_000, help="calls per timing (default 5000)")
     parser.add_argument("--rounds", type=int, default=15, help="interleaved rounds; the best is kept")
     args = parser.parse_args()
+    print(provenance())
     cases = _cases()
     timed: list[tuple[str, Callable[[], object]]] = []
     for case in cases:

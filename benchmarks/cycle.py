@@ -41,6 +41,7 @@ import can
 
 from canplug import CanSystem, FakeClock, MonotonicClock, load_config_text, load_dbc, load_plugins
 from canplug.sim import Simulation, simulate_system
+from _provenance import provenance  # benchmarks/_provenance.py
 
 _channels = itertools.count()
 PER_BUS = 4
@@ -235,6 +236,7 @@ def main() -> None:
                         help="also run N actuators (4 per bus) at 1 kHz for --hold-seconds: the "
                              "rate each loop reaches, and whether canplug's devices all stay ok")
     args = parser.parse_args()
+    print(provenance())
     counts = [int(n) for n in args.devices.split(",")]
     summary: dict[str, object] = {"benchmark": "cycle", "cycles": args.cycles, "repeat": args.repeat}
     print(f"host-side read() + write() per cycle, µs (median of {args.repeat} interleaved runs "
