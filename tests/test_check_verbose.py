@@ -11,6 +11,8 @@ from pathlib import Path
 
 from conftest import EXAMPLES
 
+from canplug import load_plugins
+
 
 def _canplug(*args: str | Path, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "canplug", *map(str, args)], cwd=cwd,
@@ -62,12 +64,14 @@ def test_verbose_lists_the_message_not_compiled_and_why(tmp_path: Path) -> None:
     result = _canplug("check", "--verbose", config, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     report = [line for line in result.stdout.splitlines() if line.startswith(("codecs of", "  Huge"))]
+    # the bundled DBC where this install has it (the checkout, or site-packages)
+    mit_dbc = load_plugins(strict=True).device_types["cubemars_ak80_9"].spec.dbc
     assert report == [
         f"codecs of device type mux_board ({tmp_path / 'board.dbc'}): 2 message(s), "
         "1 not compiled to generated code:",
         "  Huge: not compiled: its multiplexers select 512 distinct frames, more than the 256 "
         "generated per message; decoded and encoded signal by signal (not by cantools)",
-        f"codecs of device type cubemars_ak80_9 ({EXAMPLES.parent / 'dbc' / 'cubemars_ak_mit.dbc'}): "
+        f"codecs of device type cubemars_ak80_9 ({mit_dbc}): "
         "2 message(s), all compiled to generated code (none falls back to cantools)",
     ]  # one entry per device type (two boards, one report), the multiplexed Status compiled
 
