@@ -29,6 +29,7 @@ import argparse
 import contextlib
 import importlib.util
 import json
+import logging
 import os
 import random
 import signal
@@ -215,6 +216,9 @@ def main() -> None:
     parser.add_argument("--step-s", type=float, default=2.0, help="seconds per loop-rate step")
     parser.add_argument("--samples", type=int, default=2000, help="round trips per transport")
     parser.add_argument("--rates", default="250,500,750,1000,1500,2000")
+    # the steps past the held rate make every device stale by design: the figures
+    # say so, one warning line per health change on stderr would bury them
+    logging.getLogger("canplug").setLevel(logging.ERROR)
     parser.add_argument("--transports", default="inproc,inproc-thread,udp_multicast,remote")
     args = parser.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so that the finally clauses stop what started

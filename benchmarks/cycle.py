@@ -17,11 +17,15 @@ loop's mean µs per cycle (``time.perf_counter_ns`` around read + write), for N
 in ``--devices``, on one bus and with 4 actuators per bus. ``--hold`` then
 finds, for each loop, the largest N (in steps of 4, 4 per bus) that runs at
 1 kHz on the real clock for ``--hold-seconds`` with at most 1 % overruns
-(the simulator pumped in the loop's idle time, as ``canplug run`` does). The
+(the simulator pumped in the loop's idle time, as ``canplug run`` does), in
+the best of ``--hold-repeat`` runs interleaved between the loops (a shared
+VM's stalls make single runs miss at random); the search goes on past one
+size that does not hold and stops after two in a row. The
 last line is a JSON summary.
 
     python benchmarks/cycle.py [--devices 1,8,32,64,128] [--cycles 2000] [--repeat 3]
-                               [--hold] [--hold-seconds 2] [--many 128]
+                               [--hold] [--hold-seconds 2] [--hold-repeat 3]
+                               [--many 128]
 
 ``--many N`` runs N actuators on N/4 buses at a 1 kHz target, which this
 machine cannot hold: each loop's rate shows what the CPU allows, and for
@@ -232,6 +236,8 @@ def main() -> None:
     parser.add_argument("--hold", action="store_true", help="also find the most actuators 1 kHz holds")
     parser.add_argument("--hold-seconds", type=float, default=2.0)
     parser.add_argument("--hold-max", type=int, default=64)
+    parser.add_argument("--hold-repeat", type=int, default=3,
+                        help="runs per loop and size in --hold; the best counts (default 3)")
     parser.add_argument("--many", type=int, default=0, metavar="N",
                         help="also run N actuators (4 per bus) at 1 kHz for --hold-seconds: the "
                              "rate each loop reaches, and whether canplug's devices all stay ok")
@@ -258,17 +264,27 @@ def main() -> None:
     summary["per_cycle"] = rows
     if args.hold:
         print(f"most actuators a 1 kHz loop holds ({PER_BUS} per bus, >= 990 Hz, <= 1 % overruns, "
-              f"{args.hold_seconds:g} s each, simulator inline)")
-        most: dict[str, int] = {}
-        for kind in KINDS:
-            best = 0
-            for n in range(PER_BUS, args.hold_max + 1, PER_BUS):
-                ok, rate, share = holds(kind, n, args.hold_seconds)
-                print(f"  {kind:<8} N={n:>3}: {rate:7.1f} Hz, overruns {share:6.1%} {'ok' if ok else 'no'}")
-                if not ok:
-                    break
-                best = n
-            most[kind] = best
+              f"{args.hold_seconds:g} s each, simulator inline; per N the best of "
+              f"{args.hold_repeat} interleaved runs, as a host stall is not the loop's)")
+        most = {kind: 0 for kind in KINDS}
+        failed = {kind: 0 for kind in KINDS}  # sizes in a row that did not hold
+        for n in range(PER_BUS, args.hold_max + 1, PER_BUS):
+            kinds = [kind for kind in KINDS if failed[kind] < 2]
+            if not kinds:
+                break
+            runs: dict[str, list[tuple[bool, float, float]]] = {kind: [] for kind in kinds}
+            for _ in range(args.hold_repeat):
+                for kind in kinds:
+                    runs[kind].append(holds(kind, n, args.hold_seconds))
+            for kind in kinds:
+                ok, rate, share = max(runs[kind], key=lambda run: (run[0], -run[2]))
+                print(f"  {kind:<8} N={n:>3}: {rate:7.1f} Hz, overruns {share:6.1%} "
+                      f"(runs: {', '.join(f'{r[2]:.1%}' for r in runs[kind])}) {'ok' if ok else 'no'}")
+                if ok:
+                    most[kind] = n
+                    failed[kind] = 0
+                else:
+                    failed[kind] += 1
         print("  " + ", ".join(f"{k} {v}" for k, v in most.items()))
         summary["most_held_at_1khz"] = most
     if args.many:
