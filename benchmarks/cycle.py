@@ -196,7 +196,7 @@ def run_at_1khz(kind: str, devices: int, seconds: float) -> tuple[bool, float, f
         end = start + round(seconds * 1e9)
         cycles = overruns = 0
         step, pump = rig.step, rig.sim.pump
-        while (now := clock.now_ns()) < end:
+        while clock.now_ns() < end:
             step(cycles)
             pump()
             cycles += 1

@@ -17,13 +17,10 @@ bus.
 from __future__ import annotations
 
 import logging
-import math
 import sys
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from enum import Enum
-from typing import Any
 
 import can
 
@@ -35,10 +32,12 @@ from canplug.device_type import DeviceType, LifecycleEvent
 from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.faults import FaultSchedule, FaultyBus
+from canplug.handles import CommandHandle, StateHandle
 from canplug.health import Health
 from canplug.scheduling import TxScheduler
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
 from canplug.watchdog import CommandWatchdog
+from canplug.wire_ids import check_wire_ids
 
 __all__ = ["ReturnType", "LifecycleState", "BusFactory", "CanSystem", "StateHandle", "CommandHandle"]
 
@@ -69,25 +68,17 @@ def _open_bus(spec: BusSpec) -> can.BusABC:
                                fd=spec.fd, data_bitrate=spec.data_bitrate)
 
 
-@dataclass(frozen=True, slots=True)
-class _WireUse:
-    device: str
-    message: str
-    index: int
-    share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
-
-
 _Owners = dict[str, Sequence[Device | None]]
 """Per bus, the owner of each frame of a plan (``None``: nobody to tell)."""
 
 _BEHIND_AFTER_READS = 100
+"""Reads in a row that end with frames still queued before a bus is behind."""
 RX_BUDGET_US = 500.0
 """The receive budget of one ``read()`` when ``rx.time_budget_us`` is not set
 (at least: see :meth:`CanSystem.rx_budget_ns`)."""
 RX_BUDGET_SHARE = 0.25
 """With ``rx.time_budget_us`` not set, the share of the period given to
 ``read()`` its receive budget may grow to."""
-"""Reads in a row that end with frames still queued before a bus is behind."""
 
 _log = logging.getLogger("canplug.system")
 
@@ -106,57 +97,6 @@ def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
                               spin_ceiling_ns=round(timing.cycle_spin_max_us * 1000))
     return MonotonicClock(fixed, spin_quantile=timing.spin_quantile,
                           spin_ceiling_ns=round(timing.spin_max_us * 1000))
-
-
-def _share_key(device: Device, message: str) -> tuple[str, str, str] | None:
-    """What devices sharing one payload-routed wire id have in common."""
-    addressing = device.device_type.spec.addressing_of(message)
-    if addressing is None or addressing.scheme != "payload" or addressing.signal is None:
-        return None
-    return (str(device.device_type.spec.dbc), message, addressing.signal)
-
-
-class StateHandle:
-    """One state interface, held by reference (:meth:`CanSystem.state_handle`):
-    ``.value`` is its value as of the last ``read()``, NaN before feedback."""
-
-    __slots__ = ("name", "_values")
-
-    def __init__(self, name: str, values: dict[str, float]) -> None:
-        self.name = name
-        self._values = values
-
-    @property
-    def value(self) -> float:
-        """The value as of the last ``read()``."""
-        return self._values[self.name]
-
-    def __repr__(self) -> str:
-        return f"StateHandle({self.name!r}, value={self.value})"
-
-
-class CommandHandle:
-    """One command interface, held by reference (:meth:`CanSystem.command_handle`):
-    setting ``.value`` stages it for the next ``write()`` (NaN clears it)."""
-
-    __slots__ = ("name", "_values", "_key")
-
-    def __init__(self, name: str, values: dict[str, float], key: str) -> None:
-        self.name = name
-        self._values = values
-        self._key = key
-
-    @property
-    def value(self) -> float:
-        """The value staged for the next ``write()``."""
-        return self._values[self._key]
-
-    @value.setter
-    def value(self, value: float) -> None:
-        self._values[self._key] = float(value)
-
-    def __repr__(self) -> str:
-        return f"CommandHandle({self.name!r}, value={self.value})"
 
 
 class CanSystem:
@@ -202,7 +142,7 @@ class CanSystem:
                 # device-level key paths are relative to the device's entry
                 path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
                 raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
-        self._check_wire_ids()
+        check_wire_ids(self.devices)
         self.buses: dict[str, CanBus] = {}
         self.executors: dict[str, FrameExecutor] = {}
         self.fault_schedules: dict[str, FaultSchedule] = {}
@@ -282,61 +222,6 @@ class CanSystem:
                 where = f"buses[{index}]" if self.spec.buses else "bus"
                 raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")
 
-    def _check_wire_ids(self) -> None:
-        uses: dict[tuple[str, int], _WireUse] = {}
-        payload_nodes: dict[tuple[str, int, int], str] = {}
-        for index, device in enumerate(self.devices):
-            for route in device.routes():
-                key = (device.bus, route.key)
-                # Payload-routed replies of one DBC message share a wire id by design.
-                shared = _share_key(device, route.codec.name) if route.shared else None
-                use = _WireUse(device.name, route.codec.name, index, shared)
-                other = uses.get(key)
-                if other is None:
-                    uses[key] = use
-                elif shared is None or other.share_key != shared:
-                    raise ConfigError(
-                        f"wire id 0x{route.wire_id:X} collision: device {other.device!r} message "
-                        f"{other.message} and device {device.name!r} message {use.message}; "
-                        f"expected every wire id on a bus to belong to one device (bus {device.bus})",
-                        key_path=f"devices[{index}].node_id",
-                    )
-                if route.shared:
-                    node_key = (*key, device.node_id)
-                    first = payload_nodes.get(node_key)
-                    if first is not None:
-                        raise ConfigError(
-                            f"duplicate node id {device.node_id}: devices {first!r} and "
-                            f"{device.name!r} both reply on wire id 0x{route.wire_id:X} "
-                            f"with {route.node_signal}={device.node_id}",
-                            key_path=f"devices[{index}].node_id",
-                        )
-                    payload_nodes[node_key] = device.name
-        self._check_address_spaces(uses)
-
-    def _check_address_spaces(self, uses: dict[tuple[str, int], _WireUse]) -> None:
-        """A wire id a device uses must not be the id of any message of another
-        device of its bus at that device's node id, used or not: two devices
-        whose addressing overlaps (one message left on ``offset`` while the rest
-        use ``shift``) put one's setpoints on the other's ids."""
-        for index, device in enumerate(self.devices):
-            for key, message in device.claimed_ids.items():
-                use = uses.get((device.bus, key))
-                if use is None or use.device == device.name:
-                    continue
-                if use.share_key is not None and use.share_key == _share_key(device, message):
-                    continue  # both receive one payload-routed message
-                later = max(index, use.index)
-                wire = key & 0x1FFFFFFF
-                raise ConfigError(
-                    f"wire id 0x{wire:X} of device {use.device!r} (message {use.message}) is also "
-                    f"the id of device {device.name!r}'s message {message} at its node id "
-                    f"{device.node_id}{'' if message in device.device_type.spec.messages_used() else ' (a message of its DBC the device type does not use)'}: "
-                    f"expected the devices' address spaces not to overlap (check the addressing "
-                    f"of {use.message} and the node ids; bus {device.bus})",
-                    key_path=f"devices[{later}].node_id",
-                )
-
     # ---- lifecycle -----------------------------------------------------
     def _require(self, *states: LifecycleState) -> None:
         if self.lifecycle not in states:
@@ -404,7 +289,7 @@ class CanSystem:
                     yield device.bus, route, handler, not every
                     continue
                 # devices sharing a wire id share the DBC message (checked in
-                # _check_wire_ids); the first one's type tells nodes apart
+                # check_wire_ids); the first one's type tells nodes apart
                 entry = demux.setdefault((device.bus, route.key), (route, device.device_type, {}))
                 entry[2][device.node_id] = handler
         for (bus_name, _), (route, device_type, by_node) in demux.items():

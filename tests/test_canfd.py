@@ -23,7 +23,7 @@ import pytest
 
 from canplug import CanSystem, ConfigError, DbcError, FakeClock, Registry, load_config_text
 from canplug.bus import CanBus, fd_frame_bits, fd_length, frame_bit_times, frame_bits, frame_time_ns
-from canplug.budget import Flow, analyse
+from canplug.budget import Flow
 from canplug.config import load_device_type_file, load_system
 from canplug.codec import compile_message
 from canplug.dbc import load_dbc
