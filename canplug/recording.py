@@ -18,8 +18,13 @@ channel number (``.asc``, ``.blf``, ``.trc``, ``.mf4``; they write it
 
 Timestamps, by default: a received frame keeps the one its driver gave it
 (python-can's ``virtual`` bus and SocketCAN stamp with the wall clock,
-``time.time()``); a sent frame is stamped with ``time.time()`` when
-:meth:`CanBus.send` succeeded. So the file has one clock. ``stamp=`` stamps
+``time.time()``) when that is within :data:`OWN_STAMP_TOLERANCE_S` of the
+wall clock at the drain, else (a driver or a simulator stamping on a clock
+of its own: a device's uptime, the host's monotonic clock; a stamp of 0) it
+is stamped with ``time.time()`` when it was drained, and counted in
+:attr:`RecorderStats.restamped`; a sent frame is stamped with
+``time.time()`` when :meth:`CanBus.send` succeeded. So the file has one
+clock, the one outside tools expect. ``stamp=`` stamps
 every frame with a clock of the caller's instead, when the bus tap sees it
 (received frames: when they were drained), as a test under a
 :class:`~canplug.clock.FakeClock` needs.
@@ -133,7 +138,9 @@ class RecorderStats:
     ``written``, ``backlog`` (queued, not yet written), ``peak_backlog`` (the
     most seen waiting when the writer woke), ``not_written`` (lost to a
     failed write, with ``error``; 0 otherwise: the queue never drops a
-    frame), ``writer_cpu_s``."""
+    frame), ``restamped`` (received frames whose driver's own stamp was on
+    another clock, written with the drain's wall-clock time instead: see the
+    module's doc), ``writer_cpu_s``."""
 
     queued: int = 0
     written: int = 0
@@ -141,6 +148,7 @@ class RecorderStats:
     peak_backlog: int = 0
     not_written: int = 0
     error: str | None = None
+    restamped: int = 0
     writer_cpu_s: float = 0.0
     """CPU time the writer thread has used: what recording costs besides the taps."""
 
@@ -148,6 +156,12 @@ class RecorderStats:
         """JSON-ready."""
         return dict(vars(self))
 
+
+OWN_STAMP_TOLERANCE_S: Final = 1.0
+"""How far a received frame's own timestamp may be from the wall clock at
+the drain, in seconds, and still be written: a frame waits in a receive
+queue for milliseconds (a backlog: tens), a stamp on another clock is off by
+the clock's whole epoch."""
 
 _HEAD: Final = struct.Struct("<ddI???????BB")
 """A queued frame's fixed part: the stamp, the frame's own timestamp, its id,
@@ -200,6 +214,7 @@ class Recorder:
         self._written = 0
         self._peak = 0
         self._not_written = 0
+        self._restamped = 0
         self._error: str | None = None
         self._cpu = 0.0
         self._buses: list[CanBus] = []
@@ -258,8 +273,11 @@ class Recorder:
         would cost as much as the writing)."""
         (stamp, own, ident, extended, remote, error, fd, brs, esi, sent, dlc,
          index) = self._unpack(entry)
-        if not sent and self._stamp is None and own:
-            stamp = own  # the driver's own stamp of a received frame
+        if not sent and self._stamp is None:
+            if -OWN_STAMP_TOLERANCE_S <= stamp - own <= OWN_STAMP_TOLERANCE_S:
+                stamp = own  # the driver's own stamp of a received frame, on the wall clock
+            else:
+                self._restamped += 1  # another clock's (or none): the drain's wall-clock time
         out = self._scratch
         out.timestamp = stamp
         out.arbitration_id = ident
@@ -329,7 +347,8 @@ class Recorder:
         backlog = len(self._queue)
         return RecorderStats(queued=self._queued + backlog, written=self._written, backlog=backlog,
                              peak_backlog=max(self._peak, backlog), not_written=self._not_written,
-                             error=self._error, writer_cpu_s=self._cpu)
+                             error=self._error, restamped=self._restamped,
+                             writer_cpu_s=self._cpu)
 
     def close(self) -> RecorderStats:
         """Untap the buses, write what is queued, flush and close the file;
@@ -349,8 +368,9 @@ class Recorder:
             except Exception as exc:
                 self._error = self._error or f"closing {self.path} failed: {type(exc).__name__}: {exc}"
         stats = self.stats
-        _LOG.info("recorded %d frames to %s (peak backlog %d, writer CPU %.3f s)", stats.written,
-                  self.path, stats.peak_backlog, stats.writer_cpu_s)
+        _LOG.info("recorded %d frames to %s (peak backlog %d, writer CPU %.3f s, %d received "
+                  "frames restamped: their own stamps were on another clock)", stats.written,
+                  self.path, stats.peak_backlog, stats.writer_cpu_s, stats.restamped)
         return stats
 
     def __enter__(self) -> Recorder:

@@ -340,3 +340,71 @@ def test_the_example_configs_record(tmp_path: Path, channel: str,
     frames = _read(log)
     assert len(frames) == sum(b["rx"] + b["tx"] for b in final["buses"].values())
     assert {m.channel for m in frames} == {0, 1}  # front, rear: their index in the config
+
+
+def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: Path) -> None:
+    """A driver (or the simulator's converter model) stamping on a clock of its
+    own (uptime, the monotonic clock), or with 0 or NaN, would put its frames
+    hours away from the sent ones in the file: such a frame is written with the
+    wall-clock time it was drained, and counted; a stamp on the wall clock is
+    kept as the driver gave it."""
+    log = tmp_path / "run.log"
+    recorder = Recorder(log, ["can0"])
+    tap = recorder.tap_for("can0")
+    before = time.time()
+    kept = before - 0.002  # waited 2 ms in the receive queue: the driver's own stamp is right
+    # the kept one first: the candump writer writes no stamp earlier than its first one
+    for ident, own in ((4, kept), (1, time.monotonic()), (2, 0.0), (3, float("nan")),
+                       (5, before + 3600.0)):
+        tap(can.Message(arbitration_id=ident, data=bytes([ident]), is_extended_id=False,
+                        timestamp=own), False)
+    tap(can.Message(arbitration_id=6, data=b"", is_extended_id=False, timestamp=12.5), True)
+    after = time.time()
+    stats = recorder.close()
+    assert stats.restamped == 4 and stats.written == 6
+    stamps = {m.arbitration_id: m.timestamp for m in _read(log)}
+    assert stamps[4] == pytest.approx(kept, abs=1e-6)
+    assert all(before <= stamps[i] <= after for i in (1, 2, 3, 5, 6))  # 6: sent, the tap's time
+
+
+def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """arm4's simulated firmware (a bus model) stamps its replies on the
+    simulator's monotonic clock, as a converter's hardware stamps would be:
+    the file still has every frame on the wall clock, each reply after the
+    command it answers, so a replay counts no reply as missed that the live
+    run had."""
+    text = (EXAMPLES / "arm4.yaml").read_text(encoding="utf-8")
+    config = tmp_path / "arm4.yaml"
+    config.write_text(text.replace("channel: canplug-arm4", f"channel: {channel}"), encoding="utf-8")
+    assert f"channel: {channel}" in config.read_text(encoding="utf-8")
+    log = tmp_path / "arm4.blf"
+    before = time.time()
+    assert main(["run", str(config), "--duration", "0.3", "--json", "--record", str(log)]) == 0
+    after = time.time()
+    final = json.loads(capsys.readouterr().out.splitlines()[-1])
+    frames = _read(log)
+    assert len(frames) == final["buses"]["arm"]["rx"] + final["buses"]["arm"]["tx"]
+    assert all(before <= m.timestamp <= after for m in frames)
+    first_command = next(m.timestamp for m in frames if not m.is_rx)
+    assert all(m.timestamp >= first_command for m in frames if m.is_rx)
+
+
+def test_mf4_records_and_reads_back(tmp_path: Path, channel: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """``.mf4`` (ASAM MDF through asammdf, the extra ``mf4``): every frame of
+    a run, with its direction, readable by python-can and by canplug decode."""
+    pytest.importorskip("asammdf")
+    log = tmp_path / "run.mf4"
+    assert main(["run", str(_config(tmp_path, channel)), "--duration", "0.2", "--json",
+                 "--record", str(log)]) == 0
+    final = json.loads(capsys.readouterr().out.splitlines()[-1])
+    frames = _read(log)
+    bus = final["buses"]["can0"]
+    assert [m.is_rx for m in frames].count(False) == bus["tx"] > 0
+    assert [m.is_rx for m in frames].count(True) == bus["rx"] > 0
+    sent = [bytes(m.data) for m in frames if not m.is_rx]
+    assert sent[:2] == [ENTER, ENTER] and sent[-2:] == [EXIT, EXIT]
+    assert main(["decode", str(log), str(_config(tmp_path, channel))]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len([line for line in lines if " tx " in line or " rx " in line]) == len(frames)
