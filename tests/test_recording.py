@@ -388,6 +388,15 @@ def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
     assert all(before <= m.timestamp <= after for m in frames)
     first_command = next(m.timestamp for m in frames if not m.is_rx)
     assert all(m.timestamp >= first_command for m in frames if m.is_rx)
+    # the replay of the file counts the live run's misses (before, with every reply
+    # stamped at the file's first instant: about one in twenty commands). What it cannot
+    # hold (a frame built and skipped, a reply drained after the next command was
+    # built) may move a few.
+    assert main(["replay", str(log), str(config), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out.splitlines()[-1])["devices"]
+    for name, live in final["devices"].items():
+        slack = 3 + live["unsent"]
+        assert abs(replayed[name]["missed"] - live["missed"]) <= slack, (name, replayed[name], live)
 
 
 def test_mf4_records_and_reads_back(tmp_path: Path, channel: str,
