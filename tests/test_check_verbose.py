@@ -72,7 +72,7 @@ def test_verbose_lists_the_message_not_compiled_and_why(tmp_path: Path) -> None:
         "  Huge: not compiled: its multiplexers select 512 distinct frames, more than the 256 "
         "generated per message; decoded and encoded signal by signal (not by cantools)",
         f"codecs of device type cubemars_ak80_9 ({mit_dbc}): "
-        "2 message(s), all compiled to generated code (none falls back to cantools)",
+        "2 message(s), all compiled to generated code (none coded signal by signal)",
     ]  # one entry per device type (two boards, one report), the multiplexed Status compiled
 
 
@@ -102,4 +102,4 @@ def test_verbose_on_an_example_says_every_message_is_compiled(tmp_path: Path) ->
     assert result.returncode == 0, result.stderr
     report = [line for line in result.stdout.splitlines() if line.startswith("codecs of")]
     assert len(report) == 1 and report[0].startswith("codecs of device type odrive_position (")
-    assert report[0].endswith("all compiled to generated code (none falls back to cantools)")
+    assert report[0].endswith("all compiled to generated code (none coded signal by signal)")

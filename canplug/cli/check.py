@@ -123,7 +123,7 @@ def print_codecs(entry: dict[str, Any]) -> None:
     head = f"codecs of device type {entry['device_type']} ({entry['dbc']}): {entry['messages']} message(s), "
     fallbacks = entry["not_compiled"]
     if not fallbacks:
-        print(escape(head + "all compiled to generated code (none falls back to cantools)"))
+        print(escape(head + "all compiled to generated code (none coded signal by signal)"))
         return
     print(escape(head + f"{len(fallbacks)} not compiled to generated code:"))
     for item in fallbacks:
