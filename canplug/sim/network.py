@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import can
@@ -73,6 +74,44 @@ class _ArrivalQueue(queue.Queue[Any]):
         self.queue.append((self._clock.now_ns(), item))
 
 
+def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
+    """python-can's ``VirtualBus.send`` without its ``deepcopy`` of every frame
+    (``None`` for another kind of bus): each receiver gets a new frame of the
+    same fields, the payload shared when it is ``bytes`` (immutable), else
+    copied. A deep copy is most of what a simulated device's reply costs,
+    and the simulated side builds every frame it sends anew, so one
+    constructor call does. Timestamps, ``channel``, ``is_rx`` and a closed
+    bus as python-can's ``send`` has them."""
+    if type(bus) is not virtual.VirtualBus or not isinstance(getattr(bus, "channel", None), list):
+        return None
+    queues: list[queue.Queue[Any]] = bus.channel
+    own = bus.queue
+    channel_id = bus.channel_id
+    preserve = bus.preserve_timestamps
+    echo = bus.receive_own_messages
+    check_open = bus._check_if_open
+    message = can.Message
+    now = time.time
+
+    def send(msg: can.Message) -> None:
+        check_open()
+        stamp = msg.timestamp if preserve else now()
+        payload: bytes | bytearray = msg.data
+        data = payload if type(payload) is bytes else bytes(payload)
+        for bus_queue in queues:
+            if bus_queue is own and not echo:
+                continue
+            out = message(timestamp=stamp, arbitration_id=msg.arbitration_id,
+                          is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                          is_error_frame=msg.is_error_frame, channel=channel_id, dlc=msg.dlc,
+                          is_fd=msg.is_fd, is_rx=bus_queue is not own,
+                          bitrate_switch=msg.bitrate_switch,
+                          error_state_indicator=msg.error_state_indicator, check=False)
+            out.data = data  # type: ignore[assignment]  # not through the constructor: it makes a bytearray
+            bus_queue.put(out)  # python-can's virtual queues are unbounded: never full
+    return send
+
+
 def _stamp_arrivals(bus: can.BusABC, clock: Clock) -> _ArrivalQueue | None:
     """Replace a python-can virtual bus's receive queue by an
     :class:`_ArrivalQueue` (``None`` for another kind of bus)."""
@@ -120,6 +159,7 @@ class SimNetwork:
                                 preserve_timestamps=self.timed)
         self._bus = transport
         self._arrivals = _stamp_arrivals(transport, clock)
+        self._send_frame = _virtual_sender(transport) or transport.send
         self.model: BusModel | None = None
         if self.timed:
             self.model = BusModel(self.devices, self.specs, sim, bitrate=self.bus_spec.bitrate,
@@ -142,9 +182,14 @@ class SimNetwork:
     def _receive(self, timeout_s: float) -> tuple[int, can.Message] | None:
         """The next host frame and when it arrived, waiting up to ``timeout_s``."""
         if self._arrivals is not None:
+            if timeout_s <= 0:  # the pump's poll: the deque itself (atomic; the queue is unbounded,
+                try:            # so no waiting sender needs the queue's notification)
+                    item: tuple[int, can.Message] = self._arrivals.queue.popleft()
+                except IndexError:
+                    return None
+                return item
             try:
-                stamped: tuple[int, can.Message] = self._arrivals.get(
-                    block=timeout_s > 0, timeout=timeout_s if timeout_s > 0 else None)
+                stamped: tuple[int, can.Message] = self._arrivals.get(block=True, timeout=timeout_s)
             except queue.Empty:
                 return None
             return stamped
@@ -153,7 +198,7 @@ class SimNetwork:
 
     def _send(self, msg: can.Message) -> None:
         try:
-            self._bus.send(msg)
+            self._send_frame(msg)
             self.frames_sent += 1
         except can.CanError:
             self.errors += 1
