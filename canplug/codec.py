@@ -36,7 +36,7 @@ from cantools.database.can import Database, Message, Signal
 
 from canplug.codegen import (Decoder, Encoder, MuxNode, exact_int, exact_raw, frame_count,
                              make_decoder, make_encoder, make_extractor, make_mux_decoder,
-                             make_mux_encoder, make_raw_key, mux_key)
+                             make_mux_encoder, make_raw_key, mux_key, mux_value_fits)
 from canplug.device_type import SignalRange
 from canplug.errors import DbcError, EncodeError, FrameError
 
@@ -84,6 +84,10 @@ class SignalCodec:
     raw_high: float = 0
     sign_bit: int = 0
     float_format: str = ""
+    choices_beyond: frozenset[int] = frozenset()
+    """Raw values of the value table whose physical values lie outside
+    [minimum, maximum] (a "signal not available" 0xFF): sent as they are,
+    not clamped, as cantools' strict encode skips its range check for them."""
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: derived fields are filled in once, here
@@ -96,6 +100,10 @@ class SignalCodec:
         set_(self, "raw_low", -(1 << (self.length - 1)) if self.signed else 0)
         set_(self, "raw_high", (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1)
         set_(self, "sign_bit", 1 << (self.length - 1) if self.signed else 0)
+        set_(self, "choices_beyond", frozenset(
+            raw for raw in self.choices
+            if self.raw_low <= raw <= self.raw_high
+            and not self.minimum <= raw * self.scale + self.offset <= self.maximum))
 
     @property
     def encodable(self) -> bool:
@@ -107,10 +115,13 @@ class SignalCodec:
         return the raw bit field (rounded for integers, the IEEE bit pattern
         for floats) and whether anything was clamped."""
         clamped = False
-        if value < self.minimum:
-            value, clamped = self.minimum, True
-        elif value > self.maximum:
-            value, clamped = self.maximum, True
+        if value < self.minimum or value > self.maximum:
+            if self.choices_beyond:
+                raw = (exact_raw(value, int(self.offset), int(self.scale)) if exact_int(self)
+                       else round((value - self.offset) / self.scale))
+                if raw in self.choices_beyond:
+                    return raw, False  # a value of the table beyond the limits: as it is
+            value, clamped = (self.minimum, True) if value < self.minimum else (self.maximum, True)
         if self.is_float:
             number = (value - self.offset) / self.scale
             if number < self.raw_low:
@@ -150,7 +161,11 @@ class MessageCodec:
     the multiplexer, then the frame that value selects (nested multiplexers
     in turn), and gives what cantools' ``decode(decode_choices=False)`` gives;
     its encode places the signals of the frame the given multiplexer value
-    selects (the values of other signals are ignored).
+    selects (the values of other signals are ignored), and refuses a
+    multiplexer value off its grid or range rather than round it onto another
+    frame. A value of a signal's value table beyond its limits is sent as it
+    is (as cantools' strict encode does); any other value beyond them is
+    clamped and counted.
     """
 
     decode: Decoder
@@ -247,6 +262,10 @@ class MessageCodec:
             if not sig.encodable:
                 raise EncodeError(f"{self.name}.{name}: the DBC scale is 0, so no raw value "
                                   f"gives a chosen physical one; expected a non-zero scale")
+        for name, value in (fixed or {}).items():  # constants of the generated code: checked now
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise EncodeError(f"{self.name}.{name}: expected a finite number as its fixed "
+                                  f"value, got {value!r}")
         if keys is not None and len(keys) != len(names):
             raise ValueError(f"{self.name}: expected one key per signal ({len(names)}), got {len(keys)}")
         if not self._fast:
@@ -311,7 +330,7 @@ class MessageCodec:
                     continue
                 value = values.get(mux)
                 bits = 0 if value is None else sig.to_raw(value)[0] & sig.mask
-                key = mux_key(sig, bits)
+                key = mux_key(sig, bits) if value is None or mux_value_fits(sig, value) else None
                 child = None if key is None else branches.get(key)
                 if child is None:
                     if not eager:
@@ -330,10 +349,14 @@ class MessageCodec:
         signals = self.signals
         isfinite = math.isfinite
         for name, value in values.items():
-            if name not in signals:
+            sig = signals.get(name)
+            if sig is None:
                 raise EncodeError(f"{self.name}: no signal named {name!r}")
             if not isfinite(value):
                 raise EncodeError(f"{self.name}.{name}: expected a finite number, got {value}")
+            if not sig.encodable:
+                raise EncodeError(f"{self.name}.{name}: the DBC scale is 0, so no raw value "
+                                  f"gives a chosen physical one; expected a non-zero scale")
         if self.is_multiplexed:
             frame = self._frame_of(values)
             values = {name: value for name, value in values.items() if name in frame}
@@ -343,13 +366,13 @@ class MessageCodec:
         pack = struct.pack
         for name, value in values.items():
             sig = signals[name]
-            # SignalCodec.to_raw, inlined: this loop runs for every signal of every command
+            # SignalCodec.to_raw, inlined for floats: this loop runs for every signal
             limited = False
-            if value < sig.minimum:
-                value, limited = sig.minimum, True
-            elif value > sig.maximum:
-                value, limited = sig.maximum, True
             if sig.is_float:
+                if value < sig.minimum:
+                    value, limited = sig.minimum, True
+                elif value > sig.maximum:
+                    value, limited = sig.maximum, True
                 number = (value - sig.offset) / sig.scale
                 if number < sig.raw_low:
                     number, limited = sig.raw_low, True

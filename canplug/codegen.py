@@ -462,6 +462,16 @@ def mux_key(sig: SignalCodec, bits: int) -> int | None:
         return None
 
 
+def mux_value_fits(sig: SignalCodec, value: float) -> bool:
+    """Whether multiplexer value ``value`` is one its bit field holds exactly:
+    within its range and on its grid (a raw integer times the scale plus the
+    offset, to |scale| x 1e-6 as cantools' range check allows). Any other
+    value would select a frame by rounding, which is not what was asked: a
+    multiplexed encode refuses it."""
+    raw, clamped = sig.to_raw(value)
+    return not clamped and abs(sig.from_raw(raw & sig.mask) - value) <= abs(sig.scale) * 1e-6
+
+
 _MUX_TABLE_BITS = 12  # a multiplexer this narrow has every raw value's key tabled
 
 
@@ -592,8 +602,22 @@ def _raw_lines(i: int, signal: str, sig: SignalCodec) -> list[str]:
     lines.append("    else:")
     lines.append(f"        if {v} != {v} or {v} == INF or {v} == NINF:")
     lines.append(f"            raise bad({signal!r}, {v})")
-    lines.append(f"        {r} = {_raw_of(sig, low)} if {v} < {low!r} else {_raw_of(sig, high)}")
-    lines.append("        clamped += 1")
+    clamp = [f"{r} = {_raw_of(sig, low)} if {v} < {low!r} else {_raw_of(sig, high)}", "clamped += 1"]
+    lines += _beyond_lines(v, r, sig, clamp, mask=sig.signed)
+    return lines
+
+
+def _beyond_lines(v: str, r: str, sig: SignalCodec, clamp: Sequence[str], *, mask: bool) -> list[str]:
+    """The lines of a value beyond the limits (``clamp``, at two levels of
+    indent), unless its raw value is one of the value table's beyond them
+    (:attr:`SignalCodec.choices_beyond`), which is sent as it is."""
+    if not sig.choices_beyond:
+        return [f"        {line}" for line in clamp]
+    table = "{" + ", ".join(map(str, sorted(sig.choices_beyond))) + "}"
+    lines = [f"        {r} = {_rounded(v, sig)}", f"        if {r} not in {table}:"]
+    lines += [f"            {line}" for line in clamp]
+    if mask:
+        lines += ["        else:", f"            {r} &= {sig.mask:#x}"]
     return lines
 
 
@@ -720,9 +744,9 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
                      keys: Sequence[str] | None = None, exact: bool = False) -> Encoder:
     """:func:`make_encoder` for a multiplexed message. A multiplexer among
     ``fixed`` (or absent: 0 raw) selects its frame once, here; one among
-    ``names`` selects it per call: its value (limited to its range as any
-    value is) picks, with one dict lookup, the encoder generated for the
-    frame it selects. The values of signals outside the selected frame are
+    ``names`` selects it per call: its value picks, with one dict lookup,
+    the encoder generated for the frame it selects (a value beyond its range
+    or off its grid selects none: :func:`mux_value_fits`). The values of signals outside the selected frame are
     ignored (as cantools' non-strict encode ignores them); ``exact``, each
     frame's encoder takes a mapping of that frame's signals only. Raises
     :class:`EncodeError` for a multiplexer value that selects no frame: a
@@ -745,7 +769,8 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
         sig = signals[mux]
         expected = ", ".join(map(str, sorted(branches)))
         if mux not in index:  # constant: the frame is chosen once, here
-            key = mux_key(sig, _raw_of(sig, fixed[mux]) if mux in fixed else 0)
+            fits = mux not in fixed or mux_value_fits(sig, fixed[mux])
+            key = mux_key(sig, _raw_of(sig, fixed[mux]) if mux in fixed else 0) if fits else None
             child = None if key is None else branches.get(key)
             if child is None:
                 given = f"is {fixed[mux]!r}" if mux in fixed else "is not given (0 raw)"
@@ -773,14 +798,16 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
             targets = subs
             lines.append(f"    f = targets.get(key_of(sig, r{i}))")
         call = "values" if keys is not None else ", ".join(f"v{j}" for j in range(len(names)))
-        lines += ["    if f is None:", f"        raise unselected(v{i})", f"    return f({call})"]
+        lines += [f"    if f is None or clamped or not fits(sig, v{i}):",
+                  f"        raise unselected(v{i})", f"    return f({call})"]
 
         def unselected(value: float) -> EncodeError:
             return EncodeError(f"{name}.{mux}: the multiplexer is {value!r}, which selects no "
                                f"frame; expected one of {expected}")
 
         dispatch: Encoder = _compile("\n".join(lines) + "\n", name, {
-            "bad": bad, "targets": targets, "key_of": mux_key, "sig": sig, "unselected": unselected})
+            "bad": bad, "targets": targets, "key_of": mux_key, "sig": sig, "unselected": unselected,
+            "fits": mux_value_fits})
         return dispatch
 
     return build(root.signals, under(root, True))
@@ -797,8 +824,9 @@ def _check_lines(i: int, signal: str, sig: SignalCodec, number: str, low_raw: st
                   "            clamped += 1", f"        elif {r} > {sig.raw_high}:",
                   f"            {r} = {int(sig.raw_high)}", "            clamped += 1"]
     lines += ["    else:", f"        if {v} != {v} or {v} == INF or {v} == NINF:",
-              f"            raise bad({signal!r}, {v})",
-              f"        {r} = {low_raw} if {v} < {sig.minimum!r} else {high_raw}", "        clamped += 1"]
+              f"            raise bad({signal!r}, {v})"]
+    lines += _beyond_lines(v, r, sig, [f"{r} = {low_raw} if {v} < {sig.minimum!r} else {high_raw}",
+                                       "clamped += 1"], mask=False)
     return lines
 
 
