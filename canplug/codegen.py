@@ -789,17 +789,22 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
         lines = [_signature(names, keys), "    clamped = 0"]
         if keys is not None:
             lines.append(f"    v{i} = values[{keys[i]!r}]")
-        lines += _raw_lines(i, mux, sig)
+        # the common case first: a value that is a frame's multiplexer value itself, found by
+        # one lookup; any other (another value of the grid, or one to refuse) the long way
+        by_value = {key: sub for key, sub in subs.items() if mux_value_fits(sig, key)}
+        lines.append(f"    f = by_value.get(v{i})")
+        lines.append("    if f is None:")
+        lines += ["    " + line for line in _raw_lines(i, mux, sig)]
         table = _mux_table(sig, subs.keys())
         if table is not None:
             targets = {raw: subs[key] for raw, key in table.items()}
-            lines.append(f"    f = targets.get(r{i})")
+            lines.append(f"        f = targets.get(r{i})")
         else:
             targets = subs
-            lines.append(f"    f = targets.get(key_of(sig, r{i}))")
+            lines.append(f"        f = targets.get(key_of(sig, r{i}))")
         call = "values" if keys is not None else ", ".join(f"v{j}" for j in range(len(names)))
-        lines += [f"    if f is None or clamped or not fits(sig, v{i}):",
-                  f"        raise unselected(v{i})", f"    return f({call})"]
+        lines += [f"        if f is None or clamped or not fits(sig, v{i}):",
+                  f"            raise unselected(v{i})", f"    return f({call})"]
 
         def unselected(value: float) -> EncodeError:
             return EncodeError(f"{name}.{mux}: the multiplexer is {value!r}, which selects no "
@@ -807,7 +812,7 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
 
         dispatch: Encoder = _compile("\n".join(lines) + "\n", name, {
             "bad": bad, "targets": targets, "key_of": mux_key, "sig": sig, "unselected": unselected,
-            "fits": mux_value_fits})
+            "fits": mux_value_fits, "by_value": by_value})
         return dispatch
 
     return build(root.signals, under(root, True))
