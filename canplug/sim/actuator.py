@@ -30,6 +30,7 @@ from canplug.bus import route_key
 from canplug.device import Device
 from canplug.errors import ConfigError
 from canplug.config_schema import SimSpec
+from canplug.sim.scripted import fault_code_at, silent_at
 
 __all__ = ["ActuatorPhysics", "SimActuator", "REQUIRED_COMMANDS"]
 
@@ -138,15 +139,11 @@ class SimActuator:
 
     def fault_code(self, t_s: float) -> int:
         """The fault code the schedule reports at ``t_s`` (0: none)."""
-        code = 0
-        for start, scheduled in self._faults:
-            if start <= t_s:
-                code = scheduled
-        return code
+        return fault_code_at(self._faults, t_s)
 
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
-        return any(start <= t_s < end for start, end in self._silent)
+        return silent_at(self._silent, t_s)
 
     def listen_keys(self) -> list[int]:
         """Route keys of the frames this device answers."""

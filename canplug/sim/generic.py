@@ -32,6 +32,7 @@ from canplug.bus import route_key
 from canplug.config_schema import SimSpec
 from canplug.device import Command, Device, Query, Route, RxStream
 from canplug.errors import ConfigError
+from canplug.sim.scripted import fault_code_at, silent_at
 
 __all__ = ["GenericSim"]
 
@@ -122,7 +123,7 @@ class GenericSim:
 
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
-        return any(start <= t_s < end for start, end in self._silent)
+        return silent_at(self._silent, t_s)
 
     def state(self, local: str, now_ns: int) -> float:
         """The simulated value of state interface ``local`` at ``now_ns``
@@ -205,11 +206,7 @@ class GenericSim:
 
     def fault_code(self, t_s: float) -> int:
         """The fault code the schedule reports at ``t_s`` (0: none)."""
-        code = 0
-        for start, scheduled in self._faults:
-            if start <= t_s:
-                code = scheduled
-        return code
+        return fault_code_at(self._faults, t_s)
 
     def _frame(self, stream: RxStream, now_ns: int) -> can.Message:
         route = stream.route

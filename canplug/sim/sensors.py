@@ -25,6 +25,7 @@ import can
 from canplug.bus import route_key
 from canplug.device import Device, Query, RxStream
 from canplug.config_schema import SimSpec
+from canplug.sim.scripted import silent_at
 
 __all__ = ["SimImu", "SimPowerBoard", "imu_values", "power_board_values"]
 
@@ -82,7 +83,7 @@ class _SimBoard:
 
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window."""
-        return any(start <= t_s < end for start, end in self._silent)
+        return silent_at(self._silent, t_s)
 
     def _frame(self, stream: RxStream, t_s: float) -> can.Message:
         values = self._model(t_s)

@@ -31,6 +31,7 @@ from canplug.bus import route_key
 from canplug.config_schema import SimSpec
 from canplug.device import Route
 from canplug.sim import ActuatorPhysics
+from canplug.sim.scripted import silent_at
 
 __all__ = ["SimOdrive", "POS_GAIN", "VEL_GAIN", "TORQUE_CONSTANT"]
 
@@ -91,7 +92,7 @@ class SimOdrive:
 
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
-        return any(start <= t_s < end for start, end in self._silent)
+        return silent_at(self._silent, t_s)
 
     def next_tick_ns(self) -> int | None:
         """The earliest next broadcast."""
