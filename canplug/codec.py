@@ -117,8 +117,7 @@ class SignalCodec:
         clamped = False
         if value < self.minimum or value > self.maximum:
             if self.choices_beyond:
-                raw = (exact_raw(value, int(self.offset), int(self.scale)) if exact_int(self)
-                       else round((value - self.offset) / self.scale))
+                raw = self._rounded(value)
                 if raw in self.choices_beyond:
                     return raw, False  # a value of the table beyond the limits: as it is
             value, clamped = (self.minimum, True) if value < self.minimum else (self.maximum, True)
@@ -129,13 +128,19 @@ class SignalCodec:
             elif number > self.raw_high:
                 number, clamped = self.raw_high, True
             return int.from_bytes(struct.pack(self.float_format, number), "little"), clamped
-        raw = (exact_raw(value, int(self.offset), int(self.scale)) if exact_int(self)
-               else round((value - self.offset) / self.scale))
+        raw = self._rounded(value)
         if raw < self.raw_low:
             return int(self.raw_low), True
         if raw > self.raw_high:
             return int(self.raw_high), True
         return raw, clamped
+
+    def _rounded(self, value: float) -> int:
+        """The raw integer of an integer signal's physical ``value``, unclamped:
+        exact for a wide field of integer scale and offset, as cantools does."""
+        if exact_int(self):
+            return exact_raw(value, int(self.offset), int(self.scale))
+        return round((value - self.offset) / self.scale)
 
     def from_raw(self, raw: int) -> float:
         """Physical value of a raw bit field (unsigned, as read from the frame)."""

@@ -493,6 +493,17 @@ def _mux_table(sig: SignalCodec, keys: Collection[int]) -> dict[int, int] | None
     return None
 
 
+def _mux_lookup(sig: SignalCodec, subs: Mapping[int, Any], bits: str) -> tuple[Mapping[int, Any], str]:
+    """Where the code of each multiplexer value (``subs``) is found from the
+    multiplexer's raw bits (the expression ``bits``): the table of every raw
+    value of a narrow multiplexer, or the multiplexer value read as cantools
+    reads it; and the lookup expression, ``None`` when nothing is selected."""
+    table = _mux_table(sig, subs.keys())
+    if table is not None:
+        return {raw: subs[key] for raw, key in table.items()}, f"targets.get({bits})"
+    return subs, f"targets.get(key_of(sig, {bits}))"
+
+
 def _bits_expr(sig: SignalCodec, length: int) -> str:
     """An expression of ``data`` (a full-length frame) giving an integer
     field's raw bits, read from the fewest bytes that hold them (one byte
@@ -536,14 +547,8 @@ def make_mux_decoder(name: str, length: int, signals: Mapping[str, SignalCodec],
         sig = signals[mux]
         subs = {key: build(acc + child.signals, child.muxes + queue[1:], False)
                 for key, child in branches.items()}
-        table = _mux_table(sig, subs.keys())
-        bits = _bits_expr(sig, length)
-        if table is not None:
-            targets = {raw: subs[key] for raw, key in table.items()}
-            lines.append(f"    f = targets.get({bits})")
-        else:
-            targets = subs
-            lines.append(f"    f = targets.get(key_of(sig, {bits}))")
+        targets, lookup = _mux_lookup(sig, subs, _bits_expr(sig, length))
+        lines.append(f"    f = {lookup}")
         lines += ["    if f is None:", "        return fallback(data)", "    return f(data)"]
         dispatch: Decoder = _compile("\n".join(lines) + "\n", name, {
             "fallback": fallback, "targets": targets, "key_of": mux_key, "sig": sig})
@@ -578,6 +583,17 @@ def _raw_fits(sig: SignalCodec) -> bool:
     return min(low, high) >= sig.raw_low and max(low, high) <= sig.raw_high
 
 
+def _field_lines(r: str, sig: SignalCodec) -> list[str]:
+    """Lines limiting integer raw value ``r`` (of an in-range value) to what
+    the bit field holds, counting in ``clamped``: none when every in-range
+    value fits (:func:`_raw_fits`)."""
+    if _raw_fits(sig):
+        return []
+    return [f"        if {r} < {sig.raw_low}:", f"            {r} = {int(sig.raw_low)}",
+            "            clamped += 1", f"        elif {r} > {sig.raw_high}:",
+            f"            {r} = {int(sig.raw_high)}", "            clamped += 1"]
+
+
 def _raw_lines(i: int, signal: str, sig: SignalCodec) -> list[str]:
     """Lines turning value ``v<i>`` into its bit field ``r<i>`` (masked),
     counting in ``clamped`` a value limited to the signal's range or to what
@@ -590,13 +606,7 @@ def _raw_lines(i: int, signal: str, sig: SignalCodec) -> list[str]:
                      "'little')")
     else:
         lines.append(f"        {r} = {_rounded(v, sig)}")
-        if not _raw_fits(sig):
-            lines.append(f"        if {r} < {sig.raw_low}:")
-            lines.append(f"            {r} = {int(sig.raw_low)}")
-            lines.append("            clamped += 1")
-            lines.append(f"        elif {r} > {sig.raw_high}:")
-            lines.append(f"            {r} = {int(sig.raw_high)}")
-            lines.append("            clamped += 1")
+        lines += _field_lines(r, sig)
         if sig.signed:
             lines.append(f"        {r} &= {sig.mask:#x}")
     lines.append("    else:")
@@ -795,13 +805,8 @@ def make_mux_encoder(name: str, length: int, signals: Mapping[str, SignalCodec],
         lines.append(f"    f = by_value.get(v{i})")
         lines.append("    if f is None:")
         lines += ["    " + line for line in _raw_lines(i, mux, sig)]
-        table = _mux_table(sig, subs.keys())
-        if table is not None:
-            targets = {raw: subs[key] for raw, key in table.items()}
-            lines.append(f"        f = targets.get(r{i})")
-        else:
-            targets = subs
-            lines.append(f"        f = targets.get(key_of(sig, r{i}))")
+        targets, lookup = _mux_lookup(sig, subs, f"r{i}")
+        lines.append(f"        f = {lookup}")
         call = "values" if keys is not None else ", ".join(f"v{j}" for j in range(len(names)))
         lines += [f"        if f is None or clamped or not fits(sig, v{i}):",
                   f"            raise unselected(v{i})", f"    return f({call})"]
@@ -824,10 +829,8 @@ def _check_lines(i: int, signal: str, sig: SignalCodec, number: str, low_raw: st
     infinity raises, a value beyond the limits takes the limit's raw value."""
     v, r = f"v{i}", f"r{i}"
     lines = [f"    if {sig.minimum!r} <= {v} <= {sig.maximum!r}:", f"        {r} = {number}"]
-    if not sig.is_float and not _raw_fits(sig):
-        lines += [f"        if {r} < {sig.raw_low}:", f"            {r} = {int(sig.raw_low)}",
-                  "            clamped += 1", f"        elif {r} > {sig.raw_high}:",
-                  f"            {r} = {int(sig.raw_high)}", "            clamped += 1"]
+    if not sig.is_float:
+        lines += _field_lines(r, sig)
     lines += ["    else:", f"        if {v} != {v} or {v} == INF or {v} == NINF:",
               f"            raise bad({signal!r}, {v})"]
     lines += _beyond_lines(v, r, sig, [f"{r} = {low_raw} if {v} < {sig.minimum!r} else {high_raw}",
