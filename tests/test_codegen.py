@@ -246,6 +246,13 @@ def test_out_of_range_is_clamped_to_the_limit_and_counted(spec: tuple[candb.Mess
     beyond = sig.maximum + abs(sig.maximum) + 1.0 if math.isfinite(sig.maximum * 2) else math.inf
     assume(math.isfinite(beyond))
     data, clamped = codec.encode({name: beyond})
+    if not sig.is_float and sig._rounded(beyond) in sig.choices_beyond:
+        # a value of the signal's value table beyond its limits is sent as it is, not
+        # clamped, as cantools' strict encode takes it (tests/test_codegen_edges.py)
+        raw = sig._rounded(beyond)
+        assert clamped == 0
+        assert codec.decode(data)[name] == sig.from_raw(raw & sig.mask)
+        return
     assert clamped == 1
     assert codec.encode({name: sig.maximum})[0] == data  # the limit's frame (itself clamped
     # to the bit field when the DBC's limit lies beyond it)
