@@ -19,7 +19,7 @@ import threading
 from collections import deque
 from collections.abc import Callable, Hashable, Iterator, Mapping
 from dataclasses import asdict, dataclass
-from typing import Any, Final, NamedTuple
+from typing import Any, Final, NamedTuple, Protocol
 
 import can
 
@@ -29,18 +29,31 @@ from canplug.echo import ECHOING_INTERFACES, DropOwnEchoes
 from canplug.errors import FrameError, TransportError
 
 __all__ = ["RxHandler", "Tap", "BusArgumentProblem", "BusCounters", "BusEvent", "CanBus", "Reopen",
-           "CAN_FD_LENGTHS", "CLOCK_STEP_S", "CoalesceKey", "FdFrameBits", "check_bus_arguments", "fd_frame_bits", "fd_length",
+           "CAN_FD_LENGTHS", "CLOCK_STEP_S", "CoalesceKey", "FlushKey", "FdFrameBits", "check_bus_arguments", "fd_frame_bits", "fd_length",
            "frame_bit_times", "frame_bits", "frame_time_ns", "is_fatal", "is_transient",
            "open_python_can_bus", "route_key"]
 
 Tap = Callable[[can.Message, bool], None]
 """Told of each frame a :class:`CanBus` received (``False``) or sent (``True``)."""
 
-RxHandler = Callable[[can.Message, int], bool]
-"""Called with a received frame and the drain time (ns); returns ``False`` if
-the frame is for no known device (counted as ``unknown_id``)."""
+class RxHandler(Protocol):
+    """Called with a received frame and the drain time (ns); returns ``False``
+    if the frame is for no known device (counted as ``unknown_id``).
+    ``skipped`` is how many older frames of the same kind (wire id, node and
+    coalescing key) a coalescing drain found behind this one and did not hand
+    over: they arrived, and answer what they answer, but their values are
+    superseded. It is passed only when not 0, so a handler of two arguments
+    serves a bus that does not coalesce."""
+
+    def __call__(self, msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
+        """Take one frame; see the class docstring."""
+        ...
 
 _EXTENDED_FLAG = 1 << 29
+
+_Pending = dict[Hashable, tuple[RxHandler, can.Message, Hashable, int]]
+"""A coalescing drain's kept frames: per slot (wire id and coalescing key)
+the handler, the newest frame, its flush key, and how many it superseded."""
 
 _log = logging.getLogger(__name__)  # bus lost, reopened, reopen failed: never per frame
 
@@ -54,8 +67,15 @@ It is taken as the newest (and its device counts it in ``timestamp_steps``)."""
 
 CoalesceKey = Callable[[bytes | bytearray], Hashable]
 """What tells apart, by their payload, the frames of one wire id that a
-coalescing drain keeps one of each (the node id of a payload-routed reply);
-raising means the frame is not coalesced (handed over alone)."""
+coalescing drain keeps one of each (the node id of a payload-routed reply,
+the multiplexer value that says which stream a frame feeds); raising means
+the frame is not coalesced (handed over alone)."""
+
+FlushKey = Callable[[bytes | bytearray], Hashable]
+"""A function of a frame's payload (its fault signals' raw bits) that, when
+it differs between a frame a coalescing drain keeps and a newer frame of the
+same kind, makes the drain hand the kept frame over first rather than drop
+it: a fault that came and went within one drain is still seen."""
 
 
 def route_key(arbitration_id: int, extended: bool) -> int:
@@ -629,7 +649,7 @@ class CanBus:
         self._internal = _reads_recv_internal(bus)
         self._reads_only = _reads_frames_only(bus)
         self._clock = clock
-        self._observers: dict[int, tuple[RxHandler, CoalesceKey | bool]] = {}
+        self._observers: dict[int, tuple[RxHandler, CoalesceKey | bool, FlushKey | None]] = {}
         self.coalesce = coalesce
         """Whether :meth:`poll_rx` keeps only the newest frame per wire id (and
         per node on a payload-routed id) of one drain; see :meth:`add_observer`."""
@@ -754,17 +774,20 @@ class CanBus:
         return self._bus
 
     def add_observer(self, arbitration_id: int, extended: bool, handler: RxHandler, *,
-                     coalesce: CoalesceKey | bool = True) -> None:
+                     coalesce: CoalesceKey | bool = True, flush: FlushKey | None = None) -> None:
         """Route frames with this wire id to ``handler``; one handler per id.
 
         ``coalesce`` says how a drain with :attr:`coalesce` on may keep only
         the newest of several frames on this id: ``True`` by the id alone, a
-        function of the frame's payload (the node id of a payload-routed reply) to keep
-        the newest per its value, ``False`` never (every frame is handed over)."""
+        function of the frame's payload (the node id of a payload-routed
+        reply, the multiplexer value of a frame) to keep the newest per its
+        value, ``False`` never (every frame is handed over). ``flush``: a
+        :data:`FlushKey`; a kept frame whose key differs from a newer one's is
+        handed over, in order, instead of being dropped."""
         key = route_key(arbitration_id, extended)
         if key in self._observers:
             raise ValueError(f"bus {self.name}: wire id 0x{arbitration_id:X} already has an observer")
-        self._observers[key] = (handler, coalesce)
+        self._observers[key] = (handler, coalesce, flush)
 
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
@@ -785,7 +808,7 @@ class CanBus:
         count = 0
         receive = self._receive
         take = self._take
-        pending: dict[Hashable, tuple[RxHandler, can.Message]] | None = {} if self.coalesce else None
+        pending: _Pending | None = {} if self.coalesce else None
         self.drained = False
         bus = self._bus
         # The common case read without a call of our own per frame: the
@@ -820,8 +843,8 @@ class CanBus:
             if pending:
                 now = clock.now_ns()
                 dispatch = self._dispatch
-                for handler, msg in pending.values():
-                    dispatch(handler, msg, now)
+                for handler, msg, _, skipped in pending.values():
+                    dispatch(handler, msg, now, skipped)
         return count
 
     def _receive(self, timeout_s: float) -> can.Message | None:
@@ -897,8 +920,7 @@ class CanBus:
             self.tap_errors += 1
             self.last_error = f"tap raised {_describe(exc)}"
 
-    def _take(self, msg: can.Message,
-              pending: dict[Hashable, tuple[RxHandler, can.Message]] | None = None) -> None:
+    def _take(self, msg: can.Message, pending: _Pending | None = None) -> None:
         """Count one received frame and hand it to its observer (or, coalescing,
         keep it as the newest of its id); the caller holds :attr:`lock`."""
         if self.tap is not None:
@@ -927,24 +949,35 @@ class CanBus:
         if route is None:
             counters.unknown_id += 1
             return
-        handler, by = route
+        handler, by, flush = route
         if pending is None or by is False:
             self._dispatch(handler, msg, self._clock.now_ns())
             return
         slot: Hashable = key
-        if by is not True:
-            try:
+        token: Hashable = None
+        try:
+            if by is not True:
                 slot = (key, by(msg.data))
-            except Exception:  # a frame the node cannot be told from: dispatched, judged there
-                self._dispatch(handler, msg, self._clock.now_ns())
-                return
+            if flush is not None:
+                token = flush(msg.data)
+        except Exception:  # a frame the node cannot be told from: dispatched, judged there
+            self._dispatch(handler, msg, self._clock.now_ns())
+            return
         kept = pending.get(slot)
-        if kept is not None:
-            counters.coalesced += 1
-            stamp, before = msg.timestamp, kept[1].timestamp
-            if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
-                return  # reordered on its way in: the one kept is the newer
-        pending[slot] = (handler, msg)
+        if kept is None:
+            pending[slot] = (handler, msg, token, 0)
+            return
+        if kept[2] != token:  # its fault bits differ: the kept frame is seen first, in order
+            self._dispatch(kept[0], kept[1], self._clock.now_ns(), kept[3])
+            pending[slot] = (handler, msg, token, 0)
+            return
+        counters.coalesced += 1
+        stamp, before = msg.timestamp, kept[1].timestamp
+        if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
+            # reordered on its way in: the one kept is the newer
+            pending[slot] = (handler, kept[1], token, kept[3] + 1)
+            return
+        pending[slot] = (handler, msg, token, kept[3] + 1)
 
     # ---- RX thread mode ---------------------------------------------------
     def start_rx_thread(self) -> None:
@@ -1005,10 +1038,10 @@ class CanBus:
             with self.lock:
                 self._take(msg)
 
-    def _dispatch(self, handler: RxHandler, msg: can.Message, now: int) -> None:
+    def _dispatch(self, handler: RxHandler, msg: can.Message, now: int, skipped: int = 0) -> None:
         counters = self.counters
         try:
-            known = handler(msg, now)
+            known = handler(msg, now, skipped) if skipped else handler(msg, now)
         except FrameError as exc:
             counters.malformed += 1
             self.last_error = f"malformed frame 0x{msg.arbitration_id:X}: {exc}"

@@ -40,7 +40,8 @@ from canplug.codegen import (Decoder, Encoder, MuxNode, exact_int, exact_raw, fr
 from canplug.device_type import SignalRange
 from canplug.errors import DbcError, EncodeError, FrameError
 
-__all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "closest_names"]
+__all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "closest_names",
+           "range_mapping"]
 
 CAN_FD_LENGTHS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 """The payload sizes a CAN FD frame can carry (its DLC codes 0..15)."""
@@ -457,6 +458,24 @@ class MessageCodec:
             return key
         return make_raw_key(self.name, self.length, sig)
 
+    @property
+    def multiplexers(self) -> tuple[str, ...]:
+        """The multiplexer signals every frame of the message carries (those at
+        the root of its signal tree): their values say which frame it is."""
+        return tuple(mux for mux, _ in self._tree.muxes)
+
+    def raw_keys(self, names: Sequence[str]) -> Callable[[bytes | bytearray], Hashable]:
+        """:meth:`raw_key` of several signals at once: a function of a frame's
+        bytes equal for two frames exactly when each signal's raw bits are
+        (one signal: its key itself, else the tuple of their keys)."""
+        keys = [self.raw_key(name) for name in names]
+        if len(keys) == 1:
+            return keys[0]
+        if len(keys) == 2:
+            first, second = keys
+            return lambda data: (first(data), second(data))
+        return lambda data: tuple(key(data) for key in keys)
+
     def extract(self, data: bytes | bytearray, name: str) -> float | None:
         """Physical value of one signal, or ``None`` if ``data`` is too short
         (or, multiplexed, if the signal is not in the frame ``data`` is)."""
@@ -510,6 +529,34 @@ def _finite(message: Message, signal: Signal, what: str, value: float) -> float:
     return value
 
 
+def range_mapping(rng: SignalRange, length: int, signed: bool) -> tuple[float, float]:
+    """The scale and offset of a signal range over a ``length``-bit field:
+    the lowest raw value (0, or ``-2**(length-1)`` when ``signed``) is
+    ``rng.minimum``, the highest is ``rng.maximum`` (the MIT-protocol
+    convention)."""
+    scale = (rng.maximum - rng.minimum) / ((1 << length) - 1)
+    offset = rng.minimum + (scale * (1 << (length - 1)) if signed else 0.0)
+    return scale, offset
+
+
+def _written_as(exact: float, written: float) -> bool:
+    """Whether ``written`` is ``exact`` rounded to the significant digits
+    someone wrote it with (4 or more), or ``exact`` itself."""
+    return written == exact or any(float(f"{exact:.{digits}g}") == written
+                                   for digits in range(4, 18))
+
+
+def _restates_dbc(signal: Signal, scale: float, offset: float, minimum: float,
+                  maximum: float) -> bool:
+    """Whether a signal range maps the signal as its DBC already does: the
+    same limits, and the DBC's scale and offset those of the range rounded to
+    the digits the DBC wrote them with."""
+    return (signal.minimum is not None and signal.maximum is not None
+            and float(signal.minimum) == minimum and float(signal.maximum) == maximum
+            and _written_as(scale, float(signal.scale))
+            and _written_as(offset, float(signal.offset)))
+
+
 def _compile_signal(signal: Signal, message: Message, override: SignalRange | None) -> SignalCodec:
     """One signal's codec; :class:`DbcError` for what no frame can carry
     (a float that is not 32 or 64 bits, non-finite scaling or limits)."""
@@ -534,10 +581,12 @@ def _compile_signal(signal: Signal, message: Message, override: SignalRange | No
             raise DbcError(f"signal range for {message.name}.{signal.name}: a signal range maps "
                            f"an integer's raw range, and this signal is an IEEE float; "
                            f"expected an integer signal")
-        span = (1 << signal.length) - 1
-        scale = (override.maximum - override.minimum) / span
-        offset = override.minimum
+        scale, offset = range_mapping(override, signal.length, bool(signal.is_signed))
         minimum, maximum = override.minimum, override.maximum
+        if _restates_dbc(signal, scale, offset, minimum, maximum):
+            # the DBC's own mapping, its scale rounded to the digits it was written with:
+            # keep the DBC's numbers, so the engine sends what cantools makes of the DBC
+            scale, offset = float(signal.scale), float(signal.offset)
     else:
         scale = _finite(message, signal, "scale", float(signal.scale))
         offset = _finite(message, signal, "offset", float(signal.offset))

@@ -376,10 +376,13 @@ class RxSpec(_Strict):
     the time since the last ``read()`` when longer (a loop slower than its
     rate drains for longer)."""
     coalesce: bool = True
-    """With ``poll``: of the frames one drain finds on one wire id (one node
-    of a payload-routed id), decode only the newest; the others are counted
-    in the bus's ``coalesced``. A device type with ``every_frame`` is never
-    coalesced."""
+    """With ``poll``: of the frames one drain finds of one kind (one wire id,
+    one node of a payload-routed id, one multiplexer value or ``match`` of
+    the streams it feeds), decode only the newest; the others are counted in
+    the bus's ``coalesced`` and in their stream's ``coalesced`` (they came,
+    and a reply among them answered). A frame whose fault signals differ from
+    the newer one's is decoded, in order, not coalesced. A device type with
+    ``every_frame`` is never coalesced."""
 
 
 class TimingSpec(_Strict):

@@ -29,7 +29,7 @@ import can
 from pydantic import ValidationError
 
 from canplug.addressing import is_shared, wire_id
-from canplug.bus import CLOCK_STEP_S, route_key
+from canplug.bus import CLOCK_STEP_S, RxHandler, route_key
 from canplug.codec import MessageCodec, SignalCodec, closest_names, compile_message
 from canplug.config_schema import BusSpec, DeviceSpec
 from canplug.dbc import load_dbc
@@ -51,10 +51,9 @@ _WORST = {Health.OK: 0, Health.STALE: 1, Health.LOST: 2}
 QueryListener = Callable[["Device", str, int], None]
 """Told (device, query name, drain time) when a query's answer arrives."""
 
-FrameHandler = Callable[..., bool]
-"""``handle(msg, now_ns, signals=None) -> known``: one received frame of a
-route, ``signals`` its decoded values when the caller decoded it already (a
-payload router reading the node id)."""
+FrameHandler = RxHandler
+"""``handle(msg, now_ns, skipped=0) -> known``: one received frame of a route
+(see :class:`~canplug.bus.RxHandler`), decoded with the device's own codec."""
 
 
 def _range_covers_field(sig: SignalCodec) -> bool:
@@ -122,6 +121,9 @@ class RxStream:
     period_ns: int | None = None
     rx: int = 0
     awaiting: bool = False
+    coalesced: int = 0
+    """Frames of this stream that a coalescing drain found behind a newer one
+    and did not decode (they arrived: a reply among them answered)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -377,6 +379,22 @@ class Device:
             by_route.setdefault(id(stream.route), (stream.route, []))[1].append(stream)
         return [(route, self._handler(route, streams)) for route, streams in by_route.values()]
 
+    def coalesce_signals(self, route: Route) -> tuple[list[str], list[str]]:
+        """What a coalescing drain must tell apart on ``route``, as signal
+        names: the signals that say which of the device's streams a frame
+        feeds (the message's multiplexers, the streams' ``match`` signals),
+        and the fault signals whose change must not be coalesced away."""
+        codec = route.codec
+        kinds = list(codec.multiplexers)
+        faults: list[str] = []
+        for stream in self.streams:
+            if stream.route is route:
+                kinds.extend(s for s in stream.match if s not in kinds)
+                faults.extend(m.signal for m in self.fault_monitors
+                              if m.signal in codec.signals and m.signal not in faults
+                              and (m.streams is None or stream.name in m.streams))
+        return kinds, faults
+
     def _handler(self, route: Route, streams: list[RxStream]) -> FrameHandler:
         codec = route.codec
         decode = codec.decoder
@@ -450,17 +468,16 @@ class Device:
                 if value is not None and monitor.observe(int(value)):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
-        def handle(msg: can.Message, now_ns: int, signals: Mapping[str, float] | None = None) -> bool:
+        def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
             data = msg.data
-            if signals is None:
-                signals = decode(data)
+            signals = decode(data)
             if checks:
                 validate(signals)
             if simple:
                 try:
                     values = {local: signals[signal] for local, signal in pairs}
                 except KeyError:
-                    return general(msg, now_ns, signals)  # a short frame: judged in full
+                    return general(msg, now_ns, signals, skipped)  # a short frame: judged in full
                 newest = judged(msg, data)
                 if newest is None:
                     return True
@@ -472,13 +489,16 @@ class Device:
                 self.dirty = True
                 freshness.on_good_frame(now_ns)
                 only.rx += 1
+                if skipped:
+                    only.coalesced += skipped
                 only.awaiting = False
                 if monitors:
                     observe_faults(signals, streams)
                 return True
-            return general(msg, now_ns, signals)
+            return general(msg, now_ns, signals, skipped)
 
-        def general(msg: can.Message, now_ns: int, signals: Mapping[str, float]) -> bool:
+        def general(msg: can.Message, now_ns: int, signals: Mapping[str, float],
+                    skipped: int = 0) -> bool:
             data = msg.data
             taken: list[tuple[RxStream, dict[str, float]]] = []
             for stream in streams:
@@ -510,6 +530,8 @@ class Device:
                 self.dirty = True
                 stream.freshness.on_good_frame(now_ns)
                 stream.rx += 1
+                if skipped:
+                    stream.coalesced += skipped
                 stream.awaiting = False
                 if stream.query is not None and self.query_listener is not None:
                     self.query_listener(self, stream.query, now_ns)

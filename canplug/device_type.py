@@ -315,8 +315,13 @@ class FaultSpec(_Strict):
 
 
 class SignalRange(_Strict):
-    """A linear map of a signal over its whole raw range: raw 0 is ``minimum``,
-    raw ``2**n - 1`` is ``maximum`` (the MIT-protocol convention)."""
+    """A linear map of an integer signal over its whole raw range: the lowest
+    raw value (0 unsigned, ``-2**(n-1)`` signed) is ``minimum``, the highest
+    (``2**n - 1``, ``2**(n-1) - 1``) is ``maximum`` (the MIT-protocol
+    convention): scale ``(maximum - minimum) / (2**n - 1)``. A range that
+    restates the DBC's own mapping (the same limits, the DBC's scale and
+    offset this one's up to the digits the DBC wrote) keeps the DBC's numbers
+    exactly, so frames are those cantools makes of the DBC."""
 
     minimum: float = Field(ge=-1e12, le=1e12)
     maximum: float = Field(ge=-1e12, le=1e12)

@@ -129,6 +129,8 @@ _DEVICE_TEXT = {"type", "joint", "bus", "node_id", "health", "on_stale", "last_e
 _STREAM: dict[str, _Spec] = {
     "age_s": ("canplug_stream_age_seconds", "gauge", "Age of the stream's newest frame."),
     "rx": ("canplug_stream_rx_frames", "counter", "Frames of the stream."),
+    "coalesced": ("canplug_stream_coalesced_frames", "counter",
+                  "Frames of the stream a drain found behind a newer one, not decoded."),
     "missed": ("canplug_stream_missed", "counter", "Replies or query answers that did not come."),
     "counts_for_health": ("canplug_stream_counts_for_health", "flag",
                           "1 when the stream's freshness makes the device's health."),

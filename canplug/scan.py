@@ -218,9 +218,9 @@ class _Dispatch:
         self.handlers: dict[int, RxHandler] = {}
 
     def observer(self, key: int) -> RxHandler:
-        def handle(msg: can.Message, now_ns: int) -> bool:
+        def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
             handler = self.handlers.get(key)
-            return False if handler is None else handler(msg, now_ns)
+            return False if handler is None else handler(msg, now_ns, skipped)
 
         return handle
 
@@ -240,10 +240,10 @@ def _own_node(device: Device, route: Route, handler: RxHandler) -> RxHandler:
     signal = route.node_signal
     assert signal is not None
 
-    def handle(msg: can.Message, now_ns: int) -> bool:
+    def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
         if node_of(bytes(msg.data), codec, signal) != device.node_id:
             return False
-        return handler(msg, now_ns)
+        return handler(msg, now_ns, skipped)
 
     return handle
 

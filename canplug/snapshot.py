@@ -46,6 +46,7 @@ class StreamSnapshot(TypedDict):
     counts_for_health: bool
     age_s: float | None
     rx: int
+    coalesced: int
     missed: int
 
 
@@ -331,7 +332,8 @@ class SnapshotBuilder:
                 streams[name] = {"kind": kind, "health": freshness.state.value,  # type: ignore[typeddict-item]
                                  "counts_for_health": counts,
                                  "age_s": None if age is None else age / 1e9,
-                                 "rx": stream.rx, "missed": counters.missed}
+                                 "rx": stream.rx, "coalesced": stream.coalesced,
+                                 "missed": counters.missed}
                 if counts:
                     health_streams += 1
                     if age is None:

@@ -20,11 +20,12 @@ import logging
 import sys
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from enum import Enum
 
 import can
 
-from canplug.bus import CanBus, CoalesceKey, check_bus_arguments, open_python_can_bus
+from canplug.bus import CanBus, CoalesceKey, FlushKey, check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
 from canplug.config_schema import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Command, Device, FrameHandler, Route, build_device
@@ -248,9 +249,9 @@ class CanSystem:
             self.buses.clear()
             self.executors.clear()
             raise
-        for bus_name, route, handler, coalesce in self._rx_handlers():
+        for bus_name, route, handler, coalesce, flush in self._rx_handlers():
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler,
-                                              coalesce=coalesce)
+                                              coalesce=coalesce, flush=flush)
         if self.spec.rx.mode == "thread":
             interval = self.spec.rx.switch_interval_us
             if interval is not None:
@@ -277,24 +278,42 @@ class CanSystem:
         self.fault_schedules[bus_spec.name] = schedule
         return lambda: FaultyBus(factory(bus_spec), schedule)
 
-    def _rx_handlers(self) -> Iterator[tuple[str, Route, FrameHandler, CoalesceKey | bool]]:
-        """Per bus and wire id: its route, its handler, and how a coalescing
-        drain tells its frames apart (``False``: never coalesced, the device
-        type wants every frame)."""
-        demux: dict[tuple[str, int], tuple[Route, DeviceType, dict[int, FrameHandler]]] = {}
+    def _rx_handlers(self) -> Iterator[tuple[str, Route, FrameHandler, CoalesceKey | bool,
+                                              FlushKey | None]]:
+        """Per bus and wire id: its route, its handler, how a coalescing drain
+        tells its frames apart (``False``: never coalesced, a device type wants
+        every frame), and what makes it hand a kept frame over rather than
+        drop it (see :meth:`Device.coalesce_signals`)."""
+        shared: dict[tuple[str, int], _SharedRoute] = {}
         for device in self.devices:
             every = device.device_type.spec.every_frame
             for route, handler in device.rx_routes():
+                kinds, faults = device.coalesce_signals(route)
                 if not route.shared:
-                    yield device.bus, route, handler, not every
+                    coalesce: CoalesceKey | bool = (
+                        False if every else route.codec.raw_keys(kinds) if kinds else True)
+                    yield (device.bus, route, handler, coalesce,
+                           route.codec.raw_keys(faults) if faults else None)
                     continue
-                # devices sharing a wire id share the DBC message (checked in
-                # check_wire_ids); the first one's type tells nodes apart
-                entry = demux.setdefault((device.bus, route.key), (route, device.device_type, {}))
-                entry[2][device.node_id] = handler
-        for (bus_name, _), (route, device_type, by_node) in demux.items():
-            handler, key = _payload_router(route, device_type, by_node)
-            yield bus_name, route, handler, False if device_type.spec.every_frame else key
+                # devices sharing a wire id share the DBC message and read the
+                # node id alike (checked in check_wire_ids)
+                entry = shared.setdefault((device.bus, route.key), _SharedRoute(route, device.device_type))
+                entry.by_node[device.node_id] = handler
+                entry.every = entry.every or every
+                entry.kinds.extend(k for k in kinds if k not in entry.kinds)
+                entry.faults.extend(f for f in faults if f not in entry.faults)
+        for (bus_name, _), entry in shared.items():
+            handler, node_key = _payload_router(entry.route, entry.device_type, entry.by_node)
+            codec = entry.route.codec
+            if entry.every:
+                coalesce = False
+            elif entry.kinds:
+                kind_key = codec.raw_keys(entry.kinds)
+                coalesce = _pair_key(node_key, kind_key)
+            else:
+                coalesce = node_key
+            yield (bus_name, entry.route, handler, coalesce,
+                   codec.raw_keys(entry.faults) if entry.faults else None)
 
     def activate(self) -> ReturnType:
         """Send every device's ``on_activate`` actions; commands flow from now on."""
@@ -730,16 +749,36 @@ class CanSystem:
         return builder.build()
 
 
+@dataclass(eq=False)
+class _SharedRoute:
+    """A wire id shared by several devices (payload addressing) as the
+    receive path sets it up: the route, the device type that reads the node
+    id, each node's handler, and what its coalescing must tell apart."""
+
+    route: Route
+    device_type: DeviceType
+    by_node: dict[int, FrameHandler] = field(default_factory=dict)
+    every: bool = False
+    kinds: list[str] = field(default_factory=list)
+    faults: list[str] = field(default_factory=list)
+
+
+def _pair_key(first: CoalesceKey, second: CoalesceKey) -> CoalesceKey:
+    """One coalescing key of two: equal when both are."""
+    return lambda data: (first(data), second(data))
+
+
 def _payload_router(route: Route, device_type: DeviceType,
                     by_node: dict[int, FrameHandler]) -> tuple[FrameHandler, CoalesceKey]:
-    """The handler of a wire id shared by every device of a type (payload
-    addressing), and what tells its frames apart (the node id): the frame is
-    decoded once, its node signal read from the result, and the node's device
-    handed both. A device type's own ``node_id_of`` is asked when it has one."""
+    """The handler of a wire id shared by several devices (payload
+    addressing), and what tells its frames apart (the node id): the node
+    signal is read from the bytes, and the node's own handler decodes the
+    frame with that device's codec, so devices of different models (other
+    signal ranges) on one id each get their own values. A device type's own
+    ``node_id_of`` is asked when it has one."""
     codec = route.codec
     signal = route.node_signal
     assert signal is not None
-    decode = codec.decoder
     own_lookup = type(device_type).node_id_of is not DeviceType.node_id_of
     if not own_lookup:
         extract = codec.extractor(signal)
@@ -753,26 +792,17 @@ def _payload_router(route: Route, device_type: DeviceType,
         def node_of(data: bytes | bytearray) -> int | None:
             return node_id_of(bytes(data), codec, signal)
 
-    def handle(msg: can.Message, now_ns: int) -> bool:
+    def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
         data = msg.data
-        try:
-            signals = decode(data)
-        except FrameError:
-            node = node_of(data)  # too long to decode: malformed for a device, else unknown
-            if node is None or node not in by_node:
-                return False
-            raise
-        if own_lookup:
-            node = node_of(data)
-        else:  # the node signal is in the decoded frame: no second extraction
-            value = signals.get(signal)
-            node = None if value is None else int(value)
+        node = node_of(data)
         if node is None:
+            if len(data) > codec.length:
+                return False  # too long to be the message, and no node to blame
             raise FrameError(f"{codec.name}: {len(data)} bytes do not hold {signal!r}")
         handler = by_node.get(node)
         if handler is None:
             return False
-        return handler(msg, now_ns, signals)
+        return handler(msg, now_ns, skipped) if skipped else handler(msg, now_ns)
 
     # the node's raw bits, read straight from the bytes, unless the type finds it its own way
     key: CoalesceKey = node_of if own_lookup else codec.raw_key(signal)

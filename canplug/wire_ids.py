@@ -6,10 +6,11 @@ check`` refuses what ``run`` would."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
-from canplug.device import Device
+from canplug.device import Device, Route
+from canplug.device_type import DeviceType
 from canplug.errors import ConfigError
 
 __all__ = ["check_wire_ids"]
@@ -23,6 +24,7 @@ class _WireUse:
     message: str
     index: int
     share_key: tuple[str, str, str] | None  # (DBC, message, node signal) if payload-routed
+    node_reading: Hashable = None  # how the node id is read from a payload-routed frame
 
 
 def _share_key(device: Device, message: str) -> tuple[str, str, str] | None:
@@ -31,6 +33,20 @@ def _share_key(device: Device, message: str) -> tuple[str, str, str] | None:
     if addressing is None or addressing.scheme != "payload" or addressing.signal is None:
         return None
     return (str(device.device_type.spec.dbc), message, addressing.signal)
+
+
+def _node_reading(device: Device, route: Route) -> Hashable:
+    """How ``device`` reads the node id of a frame on its shared ``route``:
+    its device type's own ``node_id_of``, or the node signal's bit field and
+    linear map (a device type's signal range on the node signal changes it).
+    Every device on one shared wire id must read it alike, as one router
+    reads it for all of them."""
+    own = type(device.device_type).node_id_of
+    if own is not DeviceType.node_id_of:
+        return own
+    assert route.node_signal is not None
+    sig = route.codec.signals[route.node_signal]
+    return (sig.shift, sig.length, sig.big_endian, sig.signed, sig.is_float, sig.scale, sig.offset)
 
 
 def check_wire_ids(devices: Sequence[Device]) -> None:
@@ -44,10 +60,20 @@ def check_wire_ids(devices: Sequence[Device]) -> None:
             key = (device.bus, route.key)
             # Payload-routed replies of one DBC message share a wire id by design.
             shared = _share_key(device, route.codec.name) if route.shared else None
-            use = _WireUse(device.name, route.codec.name, index, shared)
+            reading = _node_reading(device, route) if route.shared else None
+            use = _WireUse(device.name, route.codec.name, index, shared, reading)
             other = uses.get(key)
             if other is None:
                 uses[key] = use
+            elif shared is not None and other.share_key == shared and other.node_reading != reading:
+                raise ConfigError(
+                    f"devices {other.device!r} and {device.name!r} share wire id "
+                    f"0x{route.wire_id:X} ({use.message}) but read the node id differently "
+                    f"(device type {device.device_type.name!r} has its own node_id_of or a signal "
+                    f"range on {route.node_signal!r}); expected every device on a shared wire id "
+                    f"to read it alike (bus {device.bus})",
+                    key_path=f"devices[{index}].type",
+                )
             elif shared is None or other.share_key != shared:
                 raise ConfigError(
                     f"wire id 0x{route.wire_id:X} collision: device {other.device!r} message "
