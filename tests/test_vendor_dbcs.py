@@ -647,6 +647,8 @@ def test_cybergear_simple_frames() -> None:
     assert _codec(CYBERGEAR, "Set_Zero").encode({"set_zero": 1}) == (bytes([1]) + bytes(7), 0)
     assert _codec(CYBERGEAR, "Enable").encode({}) == (bytes(8), 0)
     assert _codec(CYBERGEAR, "Set_Baud_Rate").encode({"baud_rate": 2}) == (bytes([2]) + bytes(7), 0)
+    # type 7: the new id goes in id bits 23..16; byte 0 = 1 per the manual's table
+    assert _codec(CYBERGEAR, "Set_Can_Id").encode({"flag": 1}) == (bytes([1]) + bytes(7), 0)
 
 
 def test_cybergear_device_id_keeps_64_bits_exact() -> None:
