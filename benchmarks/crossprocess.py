@@ -46,7 +46,7 @@ import can
 
 from canplug import load_plugins
 from canplug.app import build_app
-from canplug.bus import open_python_can_bus
+from canplug.bus_open import open_python_can_bus
 from canplug.loop import percentile
 from canplug.plugins import Registry
 

@@ -52,7 +52,7 @@ from canplug import (CanBus, CanSystem, ControlLoop, ExecuteResult, FrameExecuto
 from canplug.clock import Clock, reduce_timer_slack
 from canplug.loop import percentile
 from canplug.realtime import RealtimeSettings
-from canplug.config_schema import TimingSpec
+from canplug.config_model import TimingSpec
 
 _channels = itertools.count()
 

@@ -30,7 +30,7 @@ import yaml
 
 from canplug import load_plugins
 from canplug.app import build_app
-from canplug.health import Health
+from canplug.freshness import Health
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "quadruped.yaml"
 SILENT_DEVICE = "fl_knee"

@@ -1,176 +1,106 @@
 """canplug: declarative CAN device plugins and a generic engine between an
 event-driven CAN bus and a periodic control loop.
 
-The public names are listed in ``__all__``; modules whose names are not here
-are internal and may change.
+The public names are those of the one table below (the ``TYPE_CHECKING``
+block: name, and the module it lives in); ``__all__`` is made from it, and
+modules whose names are not there are internal and may change. A plugin
+imports only from here and from :mod:`canplug.sim`.
 
 The names are imported when first used (PEP 562), so ``import canplug`` is
 quick: the ``canplug`` command installs its signal handlers before the
-heavy imports, and a Ctrl-C during them ends it quietly.
+heavy imports, and a Ctrl-C during them ends it quietly. Type checkers read
+the table as the explicit re-exports it is; at run time the same lines are
+read (once, when a first public name is asked for) to know where each name
+lives, so the table cannot disagree with itself.
 """
 
 from __future__ import annotations
 
-import importlib
+import ast as _ast
+import functools as _functools
+import importlib as _importlib
 import typing
-
-if typing.TYPE_CHECKING:
-    from canplug.bus import BusCounters, CanBus
-    from canplug.clock import Clock, FakeClock, MonotonicClock
-    from canplug.config import load_config, load_config_text, validate_system
-    from canplug.codec import MessageCodec, compile_message
-    from canplug.dbc import load_dbc
-    from canplug.device import Device, Health
-    from canplug.errors import (
-        CanplugError,
-        ConfigError,
-        DbcError,
-        EncodeError,
-        FrameError,
-        LifecycleError,
-        PluginError,
-        TransportError,
-        TransportTimeout,
-    )
-    from canplug.executor import ExecuteResult, FrameExecutor, WritePlan
-    from canplug.hookspecs import hookimpl
-    from canplug.loop import ControlLoop
-    from canplug.plugins import Registry, load_plugins
-    from canplug.device_type import (
-        ActionSpec,
-        AddressingSpec,
-        CommandInterfaceSpec,
-        CommandSpec,
-        DeviceType,
-        DeviceTypeSpec,
-        FaultSpec,
-        FeedbackSpec,
-        PolicySpec,
-        SignalRange,
-        StateInterfaceSpec,
-    )
-    from canplug.realtime import RealtimeSettings
-    from canplug.config_schema import DeviceSpec, SystemSpec, TimingSpec
-    from canplug.system import CanSystem, CommandHandle, LifecycleState, ReturnType, StateHandle
+from pathlib import Path as _Path
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "ActionSpec",
-    "AddressingSpec",
-    "BusCounters",
-    "CanBus",
-    "CanSystem",
-    "CanplugError",
-    "Clock",
-    "CommandHandle",
-    "CommandInterfaceSpec",
-    "CommandSpec",
-    "ConfigError",
-    "ControlLoop",
-    "DbcError",
-    "Device",
-    "DeviceSpec",
-    "DeviceType",
-    "DeviceTypeSpec",
-    "EncodeError",
-    "ExecuteResult",
-    "FakeClock",
-    "FaultSpec",
-    "FeedbackSpec",
-    "FrameError",
-    "FrameExecutor",
-    "Health",
-    "LifecycleError",
-    "LifecycleState",
-    "MessageCodec",
-    "MonotonicClock",
-    "PluginError",
-    "PolicySpec",
-    "Registry",
-    "RealtimeSettings",
-    "ReturnType",
-    "SignalRange",
-    "StateHandle",
-    "StateInterfaceSpec",
-    "SystemSpec",
-    "TimingSpec",
-    "TransportError",
-    "TransportTimeout",
-    "WritePlan",
-    "__version__",
-    "compile_message",
-    "hookimpl",
-    "load_config",
-    "load_config_text",
-    "load_dbc",
-    "load_plugins",
-    "validate_system",
-]
+if typing.TYPE_CHECKING:  # the table of public names
+    from canplug.bus import BusCounters as BusCounters
+    from canplug.bus import CanBus as CanBus
+    from canplug.bus import route_key as route_key
+    from canplug.clock import Clock as Clock
+    from canplug.clock import FakeClock as FakeClock
+    from canplug.clock import MonotonicClock as MonotonicClock
+    from canplug.codec import MessageCodec as MessageCodec
+    from canplug.codec import compile_message as compile_message
+    from canplug.config import load_config as load_config
+    from canplug.config import load_config_text as load_config_text
+    from canplug.config import load_device_type_file as load_device_type_file
+    from canplug.config import validate_system as validate_system
+    from canplug.config_model import DeviceSpec as DeviceSpec
+    from canplug.config_model import SimSpec as SimSpec
+    from canplug.config_model import SystemSpec as SystemSpec
+    from canplug.config_model import TimingSpec as TimingSpec
+    from canplug.loop import ControlLoop as ControlLoop
+    from canplug.dbc import load_dbc as load_dbc
+    from canplug.device import Device as Device
+    from canplug.device_parts import Route as Route
+    from canplug.device_type import DeviceType as DeviceType
+    from canplug.device_type_spec import ActionSpec as ActionSpec
+    from canplug.device_type_spec import AddressingSpec as AddressingSpec
+    from canplug.device_type_spec import CommandInterfaceSpec as CommandInterfaceSpec
+    from canplug.device_type_spec import CommandSpec as CommandSpec
+    from canplug.device_type_spec import DeviceTypeSpec as DeviceTypeSpec
+    from canplug.device_type_spec import FaultSpec as FaultSpec
+    from canplug.device_type_spec import FeedbackSpec as FeedbackSpec
+    from canplug.device_type_spec import PolicySpec as PolicySpec
+    from canplug.device_type_spec import SignalRange as SignalRange
+    from canplug.device_type_spec import StateInterfaceSpec as StateInterfaceSpec
+    from canplug.errors import CanplugError as CanplugError
+    from canplug.errors import ConfigError as ConfigError
+    from canplug.errors import DbcError as DbcError
+    from canplug.errors import EncodeError as EncodeError
+    from canplug.errors import FrameError as FrameError
+    from canplug.errors import LifecycleError as LifecycleError
+    from canplug.errors import PluginError as PluginError
+    from canplug.errors import TransportError as TransportError
+    from canplug.errors import TransportTimeout as TransportTimeout
+    from canplug.executor import ExecuteResult as ExecuteResult
+    from canplug.executor import FrameExecutor as FrameExecutor
+    from canplug.executor import WritePlan as WritePlan
+    from canplug.freshness import Health as Health
+    from canplug.hookspecs import hookimpl as hookimpl
+    from canplug.interface_handles import CommandHandle as CommandHandle
+    from canplug.interface_handles import StateHandle as StateHandle
+    from canplug.lifecycle import LifecycleState as LifecycleState
+    from canplug.lifecycle import ReturnType as ReturnType
+    from canplug.plugins import Registry as Registry
+    from canplug.plugins import load_plugins as load_plugins
+    from canplug.realtime import RealtimeSettings as RealtimeSettings
+    from canplug.system import CanSystem as CanSystem
 
 
-_WHERE: dict[str, str] = {
-    "ActionSpec": "canplug.device_type",
-    "AddressingSpec": "canplug.device_type",
-    "BusCounters": "canplug.bus",
-    "CanBus": "canplug.bus",
-    "CanSystem": "canplug.system",
-    "CommandHandle": "canplug.handles",
-    "CanplugError": "canplug.errors",
-    "Clock": "canplug.clock",
-    "CommandInterfaceSpec": "canplug.device_type",
-    "CommandSpec": "canplug.device_type",
-    "ConfigError": "canplug.errors",
-    "ControlLoop": "canplug.loop",
-    "DbcError": "canplug.errors",
-    "Device": "canplug.device",
-    "DeviceSpec": "canplug.config_schema",
-    "DeviceType": "canplug.device_type",
-    "DeviceTypeSpec": "canplug.device_type",
-    "EncodeError": "canplug.errors",
-    "ExecuteResult": "canplug.executor",
-    "FakeClock": "canplug.clock",
-    "FaultSpec": "canplug.device_type",
-    "FeedbackSpec": "canplug.device_type",
-    "FrameError": "canplug.errors",
-    "FrameExecutor": "canplug.executor",
-    "Health": "canplug.device",
-    "LifecycleError": "canplug.errors",
-    "LifecycleState": "canplug.system",
-    "MessageCodec": "canplug.codec",
-    "MonotonicClock": "canplug.clock",
-    "PluginError": "canplug.errors",
-    "PolicySpec": "canplug.device_type",
-    "RealtimeSettings": "canplug.realtime",
-    "Registry": "canplug.plugins",
-    "ReturnType": "canplug.system",
-    "SignalRange": "canplug.device_type",
-    "StateHandle": "canplug.handles",
-    "StateInterfaceSpec": "canplug.device_type",
-    "SystemSpec": "canplug.config_schema",
-    "TimingSpec": "canplug.config_schema",
-    "TransportError": "canplug.errors",
-    "TransportTimeout": "canplug.errors",
-    "WritePlan": "canplug.executor",
-    "compile_message": "canplug.codec",
-    "hookimpl": "canplug.hookspecs",
-    "load_config": "canplug.config",
-    "load_config_text": "canplug.config",
-    "load_dbc": "canplug.dbc",
-    "load_plugins": "canplug.plugins",
-    "validate_system": "canplug.config",
-}
-"""Where each public name lives."""
+@_functools.cache
+def _where() -> dict[str, str]:
+    """Public name -> its module, read from the table above."""
+    tree = _ast.parse(_Path(__file__).read_text(encoding="utf-8"))
+    table = next(node for node in tree.body if isinstance(node, _ast.If)
+                 and _ast.unparse(node.test) == "typing.TYPE_CHECKING")
+    return {alias.name: node.module for node in table.body
+            if isinstance(node, _ast.ImportFrom) and node.module
+            for alias in node.names}
 
 
 def __getattr__(name: str) -> typing.Any:
-    module = _WHERE.get(name)
+    if name == "__all__":
+        return [*_where(), "__version__"]
+    module = _where().get(name)
     if module is None:
         raise AttributeError(f"module 'canplug' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
+    value = getattr(_importlib.import_module(module), name)
     globals()[name] = value  # once: the next look-up is a plain one
     return value
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return sorted(set(globals()) | set(_where()))

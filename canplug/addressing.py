@@ -7,7 +7,7 @@ devices at different node ids without copying it.
 from __future__ import annotations
 
 from canplug.errors import ConfigError
-from canplug.device_type import AddressingSpec
+from canplug.device_type_spec import AddressingSpec
 
 __all__ = ["wire_id", "is_shared", "MAX_STANDARD_ID", "MAX_EXTENDED_ID"]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 from pydantic import ValidationError
 
@@ -15,15 +15,17 @@ from canplug.clock import Clock, MonotonicClock
 from canplug.errors import ConfigError
 from canplug.budget import BusBudget
 from canplug.config import LoadedSystem, load_system
-from canplug.demo import DemoController
+from canplug.demo_controller import DemoController
 from canplug.loop import ControlLoop, period_ns
 from canplug.plugins import Registry
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 from canplug.realtime import RealtimeSettings
 from canplug.snapshot import AppSnapshot, QuerySnapshot
-from canplug.sim import PumpingClock, Simulation, sim_devices, simulate_system
-from canplug.config_schema import LoopSpec, SystemSpec
+from canplug.config_model import LoopSpec, SystemSpec
 from canplug.system import BusFactory, CanSystem
+
+if TYPE_CHECKING:
+    from canplug.sim import Simulation
 
 __all__ = ["App", "build_app", "check_config", "check_loop_rate"]
 
@@ -157,6 +159,8 @@ def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None 
     not opened), errors located in the file."""
     def simulator(system: CanSystem) -> None:
         if system.spec.simulate:
+            from canplug.sim import sim_devices  # a configuration on hardware never loads the simulator
+
             sim_devices(system, registry.sim_models)
 
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
@@ -187,7 +191,11 @@ def build_app(
     loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
-    sim = simulate_system(system, models=registry.sim_models) if spec.simulate else None
+    sim: Simulation | None = None
+    if spec.simulate:
+        from canplug.sim import simulate_system
+
+        sim = simulate_system(system, models=registry.sim_models)
     controller = DemoController(system, spec.controller)
     loop = ControlLoop(system, rate, controller)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
@@ -197,5 +205,7 @@ def build_app(
     if sim is not None and not sim_threaded and sim.timed:
         # replies leave after their firmware's parse and latency: the loop's
         # waits pump the simulation at its event times, on this one thread
+        from canplug.sim import PumpingClock
+
         loop.clock = PumpingClock(loop.clock, sim)
     return app

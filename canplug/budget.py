@@ -34,9 +34,15 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from canplug.bus import FdFrameBits, fd_frame_bits, frame_bit_times, frame_bits, frame_time_ns
-from canplug.device import Route
-from canplug.config_schema import BusSpec
+from canplug.frame_timing import (
+    FdFrameBits,
+    fd_frame_bits,
+    frame_bit_times,
+    frame_bits,
+    frame_time_ns,
+)
+from canplug.device_parts import Route
+from canplug.config_model import BusSpec
 from canplug.system import CanSystem
 
 __all__ = ["frame_bits", "fd_frame_bits", "frame_bit_times", "frame_time_ns", "FdFrameBits", "Flow",
@@ -51,7 +57,7 @@ class Flow:
 
     ``fd`` marks CAN FD frames; ``bitrate`` and ``data_bitrate`` are the bus's
     rates when they switch bitrate (BRS), ``None`` otherwise. Bits are nominal
-    bit times (:func:`~canplug.bus.frame_bit_times`): whole bits for classic
+    bit times (:func:`~canplug.frame_timing.frame_bit_times`): whole bits for classic
     frames and FD frames without a switch.
     """
 

@@ -11,30 +11,26 @@ counted and reported too, never raised.
 
 from __future__ import annotations
 
-import contextlib
-import errno
-import inspect
 import logging
 import threading
 from collections import deque
-from collections.abc import Callable, Hashable, Iterator, Mapping
+from collections.abc import Callable, Hashable
 from dataclasses import asdict, dataclass
-from typing import Any, Final, NamedTuple, Protocol
+from typing import Final, Protocol
 
 import can
 
+from canplug.bus_errors import describe, is_fatal, is_transient
 from canplug.clock import Clock
-from canplug.codec import CAN_FD_LENGTHS
-from canplug.echo import ECHOING_INTERFACES, DropOwnEchoes
-from canplug.errors import FrameError, TransportError
+from canplug.errors import FrameError
+from canplug.frame_timing import wire_bits
 
-__all__ = ["RxHandler", "Tap", "BusArgumentProblem", "BusCounters", "BusEvent", "CanBus", "Reopen",
-           "CAN_FD_LENGTHS", "CLOCK_STEP_S", "CoalesceKey", "FlushKey", "FdFrameBits", "check_bus_arguments", "fd_frame_bits", "fd_length",
-           "frame_bit_times", "frame_bits", "frame_time_ns", "is_fatal", "is_transient",
-           "open_python_can_bus", "route_key"]
+__all__ = ["RxHandler", "Tap", "BusCounters", "BusEvent", "CanBus", "Reopen", "CLOCK_STEP_S",
+           "CoalesceKey", "FlushKey", "route_key"]
 
 Tap = Callable[[can.Message, bool], None]
 """Told of each frame a :class:`CanBus` received (``False``) or sent (``True``)."""
+
 
 class RxHandler(Protocol):
     """Called with a received frame and the drain time (ns); returns ``False``
@@ -130,162 +126,6 @@ class BusCounters:
         return asdict(self)
 
 
-def frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = False) -> int:
-    """Bits on the wire for one classic CAN data frame, interframe space included:
-    ``g + 8n + 13``, plus ``floor((g + 8n - 1) / 4)`` stuff bits in the worst case
-    (Davis et al.), ``g = 34`` for 11-bit ids and ``54`` for 29-bit ids.
-    CAN FD frames: :func:`fd_frame_bits`, :func:`frame_bit_times`."""
-    if not 0 <= data_bytes <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, got {data_bytes}")
-    g = 54 if extended else 34
-    bits = g + 8 * data_bytes + 13
-    if worst_case:
-        bits += (g + 8 * data_bytes - 1) // 4
-    return bits
-
-
-class FdFrameBits(NamedTuple):
-    """The bits of one CAN FD frame, by the rate they go at: ``arbitration``
-    at the nominal bitrate, ``data`` at the data bitrate when the frame
-    switches bitrate (BRS), else also at the nominal bitrate."""
-
-    arbitration: int
-    data: int
-
-
-def fd_frame_bits(data_bytes: int, *, extended: bool = False, worst_case: bool = False) -> FdFrameBits:
-    """Bits on the wire for one CAN FD data frame (ISO 11898-1:2015),
-    interframe space included, split by bitrate phase.
-
-    Arbitration phase: ``A + 13`` bits, ``A = 17`` for 11-bit ids (SOF, 11 id
-    bits, RRS, IDE, FDF, res, BRS) or ``36`` for 29-bit ids (SOF, 11, SRR, IDE,
-    18, RRS, FDF, res, BRS), and 13 = CRC delimiter, ACK slot, ACK delimiter,
-    7 EOF, 3 IFS; BRS and the CRC delimiter are counted at the nominal rate,
-    the conservative side. Data phase: ESI 1 + DLC 4 + ``8n`` + stuff count 4
-    + CRC (17 bits for ``n <= 16``, else 21) + its fixed stuff bits (6 for
-    CRC-17, 7 for CRC-21). In the worst case of dynamic bit stuffing (SOF to
-    the end of the data field) the arbitration phase gains
-    ``floor((A - 1) / 4)`` bits and the data phase
-    ``floor((A + 5 + 8n - 1) / 4) - floor((A - 1) / 4)``.
-
-    An 11-bit id, 64-byte frame: 30 + 549 bits, worst case 34 + 678.
-    Raises :class:`ValueError` unless ``data_bytes`` is in :data:`CAN_FD_LENGTHS`.
-    """
-    if data_bytes not in CAN_FD_LENGTHS:
-        raise ValueError(f"CAN FD carries {', '.join(map(str, CAN_FD_LENGTHS))} data bytes, "
-                         f"got {data_bytes}")
-    a = 36 if extended else 17
-    crc, fixed_stuff = (17, 6) if data_bytes <= 16 else (21, 7)
-    arbitration = a + 13
-    data = 1 + 4 + 8 * data_bytes + 4 + crc + fixed_stuff
-    if worst_case:
-        arbitration_stuff = (a - 1) // 4
-        arbitration += arbitration_stuff
-        data += (a + 5 + 8 * data_bytes - 1) // 4 - arbitration_stuff
-    return FdFrameBits(arbitration, data)
-
-
-def fd_length(dlc: int) -> int:
-    """The CAN FD payload size that carries ``dlc`` bytes: the next size in
-    :data:`CAN_FD_LENGTHS` (a driver pads a 10-byte payload to 12), at most 64."""
-    for size in CAN_FD_LENGTHS:
-        if size >= dlc:
-            return size
-    return 64
-
-
-def _check_rates(bitrate: int | None, data_bitrate: int | None) -> None:
-    if bitrate is not None and bitrate <= 0:
-        raise ValueError(f"expected a bitrate > 0, got {bitrate}")
-    if data_bitrate is not None:
-        if data_bitrate <= 0:
-            raise ValueError(f"expected a data bitrate > 0, got {data_bitrate}")
-        if bitrate is None:
-            raise ValueError("a data bitrate needs the (nominal) bitrate beside it")
-
-
-def frame_bit_times(data_bytes: int, *, extended: bool = False, worst_case: bool = False,
-                    fd: bool = False, bitrate: int | None = None,
-                    data_bitrate: int | None = None) -> float:
-    """Length of one data frame in nominal bit times (bits at ``bitrate``),
-    interframe space included: what a frame costs of a bus's time, in the
-    unit of the bus budget's bits/s.
-
-    A classic frame is :func:`frame_bits`. A CAN FD frame (``fd``) is
-    ``arbitration + data * bitrate / data_bitrate`` (:func:`fd_frame_bits`)
-    when it switches bitrate (``data_bitrate`` given, with ``bitrate``), else
-    ``arbitration + data``. At 1 / 5 Mbit/s an 11-bit id, 64-byte frame is
-    ``30 + 549 / 5 = 139.8`` (worst case ``34 + 678 / 5 = 169.6``).
-    """
-    if not fd:
-        return frame_bits(data_bytes, extended=extended, worst_case=worst_case)
-    _check_rates(bitrate, data_bitrate)
-    arbitration, data = fd_frame_bits(data_bytes, extended=extended, worst_case=worst_case)
-    if data_bitrate is None or bitrate is None:
-        return arbitration + data
-    # one division of integers: correctly rounded (139.8, not 139.79999999999998)
-    return (arbitration * data_bitrate + data * bitrate) / data_bitrate
-
-
-def frame_time_ns(data_bytes: int, *, bitrate: int, extended: bool = False, worst_case: bool = False,
-                  fd: bool = False, data_bitrate: int | None = None) -> float:
-    """Wire time of one data frame in nanoseconds, interframe space included,
-    at ``bitrate`` bit/s; a CAN FD frame (``fd``) that switches bitrate sends
-    its data phase at ``data_bitrate`` (see :func:`fd_frame_bits`). An 11-bit
-    id, 64-byte FD frame at 1 / 5 Mbit/s takes 30 + 109.8 = 139.8 µs."""
-    _check_rates(bitrate, data_bitrate)
-    if not fd:
-        return frame_bits(data_bytes, extended=extended, worst_case=worst_case) * 10**9 / bitrate
-    arbitration, data = fd_frame_bits(data_bytes, extended=extended, worst_case=worst_case)
-    data_rate = bitrate if data_bitrate is None else data_bitrate
-    return (arbitration * data_rate + data * bitrate) * 10**9 / (bitrate * data_rate)
-
-
-def _wire_bits(msg: can.Message, bitrate: int | None = None, data_bitrate: int | None = None) -> float:
-    """Nominal bit times of a sent or received frame (:func:`frame_bit_times`):
-    an FD frame by its padded payload size, its data phase at ``data_bitrate``
-    if it switches bitrate and the bus has one."""
-    # a remote frame's DLC asks for data; the frame itself carries none
-    if msg.is_remote_frame or msg.is_error_frame:
-        return frame_bits(0, extended=msg.is_extended_id)
-    if msg.is_fd:
-        switch = msg.bitrate_switch and data_bitrate is not None and bitrate is not None
-        return frame_bit_times(fd_length(msg.dlc), extended=msg.is_extended_id, fd=True,
-                               bitrate=bitrate, data_bitrate=data_bitrate if switch else None)
-    return frame_bits(min(msg.dlc, 8), extended=msg.is_extended_id)
-
-
-_FATAL_ERRNOS = frozenset({errno.EBADF, errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EPIPE})
-_FATAL_WORDS = ("closed", "shut down", "shutdown", "not open", "no such device", "network is down")
-_TRANSIENT_WORDS = ("buffer full", "no buffer space", "enobufs", "timed out", "timeout", "busy")
-
-
-def _error_code(exc: BaseException) -> int | None:
-    code = getattr(exc, "error_code", None)
-    if code is None:
-        code = getattr(exc, "errno", None)
-    return code if isinstance(code, int) else None
-
-
-def is_transient(exc: BaseException) -> bool:
-    """A send error worth retrying: the TX queue is full or the send timed out
-    (SocketCAN's ENOBUFS, python-can's CanTimeoutError, "transmit buffer full")."""
-    if isinstance(exc, can.CanTimeoutError | TimeoutError):
-        return True
-    if not isinstance(exc, can.CanError | OSError | ValueError):
-        return False  # a driver bug ("unexpected keyword argument 'timeout'") is not worth retrying
-    if _error_code(exc) in (errno.ENOBUFS, errno.EAGAIN, errno.EBUSY):
-        return True
-    return any(word in str(exc).lower() for word in _TRANSIENT_WORDS)
-
-
-def is_fatal(exc: BaseException) -> bool:
-    """An error that means the bus is gone (closed, adapter unplugged, interface down)."""
-    if _error_code(exc) in _FATAL_ERRNOS:
-        return True
-    return any(word in str(exc).lower() for word in _FATAL_WORDS)
-
-
 @dataclass(frozen=True, slots=True)
 class BusEvent:
     """Something that happened to a bus: ``bus_down``, ``bus_up``,
@@ -302,278 +142,6 @@ class BusEvent:
 
 Reopen = Callable[[], can.BusABC]
 """Opens the python-can bus again after it was lost."""
-
-
-def _describe(exc: BaseException) -> str:
-    """An exception as error text: python-can's and the OS's errors by their
-    own words, anything else (a driver bug: ``KeyError``, ``TypeError``, ...)
-    with its type name first, so the text says what kind of fault it was."""
-    text = " ".join(str(exc).split())  # one line, whatever the driver put in it
-    if isinstance(exc, can.CanError | OSError) and text:
-        return text
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-_PYTHON_CAN_LOGGERS: Final = ("can", "seeedbus")
-"""The top-level loggers python-can logs through: ``can`` and its children,
-and the ``seeedstudio`` backend's own ``seeedbus``."""
-
-
-class _CanLogCapture(logging.Handler):
-    """Takes the records python-can (:data:`_PYTHON_CAN_LOGGERS` and their
-    children) logs from a thread that is opening a bus, so they can be folded
-    into the open's one error line instead of printing lines of their own.
-
-    Installed on those loggers (with ``propagate`` off) while at least one
-    thread captures; a record from any other thread goes on to the root
-    logger's handlers as if the capture were not there. Captures nest: a
-    record goes to the innermost one of its thread."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._guard = threading.Lock()
-        self._takers: dict[int, list[list[logging.LogRecord]]] = {}
-        self._propagate: dict[str, bool] = {}
-
-    def emit(self, record: logging.LogRecord) -> None:
-        """Keep a capturing thread's record; pass any other on."""
-        stack = self._takers.get(record.thread or 0)
-        if stack:
-            stack[-1].append(record)
-        else:
-            self._propagate_on(record)
-
-    def _propagate_on(self, record: logging.LogRecord) -> None:
-        """Hand ``record`` to the root logger's handlers, as its propagation
-        would have (the handlers below, and this one's siblings, had it)."""
-        if self._propagate.get(record.name.partition(".")[0], True):
-            logging.getLogger().callHandlers(record)
-
-    @contextlib.contextmanager
-    def capture(self) -> Iterator[list[logging.LogRecord]]:
-        """Capture this thread's python-can records until the block ends; what
-        is left in the yielded list then goes on to the root logger's
-        handlers, as it would have."""
-        me = threading.get_ident()
-        records: list[logging.LogRecord] = []
-        with self._guard:
-            if not self._takers:
-                for name in _PYTHON_CAN_LOGGERS:
-                    logger = logging.getLogger(name)
-                    self._propagate[name] = logger.propagate
-                    logger.addHandler(self)
-                    logger.propagate = False
-            self._takers.setdefault(me, []).append(records)
-        try:
-            yield records
-        finally:
-            with self._guard:
-                stack = self._takers[me]
-                stack.pop()
-                if stack:  # an outer capture of this thread takes what is left
-                    stack[-1].extend(records)
-                    records.clear()
-                else:
-                    del self._takers[me]
-                if not self._takers:
-                    for name in _PYTHON_CAN_LOGGERS:
-                        logger = logging.getLogger(name)
-                        logger.removeHandler(self)
-                        logger.propagate = self._propagate[name]
-            for record in records:
-                self._propagate_on(record)
-
-
-_CAN_LOG: Final = _CanLogCapture()
-"""The one capture of python-can's logger (the logger itself is process-wide)."""
-
-_IMPORT_NOTES: dict[str, list[logging.LogRecord]] = {}
-"""The warnings python-can logged while importing an interface's backend
-module ("Kvaser canlib is unavailable."): logged once, at import, so kept
-beside the import cache: folded into every open failure of that interface,
-logged as usual by its first successful open."""
-
-_BUS_LEVEL_KEYS: Final = frozenset({"config_context", "ignore_config", "context", "bustype"})
-"""Keyword arguments ``can.Bus`` itself consumes; the backend never sees them."""
-
-
-def _take_warnings(records: list[logging.LogRecord]) -> list[logging.LogRecord]:
-    """Take the warnings and errors out of ``records`` (the rest stays, to be
-    logged as usual)."""
-    taken = [r for r in records if r.levelno >= logging.WARNING]
-    records[:] = [r for r in records if r.levelno < logging.WARNING]
-    return taken
-
-
-def _one_line(record: logging.LogRecord) -> str:
-    return " ".join(record.getMessage().split())
-
-
-def _backend_class(interface: str) -> type[can.BusABC]:
-    """python-can's backend class for ``interface``, found through
-    python-can's own lookup (:data:`can.interfaces.BACKENDS`, entry points
-    included); the warnings the import logs are kept in :data:`_IMPORT_NOTES`.
-    Raises what that lookup raises."""
-    with _CAN_LOG.capture() as records:
-        try:
-            return can.interface._get_class_for_interface(interface)
-        finally:
-            taken = _take_warnings(records)
-            if taken:
-                _IMPORT_NOTES.setdefault(interface, []).extend(taken)
-
-
-def open_python_can_bus(
-    *, interface: str, channel: str | int, bitrate: int, options: dict[str, Any],
-    fd: bool = False, data_bitrate: int | None = None,
-) -> can.BusABC:
-    """Open a python-can bus; raise :class:`TransportError` naming it on failure.
-
-    ``fd`` and ``data_bitrate`` (CAN FD) are passed as python-can's common
-    ``fd=True`` and ``data_bitrate=...`` keyword arguments, and only when set:
-    a classic bus is opened exactly as before. Interfaces that want their FD
-    bit timing in other terms (pcan: ``f_clock``, ``nom_brp``, ``data_brp``,
-    ...) take it from ``options``.
-
-    Any exception of ``can.Bus()`` (a ``TypeError`` for a missing argument, a
-    driver's ``NameError``...) becomes that one :class:`TransportError` line;
-    the warnings python-can logs while opening (and logged when it imported
-    the backend: "Kvaser canlib is unavailable.") are folded into it, so
-    nothing else is printed. A successful open logs them as usual."""
-    kwargs: dict[str, Any] = {"interface": interface, "channel": channel, "bitrate": bitrate}
-    if fd:
-        kwargs["fd"] = True
-        if data_bitrate is not None:
-            kwargs["data_bitrate"] = data_bitrate
-    kwargs.update(options)
-    failure = ""
-    with _CAN_LOG.capture() as records:
-        try:
-            with contextlib.suppress(Exception):  # can.Bus() raises it again, below
-                _backend_class(interface)
-            bus = can.Bus(**kwargs)
-        except Exception as exc:
-            failure = _describe(exc)
-        else:
-            records[:0] = _IMPORT_NOTES.pop(interface, [])  # logged as usual, below
-            if interface in ECHOING_INTERFACES:  # its own frames come back: not traffic
-                return DropOwnEchoes(bus)
-            return bus
-        # the exception and its traceback are gone here, and with them a half-built
-        # bus: its __del__ ("NeousysBus was not properly shut down") logged inside the capture
-        said = [_one_line(r) for r in (*_IMPORT_NOTES.get(interface, ()), *_take_warnings(records))]
-    # a half-built bus's "was not properly shut down" says nothing the failure does not
-    said = [note for note in dict.fromkeys(said)
-            if note and note not in failure and not note.endswith("was not properly shut down")]
-    tail = f" (python-can: {'; '.join(said)})" if said else ""
-    raise TransportError(
-        f"cannot open CAN bus interface={interface!r} channel={channel!r}: {failure}{tail}"
-    ) from None
-
-
-class BusArgumentProblem(NamedTuple):
-    """Why a bus configuration cannot open, found without opening it:
-    ``key`` is the offending key relative to the bus's configuration
-    (``options``, ``options.can_filters[1]``, ``bitrate``), ``message`` says
-    what was expected and what was found."""
-
-    key: str
-    message: str
-
-    def __str__(self) -> str:
-        return f"{self.key}: {self.message}"
-
-
-def _check_can_filters(filters: object) -> BusArgumentProblem | None:
-    """python-can's ``can_filters``: ``None`` or a list of mappings with
-    integer ``can_id`` and ``can_mask`` and, optionally, a bool ``extended``
-    (python-can reads them for every frame: a bad one raises on each)."""
-    if filters is None:
-        return None
-    if not isinstance(filters, list | tuple):
-        return BusArgumentProblem("options.can_filters", "expected a list of filters "
-                                  "{can_id: INT, can_mask: INT[, extended: BOOL]}, "
-                                  f"found {type(filters).__name__} {filters!r}")
-    for index, entry in enumerate(filters):
-        key = f"options.can_filters[{index}]"
-        if not isinstance(entry, Mapping):
-            return BusArgumentProblem(key, "expected a mapping {can_id: INT, can_mask: INT"
-                                      f"[, extended: BOOL]}}, found {type(entry).__name__} {entry!r}")
-        unknown = sorted(str(k) for k in entry if k not in ("can_id", "can_mask", "extended"))
-        if unknown:
-            return BusArgumentProblem(f"{key}.{unknown[0]}", "expected only can_id, can_mask and "
-                                      f"extended, found {unknown[0]!r}")
-        for name in ("can_id", "can_mask"):
-            value = entry.get(name)
-            if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 1 << 29:
-                found = "nothing" if name not in entry else f"{value!r}"
-                return BusArgumentProblem(f"{key}.{name}", "expected an integer 0..0x1FFFFFFF, "
-                                          f"found {found}")
-        if "extended" in entry and not isinstance(entry["extended"], bool):
-            return BusArgumentProblem(f"{key}.extended", f"expected true or false, found "
-                                      f"{entry['extended']!r}")
-    return None
-
-
-def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
-                        options: Mapping[str, Any], fd: bool = False,
-                        data_bitrate: int | None = None) -> BusArgumentProblem | None:
-    """Whether python-can's backend for ``interface`` accepts the arguments
-    :func:`open_python_can_bus` would give it, found without opening
-    anything (for ``canplug check``): ``None`` if it does, or cannot tell,
-    else the :class:`BusArgumentProblem`.
-
-    Checks python-can's ``can_filters`` option (see :func:`_check_can_filters`),
-    then binds the arguments to the signature of the backend class's
-    ``__init__`` (``channel`` positionally, the rest by keyword, as ``can.Bus``
-    does): a required argument missing (``socketcand`` without ``host`` and
-    ``port``) or a keyword the backend does not take is a problem. A backend
-    that cannot even be imported (its driver library is not installed) gives
-    ``None``: that is for opening to report, at run time. Arguments a
-    python-can configuration file or ``CAN_*`` environment variable adds at
-    open time are not seen."""
-    problem = _check_can_filters(options.get("can_filters"))
-    if problem is not None:
-        return problem
-    given: dict[str, Any] = {"bitrate": bitrate}
-    if fd:
-        given["fd"] = True
-        if data_bitrate is not None:
-            given["data_bitrate"] = data_bitrate
-    given.update((k, v) for k, v in options.items() if k not in _BUS_LEVEL_KEYS)
-    try:
-        cls = _backend_class(interface)
-        signature = inspect.signature(cls)
-    except Exception:  # not importable here, or no signature to read: a run-time matter
-        return None
-    params = list(signature.parameters.values())
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        unexpected: list[str] = []
-    else:
-        names = {p.name for p in params if p.kind is not inspect.Parameter.POSITIONAL_ONLY}
-        unexpected = [k for k in given if k not in names]
-    positional = [p for p in params if p.kind in (inspect.Parameter.POSITIONAL_ONLY,
-                                                  inspect.Parameter.POSITIONAL_OR_KEYWORD)]
-    channel_param = positional[0].name if positional else None
-    missing = [p.name for p in params
-               if p.default is inspect.Parameter.empty and p.name != channel_param
-               and p.name not in given
-               and p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)]
-    backend = f"interface {interface!r} (python-can {cls.__name__})"
-    if channel_param is None and not any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
-        return BusArgumentProblem("channel", f"{backend} takes no channel, found {channel!r}")
-    if missing:
-        them = "it" if len(missing) == 1 else "them"
-        found = ", ".join(sorted(options)) or "none"
-        return BusArgumentProblem("options", f"{backend} requires {' and '.join(missing)}: expected "
-                                  f"{them} under options, found options: {found}")
-    if unexpected:
-        key = unexpected[0] if unexpected[0] in ("bitrate", "fd", "data_bitrate") \
-            else f"options.{unexpected[0]}"
-        accepted = ", ".join(p.name for p in params[1:] if p.kind is not inspect.Parameter.VAR_POSITIONAL)
-        return BusArgumentProblem(key, f"{backend} does not take {unexpected[0]!r}; expected one of: "
-                                  f"{accepted or 'nothing but the channel'}")
-    return None
 
 
 _REJECTED: Final = can.Message(arbitration_id=0)
@@ -719,7 +287,7 @@ class CanBus:
             try:
                 bus.shutdown()
             except Exception as exc:  # it is gone already; nothing more to release, but say so
-                self.last_error = f"shutdown failed: {_describe(exc)}"
+                self.last_error = f"shutdown failed: {describe(exc)}"
                 self._event("shutdown_failed", self.last_error)
 
     def maintain(self) -> None:
@@ -736,8 +304,8 @@ class CanBus:
                 self.counters.reopen_failures += 1
                 self._backoff_ns = min(2 * self._backoff_ns, self._backoff_max_ns)
                 self._next_attempt_ns = now + self._backoff_ns
-                self._event("reopen_failed", f"{_describe(exc)}; next try in {self._backoff_ns / 1e9:g} s")
-                _log.warning("bus %s: reopen failed: %s; next try in %g s", self.name, _describe(exc),
+                self._event("reopen_failed", f"{describe(exc)}; next try in {self._backoff_ns / 1e9:g} s")
+                _log.warning("bus %s: reopen failed: %s; next try in %g s", self.name, describe(exc),
                              self._backoff_ns / 1e9)
                 return
             self._bus = bus
@@ -757,7 +325,7 @@ class CanBus:
             except NotImplementedError:
                 return  # a driver that cannot tell
             except Exception as exc:
-                self.last_error = f"bus state query failed: {_describe(exc)}"
+                self.last_error = f"bus state query failed: {describe(exc)}"
                 if not self._state_failing:  # one event per run of failures, not one per query
                     self._event("bus_state_failed", self.last_error)
                 self._state_failing = True
@@ -896,18 +464,18 @@ class CanBus:
         """Count a failed receive; three in a row, or a fatal one, lose the bus."""
         self.counters.rx_errors += 1
         self._rx_ok = False
-        self.last_error = f"receive failed: {_describe(exc)}"
+        self.last_error = f"receive failed: {describe(exc)}"
         self._rx_error_run += 1
         if is_fatal(exc) or self._rx_error_run >= 3:
             self._lost(self.last_error)
 
     def _frame_bits(self, msg: can.Message) -> float:
-        """:func:`_wire_bits` of a frame, looked up by its shape (computed once per shape)."""
+        """:func:`~canplug.frame_timing.wire_bits` of a frame, looked up by its shape (computed once per shape)."""
         shape = (msg.is_remote_frame or msg.is_error_frame, msg.dlc, msg.is_extended_id, msg.is_fd,
                  msg.bitrate_switch)
         bits = self._bits.get(shape)
         if bits is None:
-            bits = self._bits[shape] = _wire_bits(msg, self.bitrate, self.data_bitrate)
+            bits = self._bits[shape] = wire_bits(msg, self.bitrate, self.data_bitrate)
         return bits
 
     def _tell_tap(self, msg: can.Message, sent: bool) -> None:
@@ -918,7 +486,7 @@ class CanBus:
             tap(msg, sent)
         except Exception as exc:  # a recorder's fault must not reach the loop
             self.tap_errors += 1
-            self.last_error = f"tap raised {_describe(exc)}"
+            self.last_error = f"tap raised {describe(exc)}"
 
     def _take(self, msg: can.Message, pending: _Pending | None = None) -> None:
         """Count one received frame and hand it to its observer (or, coalescing,
@@ -936,7 +504,7 @@ class CanBus:
             key = msg.arbitration_id | _EXTENDED_FLAG if extended else msg.arbitration_id
         except Exception as exc:  # not a frame python-can could have made: a driver bug
             counters.malformed += 1
-            self.last_error = f"unreadable frame from the driver: {_describe(exc)}"
+            self.last_error = f"unreadable frame from the driver: {describe(exc)}"
             return
         if error:
             counters.error_frames += 1
@@ -1020,11 +588,11 @@ class CanBus:
                 except Exception as exc:  # the thread goes on; the fault is counted and shown
                     self.counters.rx_thread_errors += 1
                     self._rx_ok = False
-                    self.last_error = f"receive thread: {_describe(exc)}"
+                    self.last_error = f"receive thread: {describe(exc)}"
                     self._event("rx_thread_error", self.last_error)
                     self._rx_stop.wait(0.01)  # a fault that repeats must not spin
         except BaseException as exc:  # the thread ends: say so, as nobody else will
-            self.rx_thread_error = f"receive thread ended: {_describe(exc)}"
+            self.rx_thread_error = f"receive thread ended: {describe(exc)}"
             self.last_error = self.rx_thread_error
             self._event("rx_thread_died", self.rx_thread_error)
 
@@ -1110,7 +678,7 @@ class CanBus:
                 return True
             self.counters.tx_errors += 1
             self.tx_healthy = False
-            self.last_error = f"send 0x{msg.arbitration_id:X} failed: {_describe(exc)}"
+            self.last_error = f"send 0x{msg.arbitration_id:X} failed: {describe(exc)}"
             if is_fatal(exc):
                 self._lost(self.last_error)
             return False

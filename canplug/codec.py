@@ -29,130 +29,35 @@ import math
 import struct
 import sys
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 from cantools.database.can import Database, Message, Signal
 
-from canplug.codegen import (Decoder, Encoder, MuxNode, exact_int, exact_raw, frame_count,
-                             make_decoder, make_encoder, make_extractor, make_mux_decoder,
-                             make_mux_encoder, make_raw_key, mux_key, mux_value_fits)
-from canplug.device_type import SignalRange
+from canplug.codegen import (
+    Decoder,
+    Encoder,
+    MuxNode,
+    frame_count,
+    make_decoder,
+    make_encoder,
+    make_extractor,
+    make_mux_decoder,
+    make_mux_encoder,
+    make_raw_key,
+    mux_key,
+    mux_value_fits,
+)
+from canplug.device_type_spec import SignalRange
 from canplug.errors import DbcError, EncodeError, FrameError
+from canplug.frame_timing import CAN_FD_LENGTHS
+from canplug.signal_codec import (FLOAT_FORMATS, FLOAT_MAX, SignalCodec, range_mapping)
 
 __all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "closest_names",
            "range_mapping"]
 
-CAN_FD_LENGTHS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-"""The payload sizes a CAN FD frame can carry (its DLC codes 0..15)."""
-
 
 _MAX_CACHED_ENCODERS = 32  # encode() generates one per set of names; past this, the loop
 _MAX_FRAMES = 256  # a multiplexed message's frames generated; beyond, signal by signal
-_FLOAT_FORMATS = {32: "<f", 64: "<d"}
-_FLOAT_MAX = {32: 3.4028234663852886e38, 64: sys.float_info.max}
-"""The largest finite IEEE value of each width: a float signal's raw range."""
-
-
-@dataclass(frozen=True, slots=True)
-class SignalCodec:
-    """One signal compiled to shifts and a linear map.
-
-    ``shift`` is the position of the signal's least significant bit in the
-    message read as one integer: little-endian bytes for Intel signals,
-    big-endian bytes for Motorola signals (``big_endian``). An IEEE float
-    signal (``is_float``, 32 or 64 bits) is the same bit field holding the
-    float's bit pattern, turned into a number with ``struct``; its raw range is
-    every finite float of its width. ``choices`` is the DBC value table
-    (``VAL_``): raw value -> name.
-    """
-
-    name: str
-    big_endian: bool
-    shift: int
-    length: int
-    signed: bool
-    scale: float
-    offset: float
-    minimum: float
-    maximum: float
-    last_byte: int
-    is_float: bool = False
-    choices: Mapping[int, str] = field(default_factory=dict)
-    # derived from length, signed and is_float, stored because the hot path reads them
-    mask: int = 0
-    raw_low: float = 0
-    raw_high: float = 0
-    sign_bit: int = 0
-    float_format: str = ""
-    choices_beyond: frozenset[int] = frozenset()
-    """Raw values of the value table whose physical values lie outside
-    [minimum, maximum] (a "signal not available" 0xFF): sent as they are,
-    not clamped, as cantools' strict encode skips its range check for them."""
-
-    def __post_init__(self) -> None:
-        set_ = object.__setattr__  # frozen: derived fields are filled in once, here
-        set_(self, "mask", (1 << self.length) - 1)
-        if self.is_float:
-            set_(self, "float_format", _FLOAT_FORMATS[self.length])
-            set_(self, "raw_low", -_FLOAT_MAX[self.length])
-            set_(self, "raw_high", _FLOAT_MAX[self.length])
-            return
-        set_(self, "raw_low", -(1 << (self.length - 1)) if self.signed else 0)
-        set_(self, "raw_high", (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1)
-        set_(self, "sign_bit", 1 << (self.length - 1) if self.signed else 0)
-        set_(self, "choices_beyond", frozenset(
-            raw for raw in self.choices
-            if self.raw_low <= raw <= self.raw_high
-            and not self.minimum <= raw * self.scale + self.offset <= self.maximum))
-
-    @property
-    def encodable(self) -> bool:
-        """Whether a physical value can be turned into a raw one (scale not 0)."""
-        return self.scale != 0
-
-    def to_raw(self, value: float) -> tuple[int, bool]:
-        """Clamp ``value`` to [minimum, maximum] and to what the bit field holds;
-        return the raw bit field (rounded for integers, the IEEE bit pattern
-        for floats) and whether anything was clamped."""
-        clamped = False
-        if value < self.minimum or value > self.maximum:
-            if self.choices_beyond:
-                raw = self._rounded(value)
-                if raw in self.choices_beyond:
-                    return raw, False  # a value of the table beyond the limits: as it is
-            value, clamped = (self.minimum, True) if value < self.minimum else (self.maximum, True)
-        if self.is_float:
-            number = (value - self.offset) / self.scale
-            if number < self.raw_low:
-                number, clamped = self.raw_low, True
-            elif number > self.raw_high:
-                number, clamped = self.raw_high, True
-            return int.from_bytes(struct.pack(self.float_format, number), "little"), clamped
-        raw = self._rounded(value)
-        if raw < self.raw_low:
-            return int(self.raw_low), True
-        if raw > self.raw_high:
-            return int(self.raw_high), True
-        return raw, clamped
-
-    def _rounded(self, value: float) -> int:
-        """The raw integer of an integer signal's physical ``value``, unclamped:
-        exact for a wide field of integer scale and offset, as cantools does."""
-        if exact_int(self):
-            return exact_raw(value, int(self.offset), int(self.scale))
-        return round((value - self.offset) / self.scale)
-
-    def from_raw(self, raw: int) -> float:
-        """Physical value of a raw bit field (unsigned, as read from the frame)."""
-        if self.is_float:
-            number: float = struct.unpack(self.float_format, raw.to_bytes(self.length // 8, "little"))[0]
-            return number * self.scale + self.offset
-        if raw & self.sign_bit:
-            raw -= 1 << self.length
-        if exact_int(self):  # as cantools gives it: a float cannot hold every such integer
-            return raw * int(self.scale) + int(self.offset)
-        return raw * self.scale + self.offset
 
 
 class MessageCodec:
@@ -529,16 +434,6 @@ def _finite(message: Message, signal: Signal, what: str, value: float) -> float:
     return value
 
 
-def range_mapping(rng: SignalRange, length: int, signed: bool) -> tuple[float, float]:
-    """The scale and offset of a signal range over a ``length``-bit field:
-    the lowest raw value (0, or ``-2**(length-1)`` when ``signed``) is
-    ``rng.minimum``, the highest is ``rng.maximum`` (the MIT-protocol
-    convention)."""
-    scale = (rng.maximum - rng.minimum) / ((1 << length) - 1)
-    offset = rng.minimum + (scale * (1 << (length - 1)) if signed else 0.0)
-    return scale, offset
-
-
 def _written_as(exact: float, written: float) -> bool:
     """Whether ``written`` is ``exact`` rounded to the significant digits
     someone wrote it with (4 or more), or ``exact`` itself."""
@@ -573,7 +468,7 @@ def _compile_signal(signal: Signal, message: Message, override: SignalRange | No
         last_byte = (signal.start + signal.length - 1) // 8
         big = False
     is_float = bool(signal.is_float)
-    if is_float and signal.length not in _FLOAT_FORMATS:
+    if is_float and signal.length not in FLOAT_FORMATS:
         raise DbcError(f"signal {message.name}.{signal.name}: expected an IEEE float of 32 or 64 "
                        f"bits, found {signal.length} bits")
     if override is not None:
@@ -591,7 +486,7 @@ def _compile_signal(signal: Signal, message: Message, override: SignalRange | No
         scale = _finite(message, signal, "scale", float(signal.scale))
         offset = _finite(message, signal, "offset", float(signal.offset))
         if is_float:
-            low_raw, high_raw = -_FLOAT_MAX[signal.length], _FLOAT_MAX[signal.length]
+            low_raw, high_raw = -FLOAT_MAX[signal.length], FLOAT_MAX[signal.length]
         elif signal.is_signed:
             low_raw, high_raw = -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
         else:

@@ -30,12 +30,10 @@ import math
 import struct
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from canplug.errors import EncodeError
-
-if TYPE_CHECKING:
-    from canplug.codec import SignalCodec
+from canplug.signal_codec import SignalCodec, exact_int, exact_raw
 
 __all__ = ["Decoder", "Encoder", "MuxNode", "exact_int", "frame_count", "make_decoder", "make_encoder",
            "make_extractor", "make_mux_decoder", "make_mux_encoder", "make_raw_key", "mux_key"]
@@ -44,8 +42,6 @@ Decoder = Callable[[bytes | bytearray], dict[str, float]]
 """``decode(data) -> {signal: value}`` for a full-length frame."""
 Encoder = Callable[..., tuple[bytes, int]]
 """``encode(v0, v1, ...)`` (or ``encode(values)``) -> ``(payload, clamped)``."""
-
-_EXACT_INT_BITS = 53  # beyond, a float cannot hold every integer
 
 
 def _namespace() -> dict[str, Any]:
@@ -64,13 +60,6 @@ def _compile(source: str, name: str, extra: Mapping[str, Any] | None = None) -> 
 
 def _is_identity(sig: SignalCodec) -> bool:
     return sig.scale == 1.0 and sig.offset == 0.0
-
-
-def exact_int(sig: SignalCodec) -> bool:
-    """Whether the signal decodes to an exact int (as cantools does): integer
-    scale and offset, and values a float cannot always hold."""
-    return (not sig.is_float and float(sig.scale).is_integer() and float(sig.offset).is_integer()
-            and abs(sig.scale) * 2.0 ** sig.length + abs(sig.offset) > 2.0 ** _EXACT_INT_BITS)
 
 
 def _byte_offset(sig: SignalCodec, length: int) -> int | None:
@@ -110,13 +99,6 @@ def _float_number(v: str, sig: SignalCodec) -> str:
     return f"({v} - {sig.offset!r}) / {sig.scale!r}"
 
 
-def exact_raw(value: float, offset: int, scale: int) -> int:
-    """cantools' raw value of a field of integer scale and offset: the exact
-    quotient when it divides, else rounded."""
-    quotient, remainder = divmod(value - offset, scale)
-    return int(quotient) if remainder == 0 else round((value - offset) / scale)
-
-
 def _scaled(raw: str, sig: SignalCodec) -> str:
     """The physical value of a raw field expression (a Python int, signed,
     or the float an IEEE field holds); :func:`_physical` computes the same."""
@@ -149,7 +131,6 @@ _TABLE_BITS = 12  # an integer field this narrow decodes by indexing a table of 
 def _table(length: int, signed: bool, scale: str, offset: str) -> tuple[float, ...]:
     """Every value of a field (indexed by its raw bits; a signed field's
     negative raw value indexes it too), shared by the fields alike."""
-    from canplug.codec import SignalCodec
 
     sig = SignalCodec("table", False, 0, length, signed, float.fromhex(scale), float.fromhex(offset),
                       0.0, 0.0, 0)

@@ -3,7 +3,7 @@
 Every error becomes one :class:`ConfigError` that names the file, the line,
 the key path (``devices[2].node_id``), what was expected and what was found.
 
-A file is read once (only a regular file, of bounded size: :mod:`canplug.files`)
+A file is read once (only a regular file, of bounded size: :mod:`canplug.config_files`)
 and composed once into a YAML node tree, bounded in nesting depth and in what
 aliases may add (an alias bomb or a recursive alias is refused, not expanded);
 duplicate keys are found on that tree by their loaded values (``1`` and
@@ -33,11 +33,12 @@ from pydantic_core import ErrorDetails
 
 from canplug.budget import BusBudget, analyse
 from canplug.clock import Clock
-from canplug.device import check_device_type
+from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
-from canplug.device_type import DeviceType, DeviceTypeSpec
-from canplug.config_schema import LocatedValueError, SystemSpec
-from canplug.files import UnreadableFile, read_regular_file
+from canplug.device_type import DeviceType
+from canplug.device_type_spec import DeviceTypeSpec
+from canplug.config_model import LocatedValueError, SystemSpec
+from canplug.config_files import UnreadableFile, read_regular_file
 from canplug.system import BusFactory, CanSystem
 
 __all__ = [
@@ -86,7 +87,7 @@ def load_config(path: str | Path) -> SystemSpec:
 def read_config_text(path: str | Path) -> str:
     """The text of the configuration file at ``path``; :class:`ConfigError`
     if it is missing, not a regular file (a directory, FIFO, device), larger
-    than :data:`canplug.files.MAX_FILE_BYTES`, unreadable or not UTF-8."""
+    than :data:`canplug.config_files.MAX_FILE_BYTES`, unreadable or not UTF-8."""
     return _decode(_read(path, "a configuration file"), str(path))
 
 

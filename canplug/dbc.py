@@ -6,7 +6,7 @@ hot path's codecs are compiled from it in :mod:`canplug.codec`.
 Files are read as vendors write them: UTF-8 (a BOM allowed) or, failing that,
 cp1252 (what CANdb++ writes, and cantools' own default for DBC files), unless
 an encoding is given. Only a regular file of bounded size is read
-(:mod:`canplug.files`). Two messages on one frame id (or with one name) are an
+(:mod:`canplug.config_files`). Two messages on one frame id (or with one name) are an
 error naming both: cantools would log a warning and keep only the last.
 Whatever cantools logs while loading is captured, so the one line canplug
 prints is the only output.
@@ -26,7 +26,7 @@ import cantools.database
 from cantools.database.can import Database
 
 from canplug.errors import DbcError
-from canplug.files import UnreadableFile, read_regular_file
+from canplug.config_files import UnreadableFile, read_regular_file
 
 __all__ = ["load_dbc", "DEFAULT_ENCODINGS"]
 

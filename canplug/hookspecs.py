@@ -36,9 +36,12 @@ def canplug_sim_models() -> dict[str, Any]:  # type: ignore[empty-body]
     """Return the simulator models this plugin provides, by name.
 
     Shall return a dict from a model name (what a device type's ``sim_model``
-    says) to a factory called as ``factory(device, sim)`` with the run-time
+    says) to a factory, or to the factory's ``"module:attribute"`` name
+    (imported only when a simulation first builds one: the way to keep
+    ``canplug plugins`` and a run on hardware from loading simulators). A
+    factory is called as ``factory(device, sim)`` with the run-time
     :class:`canplug.Device` and its configuration's ``sim:`` section
-    (:class:`canplug.config_schema.SimSpec`), returning an object with the
+    (:class:`canplug.SimSpec`), returning an object with the
     interface of :class:`canplug.sim.SimDevice`. Names must be unique across
     plugins and canplug's own models (``actuator``, ``imu``, ``power_board``).
     Called once at load, like :func:`canplug_device_types`; a plugin may

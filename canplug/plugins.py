@@ -16,7 +16,9 @@ Ctrl-C while plugins load still interrupts.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
+import re
 import signal
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -30,7 +32,7 @@ from canplug import hookspecs
 from canplug.device_type import DeviceType
 from canplug.errors import PluginError
 
-__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_SIM_MODELS", "PluginInfo", "PluginFailure", "Registry",
+__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
            "load_plugins"]
 
 ENTRY_POINT_GROUP = "canplug"
@@ -40,6 +42,38 @@ BUILTIN_SIM_MODELS = frozenset({"actuator", "imu", "power_board"})
 
 _T = TypeVar("_T")
 
+
+
+_LAZY = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+
+
+@dataclass(frozen=True)
+class LazyFactory:
+    """A simulator model a plugin names as ``"module:attribute"``: imported
+    when a simulation first builds one, not when plugins load (``canplug
+    plugins``, ``check`` and ``run`` on real hardware never pay for a
+    simulator). A model that cannot be imported is a :class:`PluginError`
+    naming the plugin, then."""
+
+    target: str
+    plugin: str
+
+    def resolve(self) -> Callable[..., Any]:
+        """The factory itself."""
+        module, _, attribute = self.target.partition(":")
+        try:
+            factory = getattr(importlib.import_module(module), attribute)
+        except Exception as exc:  # the plugin's code: its fault is named, never a traceback
+            raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} cannot be "
+                              f"imported: {type(exc).__name__}: {exc}") from None
+        if not callable(factory):
+            raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} is a "
+                              f"{type(factory).__name__}, expected a factory")
+        return factory  # type: ignore[no-any-return]
+
+    def __call__(self, device: Any, sim: Any) -> Any:
+        """``factory(device, sim)``: see :func:`canplug.hookspecs.canplug_sim_models`."""
+        return self.resolve()(device, sim)
 
 @dataclass(frozen=True)
 class PluginInfo:
@@ -213,9 +247,11 @@ def _collect(manager: pluggy.PluginManager, registry: Registry, name: str, dist:
         if not isinstance(result, dict):
             return f"canplug_sim_models: expected a dict of name -> factory, got {type(result).__name__}"
         for model, factory in result.items():
+            if isinstance(factory, str) and _LAZY.match(factory):
+                factory = LazyFactory(factory, name)
             if not isinstance(model, str) or not callable(factory):
-                return (f"canplug_sim_models: expected str -> callable items, got "
-                        f"{model!r}: {type(factory).__name__}")
+                return (f"canplug_sim_models: expected str -> callable (or 'module:name') items, "
+                        f"got {model!r}: {type(factory).__name__}")
             if model in BUILTIN_SIM_MODELS:
                 return f"canplug_sim_models: {model!r} is one of canplug's own simulator models"
             if model in registry.sim_models or model in models:

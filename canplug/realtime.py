@@ -3,7 +3,7 @@
 What a ros2_control node asks of the OS before its loop, from Python: a 1 ns
 timer slack, a PM QoS CPU wake-up latency request, ``SCHED_FIFO`` for the
 loop's thread, and locked memory. Each setting is optional (``timing:`` in the
-configuration, :class:`~canplug.config_schema.TimingSpec`); one the OS refuses is
+configuration, :class:`~canplug.config_model.TimingSpec`); one the OS refuses is
 reported as a warning (returned, and logged by ``canplug.realtime``) and in
 :meth:`RealtimeSettings.as_dict`, never fatal:
 the loop still runs, less precisely, and the user sees why.
@@ -27,7 +27,7 @@ import threading
 from typing import Any
 
 from canplug.clock import _libc, reduce_timer_slack  # libc, looked up once
-from canplug.config_schema import TimingSpec
+from canplug.config_model import TimingSpec
 
 __all__ = ["CPU_LATENCY_DEVICE", "RealtimeSettings"]
 

@@ -14,7 +14,7 @@ name in ``Message.channel`` for formats that keep a channel name (``.log``),
 the bus's index in the configuration (0, 1, ...) for formats that keep a
 channel number (``.asc``, ``.blf``, ``.trc``, ``.mf4``; they write it
 1-based). ``.csv`` keeps neither the direction nor the bus: see
-:data:`RECORD_FORMATS` and :mod:`canplug.decoding` for how a reader copes.
+:data:`RECORD_FORMATS` and :mod:`canplug.tools.wire_map` for how a reader copes.
 
 Timestamps, by default: a received frame keeps the one its driver gave it
 (python-can's ``virtual`` bus and SocketCAN stamp with the wall clock,

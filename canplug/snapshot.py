@@ -23,17 +23,23 @@ import time
 from dataclasses import fields
 from datetime import datetime, timezone
 from operator import attrgetter
-from typing import TYPE_CHECKING, Any, Literal, NotRequired, TypedDict, cast
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Literal, NotRequired, Protocol, TypedDict, cast
 
 from canplug.bus import BusCounters
 
 if TYPE_CHECKING:
-    from canplug.device import Device, RxStream
-    from canplug.health import Freshness
-    from canplug.system import CanSystem
+    from canplug.bus import CanBus
+    from canplug.clock import Clock
+    from canplug.device import Device
+    from canplug.device_parts import RxStream
+    from canplug.executor import FrameExecutor
+    from canplug.freshness import Freshness
+    from canplug.lifecycle import LifecycleState
+    from canplug.watchdog import CommandWatchdog
 
 __all__ = ["AppSnapshot", "BusEventSnapshot", "BusSnapshot", "DeviceSnapshot", "FaultSignalSnapshot",
-           "JointSnapshot", "LoopStats", "QuerySnapshot", "SnapshotBuilder", "StreamSnapshot",
+           "JointSnapshot", "LoopStats", "QuerySnapshot", "SnapshotBuilder", "SnapshotSource", "StreamSnapshot",
            "SystemSnapshot", "ThreadSnapshot", "TimingSnapshot", "WatchdogSnapshot", "finite",
            "iso_utc", "to_json"]
 
@@ -59,7 +65,7 @@ class FaultSignalSnapshot(TypedDict):
 
 
 class QuerySnapshot(TypedDict):
-    """One query of a device (:class:`~canplug.queries.QueryScheduler`)."""
+    """One query of a device (:class:`~canplug.query_scheduler.QueryScheduler`)."""
 
     sent: int
     answered: int
@@ -289,8 +295,60 @@ class _DevicePlan:
                            if scope[local].scope == "joint"]
 
 
+class SnapshotSource(Protocol):
+    """What a snapshot is made of: the parts of a
+    :class:`~canplug.system.CanSystem` it reads (so this module need not
+    know the system itself)."""
+
+    @property
+    def devices(self) -> Sequence[Device]:
+        """The run-time devices."""
+        ...
+
+    @property
+    def clock(self) -> Clock:
+        """The system's clock."""
+        ...
+
+    @property
+    def buses(self) -> Mapping[str, CanBus]:
+        """The open buses by name."""
+        ...
+
+    @property
+    def executors(self) -> Mapping[str, FrameExecutor]:
+        """Each bus's frame executor."""
+        ...
+
+    @property
+    def frames_deferred(self) -> Mapping[str, int]:
+        """Per bus, devices that waited a cycle for the frame budget."""
+        ...
+
+    @property
+    def watchdog(self) -> CommandWatchdog:
+        """The command watchdog."""
+        ...
+
+    @property
+    def rx_behind(self) -> Mapping[str, bool]:
+        """Per bus, whether reads keep ending with frames queued."""
+        ...
+
+    @property
+    def lifecycle(self) -> LifecycleState:
+        """The lifecycle state."""
+        ...
+
+    @property
+    def shutdown_errors(self) -> Sequence[str]:
+        """What went wrong while shutting down."""
+        ...
+
+
 class SnapshotBuilder:
-    """Builds :class:`SystemSnapshot` for one :class:`~canplug.system.CanSystem`.
+    """Builds :class:`SystemSnapshot` for one :class:`~canplug.system.CanSystem`
+    (any :class:`SnapshotSource`).
 
     The devices' structure is read once, here; each :meth:`build` reads only
     what changes. Ages, ``has_fresh_rx`` and the counter sums are those of
@@ -299,7 +357,7 @@ class SnapshotBuilder:
     <canplug.device.Device.counters>`, made in one pass over the streams.
     """
 
-    def __init__(self, system: CanSystem) -> None:
+    def __init__(self, system: SnapshotSource) -> None:
         self.system = system
         self.plans = [_DevicePlan(device) for device in system.devices]
 

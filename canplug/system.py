@@ -8,7 +8,7 @@ period)``, then the controller sets command interfaces, then ``write(time,
 period)``. ``act(device, action)`` sends a named action at any time the
 system is configured.
 
-Which commands go out in which cycle is :mod:`canplug.scheduling`'s business;
+Which commands go out in which cycle is :mod:`canplug.tx_scheduler`'s business;
 the command watchdog is :mod:`canplug.watchdog`'s. Shutdown sends every exit
 frame it can, whatever one device, plugin or driver does, and closes every
 bus.
@@ -19,44 +19,35 @@ from __future__ import annotations
 import logging
 import sys
 import threading
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
-from enum import Enum
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import can
 
-from canplug.bus import CanBus, CoalesceKey, FlushKey, check_bus_arguments, open_python_can_bus
+from canplug.bus import CanBus
+from canplug.bus_open import check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
-from canplug.config_schema import BusSpec, SystemSpec, TimingSpec
-from canplug.device import Command, Device, FrameHandler, Route, build_device
-from canplug.device_type import DeviceType, LifecycleEvent
-from canplug.errors import ConfigError, DbcError, FrameError, LifecycleError
+from canplug.config_model import BusSpec, SystemSpec, TimingSpec
+from canplug.device import Device
+from canplug.device_build import build_device
+from canplug.device_parts import Command
+from canplug.device_type import DeviceType
+from canplug.errors import ConfigError, DbcError, LifecycleError
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
-from canplug.faults import FaultSchedule, FaultyBus
-from canplug.handles import CommandHandle, StateHandle
-from canplug.health import Health
-from canplug.scheduling import TxScheduler
+from canplug.fault_injection import FaultSchedule, FaultyBus
+from canplug.freshness import Health
+from canplug.interface_handles import CommandHandle, StateHandle
+from canplug.lifecycle import LifecycleState, ReturnType
+from canplug.routing import rx_observers
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
+from canplug.tx_scheduler import TxScheduler
 from canplug.watchdog import CommandWatchdog
 from canplug.wire_ids import check_wire_ids
 
+if TYPE_CHECKING:
+    from canplug.device_type_spec import LifecycleEvent
+
 __all__ = ["ReturnType", "LifecycleState", "BusFactory", "CanSystem", "StateHandle", "CommandHandle"]
-
-
-class ReturnType(str, Enum):
-    """Result of ``read()`` / ``write()``, as ros2_control's ``return_type``."""
-
-    OK = "ok"
-    ERROR = "error"
-
-
-class LifecycleState(str, Enum):
-    """Lifecycle states, as ros2_control's hardware components."""
-
-    UNCONFIGURED = "unconfigured"
-    INACTIVE = "inactive"
-    ACTIVE = "active"
-    FINALIZED = "finalized"
 
 
 BusFactory = Callable[[BusSpec], can.BusABC]
@@ -249,7 +240,7 @@ class CanSystem:
             self.buses.clear()
             self.executors.clear()
             raise
-        for bus_name, route, handler, coalesce, flush in self._rx_handlers():
+        for bus_name, route, handler, coalesce, flush in rx_observers(self.devices):
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler,
                                               coalesce=coalesce, flush=flush)
         if self.spec.rx.mode == "thread":
@@ -277,43 +268,6 @@ class CanSystem:
                                  recv_error_windows=inject.recv_errors)
         self.fault_schedules[bus_spec.name] = schedule
         return lambda: FaultyBus(factory(bus_spec), schedule)
-
-    def _rx_handlers(self) -> Iterator[tuple[str, Route, FrameHandler, CoalesceKey | bool,
-                                              FlushKey | None]]:
-        """Per bus and wire id: its route, its handler, how a coalescing drain
-        tells its frames apart (``False``: never coalesced, a device type wants
-        every frame), and what makes it hand a kept frame over rather than
-        drop it (see :meth:`Device.coalesce_signals`)."""
-        shared: dict[tuple[str, int], _SharedRoute] = {}
-        for device in self.devices:
-            every = device.device_type.spec.every_frame
-            for route, handler in device.rx_routes():
-                kinds, faults = device.coalesce_signals(route)
-                if not route.shared:
-                    coalesce: CoalesceKey | bool = (
-                        False if every else route.codec.raw_keys(kinds) if kinds else True)
-                    yield (device.bus, route, handler, coalesce,
-                           route.codec.raw_keys(faults) if faults else None)
-                    continue
-                # devices sharing a wire id share the DBC message and read the
-                # node id alike (checked in check_wire_ids)
-                entry = shared.setdefault((device.bus, route.key), _SharedRoute(route, device.device_type))
-                entry.by_node[device.node_id] = handler
-                entry.every = entry.every or every
-                entry.kinds.extend(k for k in kinds if k not in entry.kinds)
-                entry.faults.extend(f for f in faults if f not in entry.faults)
-        for (bus_name, _), entry in shared.items():
-            handler, node_key = _payload_router(entry.route, entry.device_type, entry.by_node)
-            codec = entry.route.codec
-            if entry.every:
-                coalesce = False
-            elif entry.kinds:
-                kind_key = codec.raw_keys(entry.kinds)
-                coalesce = _pair_key(node_key, kind_key)
-            else:
-                coalesce = node_key
-            yield (bus_name, entry.route, handler, coalesce,
-                   codec.raw_keys(entry.faults) if entry.faults else None)
 
     def activate(self) -> ReturnType:
         """Send every device's ``on_activate`` actions; commands flow from now on."""
@@ -457,7 +411,7 @@ class CanSystem:
 
         Never blocks. ``time`` and ``period`` (seconds) are accepted for
         ros2_control parity; freshness uses the system's own monotonic clock.
-        Judges every device's freshness (see :mod:`canplug.health`). Returns
+        Judges every device's freshness (see :mod:`canplug.freshness`). Returns
         ``ERROR`` when a bus reported a receive failure, or a device whose
         ``on_stale`` policy is ``error`` is not ``ok``.
         """
@@ -749,61 +703,3 @@ class CanSystem:
         return builder.build()
 
 
-@dataclass(eq=False)
-class _SharedRoute:
-    """A wire id shared by several devices (payload addressing) as the
-    receive path sets it up: the route, the device type that reads the node
-    id, each node's handler, and what its coalescing must tell apart."""
-
-    route: Route
-    device_type: DeviceType
-    by_node: dict[int, FrameHandler] = field(default_factory=dict)
-    every: bool = False
-    kinds: list[str] = field(default_factory=list)
-    faults: list[str] = field(default_factory=list)
-
-
-def _pair_key(first: CoalesceKey, second: CoalesceKey) -> CoalesceKey:
-    """One coalescing key of two: equal when both are."""
-    return lambda data: (first(data), second(data))
-
-
-def _payload_router(route: Route, device_type: DeviceType,
-                    by_node: dict[int, FrameHandler]) -> tuple[FrameHandler, CoalesceKey]:
-    """The handler of a wire id shared by several devices (payload
-    addressing), and what tells its frames apart (the node id): the node
-    signal is read from the bytes, and the node's own handler decodes the
-    frame with that device's codec, so devices of different models (other
-    signal ranges) on one id each get their own values. A device type's own
-    ``node_id_of`` is asked when it has one."""
-    codec = route.codec
-    signal = route.node_signal
-    assert signal is not None
-    own_lookup = type(device_type).node_id_of is not DeviceType.node_id_of
-    if not own_lookup:
-        extract = codec.extractor(signal)
-
-        def node_of(data: bytes | bytearray) -> int | None:
-            value = extract(data)
-            return None if value is None else int(value)
-    else:
-        node_id_of = device_type.node_id_of
-
-        def node_of(data: bytes | bytearray) -> int | None:
-            return node_id_of(bytes(data), codec, signal)
-
-    def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
-        data = msg.data
-        node = node_of(data)
-        if node is None:
-            if len(data) > codec.length:
-                return False  # too long to be the message, and no node to blame
-            raise FrameError(f"{codec.name}: {len(data)} bytes do not hold {signal!r}")
-        handler = by_node.get(node)
-        if handler is None:
-            return False
-        return handler(msg, now_ns, skipped) if skipped else handler(msg, now_ns)
-
-    # the node's raw bits, read straight from the bytes, unless the type finds it its own way
-    key: CoalesceKey = node_of if own_lookup else codec.raw_key(signal)
-    return handle, key

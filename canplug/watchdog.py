@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from canplug.background import PeriodicThread
+from canplug.periodic_thread import PeriodicThread
 
 __all__ = ["CommandWatchdog"]
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
-from canplug.device import Device, Route
+from canplug.device import Device
+from canplug.device_parts import Route
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError
 

@@ -84,19 +84,19 @@ def main() -> int:
         can.interfaces.virtual.VirtualBus.send = send  # type: ignore[method-assign]
 
     def announce_first_cycle() -> None:
-        import canplug.demo
+        import canplug.demo_controller
 
-        original = canplug.demo.DemoController.__call__
+        original = canplug.demo_controller.DemoController.__call__
         announced = [False]
 
-        def call(self: canplug.demo.DemoController, t: float, period: float) -> None:
+        def call(self: canplug.demo_controller.DemoController, t: float, period: float) -> None:
             original(self, t, period)
             if not announced[0]:
                 announced[0] = True
                 notify.write("cycle\n")
                 notify.flush()
 
-        canplug.demo.DemoController.__call__ = call  # type: ignore[method-assign]
+        canplug.demo_controller.DemoController.__call__ = call  # type: ignore[method-assign]
 
     def hook_call(module: Any, name: str, point: str) -> None:
         original = getattr(module, name)

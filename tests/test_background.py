@@ -8,8 +8,8 @@ import can
 import pytest
 
 from canplug import CanSystem, Registry, load_config_text
-from canplug.background import MAX_INTERVAL_S, PeriodicThread
-from canplug.queries import QueryScheduler, QueryThread
+from canplug.periodic_thread import MAX_INTERVAL_S, PeriodicThread
+from canplug.query_scheduler import QueryScheduler, QueryThread
 
 
 def test_periodic_thread_calls_until_stopped() -> None:

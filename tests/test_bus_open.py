@@ -16,7 +16,7 @@ from typing import Any
 import can
 import pytest
 
-from canplug.bus import BusArgumentProblem, check_bus_arguments, open_python_can_bus
+from canplug.bus_open import BusArgumentProblem, check_bus_arguments, open_python_can_bus
 from canplug.errors import TransportError
 
 log = logging.getLogger("can.canplug_test")

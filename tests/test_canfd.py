@@ -22,15 +22,23 @@ import cantools
 import pytest
 
 from canplug import CanSystem, ConfigError, DbcError, FakeClock, Registry, load_config_text
-from canplug.bus import CanBus, fd_frame_bits, fd_length, frame_bit_times, frame_bits, frame_time_ns
+from canplug.bus import CanBus
+from canplug.frame_timing import (
+    fd_frame_bits,
+    fd_length,
+    frame_bit_times,
+    frame_bits,
+    frame_time_ns,
+)
 from canplug.budget import Flow
 from canplug.config import load_device_type_file, load_system
 from canplug.codec import compile_message
 from canplug.dbc import load_dbc
-from canplug.device import build_device
+from canplug.device_build import build_device
 from canplug.sim import simulate_system
-from canplug.device_type import DeviceType, FeedbackSpec
-from canplug.config_schema import BusSpec, DeviceSpec
+from canplug.device_type import DeviceType
+from canplug.device_type_spec import FeedbackSpec
+from canplug.config_model import BusSpec, DeviceSpec
 
 from conftest import assert_healthy_run, drain
 

@@ -22,11 +22,12 @@ from canplug import (
     load_config_text,
     validate_system,
 )
-from canplug.config_schema import DeviceSpec
+from canplug.config_model import DeviceSpec
 from canplug_cubemars import mit_device_type
-from canplug_dbc import dbc_path
 
 from conftest import arm_yaml
+
+_MIT_DBC = mit_device_type("ak80_9").spec.dbc
 
 FILE = "robot.yaml"
 CUBEMARS_TYPES = ["cubemars_ak10_9", "cubemars_ak60_6", "cubemars_ak70_10", "cubemars_ak80_9"]
@@ -469,7 +470,7 @@ def types_with(registry: Registry, device_type: DeviceType) -> dict[str, DeviceT
 
 def test_mit_like_type_is_valid(registry: Registry) -> None:
     # the baseline of the DBC tests below: unchanged, it validates
-    device_type = mit_like(dbc_path("cubemars_ak_mit.dbc"))
+    device_type = mit_like(_MIT_DBC)
     system = validate_system(load_config_text(DEVICE_TEXT, file=FILE),
                              types_with(registry, device_type), file=FILE, text=DEVICE_TEXT)
     assert system.device("m2").device_type is device_type
@@ -505,7 +506,7 @@ def test_invalid_dbc_file_names_its_line(tmp_path: Path, registry: Registry) -> 
 
 
 def test_message_absent_from_dbc(registry: Registry) -> None:
-    dbc = dbc_path("cubemars_ak_mit.dbc")
+    dbc = _MIT_DBC
     err = system_error(DEVICE_TEXT, types_with(registry, mit_like(dbc, feedback="MIT_Feedback")))
     assert isinstance(err, DbcError)
     assert str(dbc) in str(err)
@@ -514,7 +515,7 @@ def test_message_absent_from_dbc(registry: Registry) -> None:
 
 
 def test_signal_absent_from_dbc(registry: Registry) -> None:
-    dbc = dbc_path("cubemars_ak_mit.dbc")
+    dbc = _MIT_DBC
     err = system_error(DEVICE_TEXT, types_with(registry, mit_like(dbc, position_signal="angle")))
     assert_located(err, line=4, key_path="devices[1].type")  # the device type is at fault
     assert "device type 'test_mit': state_interfaces.position.signal: " in err.message
@@ -524,7 +525,7 @@ def test_signal_absent_from_dbc(registry: Registry) -> None:
 
 
 def test_misspelt_names_get_the_closest_suggested(registry: Registry) -> None:
-    dbc = dbc_path("cubemars_ak_mit.dbc")
+    dbc = _MIT_DBC
     err = system_error(DEVICE_TEXT, types_with(registry, mit_like(dbc, feedback="MIT_Replay")))
     assert "found 'MIT_Replay'; did you mean 'MIT_Reply'? (2 known)" in err.message
     err = system_error(DEVICE_TEXT, types_with(registry, mit_like(dbc, position_signal="positon")))

@@ -26,9 +26,9 @@ import yaml
 import canplug.config as config_module
 from canplug import ConfigError, DbcError, Registry, load_config, load_config_text, load_dbc
 from canplug.config import MAX_ALIAS_NODES, MAX_YAML_DEPTH, load_device_type_file, load_system
-from canplug.config_schema import SIM_MAX_KD, SIM_MAX_KP, SIM_STEP_S, sim_min_inertia
+from canplug.config_model import SIM_MAX_KD, SIM_MAX_KP, SIM_STEP_S, sim_min_inertia
 from canplug.errors import printable
-from canplug.files import MAX_FILE_BYTES, UnreadableFile, read_regular_file
+from canplug.config_files import MAX_FILE_BYTES, UnreadableFile, read_regular_file
 
 from conftest import arm_yaml
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from canplug import DbcError, DeviceSpec, EncodeError, FrameError, Registry, compile_message, load_dbc
 from canplug.codec import MessageCodec
-from canplug.device import build_device
+from canplug.device_build import build_device
 
 # ---------------------------------------------------------------------------
 # (a) bit-exact with cantools

@@ -14,7 +14,7 @@ import pytest
 
 from canplug import FakeClock, Registry, load_config_text
 from canplug.cli import main
-from canplug.decoding import WireMap
+from canplug.tools.wire_map import WireMap
 from canplug.recording import Recorder
 from canplug.system import CanSystem
 from canplug.app import build_app

@@ -23,7 +23,7 @@ from rich.console import Console
 
 from canplug import FakeClock, Registry
 from canplug.app import build_app
-from canplug.display import (COLUMNS, OUTPUT_GONE, StatusFeed, StatusTable, _Unpickler,
+from canplug.cli.display import (COLUMNS, OUTPUT_GONE, StatusFeed, StatusTable, _Unpickler,
                              status_line)
 
 from conftest import EXAMPLES
@@ -305,7 +305,7 @@ def test_the_display_unpickles_plain_data_only() -> None:
 
 
 def test_the_display_process_refuses_a_broken_stream() -> None:
-    result = subprocess.run([sys.executable, "-m", "canplug.display", "--plain"],
+    result = subprocess.run([sys.executable, "-m", "canplug.cli.display", "--plain"],
                             input=b"\xff\xff\xff\xff garbage", capture_output=True, timeout=60,
                             check=False)
     assert result.returncode == 2

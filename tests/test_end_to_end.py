@@ -10,7 +10,7 @@ import pytest
 
 from canplug import FakeClock, Registry
 from canplug.app import build_app
-from canplug.demo import DemoController
+from canplug.demo_controller import DemoController
 
 from conftest import EXAMPLES
 

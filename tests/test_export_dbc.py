@@ -29,10 +29,11 @@ from canplug.bus import route_key
 from canplug.cli import main
 from canplug.config import load_system
 from canplug.dbc import load_dbc
-from canplug.device import Device, Route
+from canplug.device import Device
+from canplug.device_parts import Route
 from canplug.device_type import MessageCodecLike
-from canplug.export_dbc import wire_database, wire_databases
-from canplug_dbc import dbc_path
+from canplug.tools.export_dbc import wire_database, wire_databases
+from canplug_cubemars import mit_device_type
 
 from conftest import EXAMPLES, drain
 
@@ -179,7 +180,7 @@ def test_arm4_every_frame_decodes_as_canplug_decodes_it(
 def test_arm4_node_2_and_the_ak10_9_range(arm4: Recording, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     # the bundled DBC holds node 1's command only, with the AK80-9's ±18 N m
-    bundled = cantools.database.load_file(str(dbc_path("cubemars_ak_mit.dbc")))
+    bundled = cantools.database.load_file(str(mit_device_type("ak80_9").spec.dbc))
     command_2 = next(m for m in arm4.frames["arm"] if m.arbitration_id == 2 and not m.is_remote_frame
                      and bytes(m.data) != bytes.fromhex("FFFFFFFFFFFFFFFC"))
     with pytest.raises(KeyError):

@@ -37,7 +37,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canplug import CanSystem, FakeClock, Registry, ReturnType, load_config_text
-from canplug.bus import fd_frame_bits, frame_bits
+from canplug.frame_timing import fd_frame_bits, frame_bits
 
 from conftest import arm_yaml, drain
 

@@ -1,4 +1,4 @@
-"""The freshness state machine (canplug.health.Freshness), driven with plain
+"""The freshness state machine (canplug.freshness.Freshness), driven with plain
 integers: no bus, no clock. One time unit stands for a millisecond; the
 timeouts are 20 (stale) and 500 (lost) units unless a test says otherwise."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from canplug.health import Freshness, FreshnessCounters, Health
+from canplug.freshness import Freshness, FreshnessCounters, Health
 
 STALE = 20
 LOST = 500

@@ -164,7 +164,7 @@ def test_frames_carry_bytes_except_to_a_backend_that_writes_to_them(
         channel: str, clock: FakeClock, listener_bus: can.BusABC) -> None:
     from canplug.bus import CanBus
     from canplug.codec import MessageCodec
-    from canplug.device import Route
+    from canplug.device_parts import Route
 
     codec = MessageCodec(cantools.database.can.Message(frame_id=0x10, name="M", length=4, signals=[]), {})
     frame = Route(codec, 0x10, False, None).frame(b"\x01\x02")

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from canplug import CanSystem, FakeClock, Registry, load_config_text
-from canplug.config_schema import TimingSpec
+from canplug.config_model import TimingSpec
 from canplug.realtime import RealtimeSettings
 from canplug.sim import Simulation, simulate_system
 
@@ -130,7 +130,7 @@ def test_faults_confirmed_and_cleared_are_logged_once(
     rig = Rig(two_actuators(channel, m1=", sim: {fault: [[0.05, 1], [0.15, 0]]}"), registry)
     rigs.append(rig)
     rig.run(300)
-    faults = [(r.levelname, r.getMessage()) for r in canplug_records(log) if r.name == "canplug.device_faults"]
+    faults = [(r.levelname, r.getMessage()) for r in canplug_records(log) if r.name == "canplug.faults"]
     assert len(faults) == 2, faults
     assert faults[0][0] == "WARNING" and faults[0][1].startswith("device m1: fault ")
     assert "confirmed by 2 frames" in faults[0][1]
@@ -183,11 +183,14 @@ def test_refused_os_settings_are_logged(tmp_path: Path, log: pytest.LogCaptureFi
 
 def test_run_log_file_keeps_full_records_beside_the_stderr_lines(tmp_path: Path, channel: str) -> None:
     config = tmp_path / "silent.yaml"
-    config.write_text(two_actuators(f"{channel}-logfile", m2=", sim: {silent: [[0.1, 0.7]]}"),
+    # m2 answers for 0.6 s first: on a loaded machine the first cycles can come
+    # 0.1 s or more after the simulation's time zero, and a device silent from
+    # its first cycle is "lost: nothing received", never "stale"
+    config.write_text(two_actuators(f"{channel}-logfile", m2=", sim: {silent: [[0.6, 1.2]]}"),
                       encoding="utf-8")
     log_file = tmp_path / "run.log"
     result = subprocess.run(
-        [sys.executable, "-m", "canplug", "run", config.name, "--duration", "1.5", "--json",
+        [sys.executable, "-m", "canplug", "run", config.name, "--duration", "2.0", "--json",
          "--log-file", log_file.name], cwd=tmp_path, capture_output=True, text=True, timeout=120,
         check=False)
     assert result.returncode == 0, result.stderr

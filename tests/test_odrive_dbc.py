@@ -16,7 +16,7 @@ import cantools
 import pytest
 from cantools.database.can import Database, Message
 
-from canplug_dbc import dbc_path
+import canplug_odrive
 
 DBC_NAME = "odrive_cansimple.dbc"
 
@@ -130,7 +130,7 @@ FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 
 @pytest.fixture(scope="module")
 def path() -> Path:
-    return Path(dbc_path(DBC_NAME))
+    return Path(canplug_odrive.__file__).resolve().parent / DBC_NAME
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ from canplug import DeviceType, FakeClock, Registry
 from canplug.app import build_app
 from canplug.cli import main
 from canplug.errors import ConfigError
-from canplug.health import Health
+from canplug.freshness import Health
 from canplug.recording import Recorder
-from canplug.replay import Replay
+from canplug.tools.replay import Replay
 
 from conftest import EXAMPLES
 
@@ -47,7 +47,7 @@ def recorded(tmp_path: Path, channel: str, registry: Registry) -> tuple[Path, Pa
 def test_plot_writes_a_png(recorded: tuple[Path, Path], tmp_path: Path, registry: Registry,
                            capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("matplotlib")
-    from canplug.plot import plot_log
+    from canplug.tools.plot import plot_log
 
     log, config = recorded
     out = tmp_path / "plot.png"
@@ -94,7 +94,7 @@ def test_an_unknown_signal_is_one_line(recorded: tuple[Path, Path], tmp_path: Pa
 def test_commands_a_plugin_converts_are_plotted_at_signal_level(
         recorded: tuple[Path, Path], registry: Registry) -> None:
     """No inverse of a plugin's convert_command to apply honestly: the legend says so."""
-    from canplug.plot import collect
+    from canplug.tools.plot import collect
 
     class Geared(DeviceType):
         def convert_command(self, values: Mapping[str, float]) -> Mapping[str, float]:

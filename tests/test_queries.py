@@ -25,7 +25,7 @@ import pytest
 
 from canplug import CanSystem, DeviceType, FakeClock, Registry, load_config_text
 from canplug.app import App, build_app
-from canplug.queries import QueryCounters, QueryScheduler
+from canplug.query_scheduler import QueryCounters, QueryScheduler
 from canplug.sim.sensors import power_board_values
 
 from conftest import drain
@@ -35,7 +35,7 @@ REQUEST_ID = 0x411  # PWR_Request 0x410 + node 1
 VERSION_ID = 0x419  # PWR_Version 0x418 + node 1
 
 # bus_voltage 24.00 V (2400), current -1.50 A (-150), temperature 45 degC (85),
-# state_of_charge 80 % (160), little-endian as in dbc/canplug_power.dbc
+# state_of_charge 80 % (160), little-endian as in plugins/canplug_boards/canplug_power.dbc
 STATUS = bytes.fromhex("6009" "6AFF" "55" "A0")
 # 20.00 V, 3.00 A, 30 degC, 100 %
 STATUS_2 = bytes.fromhex("D007" "2C01" "46" "C8")

@@ -21,7 +21,7 @@ from canplug import ConfigError, Registry, load_config_text
 from canplug.app import build_app
 from canplug.clock import MonotonicClock
 from canplug.realtime import CPU_LATENCY_DEVICE, RealtimeSettings
-from canplug.config_schema import TimingSpec
+from canplug.config_model import TimingSpec
 from canplug.system import clock_for
 
 from conftest import EXAMPLES

@@ -17,9 +17,9 @@ from canplug import FakeClock, Registry
 from canplug.app import build_app
 from canplug.cli import main
 from canplug.errors import ConfigError
-from canplug.health import Health
+from canplug.freshness import Health
 from canplug.recording import Recorder
-from canplug.replay import LogBus, Replay
+from canplug.tools.replay import LogBus, Replay
 
 RATE_HZ = 500
 PERIOD_S = 1 / RATE_HZ

@@ -176,7 +176,7 @@ def test_odrive_setpoint_on_the_wire_is_cantools_strict_bytes(tmp_path: Path, re
     finally:
         app.stop()
         listener.shutdown()
-    db = cantools.database.load_file(Path(__file__).parent.parent / "dbc" / "odrive_cansimple.dbc")
+    db = cantools.database.load_file(Path(__file__).parent.parent / "plugins" / "canplug_odrive" / "odrive_cansimple.dbc")
     expected = db.get_message_by_name("Set_Input_Pos").encode(
         {"Input_Pos": -1.2 / TURN, "Vel_FF": -0.3 / TURN, "Torque_FF": 0.0}, strict=True)
     assert [bytes(m.data) for m in sent] == [expected]

@@ -10,7 +10,7 @@ import can
 import pytest
 
 from canplug import CanBus, CanSystem, ControlLoop, MonotonicClock, Registry, ReturnType, load_config_text
-from canplug.faults import FaultSchedule, FaultyBus
+from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.sim import simulate_system
 
 from conftest import arm_yaml

@@ -14,10 +14,11 @@ import pytest
 from canplug import CanSystem, FakeClock, Registry, load_config_text
 from canplug.bus import route_key
 from canplug.cli import main
-from canplug.config_schema import BusSpec
-from canplug.device_type import CommandInterfaceSpec, CommandSpec, DeviceType
+from canplug.config_model import BusSpec
+from canplug.device_type import DeviceType
+from canplug.device_type_spec import CommandInterfaceSpec, CommandSpec
 from canplug.errors import ConfigError
-from canplug.scan import parse_bus, parse_nodes, probe_devices, probe_frames, scan_bus
+from canplug.tools.scan import parse_bus, parse_nodes, probe_devices, probe_frames, scan_bus
 from canplug.sim import Simulation, simulate_system
 
 from conftest import drain

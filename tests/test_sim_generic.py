@@ -13,7 +13,7 @@ import pytest
 from canplug import CanSystem, FakeClock, Registry
 from canplug.config import load_system
 from canplug.errors import ConfigError
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 from canplug.sim import GenericSim, Simulation, simulate_system
 
 DBC = '''VERSION ""

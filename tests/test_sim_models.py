@@ -13,8 +13,8 @@ import can
 import pytest
 
 from canplug import CanSystem, FakeClock, Registry, load_config_text
-from canplug.bus import frame_time_ns
-from canplug.config_schema import BusSimSpec, ConverterSpec, SimSpec
+from canplug.frame_timing import frame_time_ns
+from canplug.config_model import BusSimSpec, ConverterSpec, SimSpec
 from canplug.executor import FrameExecutor, WritePlan
 from canplug.sim import SimActuator, Simulation, simulate_system
 from canplug.sim.wire import BusModel, arbitration_key

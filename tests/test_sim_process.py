@@ -17,7 +17,7 @@ import pytest
 
 from canplug import CanSystem, load_config_text
 from canplug.cli import main
-from canplug.echo import DropOwnEchoes
+from canplug.own_echoes import DropOwnEchoes
 from canplug.plugins import Registry
 
 # interface-local IPv6 multicast: delivered on this machine only, never on a network

@@ -9,8 +9,8 @@ import can
 import pytest
 
 from canplug import CanBus, CanSystem, FakeClock, Registry, ReturnType, load_config_text
-from canplug.bus import is_fatal, is_transient
-from canplug.faults import FaultSchedule, FaultyBus
+from canplug.bus_errors import is_fatal, is_transient
+from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.sim import Simulation, simulate_system
 
 from conftest import arm_yaml, drain

@@ -21,8 +21,8 @@ import yaml
 
 from canplug import FakeClock, Registry
 from canplug.cli import main
-from canplug.tune import (Criteria, Step, Tuner, TuneObserver, TuneSettings, judge, tune,
-                          update_config_text, write_recommendation)
+from canplug.tools.tune import Criteria, Step, Tuner, TuneObserver, TuneSettings, judge, tune
+from canplug.tools.tune_config import update_config_text, write_recommendation
 
 from conftest import EXAMPLES
 

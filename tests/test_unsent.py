@@ -13,7 +13,7 @@ from __future__ import annotations
 import can
 
 from canplug import CanSystem, ControlLoop, FakeClock, Registry, load_config_text
-from canplug.health import Health
+from canplug.freshness import Health
 
 from conftest import arm_yaml, drain
 

@@ -22,7 +22,6 @@ from hypothesis import strategies as st
 
 from canplug import FrameError, compile_message, load_dbc
 from canplug.codec import MessageCodec
-from canplug_dbc import dbc_path
 
 RMDX = "myactuator_rmdx_v3.dbc"
 DAMIAO = "damiao_dm_mit.dbc"
@@ -75,8 +74,14 @@ def any_dbc(request: pytest.FixtureRequest) -> str:
     return name
 
 
+_PLUGINS = Path(__file__).resolve().parent.parent / "plugins"
+_PACKAGE = {RMDX: "canplug_myactuator", DAMIAO: "canplug_damiao", CYBERGEAR: "canplug_cybergear",
+            "cubemars_ak_mit.dbc": "canplug_cubemars"}
+
+
 def _path(name: str) -> Path:
-    return Path(dbc_path(name))
+    """The DBC in its plugin's package folder (the plugins' device types come later)."""
+    return _PLUGINS / _PACKAGE[name] / name
 
 
 _CANTOOLS: dict[str, Database] = {}

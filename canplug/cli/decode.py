@@ -1,7 +1,7 @@
 """``canplug decode LOG CONFIG``: one line per frame of a recorded log (or,
 with ``--follow``, of the configuration's live buses): time, bus, direction,
 device, message and decoded signals, ``unknown`` or ``malformed`` for the
-rest (see :mod:`canplug.decoding`)."""
+rest (see :mod:`canplug.tools.wire_map`)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING, Any
 
 from canplug.cli.output import EXIT_OK, escape
 from canplug.cli.signals import Signals
-from canplug.cli.values import plain
+from canplug.cli.values import bounded, plain, whole
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     import can
 
-    from canplug.config_schema import BusSpec
-    from canplug.decoding import Decoded, LogFrame, WireMap
+    from canplug.config_model import BusSpec
+    from canplug.tools.wire_map import Decoded, LogFrame, WireMap
     from canplug.plugins import Registry
 
 __all__ = ["NAME", "configure", "run"]
@@ -28,14 +28,7 @@ __all__ = ["NAME", "configure", "run"]
 NAME = "decode"
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, found {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a count >= 1, found {text!r}")
-    return value
+_count = bounded("a count >= 1", lambda v: v >= 1, parse=whole)
 
 
 def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
@@ -66,7 +59,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Decode the log (or the live buses)."""
     from canplug.config import load_system
-    from canplug.decoding import WireMap, read_log
+    from canplug.tools.wire_map import WireMap, read_log
     from canplug.errors import ConfigError
 
     want = 1 if args.follow else 2
@@ -99,8 +92,8 @@ def _follow(buses: list[BusSpec], wire: WireMap, signals: Signals
             ) -> Generator[LogFrame, None, None]:
     """Frames as the configuration's buses receive them (opened as ``canplug
     run`` opens them; nothing is sent), their direction inferred."""
-    from canplug.bus import open_python_can_bus
-    from canplug.decoding import LogFrame
+    from canplug.bus_open import open_python_can_bus
+    from canplug.tools.wire_map import LogFrame
 
     opened: list[tuple[str, can.BusABC]] = []
     try:

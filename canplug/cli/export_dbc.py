@@ -13,7 +13,7 @@ from canplug.cli.signals import Signals
 from canplug.cli.values import plain
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
-    from canplug.export_dbc import WireDbc
+    from canplug.tools.export_dbc import WireDbc
     from canplug.plugins import Registry
 
 __all__ = ["NAME", "configure", "run", "out_paths", "DBC_ENCODING"]
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Build the wire-level DBC of each bus and write it."""
     from canplug.config import load_system
     from canplug.errors import ConfigError
-    from canplug.export_dbc import wire_database
+    from canplug.tools.export_dbc import wire_database
 
     loaded = load_system(args.config, registry.device_types)
     buses = [b.name for b in loaded.spec.bus_specs]

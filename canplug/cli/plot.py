@@ -1,6 +1,6 @@
 """``canplug plot LOG CONFIG --signals ... --out FILE.png``: time series of
 state and command interfaces from a recorded log, health bands shaded (see
-:mod:`canplug.plot`; needs the extra ``plot``)."""
+:mod:`canplug.tools.plot`; needs the extra ``plot``)."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Write the plot."""
-    from canplug.plot import plot_log, require_matplotlib
+    from canplug.tools.plot import plot_log, require_matplotlib
 
     try:
         require_matplotlib()

@@ -1,5 +1,5 @@
 """``canplug replay LOG CONFIG``: a recorded log through the engine's receive
-path, offline (see :mod:`canplug.replay`): each device's decoded state,
+path, offline (see :mod:`canplug.tools.replay`): each device's decoded state,
 health transitions and counters over time; nothing is sent."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from canplug.cli.values import interval, plain, rate
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.device import Device
     from canplug.plugins import Registry
-    from canplug.replay import Replay, Step
+    from canplug.tools.replay import Replay, Step
 
 __all__ = ["NAME", "configure", "run"]
 
@@ -82,7 +82,7 @@ def _state_text(t_s: float, device: Device, counters: dict[str, int]) -> str:
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Replay the log; print what the devices did."""
     from canplug.errors import ConfigError
-    from canplug.replay import Replay
+    from canplug.tools.replay import Replay
 
     replay = Replay(args.log, args.config, registry.device_types, rate_hz=args.rate)
     with replay:
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
 
 
 def _replay(replay: Replay, args: argparse.Namespace, out: _Out, sink: TextIO | None) -> None:
-    from canplug.replay import device_counters
+    from canplug.tools.replay import device_counters
 
     devices = replay.system.devices
     locals_ = list(dict.fromkeys(local for d in devices for local in d.state_specs))
@@ -140,7 +140,7 @@ def _csv(value: float | None) -> str:
 
 
 def _rows(out: _Out, t_s: float, devices: list[Device]) -> None:
-    from canplug.replay import device_counters
+    from canplug.tools.replay import device_counters
 
     for device in devices:
         counters = device_counters(device)
@@ -150,7 +150,7 @@ def _rows(out: _Out, t_s: float, devices: list[Device]) -> None:
 
 
 def _summary(replay: Replay, out: _Out) -> None:
-    from canplug.replay import device_counters
+    from canplug.tools.replay import device_counters
 
     span = (replay.last_s or 0.0) - (replay.first_s or 0.0)
     devices = {d.name: {**device_counters(d), "sent": replay.sent_by_device[d.name]}

@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING, Any, TextIO
 from canplug.cli.check import warn_budget
 from canplug.cli.output import EXIT_OK, line, warn
 from canplug.cli.signals import Signals
-from canplug.cli.values import duration, interval, plain, rate
+from canplug.cli.values import bounded, duration, interval, plain, rate, whole
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.app import App
-    from canplug.display import StatusPrinter
+    from canplug.cli.display import StatusPrinter
     from canplug.metrics import MetricsServer
     from canplug.plugins import Registry
     from canplug.recording import Recorder
@@ -66,15 +66,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     return parser
 
 
-def port(text: str) -> int:
-    """``--metrics-port``: a TCP port, 0 to 65535 (0: the OS picks a free one)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, found {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, found {text!r}")
-    return value
+port = bounded("a port number 0..65535", lambda v: 0 <= v <= 65535, parse=whole)
+"""``--metrics-port``: a TCP port, 0 to 65535 (0: the OS picks a free one)."""
 
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
@@ -236,7 +229,7 @@ def _printer(args: argparse.Namespace) -> StatusPrinter:
     """``--json``: JSON lines written here; else the status display, a process
     of its own fed through a pipe that never blocks the loop: a live table on
     a terminal, one plain line per refresh otherwise."""
-    from canplug.display import JsonPrinter, StatusFeed
+    from canplug.cli.display import JsonPrinter, StatusFeed
 
     if args.json:
         return JsonPrinter(sys.stdout)
@@ -252,6 +245,6 @@ def _is_terminal(stream: TextIO | None) -> bool:
 
 def _render(snapshot: Mapping[str, Any]) -> Any:
     """The status table of ``snapshot`` (a rich renderable)."""
-    from canplug.display import StatusTable
+    from canplug.cli.display import StatusTable
 
     return StatusTable(snapshot)

@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING
 
 from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, error, escape, warn
 from canplug.cli.signals import Signals
-from canplug.cli.values import number, plain
+from canplug.cli.values import bounded, plain
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.plugins import Registry
-    from canplug.scan import NodeReport
+    from canplug.tools.scan import NodeReport
 
 __all__ = ["NAME", "configure", "run", "nodes", "timeout_ms"]
 
@@ -22,7 +22,7 @@ NAME = "scan"
 
 def nodes(text: str) -> list[int]:
     """``--nodes``: ``0-63``, ``7``, ``1,3,8-15``."""
-    from canplug.scan import parse_nodes
+    from canplug.tools.scan import parse_nodes
 
     try:
         return parse_nodes(text)
@@ -30,12 +30,8 @@ def nodes(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def timeout_ms(text: str) -> float:
-    """``--timeout-ms``: milliseconds > 0, at most a minute."""
-    value = number(text)
-    if not 0 < value <= 60_000:
-        raise argparse.ArgumentTypeError(f"expected milliseconds > 0 and at most 60000, found {text!r}")
-    return value
+timeout_ms = bounded("milliseconds > 0 and at most 60000", lambda v: 0 < v <= 60_000)
+"""``--timeout-ms``: milliseconds > 0, at most a minute."""
 
 
 def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
@@ -86,7 +82,7 @@ def _line(report: NodeReport) -> str:
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Scan the node ids; one line per node that answered, then a summary."""
-    from canplug.scan import parse_bus, scan_bus
+    from canplug.tools.scan import parse_bus, scan_bus
 
     device_type = registry.device_types.get(args.device_type)
     if device_type is None:

@@ -1,5 +1,5 @@
 """``canplug tune CONFIG``: the design article's tuning procedure, automated
-(:mod:`canplug.tune`): a table row per step, a recommendation with its
+(:mod:`canplug.tools.tune`): a table row per step, a recommendation with its
 margin, ``--write`` into the configuration, ``--json``, ``--plot``."""
 
 from __future__ import annotations
@@ -17,60 +17,23 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, error, escape, warn
 from canplug.cli.signals import Signals
-from canplug.cli.values import interval, number, plain, rate
+from canplug.cli.values import bounded, interval, plain, rate, whole
 
 if TYPE_CHECKING:  # imported when the command runs: a signal during the imports ends quietly
     from canplug.plugins import Registry
-    from canplug.tune import Step, TuneObserver, TuneResult
+    from canplug.tools.tune import Step, TuneObserver, TuneResult
 
 __all__ = ["NAME", "configure", "run"]
 
 NAME = "tune"
 
 
-def _percent(text: str) -> float:
-    value = number(text.removesuffix("%"))
-    if not 0 <= value < 100:
-        raise argparse.ArgumentTypeError(f"expected a percentage 0 <= p < 100, found {text!r}")
-    return value
-
-
-def _load(text: str) -> float:
-    value = number(text.removesuffix("%"))
-    if not 0 < value <= 100:
-        raise argparse.ArgumentTypeError(f"expected a percentage 0 < p <= 100, found {text!r}")
-    return value
-
-
-def _delay(text: str) -> float:
-    value = number(text)
-    if not 0 <= value <= 100_000:
-        raise argparse.ArgumentTypeError(f"expected microseconds 0 .. 100000, found {text!r}")
-    return value
-
-
-def _start_delay(text: str) -> float:
-    value = number(text)
-    if not 0 < value <= 100_000:
-        raise argparse.ArgumentTypeError(f"expected microseconds > 0 and <= 100000, found {text!r}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, found {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, found {text!r}")
-    return value
-
-
-def _factor(text: str) -> float:
-    value = number(text)
-    if not 1 <= value <= 10:
-        raise argparse.ArgumentTypeError(f"expected a factor 1 .. 10, found {text!r}")
-    return value
+_percent = bounded("a percentage 0 <= p < 100", lambda v: 0 <= v < 100, suffix="%")
+_load = bounded("a percentage 0 < p <= 100", lambda v: 0 < v <= 100, suffix="%")
+_delay = bounded("microseconds 0 .. 100000", lambda v: 0 <= v <= 100_000)
+_start_delay = bounded("microseconds > 0 and <= 100000", lambda v: 0 < v <= 100_000)
+_count = bounded("a whole number >= 0", lambda v: v >= 0, parse=whole)
+_factor = bounded("a factor 1 .. 10", lambda v: 1 <= v <= 10)
 
 
 def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
@@ -137,11 +100,12 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Tune the configuration; the table (or JSON) on standard output."""
-    from canplug.tune import Criteria, Tuner, TuneSettings, require_matplotlib
+    from canplug.tools.tune import Criteria, Tuner, TuneSettings
+    from canplug.tools.tune_plot import require_tune_plot
 
     if args.plot is not None:
         try:
-            require_matplotlib()  # before anything runs: one line naming the extra
+            require_tune_plot()  # before anything runs: one line naming the extra
         except ImportError as exc:
             error(str(exc))
             return EXIT_BAD_INPUT
@@ -184,7 +148,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             error(f"{args.config}: not written: {getattr(exc, 'strerror', None) or exc}")
             write_failed = True
     if args.plot is not None and not result.interrupted:
-        from canplug.tune import plot_result
+        from canplug.tools.tune_plot import plot_result
 
         try:
             plot_result(result, args.plot)
@@ -230,7 +194,7 @@ def _quiet_health(level: str) -> Iterator[None]:
 def _write(config: Path, result: TuneResult) -> list[str]:
     """Write the recommendation into ``config``; the key paths written, as ``key = value``."""
     from canplug.config import load_config
-    from canplug.tune import write_recommendation
+    from canplug.tools.tune_config import write_recommendation
 
     updates = write_recommendation(config, result, load_config(config))
     names = []
@@ -327,7 +291,7 @@ class _Progress:
         self._last = 0.0
 
     def __enter__(self) -> TuneObserver:
-        from canplug.tune import TuneObserver
+        from canplug.tools.tune import TuneObserver
 
         owner = self
 

@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 import math
 import re
-from typing import NoReturn
+from collections.abc import Callable
+from typing import NoReturn, TypeVar, overload
 
 from canplug.cli.output import EXIT_BAD_INPUT, LOG_LEVELS, error
 
-__all__ = ["plain", "number", "duration", "interval", "rate", "Parser", "add_log_level"]
+__all__ = ["plain", "number", "whole", "bounded", "duration", "interval", "rate", "Parser",
+           "add_log_level"]
+
+_N = TypeVar("_N", int, float)
 
 
 def plain(text: str) -> str:
@@ -30,20 +34,47 @@ def number(text: str) -> float:
     return value
 
 
-def duration(text: str) -> float:
-    """``--duration``: finite seconds, 0 or more."""
-    value = number(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected seconds >= 0, found {text!r}")
-    return value
+def whole(text: str) -> int:
+    """A whole number, or argparse's one-line error."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, found {text!r}") from None
 
 
-def interval(text: str) -> float:
-    """``--status-interval``: finite seconds, more than 0."""
-    value = number(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected seconds > 0, found {text!r}")
-    return value
+@overload
+def bounded(expected: str, accept: Callable[[float], bool], *, suffix: str = "") -> Callable[[str], float]:
+    ...
+
+
+@overload
+def bounded(expected: str, accept: Callable[[int], bool], *, parse: Callable[[str], int],
+            suffix: str = "") -> Callable[[str], int]:
+    ...
+
+
+def bounded(expected: str, accept: Callable[[_N], bool], *,
+            parse: Callable[[str], _N] | None = None, suffix: str = "") -> Callable[[str], _N]:
+    """The argument type of a number that ``accept`` takes (a finite
+    :func:`number`, or what ``parse`` reads: :func:`whole`), ``suffix`` (a
+    ``%``) allowed after it; any other value is argparse's one-line error
+    ``expected EXPECTED, found 'TEXT'``. The one bounded-number type of the
+    command line."""
+    read: Callable[[str], _N] = parse if parse is not None else number  # type: ignore[assignment]
+
+    def argument(text: str) -> _N:
+        value = read(text.removesuffix(suffix) if suffix else text)
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, found {text!r}")
+        return value
+
+    return argument
+
+
+duration = bounded("seconds >= 0", lambda v: v >= 0)
+"""``--duration``: finite seconds, 0 or more."""
+interval = bounded("seconds > 0", lambda v: v > 0)
+"""``--status-interval``: finite seconds, more than 0."""
 
 
 def rate(text: str) -> float:

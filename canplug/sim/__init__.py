@@ -1,7 +1,7 @@
 """Simulated devices, built from a configuration and its device types alone.
 
 The simulated side never borrows the host's engine: each device is built
-anew (:func:`canplug.device.build_device`) from the configuration's entry and
+anew (:func:`canplug.device_build.build_device`) from the configuration's entry and
 its device type, so it can run in the host's process (``simulate: true``) or
 in a process of its own, on any python-can transport (``canplug sim``).
 
@@ -26,21 +26,23 @@ from typing import Any, Protocol
 import can
 
 from canplug.clock import Clock, MonotonicClock
-from canplug.config_schema import BusSpec, SimSpec, SystemSpec
-from canplug.device import Device, build_device
+from canplug.config_model import BusSpec, SimSpec, SystemSpec
+from canplug.device import Device
+from canplug.device_build import build_device
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError, DbcError
 from canplug.sim.actuator import ActuatorPhysics, SimActuator
 from canplug.sim.firmware import Firmware, FirmwareCounters
 from canplug.sim.generic import GenericSim
 from canplug.sim.network import PumpingClock, SimDevice, SimNetwork, Simulation
+from canplug.sim.scripted import silent_at
 from canplug.sim.sensors import SimImu, SimPowerBoard
 from canplug.sim.wire import BusModel
 
 __all__ = ["ActuatorPhysics", "SimActuator", "SimImu", "SimPowerBoard", "GenericSim", "SimDevice",
            "SimNetwork", "PumpingClock", "SimFactory", "Simulation", "BusModel", "Firmware", "FirmwareCounters",
            "SIM_MODELS", "HostSystem", "sim_devices", "build_sim_devices", "build_simulation",
-           "simulate_system", "open_simulation", "check_transport"]
+           "simulate_system", "open_simulation", "check_transport", "silent_at"]
 
 SimFactory = Callable[[Device, SimSpec], SimDevice]
 """Builds the simulated side of one device from its run-time device and its
@@ -189,7 +191,7 @@ def open_simulation(spec: SystemSpec, device_types: Mapping[str, DeviceType], *,
     their own (``canplug sim``). Raises :class:`ConfigError` for an
     in-process transport (:func:`check_transport`), and
     :class:`~canplug.errors.TransportError` for a bus that does not open."""
-    from canplug.bus import open_python_can_bus
+    from canplug.bus_open import open_python_can_bus
 
     check_transport(spec)
     transports: dict[str, can.BusABC] = {}

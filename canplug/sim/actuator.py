@@ -29,7 +29,7 @@ import can
 from canplug.bus import route_key
 from canplug.device import Device
 from canplug.errors import ConfigError
-from canplug.config_schema import SimSpec
+from canplug.config_model import SimSpec
 from canplug.sim.scripted import fault_code_at, silent_at
 
 __all__ = ["ActuatorPhysics", "SimActuator", "REQUIRED_COMMANDS"]

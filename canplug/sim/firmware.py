@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import can
 
-from canplug.config_schema import SimSpec
+from canplug.config_model import SimSpec
 
 __all__ = ["Firmware", "FirmwareCounters"]
 

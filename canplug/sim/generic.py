@@ -29,8 +29,9 @@ import math
 import can
 
 from canplug.bus import route_key
-from canplug.config_schema import SimSpec
-from canplug.device import Command, Device, Query, Route, RxStream
+from canplug.config_model import SimSpec
+from canplug.device_parts import Command, Query, Route, RxStream
+from canplug.device import Device
 from canplug.errors import ConfigError
 from canplug.sim.scripted import fault_code_at, silent_at
 

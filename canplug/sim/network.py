@@ -31,7 +31,7 @@ import can.interfaces.virtual as virtual
 
 from canplug.bus import route_key
 from canplug.clock import Clock
-from canplug.config_schema import BusSimSpec, BusSpec, SimSpec
+from canplug.config_model import BusSimSpec, BusSpec, SimSpec
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]

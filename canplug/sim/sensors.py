@@ -23,8 +23,9 @@ from collections.abc import Callable
 import can
 
 from canplug.bus import route_key
-from canplug.device import Device, Query, RxStream
-from canplug.config_schema import SimSpec
+from canplug.device import Device
+from canplug.device_parts import Query, RxStream
+from canplug.config_model import SimSpec
 from canplug.sim.scripted import silent_at
 
 __all__ = ["SimImu", "SimPowerBoard", "imu_values", "power_board_values"]

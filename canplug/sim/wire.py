@@ -8,7 +8,7 @@ real clock only *when* a frame reaches the host depends on scheduling, not
 *whether* it does.
 
 - **Wire** (``bus.sim.wire``): a frame occupies the wire for its length at the
-  bus's bitrate (:func:`canplug.bus.frame_time_ns`; worst-case bit stuffing or
+  bus's bitrate (:func:`canplug.frame_timing.frame_time_ns`; worst-case bit stuffing or
   nominal, ``bus.sim.frame_bits``; CAN FD frames by their phases). When the
   wire is free, the pending frames arbitrate: each node (the host's
   controller or converter, each device) offers the oldest frame of its TX
@@ -42,8 +42,9 @@ from typing import Any, Protocol
 
 import can
 
-from canplug.bus import frame_time_ns, fd_length, route_key
-from canplug.config_schema import BusSimSpec, SimSpec
+from canplug.frame_timing import frame_time_ns, fd_length
+from canplug.bus import route_key
+from canplug.config_model import BusSimSpec, SimSpec
 from canplug.sim.firmware import Firmware
 
 __all__ = ["BusModel", "BusModelCounters", "ConverterCounters", "ModelDevice", "arbitration_key",

@@ -12,6 +12,8 @@ Registered through the ``canplug`` entry-point group like any plugin.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from canplug import (
     AddressingSpec,
     DeviceType,
@@ -21,7 +23,8 @@ from canplug import (
     StateInterfaceSpec,
     hookimpl,
 )
-from canplug_dbc import dbc_path
+
+_HERE = Path(__file__).resolve().parent  # the DBC files are package data beside this module
 
 __all__ = ["imu_device_type", "power_board_device_type", "canplug_device_types"]
 
@@ -37,7 +40,7 @@ def imu_device_type() -> DeviceType:
     return DeviceType(DeviceTypeSpec(
         name="canplug_imu",
         description="6-axis IMU board, broadcasting",
-        dbc=dbc_path("canplug_imu.dbc"),
+        dbc=_HERE / "canplug_imu.dbc",
         addressing=_OFFSET,
         feedback={
             "orientation": FeedbackSpec(message="IMU_Orientation", kind="broadcast"),
@@ -66,7 +69,7 @@ def power_board_device_type() -> DeviceType:
     return DeviceType(DeviceTypeSpec(
         name="canplug_power_board",
         description="power / battery-management board, query-response",
-        dbc=dbc_path("canplug_power.dbc"),
+        dbc=_HERE / "canplug_power.dbc",
         addressing=_OFFSET,
         feedback={
             "status": FeedbackSpec(message="PWR_Status", kind="query", remote=True, rate_hz=10.0,

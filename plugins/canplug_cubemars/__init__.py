@@ -7,6 +7,8 @@ differ only in their velocity and torque ranges, given as signal ranges.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from canplug import (
     ActionSpec,
     AddressingSpec,
@@ -21,7 +23,8 @@ from canplug import (
     StateInterfaceSpec,
     hookimpl,
 )
-from canplug_dbc import dbc_path
+
+_HERE = Path(__file__).resolve().parent  # the DBC files are package data beside this module
 
 __all__ = ["MODELS", "FAULT_CODES", "mit_device_type", "canplug_device_types"]
 
@@ -60,7 +63,7 @@ def mit_device_type(model: str) -> DeviceType:
     spec = DeviceTypeSpec(
         name=f"cubemars_{model}",
         description=f"CubeMars {model.upper().replace('_', '-')} actuator, MIT mode",
-        dbc=dbc_path("cubemars_ak_mit.dbc"),
+        dbc=_HERE / "cubemars_ak_mit.dbc",
         message_addressing={
             # the command's wire id is the node id; every reply comes on host id 0,
             # the node id in its first byte

@@ -23,9 +23,10 @@ simulator comes through the ``canplug_sim_models`` hook.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import math
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Mapping
 
 from canplug import (
     ActionSpec,
@@ -40,7 +41,8 @@ from canplug import (
     StateInterfaceSpec,
     hookimpl,
 )
-from canplug_dbc import dbc_path
+
+_HERE = Path(__file__).resolve().parent  # the DBC files are package data beside this module
 
 __all__ = ["CONTROL_MODES", "AXIS_IDLE", "AXIS_CLOSED_LOOP", "OdriveType", "odrive_device_type",
            "canplug_device_types", "canplug_sim_models"]
@@ -152,7 +154,7 @@ def odrive_device_type(mode: str) -> OdriveType:
     return OdriveType(DeviceTypeSpec(
         name=f"odrive_{mode}",
         description=f"ODrive (firmware 0.6, CAN Simple), {mode} control",
-        dbc=dbc_path("odrive_cansimple.dbc"),
+        dbc=_HERE / "odrive_cansimple.dbc",
         addressing=_SHIFT,
         feedback=dict(_FEEDBACK),
         commands={"setpoint": command},
@@ -186,8 +188,7 @@ def canplug_device_types() -> list[DeviceType]:
 
 
 @hookimpl
-def canplug_sim_models() -> dict[str, Callable[..., Any]]:
-    """The simulated ODrive (see :mod:`canplug_odrive.sim`)."""
-    from canplug_odrive.sim import SimOdrive
-
-    return {"odrive": SimOdrive}
+def canplug_sim_models() -> dict[str, str]:
+    """The simulated ODrive (see :mod:`canplug_odrive.sim`), imported only
+    when a simulation builds one."""
+    return {"odrive": "canplug_odrive.sim:SimOdrive"}

@@ -26,12 +26,8 @@ import math
 
 import can
 
-from canplug import Device
-from canplug.bus import route_key
-from canplug.config_schema import SimSpec
-from canplug.device import Route
-from canplug.sim import ActuatorPhysics
-from canplug.sim.scripted import silent_at
+from canplug import Device, Route, SimSpec, route_key
+from canplug.sim import ActuatorPhysics, silent_at
 
 __all__ = ["SimOdrive", "POS_GAIN", "VEL_GAIN", "TORQUE_CONSTANT"]
 

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from importlib.resources import files
 
 from canplug import DeviceType, hookimpl
-from canplug.config import load_device_type_file
+from canplug import load_device_type_file
 
 
 class GearedServo(DeviceType):

@@ -7,8 +7,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-from canplug.config_schema import TrajectorySpec
-from canplug.system import CanSystem, CommandHandle
+from canplug.config_model import TrajectorySpec
+from canplug.system import CanSystem
+from canplug.interface_handles import CommandHandle
 
 __all__ = ["DemoController"]
 

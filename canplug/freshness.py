@@ -26,7 +26,7 @@ from enum import Enum
 
 __all__ = ["Health", "FreshnessCounters", "Freshness"]
 
-_log = logging.getLogger(__name__)
+_log = logging.getLogger("canplug.health")  # named for what it logs: a device's health
 
 
 class Health(str, Enum):

@@ -1,7 +1,7 @@
 """Discovery: which node ids of a device type answer on a bus.
 
 For each node id in turn, the device of that type at that node id is built
-(:func:`~canplug.device.build_device`, the same routes and codecs a running
+(:func:`~canplug.device_build.build_device`, the same routes and codecs a running
 system uses) and probed, by the one rule that never moves anything:
 
 - **its query streams, each asked once**: the request frame of each query
@@ -43,10 +43,13 @@ from typing import Any
 import can
 from pydantic import ValidationError
 
-from canplug.bus import CanBus, RxHandler, check_bus_arguments, open_python_can_bus
+from canplug.bus import CanBus, RxHandler
+from canplug.bus_open import check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
-from canplug.config_schema import BusSpec, DeviceSpec
-from canplug.device import Device, Route, build_device
+from canplug.config_model import BusSpec, DeviceSpec
+from canplug.device import Device
+from canplug.device_parts import Route
+from canplug.device_build import build_device
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError, TransportError
 

@@ -20,9 +20,10 @@ import threading
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from canplug.background import PeriodicThread
+from canplug.periodic_thread import PeriodicThread
 from canplug.clock import Clock
-from canplug.device import Device, Query
+from canplug.device import Device
+from canplug.device_parts import Query
 from canplug.system import CanSystem
 
 __all__ = ["QueryCounters", "QueryScheduler", "QueryThread"]

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import can
 
-from canplug.device import Command, Device
+from canplug.device_parts import Command
+from canplug.device import Device
 
 __all__ = ["DueDevice", "TxScheduler", "divider_of"]
 

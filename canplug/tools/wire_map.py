@@ -4,7 +4,7 @@ a query), and the physical values of its signals. Used by ``canplug
 decode``, ``canplug replay`` and ``canplug plot``.
 
 Nothing here decodes on its own: the :class:`WireMap` is built from the
-devices the engine builds (:func:`canplug.device.build_device`, through a
+devices the engine builds (:func:`canplug.device_build.build_device`, through a
 :class:`~canplug.system.CanSystem` that is never configured), their routes
 and their precompiled codecs, and payload-routed replies (one wire id for
 every device, the node id in a signal) are told apart by the device type's
@@ -33,12 +33,13 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import can
 
 from canplug.bus import route_key
-from canplug.device import Action, Command, Device, Query, Route, RxStream
+from canplug.device_parts import Action, Command, Query, Route, RxStream
+from canplug.device import Device
 from canplug.errors import ConfigError, FrameError
 from canplug.recording import log_format
 
 if TYPE_CHECKING:
-    from canplug.config_schema import BusSpec
+    from canplug.config_model import BusSpec
 
 __all__ = ["Role", "Decoded", "WireMap", "LogFrame", "read_log", "bus_resolver"]
 

@@ -52,8 +52,10 @@ from cantools.database.namedsignalvalue import NamedSignalValue
 
 from canplug.codec import SignalCodec
 from canplug.dbc import load_dbc
-from canplug.device import Device, Route
-from canplug.device_type import DeviceType, FeedbackSpec, LifecycleEvent
+from canplug.device import Device
+from canplug.device_parts import Route
+from canplug.device_type import DeviceType
+from canplug.device_type_spec import FeedbackSpec, LifecycleEvent
 from canplug.errors import ConfigError
 from canplug.system import CanSystem
 

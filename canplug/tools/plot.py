@@ -9,12 +9,12 @@ global ``pyplot`` state).
 Where the values come from:
 
 - a **state interface** (``j1/position``, ``imu/accel_x``): the replay's
-  state after each ``read()`` (:class:`canplug.replay.Replay`), i.e. the
+  state after each ``read()`` (:class:`canplug.tools.replay.Replay`), i.e. the
   feedback decoded and converted by the device type as in the live run;
 - a **command interface**, named ``PREFIX/command_NAME`` (``j1/command_position``
   is command interface ``j1/position``, as in the ``--json`` snapshot): the
   command frames the log says were sent, decoded by the engine's codec
-  (:meth:`canplug.decoding.Decoded.command_values`). A frame holds the
+  (:meth:`canplug.tools.wire_map.Decoded.command_values`). A frame holds the
   signals *after* the device type's ``convert_command``, clamped and
   quantized. When the device type does not override ``convert_command`` (the
   identity) these are the interface's values as sent; when it does, there is
@@ -31,8 +31,8 @@ from pathlib import Path
 from canplug.device import Device
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError
-from canplug.health import Health
-from canplug.replay import Replay
+from canplug.freshness import Health
+from canplug.tools.replay import Replay
 
 __all__ = ["PLOT_EXTRA_HINT", "Series", "require_matplotlib", "collect", "plot_log"]
 
@@ -41,13 +41,13 @@ PLOT_EXTRA_HINT = 'pip install "canplug[plot]"'
 _BANDS = {Health.STALE: ("#f5d90a", "stale"), Health.LOST: ("#e5484d", "lost")}
 
 
-def require_matplotlib() -> None:
-    """Raise :class:`ImportError` naming the extra to install when matplotlib
-    cannot be imported."""
+def require_matplotlib(what: str = "canplug plot") -> None:
+    """Raise :class:`ImportError` naming ``what`` needs it and the extra to
+    install when matplotlib cannot be imported."""
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        raise ImportError(f"canplug plot needs matplotlib, which is not installed: "
+        raise ImportError(f"{what} needs matplotlib, which is not installed: "
                           f"{PLOT_EXTRA_HINT}") from None
 
 

@@ -7,7 +7,7 @@ corrupt frame (8 bytes of garbage on a live node's reply id) raises no fault
 and clears none. Each confirmed change to a nonzero value is a fault event;
 every change of the raw value, confirmed or not, is counted apart.
 
-A confirmed change is a record of the ``canplug.device_faults`` logger: a
+A confirmed change is a record of the ``canplug.fault_monitor`` logger: a
 fault (or another set of flags) a WARNING, its clearing an INFO; an
 unconfirmed value, however often it comes, none.
 """
@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
-from canplug.device_type import FaultKind
+if TYPE_CHECKING:
+    from canplug.device_type_spec import FaultKind
 
 __all__ = ["FaultMonitor", "fault_names"]
 
-_log = logging.getLogger(__name__)
+_log = logging.getLogger("canplug.faults")  # what devices report
 
 
 def fault_names(kind: FaultKind, value: int, names: Mapping[int, str]) -> list[str]:

@@ -1,7 +1,7 @@
 """The live status of ``canplug run``, drawn off the control loop.
 
 The loop's status callback only takes a snapshot, pickles it and writes it to
-a pipe whose other end is a display process (``python -m canplug.display``)
+a pipe whose other end is a display process (``python -m canplug.cli.display``)
 that renders it: a table on a terminal (:class:`StatusTable`, fitted to the
 terminal's width by dropping the least important columns, never truncating
 one to ``…``), or one plain line per refresh (:func:`status_line`) when
@@ -387,7 +387,7 @@ class StatusFeed(StatusPrinter):
     ended. On a terminal, while the table is live, the lines written to
     ``sys.stderr`` go to the display too (above the table).
 
-    ``command``: the display process (default ``python -m canplug.display``);
+    ``command``: the display process (default ``python -m canplug.cli.display``);
     ``stdout``: where it writes (default: this process's stdout);
     ``forward_stderr``: whether this process's stderr lines go to the display
     while it runs (default: in table mode, when stdout and stderr are the same
@@ -414,7 +414,7 @@ class StatusFeed(StatusPrinter):
         # the display says when it is ready (its imports done), so that its start-up
         # is over before the loop's first cycle rather than competing with it
         ready_r, ready_w = os.pipe()
-        argv = list(command) if command is not None else [sys.executable, "-m", "canplug.display",
+        argv = list(command) if command is not None else [sys.executable, "-m", "canplug.cli.display",
                                                           f"--{mode}", "--ready-fd", str(ready_w)]
         env = dict(os.environ)
         # the display imports canplug as this process did, installed or not
@@ -660,10 +660,10 @@ def _run_table(fd: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m canplug.display --table|--plain``: render the snapshots a
+    """``python -m canplug.cli.display --table|--plain``: render the snapshots a
     :class:`StatusFeed` writes to stdin until it closes. Exits with
     :data:`OUTPUT_GONE` if stdout went away."""
-    parser = argparse.ArgumentParser(prog="python -m canplug.display",
+    parser = argparse.ArgumentParser(prog="python -m canplug.cli.display",
                                      description="the status display of canplug run")
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--table", action="store_true", help="a live table (a terminal)")

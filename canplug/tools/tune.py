@@ -34,11 +34,8 @@ See ``docs/tuning.md``.
 from __future__ import annotations
 
 import math
-import os
-import shutil
 import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -49,19 +46,16 @@ from canplug.errors import ConfigError
 
 if TYPE_CHECKING:
     from canplug.app import App
-    from canplug.config_schema import SystemSpec
+    from canplug.config_model import SystemSpec
     from canplug.plugins import Registry
 
 __all__ = ["Criteria", "TuneSettings", "Step", "Recommendation", "TuneResult", "TuneObserver",
-           "Tuner", "tune", "judge", "PLOT_EXTRA_HINT", "require_matplotlib", "plot_result",
-           "config_updates", "update_config_text", "write_recommendation", "DEFAULT_MARGIN",
-           "WARMUP_CYCLES", "counters"]
+           "Tuner", "tune", "judge", "DEFAULT_MARGIN", "WARMUP_CYCLES", "counters"]
 
 DEFAULT_MARGIN = 1.25
 """The default safety margin: the recommended delay is the smallest stable
 delay times it, the recommended rate the highest stable rate divided by it."""
 
-PLOT_EXTRA_HINT = 'pip install "canplug[plot]"'
 
 _DELAY_FLOOR_US = 4.0
 """Below this a delay step goes straight to the smallest delay (0 by
@@ -489,7 +483,7 @@ class Tuner:
                                   f"of at most loop.rate_hz {_fmt(target.loop_rate_hz)} Hz, found "
                                   f"{_fmt(top)} Hz", file=str(self.config), key_path="loop.rate_hz")
             return target.down(start), target.down(top)
-        from canplug.config_schema import MAX_RATE_HZ
+        from canplug.config_model import MAX_RATE_HZ
 
         configured = spec.loop.rate_hz
         start = settings.start_rate_hz if settings.start_rate_hz is not None else min(100.0, configured)
@@ -830,8 +824,6 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
         step.failures.append("no cycle ran")
 
 
-
-
 def _frames_per_cycle(spec: SystemSpec) -> int:
     """The most devices on one bus: a cycle's frames there when all are due."""
     return max(sum(1 for d in spec.devices if spec.bus_of(d) == b.name) for b in spec.bus_specs)
@@ -863,276 +855,7 @@ def tune(config: str | Path, registry: Registry, settings: TuneSettings | None =
 
 # ---- writing the recommendation into the configuration --------------------------
 
-Key = tuple[str | int, ...]
-
-
-def config_updates(result: TuneResult, spec: SystemSpec) -> dict[Key, float]:
-    """The key paths and values that apply ``result``'s recommendation to the
-    configuration ``spec`` was loaded from (``ValueError`` if it has none)."""
-    rec = result.recommendation
-    if rec is None:
-        raise ValueError(f"no recommendation to apply ({result.reason})")
-    updates: dict[Key, float] = {("tx", "inter_frame_delay_us"): rec.delay_us}
-    if rec.devices:
-        names = {d.name: i for i, d in enumerate(spec.devices)}
-        for name in rec.devices:
-            updates[("devices", names[name], "command_rate_hz")] = rec.rate_hz
-    else:
-        updates[("loop", "rate_hz")] = rec.rate_hz
-    return updates
-
-
-def _scalar(value: float) -> str:
-    return str(int(value)) if float(value).is_integer() else repr(round(float(value), 6))
-
-
-def update_config_text(text: str, updates: Mapping[Key, float]) -> str:
-    """``text`` with the values at ``updates``' key paths replaced (or added),
-    everything else byte for byte as it was: comments, layout, quoting. A
-    value is spliced in where its scalar stands; a missing key is added to
-    its mapping (block or flow style), a missing section at the end of the
-    file. The result is checked: it must load as the original with exactly
-    these changes, else :class:`ValueError`."""
-    expected = yaml.safe_load(text)
-    try:
-        for path, value in updates.items():
-            text = _update_one(text, path, value)
-            _set(expected, path, value)
-        loaded = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"the edited text does not load as the original with the new values "
-                         f"({str(exc).splitlines()[0]})") from None
-    if loaded != expected:
-        raise ValueError("the edited text does not load as the original with the new values")
-    return text
-
-
-def _set(data: Any, path: Key, value: float) -> None:
-    for part in path[:-1]:
-        if isinstance(part, str) and not isinstance(data.get(part), dict) and not isinstance(
-                data.get(part), list):
-            data[part] = {}
-        data = data[part]
-    data[path[-1]] = value
-
-
-def _update_one(text: str, path: Key, value: float) -> str:
-    root = yaml.compose(text, Loader=yaml.SafeLoader)
-    if not isinstance(root, yaml.MappingNode):
-        raise ValueError("expected a mapping at the top of the file")
-    node: yaml.Node = root
-    for depth, part in enumerate(path):
-        rest = path[depth + 1:]
-        if isinstance(node, yaml.SequenceNode) and isinstance(part, int):
-            node = node.value[part]
-            continue
-        if not isinstance(node, yaml.MappingNode) or not isinstance(part, str):
-            raise ValueError(f"{_path_text(path[:depth])}: expected a mapping")
-        child = next((v for k, v in node.value
-                      if isinstance(k, yaml.ScalarNode) and k.value == part), None)
-        if child is None:
-            return _insert(text, node, node is root, part, _nested(rest, value))
-        if rest and isinstance(child, yaml.ScalarNode) and child.tag.endswith(":null"):
-            return _splice(text, child, " " + _nested(rest, value) if child.start_mark.index
-                           == child.end_mark.index else _nested(rest, value))
-        node = child
-    if not isinstance(node, yaml.ScalarNode) or node.start_mark.line != node.end_mark.line:
-        raise ValueError(f"{_path_text(path)}: expected a number on one line")
-    span = text[node.start_mark.index:node.end_mark.index]
-    if span.startswith(("&", "*", "!")):
-        # an anchor is shared with its aliases, a tag would have to be kept: by hand
-        raise ValueError(f"{_path_text(path)}: its value is written with a YAML anchor, alias "
-                         f"or tag ({span!r}): expected a plain number to replace; edit it by hand")
-    return _splice(text, node, _scalar(value))
-
-
-def _path_text(path: Key) -> str:
-    out = ""
-    for part in path:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
-    return out or "the top"
-
-
-def _nested(rest: Key, value: float) -> str:
-    """``value`` under the keys ``rest`` as flow mappings: ``{a: {b: 1}}``."""
-    out = _scalar(value)
-    for part in reversed(rest):
-        out = f"{{{part}: {out}}}"
-    return out
-
-
-def _splice(text: str, node: yaml.Node, new: str) -> str:
-    return text[:node.start_mark.index] + new + text[node.end_mark.index:]
-
-
-def _insert(text: str, mapping: yaml.MappingNode, is_root: bool, key: str, value: str) -> str:
-    if mapping.flow_style:
-        end = mapping.end_mark.index - 1
-        if text[end] != "}":
-            raise ValueError(f"cannot add {key!r}: the flow mapping does not end where expected")
-        entry = f"{key}: {value}"
-        return text[:end] + (f", {entry}" if mapping.value else entry) + text[end:]
-    if is_root:
-        return text + ("" if text.endswith("\n") or not text else "\n") + f"{key}: {value}\n"
-    first = mapping.value[0][0]
-    indent = " " * first.start_mark.column
-    at = first.start_mark.index
-    return text[:at] + f"{key}: {value}\n{indent}" + text[at:]
-
-
-def write_recommendation(path: str | Path, result: TuneResult, spec: SystemSpec) -> dict[Key, float]:
-    """Write ``result``'s recommendation into the configuration file at ``path``
-    (see :func:`update_config_text`): a new file beside it replaces it in one
-    step, with the original's permissions. Returns the updates made."""
-    from canplug.config import read_config_text
-
-    target = Path(path)
-    updates = config_updates(result, spec)
-    new = update_config_text(read_config_text(target), updates)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
-            out.write(new)
-        shutil.copymode(target, tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        with _ignored():
-            os.unlink(tmp)
-        raise
-    return updates
-
-
-@contextmanager
-def _ignored() -> Iterator[None]:
-    try:
-        yield
-    except OSError:
-        pass
-
 
 # ---- the plot ---------------------------------------------------------------------
 
-def require_matplotlib() -> None:
-    """Raise :class:`ImportError` naming the extra when matplotlib is missing."""
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise ImportError(f"--plot needs matplotlib, which is not installed: {PLOT_EXTRA_HINT}") from None
 
-
-def plot_result(result: TuneResult, out: str | Path) -> None:
-    """Draw the explored steps (delay against rate: green stable, red
-    unstable, the marker says the phase), the stable region (with a grid, its
-    cells; without, the hull of the stable steps), the two edges and the
-    recommendation, to ``out`` (PNG or any format matplotlib writes), with
-    matplotlib's Agg backend (no display)."""
-    require_matplotlib()
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch, Rectangle
-
-    green, red, blue = "#2ca02c", "#d62728", "#1f77b4"
-    fig = Figure(figsize=(8.0, 4.8), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    steps = [s for s in result.steps if not s.interrupted and not s.retried
-             and "budget" not in s.failed]
-    rec = result.recommendation
-    verdicts = {(s.rate_hz, s.delay_us): s.stable for s in result.steps
-                if not s.interrupted and not s.retried}
-    region = "stable region"
-    if result.grid:
-        delays = sorted({d for _, d in result.grid})
-        rates = sorted({r for r, _ in result.grid})
-        for rate, delay in result.grid:
-            x0, x1 = _cell(delays, delay, geometric=False)
-            y0, y1 = _cell(rates, rate, geometric=True)
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, linewidth=0, alpha=0.13,
-                                   facecolor=green if verdicts.get((rate, delay)) else red))
-        region = "stable region (grid cells)"
-    else:
-        hull = _hull([(s.delay_us, math.log10(s.rate_hz)) for s in steps if s.stable])
-        if len(hull) >= 3:
-            ax.fill([x for x, _ in hull], [10**y for _, y in hull], color=green, alpha=0.13,
-                    linewidth=0)
-        region = "stable region (hull of the stable steps)"
-    markers = {"verify": "s", "delay": "o", "rate": "^", "confirm": "D", "grid": "."}
-    for phase, marker in markers.items():
-        for stable in (True, False):
-            chosen = [s for s in steps if s.phase == phase and s.stable == stable]
-            if chosen:
-                ax.scatter([s.delay_us for s in chosen], [s.rate_hz for s in chosen],
-                           marker=marker, s=90 if phase == "grid" else 55, zorder=3,
-                           color=green if stable else red)
-    handles: list[Any] = [Patch(facecolor=green, alpha=0.3, label=region),
-                          Line2D([], [], color=green, marker="o", linestyle="", label="stable"),
-                          Line2D([], [], color=red, marker="o", linestyle="", label="unstable")]
-    handles += [Line2D([], [], color="gray", marker=m, linestyle="", label=phase)
-                for phase, m in markers.items() if any(s.phase == phase for s in steps)]
-    if rec is not None:
-        if rec.delay_edge_found:
-            ax.axvline(rec.delay_edge_us, color=green, linestyle="--", linewidth=1)
-            handles.append(Line2D([], [], color=green, linestyle="--",
-                                  label=f"delay edge {_fmt(rec.delay_edge_us)} µs"))
-        if "max_rate" not in rec.rate_limited_by:
-            ax.axhline(rec.rate_edge_hz, color=green, linestyle=":", linewidth=1)
-            handles.append(Line2D([], [], color=green, linestyle=":",
-                                  label=f"rate edge {_fmt(rec.rate_edge_hz)} Hz"))
-        ax.scatter([rec.delay_us], [rec.rate_hz], marker="*", s=280, color=blue, zorder=4,
-                   edgecolor="black")
-        handles.append(Line2D([], [], color=blue, marker="*", markersize=13, linestyle="",
-                              markeredgecolor="black",
-                              label=f"recommended {_fmt(rec.rate_hz)} Hz, {_fmt(rec.delay_us)} µs"))
-    ax.set_xlabel("tx.inter_frame_delay_us (µs)")
-    ax.set_ylabel(f"{'command' if rec is not None and rec.devices else 'loop'} rate (Hz)")
-    if steps:
-        ax.set_yscale("log")
-    ax.set_title(f"canplug tune {Path(result.config).name}"
-                 + (" (simulated time)" if result.fake_clock else ""))
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.tight_layout()
-    fig.savefig(str(out))
-
-
-def _cell(values: list[float], value: float, *, geometric: bool) -> tuple[float, float]:
-    """The span around ``value``, one of the sorted grid ``values``: halfway
-    (geometrically for rates) to its neighbours, as far out at the ends."""
-    i = values.index(value)
-
-    def mid(a: float, b: float) -> float:
-        return math.sqrt(a * b) if geometric and a > 0 else (a + b) / 2
-
-    if len(values) == 1:
-        return (value / 1.1, value * 1.1) if geometric else (value - 1, value + 1)
-    low = mid(values[i - 1], value) if i else None
-    high = mid(value, values[i + 1]) if i + 1 < len(values) else None
-    if low is None:
-        assert high is not None
-        low = value * value / high if geometric else 2 * value - high
-    if high is None:
-        high = value * value / low if geometric else 2 * value - low
-    return low, high
-
-
-def _hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """The convex hull of ``points``, counter-clockwise (Andrew's monotone chain)."""
-    pts = sorted(set(points))
-    if len(pts) < 3:
-        return pts
-
-    def cross(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower: list[tuple[float, float]] = []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    upper: list[tuple[float, float]] = []
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    return lower[:-1] + upper[:-1]

@@ -55,12 +55,13 @@ import can
 
 from canplug.clock import FakeClock
 from canplug.config import load_system
-from canplug.config_schema import BusSpec, LoopSpec, SystemSpec
-from canplug.decoding import Decoded, LogFrame, WireMap, read_log
-from canplug.device import Device, RxStream, owe_replies
+from canplug.config_model import BusSpec, LoopSpec, SystemSpec
+from canplug.tools.wire_map import Decoded, LogFrame, WireMap, read_log
+from canplug.device import Device
+from canplug.device_parts import RxStream, owe_replies
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError
-from canplug.health import Health
+from canplug.freshness import Health
 from canplug.loop import period_ns
 from canplug.system import CanSystem
 

@@ -1,0 +1,400 @@
+"""Building a device: a device type and a configuration entry compiled once
+into a run-time :class:`~canplug.device.Device`: its codecs (with the
+signal ranges of the type and the config), routes, streams and their
+freshness, commands, actions and fault monitors. The only module of the
+device layer that touches pydantic models and cantools objects; it runs when
+a system is built (and for ``canplug check``), never per frame."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from pydantic import ValidationError
+
+from canplug.addressing import is_shared, wire_id
+from canplug.bus import route_key
+from canplug.codec import MessageCodec, closest_names, compile_message
+from canplug.config_model import BusSpec, DeviceSpec
+from canplug.dbc import load_dbc
+from canplug.device import Device
+from canplug.device_parts import Action, Command, Query, Route, RxStream
+from canplug.device_type import DeviceType
+from canplug.device_type_spec import (ActionSpec, DeviceTypeSpec, PolicySpec,
+                                      SignalRange, StateInterfaceSpec)
+from canplug.errors import ConfigError, DbcError, DeviceTypeError
+from canplug.fault_monitor import FaultMonitor
+from canplug.freshness import Freshness
+
+__all__ = ["build_device", "check_device_type"]
+
+
+_NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
+
+
+class _Compiler:
+    """Compiles one device's messages once each, with their signal ranges."""
+
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
+        type_spec = device_type.spec
+        self.type_spec = type_spec
+        self.device_type = device_type
+        self.bus = bus
+        self.type_name = type_spec.name
+        self.db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)
+        self.source = str(type_spec.dbc)
+        self.node_id = spec.node_id
+        self.device_name = spec.name  # names its streams and faults in the log
+        self.ranges: dict[str, dict[str, SignalRange]] = {}
+        used = type_spec.messages_used()
+        # the device type's ranges are the plugin's business; the config's are the user's,
+        # and their errors carry the key path of the config
+        for origin, given in (("type", type_spec.signal_ranges), ("config", spec.signal_ranges)):
+            for key, rng in given.items():
+                path = f"signal_ranges.{key}"
+                error = ConfigError if origin == "config" else DeviceTypeError
+                message, _, signal = key.partition(".")
+                if not signal:
+                    raise error(f"signal range key: expected 'Message.signal', found {key!r}",
+                                key_path=path)
+                if message not in used:
+                    raise error(f"signal range for message {message!r}: expected a message the "
+                                f"device type uses ({sorted(used)}), found {message!r}",
+                                key_path=path)
+                signals = sorted(s.name for s in self._message(message).signals)
+                if signal not in signals:
+                    raise error(f"expected a signal of {message} (one of {signals}), "
+                                f"found {signal!r}", key_path=path)
+                self.ranges.setdefault(message, {})[signal] = rng
+        self.routes: dict[str, Route] = {}
+
+    def _message(self, name: str) -> Any:
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError:
+            raise DeviceTypeError(_unknown_message(name, (m.name for m in self.db.messages)),
+                                  file=self.source) from None
+
+    def route(self, name: str, where: str) -> Route:
+        """The route of DBC message ``name`` (``where`` says which key names it)."""
+        if name not in self.routes:
+            try:
+                codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
+            except DbcError as exc:
+                raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
+                                      key_path=where) from None
+            if codec.is_fd and not self.bus.fd:
+                raise ConfigError(
+                    f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
+                    f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
+                    f"{self.bus.name!r} with fd: false", key_path="type")
+            addressing = self.type_spec.addressing_of(name)
+            if addressing is None:
+                raise DeviceTypeError(f"message {name} has no addressing; expected 'addressing' "
+                                      f"(every message) or 'message_addressing.{name}'",
+                                      key_path=where)
+            try:
+                wire = wire_id(addressing, codec.frame_id, self.node_id, extended=codec.is_extended)
+            except ConfigError as exc:
+                raise exc.located(key_path="node_id") from None
+            node_signal = addressing.signal if is_shared(addressing) else None
+            if node_signal is not None and node_signal not in codec.signals:
+                key = (f"message_addressing.{name}" if name in self.type_spec.message_addressing
+                       else "addressing")
+                raise DeviceTypeError(f"addressing signal {node_signal!r} is not a signal of "
+                                      f"{codec.name} in {self.source}", key_path=f"{key}.signal")
+            self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
+                                      node_signal=node_signal, fd=codec.is_fd,
+                                      bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
+        return self.routes[name]
+
+    def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
+        """Check that ``signal`` is a signal of ``route``'s message (and that it
+        can be encoded, for what the host sends)."""
+        codec = route.codec
+        if signal not in codec.signals:
+            raise DeviceTypeError(_unknown_signal(signal, codec, self.source), key_path=where)
+        if encode and not codec.signals[signal].encodable:
+            raise DeviceTypeError(f"signal {codec.name}.{signal} has scale 0 in {self.source}, so "
+                                  f"no raw value gives a chosen physical one; expected a non-zero "
+                                  f"scale", key_path=where)
+
+    def claimed(self) -> dict[int, str]:
+        """Route key -> message, for every DBC message of the type at this node
+        under the type's addressing (messages it cannot address are left out)."""
+        out: dict[int, str] = {}
+        for message in self.db.messages:
+            addressing = self.type_spec.addressing_of(message.name)
+            if addressing is None:
+                continue
+            try:
+                wire = wire_id(addressing, message.frame_id, self.node_id,
+                               extended=bool(message.is_extended_frame))
+            except ConfigError:
+                continue  # an id this addressing cannot carry: never on the wire
+            out.setdefault(route_key(wire, bool(message.is_extended_frame)), message.name)
+        return out
+
+
+def _unknown_message(name: str, known: Iterable[str]) -> str:
+    return f"expected a message of the DBC, found {name!r}; {closest_names(name, known)}"
+
+
+def _unknown_signal(signal: str, codec: MessageCodec, source: str) -> str:
+    return (f"expected a signal of {codec.name} in {source}, found {signal!r}; "
+            f"{closest_names(signal, codec.signals)}")
+
+
+def _merged_policy(type_spec: DeviceTypeSpec, spec: DeviceSpec) -> PolicySpec:
+    # A key the config leaves out, or sets to null, keeps the type's value;
+    # but max_missed: null means something, "never stale by count", and is kept.
+    given = spec.policy.model_dump(exclude_unset=True)
+    merged = {**type_spec.policy.model_dump(),
+              **{k: v for k, v in given.items() if v is not None or k == "max_missed"}}
+    try:
+        return PolicySpec.model_validate(merged)  # the type's defaults and the overrides together
+    except ValidationError as exc:
+        message = exc.errors()[0]["msg"].removeprefix("Value error, ")
+        if spec.policy.stale_timeout_ms is None:
+            message += " (stale_timeout_ms is the device type's default)"
+        raise ConfigError(message, key_path="policy.lost_timeout_ms") from None
+
+
+def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[Query]]:
+    type_spec = comp.type_spec
+    stale_ns = round(policy.stale_timeout_ms * 1e6)
+    lost_ns = round(policy.lost_timeout_ms * 1e6)
+    streams: list[RxStream] = []
+    queries: list[Query] = []
+    for name, fb in type_spec.feedback.items():
+        where = f"feedback.{name}"
+        route = comp.route(fb.message, f"{where}.message")
+        for signal in fb.match:
+            comp.signal(route, signal, f"{where}.match.{signal}")
+        health = type_spec.stream_counts_for_health(name)
+        if fb.kind == "reply":
+            stale = round(fb.stale_timeout_ms * 1e6) if fb.stale_timeout_ms is not None else stale_ns
+            freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, stale),
+                                  max_missed=policy.max_missed, recover_after=policy.recover_after,
+                                  name=f"device {comp.device_name}, stream {name}")
+            streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
+        elif fb.kind == "broadcast":
+            period_ms = fb.period_ms if fb.period_ms is not None else route.codec.cycle_time_ms
+            if fb.stale_timeout_ms is not None:
+                stale = round(fb.stale_timeout_ms * 1e6)
+            elif period_ms is not None:
+                stale = round(fb.stale_after_cycles * period_ms * 1e6)
+            else:
+                stale = stale_ns
+            freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, 5 * stale),
+                                  max_missed=None, recover_after=policy.recover_after,
+                                  name=f"device {comp.device_name}, stream {name}")
+            streams.append(RxStream(name, "broadcast", route, freshness, health, match=dict(fb.match),
+                                    period_ns=None if period_ms is None else round(period_ms * 1e6)))
+        else:
+            request = comp.route(fb.request, f"{where}.request") if fb.request is not None else None
+            if request is None and route.fd:
+                raise DeviceTypeError(f"query {name!r}: expected a request message, found remote: "
+                                      f"true for {route.codec.name}, a CAN FD frame (CAN FD has no "
+                                      f"remote frames) in {comp.source}", key_path=f"{where}.remote")
+            if request is not None:
+                for signal in fb.payload:
+                    comp.signal(request, signal, f"{where}.payload.{signal}", encode=True)
+            if fb.rate_hz is None:
+                stale, lost = _NEVER_NS, _NEVER_NS
+            else:
+                period = 1e9 / fb.rate_hz
+                attempt = fb.timeout_ms * 1e6 * (fb.retries + 1)
+                stale = round(max(3 * period, period + attempt))
+                lost = max(lost_ns, 5 * stale)
+            stream = RxStream(name, "query", route, Freshness(
+                stale_timeout_ns=stale, lost_timeout_ns=lost, max_missed=policy.max_missed,
+                recover_after=1, name=f"device {comp.device_name}, stream {name}"), health,
+                match=dict(fb.match), query=name)
+            streams.append(stream)
+            queries.append(Query(name, fb, request, stream))
+    return streams, queries
+
+
+def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> list[Command]:
+    type_spec = comp.type_spec
+    by_name = {s.name: s for s in streams}
+    commands: dict[str, Command] = {}
+    for name, cmd in type_spec.commands.items():
+        route = comp.route(cmd.message, f"commands.{name}.message")
+        fixed = dict(cmd.signals)
+        for signal in fixed:
+            comp.signal(route, signal, f"commands.{name}.signals.{signal}", encode=True)
+        if route.node_signal is not None:
+            fixed[route.node_signal] = float(spec.node_id)
+        commands[name] = Command(name, route, {}, fixed,
+                                 by_name[cmd.reply] if cmd.reply is not None else None, cmd.rate_hz)
+    for local, iface in type_spec.command_interfaces.items():
+        where = f"command_interfaces.{local}"
+        if iface.command is not None:
+            owner = commands[iface.command]
+        else:
+            owners = [c for c in commands.values() if iface.signal in c.route.codec.signals]
+            if len(owners) > 1:
+                raise DeviceTypeError(f"signal {iface.signal!r} is in the message of several "
+                                      f"commands ({sorted(c.name for c in owners)}); say which with "
+                                      f"'command'", key_path=where)
+            if not owners:
+                first = next(iter(commands.values()))
+                raise DeviceTypeError(_unknown_signal(iface.signal, first.route.codec, comp.source),
+                                      key_path=f"{where}.signal")
+            owner = owners[0]
+        comp.signal(owner.route, iface.signal, f"{where}.signal", encode=True)
+        owner.interfaces[local] = iface.signal
+    for local, mode in spec.out_of_range.items():
+        if mode == "reject":
+            for command in commands.values():
+                rejected = command.interfaces.get(local)
+                if rejected is not None:
+                    codec_signal = command.route.codec.signals[rejected]
+                    command.reject[rejected] = (codec_signal.minimum, codec_signal.maximum)
+    identity = type(comp.device_type).convert_command is DeviceType.convert_command
+    for command in commands.values():
+        if identity and not command.reject:
+            locals_, signals = zip(*command.interfaces.items()) if command.interfaces else ((), ())
+            command.direct = command.route.codec.encoder(list(signals), command.fixed, keys=list(locals_))
+    return list(commands.values())
+
+
+def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
+             streams: list[RxStream]) -> dict[str, Action]:
+    by_name = {s.name: s for s in streams}
+    out: dict[str, Action] = {}
+    for name, action in device_type.spec.actions.items():
+        where = f"actions.{name}"
+        route = comp.route(action.message, f"{where}.message")
+        default = _action_payload(comp, route, action, node_id, where)
+        try:
+            payload = bytes(device_type.action_payload(name, node_id, default))
+        except Exception as exc:  # the plugin's code, run once here: its error is the type's
+            raise DeviceTypeError(f"action_payload({name!r}, {node_id}) raised "
+                                  f"{type(exc).__name__}: {exc}", key_path=where) from None
+        limit = 64 if route.fd else 8
+        if len(payload) > limit:
+            raise DeviceTypeError(f"expected at most {limit} bytes for {route.codec.name}, "
+                                  f"found {len(payload)}", key_path=where)
+        out[name] = Action(name, route, payload,
+                           by_name[action.reply] if action.reply is not None else None)
+    return out
+
+
+def _action_payload(comp: _Compiler, route: Route, action: ActionSpec, node_id: int,
+                    where: str) -> bytes:
+    raw = action.raw_bytes()
+    if raw is not None:
+        return raw
+    values = dict(action.signals)
+    for signal in values:
+        comp.signal(route, signal, f"{where}.signals.{signal}", encode=True)
+    if route.node_signal is not None:
+        values[route.node_signal] = float(node_id)
+    data, _ = route.codec.encode(values)
+    return data
+
+
+def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
+    monitors: list[FaultMonitor] = []
+    for name, fault in comp.type_spec.faults.items():
+        where = f"faults.{name}"
+        if fault.stream is not None:
+            carriers = [s for s in streams if s.name == fault.stream]
+        else:
+            carriers = [s for s in streams if fault.signal in s.route.codec.signals]
+            if len({s.route.codec.name for s in carriers}) > 1:
+                raise DeviceTypeError(f"signal {fault.signal!r} is in several messages "
+                                  f"({sorted({s.route.codec.name for s in carriers})}); say which "
+                                      f"with 'stream'", key_path=where)
+        if not carriers:
+            raise DeviceTypeError(f"expected signal {fault.signal!r} in a feedback stream's "
+                                  f"message ({sorted({s.route.codec.name for s in streams})}) of "
+                                  f"{comp.source}", key_path=f"{where}.signal")
+        comp.signal(carriers[0].route, fault.signal, f"{where}.signal")
+        codec_signal = carriers[0].route.codec.signals[fault.signal]
+        if codec_signal.is_float:
+            raise DeviceTypeError(f"signal {fault.signal!r} is an IEEE float; expected an "
+                                  f"integer fault code or bit mask", key_path=f"{where}.signal")
+        names = fault.names or codec_signal.choices
+        monitors.append(FaultMonitor(name, signal=fault.signal, kind=fault.kind, names=names,
+                                     confirm=fault.confirm,
+                                     streams=frozenset({fault.stream}) if fault.stream else None,
+                                     device=f"device {comp.device_name}"))
+    return monitors
+
+
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0") -> Device:
+    """Compile a device's codecs, routes, streams, commands, actions and fault
+    monitors from its device type and config.
+
+    ``bus`` is the bus the device is on: its :class:`~canplug.config_model.BusSpec`
+    (whether it is CAN FD, with a bitrate switch), or only its name for a
+    classic CAN bus. The device's CAN FD messages go out as FD frames, with
+    the bitrate switch when the bus has a faster data bitrate.
+
+    Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
+    faults) naming what is missing and which key of the device type names it,
+    or a CAN FD message on a classic bus (key path ``type``).
+    """
+    type_spec = device_type.spec
+    bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
+    comp = _Compiler(spec, device_type, bus_spec)
+    policy = _merged_policy(type_spec, spec)
+    streams, queries = _streams(comp, policy)
+    _assign_interfaces(type_spec.state_interfaces, streams, comp)
+    command_messages = _commands(comp, spec, streams)
+    actions = _actions(comp, device_type, spec.node_id, streams)
+    faults = _faults(comp, streams)
+    for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
+        unknown = set(given) - set(type_spec.command_interfaces)
+        if unknown:
+            name = sorted(unknown)[0]
+            raise ConfigError(f"expected command interfaces of {type_spec.name} "
+                              f"({sorted(type_spec.command_interfaces)}), found {name!r}",
+                              key_path=f"{key}.{name}")
+    return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
+                  queries=queries, command_messages=command_messages, actions=actions,
+                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name)
+
+
+def check_device_type(device_type: DeviceType) -> None:
+    """Check a device type against its DBC, alone, as a device at node 0 on a
+    CAN FD bus would be built: every message and signal it names, every role
+    its signals play. Raises :class:`~canplug.errors.DeviceTypeError` with the
+    device type's own key path (``feedback.reply.message``); what depends on
+    a configuration (node ids, the bus) is judged when a system is built."""
+    spec = DeviceSpec(name="check", type=device_type.name, node_id=0)
+    try:
+        build_device(spec, device_type, bus=BusSpec(name="check", fd=True))
+    except DeviceTypeError:
+        raise
+    except ConfigError:
+        pass  # a matter of the configuration (node id 0, say), not of the type
+
+
+def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: list[RxStream],
+                       comp: _Compiler) -> None:
+    """Attach every state interface to the stream(s) whose frames feed it."""
+    for name, iface in interfaces.items():
+        where = f"state_interfaces.{name}"
+        if iface.stream is not None:
+            chosen = [s for s in streams if s.name == iface.stream]
+        else:
+            chosen = [s for s in streams if iface.signal in s.route.codec.signals]
+            messages = {s.route.codec.name for s in chosen}
+            if len(messages) > 1:
+                raise DeviceTypeError(f"signal {iface.signal!r} is in several messages "
+                                      f"({sorted(messages)}); say which stream with 'stream'",
+                                      key_path=where)
+            if not chosen:
+                # the message of the first stream is the one users expect to be named
+                raise DeviceTypeError(_unknown_signal(iface.signal, streams[0].route.codec,
+                                                      comp.source), key_path=f"{where}.signal")
+        for stream in chosen:
+            comp.signal(stream.route, iface.signal, f"{where}.signal")
+            stream.signals[name] = iface.signal
+            if iface.optional:
+                stream.optional = stream.optional | {name}

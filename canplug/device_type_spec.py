@@ -1,0 +1,551 @@
+"""The device-type schema: what a plugin says about a kind of device.
+
+A device type names its DBC and declares, **per message**, the role it plays:
+
+- **feedback streams** (``feedback``), each of a kind: ``reply`` (the device
+  answers a command), ``broadcast`` (the device sends on its own timer, its
+  period from the DBC's ``GenMsgCycleTime`` or declared), or ``query`` (the
+  host asks, by a request message or a remote frame, outside the control
+  path). Each stream has its own freshness.
+- **commands** (``commands``): the messages the control loop sends, each
+  with its command interfaces, its rate, and the reply stream it expects, or
+  none (fire-and-forget setpoints owe nothing).
+- **actions** (``actions``): named frames built from any DBC message of the
+  type, with fixed signal values or a raw payload: enable, disable, zero,
+  clear errors. The lifecycle and the safety policies refer to actions
+  (``on_activate``, ``on_deactivate``, ``on_watchdog``, ``on_fault``,
+  ``on_recover``), and they are callable (:meth:`CanSystem.act
+  <canplug.system.CanSystem.act>`, ``canplug act``).
+
+Addressing (how a node id turns a DBC id into a wire id) belongs to the
+message, whatever role it plays: ``addressing`` for all of the type's
+messages, ``message_addressing`` for the exceptions. Faults (``faults``) are
+signals whose values name device-reported faults, as codes or bit masks,
+their names from the DBC's value tables.
+
+The Python class :class:`~canplug.device_type.DeviceType` carries such a
+spec and the small conversion methods a plugin may override for what a DBC
+cannot say.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "StreamKind",
+    "Scope",
+    "LifecycleEvent",
+    "FaultKind",
+    "AddressingSpec",
+    "FeedbackSpec",
+    "CommandSpec",
+    "ActionSpec",
+    "StateInterfaceSpec",
+    "CommandInterfaceSpec",
+    "FaultSpec",
+    "SignalRange",
+    "OnStale",
+    "FeedbackOutOfRange",
+    "PolicySpec",
+    "DeviceTypeSpec",
+    "OLD_SCHEMA_KEYS",
+    "LocatedValueError",
+]
+
+StreamKind = Literal["reply", "broadcast", "query"]
+"""How a feedback stream comes: a ``reply`` to a command, a ``broadcast`` on
+the device's own timer, or the answer to a host's ``query``."""
+
+Scope = Literal["joint", "device"]
+"""Whether an interface is named ``<joint>/x`` or ``<device>/x``."""
+
+LifecycleEvent = Literal["activate", "deactivate", "watchdog", "fault", "recover"]
+"""When a device type's actions are sent (see :class:`DeviceTypeSpec`)."""
+
+FaultKind = Literal["code", "bitmask"]
+"""A fault signal holds one ``code`` (0: none), or a ``bitmask`` of flags."""
+
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_HEX = re.compile(r"^([0-9A-Fa-f]{2}){0,64}$")
+
+# Physical bounds: a timeout in hours, not 1e303 ms.
+_HOUR_MS = 3_600_000.0
+_RATE_MAX_HZ = 100_000.0
+_RATE_MIN_HZ = 1e-3  # once in about 17 minutes
+_SIGNAL_VALUE = 1e15  # fixed signal values: beyond any physical quantity a DBC scales to
+
+Ms = Annotated[float, Field(gt=0, le=_HOUR_MS)]
+"""A duration in milliseconds, at most an hour."""
+Hz = Annotated[float, Field(ge=_RATE_MIN_HZ, le=_RATE_MAX_HZ)]
+"""A rate in hertz."""
+SignalValue = Annotated[float, Field(ge=-_SIGNAL_VALUE, le=_SIGNAL_VALUE)]
+"""A fixed physical signal value."""
+
+
+class LocatedValueError(ValueError):
+    """A model-level validation error that knows its key path (relative to
+    the model that raised it), so the configuration loader can point at it."""
+
+    def __init__(self, message: str, loc: tuple[str | int, ...]) -> None:
+        super().__init__(message)
+        self.loc = loc
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _identifier(value: str, what: str = "name") -> str:
+    if not _NAME.match(value):
+        raise ValueError(f"{what}: expected an identifier ([A-Za-z_][A-Za-z0-9_]*), got {value!r}")
+    return value
+
+
+class AddressingSpec(_Strict):
+    """How a node id maps a DBC message id to the id on the wire.
+
+    - ``fixed``: wire id = ``wire_id`` if given, else the DBC id; every device
+      of the type shares it, so it only suits single-instance messages.
+    - ``offset``: wire id = (``base`` if given, else the DBC id) + node id.
+    - ``shift``: wire id = (node id << ``shift``) | DBC id (ODrive style; with
+      shift 5, node 3 and DBC id 0x0C give 0x6C).
+    - ``payload``: wire id = ``wire_id`` if given, else the DBC id, shared by all
+      devices; the node id is the value of the DBC signal named ``signal``.
+    """
+
+    scheme: Literal["fixed", "offset", "shift", "payload"]
+    shift: int | None = Field(default=None, ge=1, le=28)
+    base: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
+    wire_id: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
+    signal: str | None = None
+
+    @model_validator(mode="after")
+    def _check_params(self) -> AddressingSpec:
+        if self.scheme == "payload" and not self.signal:
+            raise ValueError("scheme 'payload' needs 'signal': the DBC signal holding the node id")
+        if self.scheme != "payload" and self.signal is not None:
+            raise ValueError(f"'signal' is only for scheme 'payload', not {self.scheme!r}")
+        if self.scheme == "offset" and self.wire_id is not None:
+            raise ValueError("scheme 'offset' takes 'base', not 'wire_id'")
+        if self.scheme != "offset" and self.base is not None:
+            raise ValueError(f"'base' is only for scheme 'offset', not {self.scheme!r}")
+        if (self.scheme == "shift") != (self.shift is not None):
+            raise ValueError("scheme 'shift' needs 'shift' (bits), and only it takes one")
+        if self.scheme == "shift" and self.wire_id is not None:
+            raise ValueError("scheme 'shift' takes 'shift', not 'wire_id'")
+        return self
+
+
+_BROADCAST_KEYS = ("period_ms", "stale_after_cycles")
+_QUERY_KEYS = ("request", "remote", "payload", "rate_hz", "timeout_ms", "retries")
+
+
+class FeedbackSpec(_Strict):
+    """A stream of frames the device sends: one DBC message (or the frames of
+    it whose signals equal ``match``), of a ``kind``:
+
+    - ``reply``: the answer to a command (or action) naming this stream in its
+      ``reply``; its freshness comes from the type's ``policy`` (stale and lost
+      timeouts, ``max_missed`` replies in a row).
+    - ``broadcast``: sent on the device's own timer, every ``period_ms``
+      (default: the DBC's ``GenMsgCycleTime``); stale after
+      ``stale_after_cycles`` periods, or ``stale_timeout_ms``.
+    - ``query``: the host asks, outside the control path, by a data frame of
+      ``request`` (its signals set from ``payload``) or with ``remote: true`` a
+      remote (RTR) frame on this message's wire id; the answer is the first
+      frame whose signals equal ``match`` within ``timeout_ms``, else the query
+      is retried ``retries`` times, then counted as failed (a missed reply of
+      this stream). ``rate_hz`` repeats it; ``None`` asks once, at activation.
+
+    ``health`` says whether the stream's freshness counts in the device's
+    health (and so in its ``on_stale`` policy). By default replies and
+    broadcasts count; queries count only on a device that has no other kind
+    (a diagnostic read that goes stale does not disable a motor).
+    """
+
+    message: str
+    kind: StreamKind
+    match: dict[str, SignalValue] = Field(default_factory=dict)
+    health: bool | None = None
+    stale_timeout_ms: Ms | None = None
+    # broadcast
+    period_ms: Ms | None = None
+    stale_after_cycles: float = Field(default=3.0, gt=1, le=1000)
+    # query
+    request: str | None = None
+    remote: bool = False
+    payload: dict[str, SignalValue] = Field(default_factory=dict)
+    rate_hz: Hz | None = None
+    timeout_ms: Ms = 50.0
+    retries: int = Field(default=2, ge=0, le=100)
+
+    @model_validator(mode="after")
+    def _kind_keys(self) -> FeedbackSpec:
+        given = self.model_fields_set
+        foreign = {
+            "reply": (*_BROADCAST_KEYS, *_QUERY_KEYS),
+            "broadcast": _QUERY_KEYS,
+            "query": (*_BROADCAST_KEYS, "stale_timeout_ms"),
+        }[self.kind]
+        wrong = sorted(k for k in foreign if k in given)
+        if wrong:
+            raise LocatedValueError(f"{', '.join(map(repr, wrong))}: not a key of a {self.kind!r} "
+                                    f"stream", (wrong[0],))
+        if self.kind == "query":
+            if self.remote == (self.request is not None):
+                raise LocatedValueError("a query stream is either remote: true (an RTR frame on the "
+                                        "message's id) or has a 'request' message, not both or "
+                                        "neither", ("remote" if "remote" in given else "request",))
+            if self.remote and self.payload:
+                raise LocatedValueError("a remote query carries no payload", ("payload",))
+        return self
+
+    @property
+    def counts_for_health_default(self) -> bool:
+        """Whether the kind counts in the device's health when ``health`` is unset
+        (queries: decided by the device type, see the class docstring)."""
+        return self.kind != "query"
+
+
+class CommandSpec(_Strict):
+    """A message the control loop sends: its command interfaces (those whose
+    ``command`` is this one, or that name one of its signals), fixed values
+    for other ``signals``, the ``reply`` stream it expects (a ``reply``
+    feedback stream) or ``None`` (fire and forget: nothing is owed), and
+    ``rate_hz``, the most it is sent (a divider of the loop rate; ``None``:
+    every cycle the device commands)."""
+
+    message: str
+    reply: str | None = None
+    rate_hz: Hz | None = None
+    signals: dict[str, SignalValue] = Field(default_factory=dict)
+
+
+class ActionSpec(_Strict):
+    """A named frame: DBC message ``message`` with ``signals`` set (the others
+    0 raw; on a payload-addressed message the node signal is the node id), or
+    a ``raw`` payload (hex, up to 8 bytes, or 64 on a CAN FD message) on that
+    message's wire id. ``reply`` names the stream the device answers it on, if
+    it does (so a missed answer counts)."""
+
+    message: str
+    signals: dict[str, SignalValue] = Field(default_factory=dict)
+    raw: str | None = None
+    reply: str | None = None
+
+    @field_validator("raw")
+    @classmethod
+    def _hex(cls, value: str | None) -> str | None:
+        if value is not None and not _HEX.match(value.replace(" ", "")):
+            raise ValueError(f"expected hex bytes (up to 64), got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> ActionSpec:
+        if self.raw is not None and self.signals:
+            raise ValueError("an action is a raw payload or signal values, not both")
+        return self
+
+    def raw_bytes(self) -> bytes | None:
+        """The raw payload's bytes, or ``None`` for an action of signal values."""
+        return None if self.raw is None else bytes.fromhex(self.raw.replace(" ", ""))
+
+
+class StateInterfaceSpec(_Strict):
+    """A state interface backed by one DBC signal of a feedback stream.
+
+    ``stream`` names the stream (default: the only stream whose message has
+    ``signal``). ``optional``: the signal may be missing from short frames
+    (some firmware omits trailing bytes); the previous value is kept then.
+    """
+
+    signal: str
+    scope: Scope = "joint"
+    optional: bool = False
+    stream: str | None = None
+
+
+class CommandInterfaceSpec(_Strict):
+    """A command interface backed by one DBC signal of a command message.
+
+    ``command`` names the command (default: the only command whose message
+    has ``signal``). ``default`` is the value used while the controller never
+    set the interface; ``None`` makes it required: until it is set, the
+    command is not sent.
+    """
+
+    signal: str
+    scope: Scope = "joint"
+    default: SignalValue | None = None
+    command: str | None = None
+
+
+class FaultSpec(_Strict):
+    """A signal whose value names device-reported faults.
+
+    ``kind: code``: the value is one fault code, 0 for none; ``bitmask``:
+    each set bit is a fault flag, several at once. ``names`` maps a code (or a
+    bit's value, 1 << n) to its name; by default the DBC signal's value table
+    (``VAL_``). ``stream`` names the feedback stream carrying it (default:
+    the only one whose message has the signal). A value becomes the device's
+    fault only after ``confirm`` consecutive frames carry it (and clears the
+    same way), so one corrupt frame raises no fault event.
+    """
+
+    signal: str
+    kind: FaultKind = "code"
+    names: dict[int, str] = Field(default_factory=dict)
+    stream: str | None = None
+    confirm: int = Field(default=2, ge=1, le=1000)
+
+
+class SignalRange(_Strict):
+    """A linear map of an integer signal over its whole raw range: the lowest
+    raw value (0 unsigned, ``-2**(n-1)`` signed) is ``minimum``, the highest
+    (``2**n - 1``, ``2**(n-1) - 1``) is ``maximum`` (the MIT-protocol
+    convention): scale ``(maximum - minimum) / (2**n - 1)``. A range that
+    restates the DBC's own mapping (the same limits, the DBC's scale and
+    offset this one's up to the digits the DBC wrote) keeps the DBC's numbers
+    exactly, so frames are those cantools makes of the DBC."""
+
+    minimum: float = Field(ge=-1e12, le=1e12)
+    maximum: float = Field(ge=-1e12, le=1e12)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SignalRange:
+        if not self.maximum > self.minimum:
+            raise ValueError(
+                f"expected maximum > minimum, got minimum={self.minimum}, maximum={self.maximum}"
+            )
+        return self
+
+
+OnStale = Literal["hold", "zero", "disable", "error"]
+"""What a device does while its feedback is not ``ok``: ``hold`` keeps sending
+the controller's command; ``zero`` sends the device type's zero command
+instead; ``disable`` sends its ``on_deactivate`` actions instead (a safe
+keep-alive the device may answer), and its ``on_recover`` actions once it
+recovers; ``error`` holds and makes ``read()`` return ``ERROR``."""
+
+FeedbackOutOfRange = Literal["accept", "reject"]
+"""A decoded feedback value outside its signal's DBC range: counted
+(``out_of_range_rx``) and ``accept``-ed, or ``reject``-ed as malformed (the
+frame refreshes nothing)."""
+
+
+class PolicySpec(_Strict):
+    """Freshness and safety defaults of a device type; a device may override.
+
+    ``max_missed``: consecutive expected replies that may be missing before the
+    device is stale (``None``: never by count). ``recover_after``: consecutive
+    good frames that bring a stale or lost device back to ok.
+    """
+
+    stale_timeout_ms: Ms = 20.0
+    lost_timeout_ms: Ms = 500.0
+    max_missed: int | None = Field(default=3, ge=1, le=1_000_000)
+    recover_after: int = Field(default=3, ge=1, le=1_000_000)
+    on_stale: OnStale = "hold"
+    feedback_out_of_range: FeedbackOutOfRange = "accept"
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PolicySpec:
+        if self.lost_timeout_ms < self.stale_timeout_ms:
+            raise ValueError(
+                "expected lost_timeout_ms >= stale_timeout_ms, got "
+                f"lost_timeout_ms={self.lost_timeout_ms}, stale_timeout_ms={self.stale_timeout_ms}"
+            )
+        return self
+
+
+OLD_SCHEMA_KEYS: dict[str, str] = {
+    "pattern": "roles are per message now: 'feedback' streams (kind reply, broadcast or query) "
+               "and 'commands'",
+    "messages": "'commands' (command: ...) and 'feedback' (kind: reply)",
+    "broadcasts": "'feedback' streams of kind broadcast",
+    "queries": "'feedback' streams of kind query",
+    "special_frames": "'actions' with a raw payload",
+    "safe_frames": "'on_watchdog' (action names)",
+    "fault_interface": "'faults' (name: {signal: ...})",
+    "fault_codes": "'faults' (name: {signal: ..., names: ...})",
+}
+"""Keys of the schema before per-message roles, and where each went."""
+
+
+class DeviceTypeSpec(_Strict):
+    """The declarative part of a device type (see the module docstring).
+
+    ``addressing`` applies to every DBC message the type uses, unless
+    ``message_addressing`` gives one its own. ``signal_ranges`` keys are
+    ``"Message.signal"``; they replace the DBC's scale and offset for that
+    integer signal (e.g. per-model velocity ranges). ``dbc_encoding`` is the
+    DBC file's text encoding (default: UTF-8, else cp1252, as CANdb++ writes).
+
+    Lifecycle and safety, each a list of action names: ``on_activate`` (sent
+    by ``activate()``), ``on_deactivate`` (``deactivate()``, and each cycle
+    while policy ``disable`` holds the device), ``on_watchdog`` (after the
+    zero command, when the command watchdog fires), ``on_fault`` (once, when
+    a fault is confirmed), ``on_recover`` (re-enabling: after the watchdog,
+    and when a device held by policy ``disable`` recovers; default: the
+    ``on_activate`` actions).
+
+    ``zero_command`` (command interface values) is what policy ``zero`` and
+    the command watchdog send. ``sim_model`` names the simulator model
+    (canplug's ``actuator``, ``imu``, ``power_board``, or one a plugin adds
+    through the ``canplug_sim_models`` hook), or ``None``.
+    """
+
+    name: str
+    description: str = ""
+    dbc: Path
+    dbc_encoding: str | None = None
+    addressing: AddressingSpec | None = None
+    message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
+    feedback: dict[str, FeedbackSpec] = Field(default_factory=dict)
+    commands: dict[str, CommandSpec] = Field(default_factory=dict)
+    actions: dict[str, ActionSpec] = Field(default_factory=dict)
+    max_queries_in_flight: int = Field(default=1, ge=1, le=64)
+    state_interfaces: dict[str, StateInterfaceSpec] = Field(default_factory=dict)
+    command_interfaces: dict[str, CommandInterfaceSpec] = Field(default_factory=dict)
+    signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    on_activate: tuple[str, ...] = ()
+    on_deactivate: tuple[str, ...] = ()
+    on_watchdog: tuple[str, ...] = ()
+    on_fault: tuple[str, ...] = ()
+    on_recover: tuple[str, ...] | None = None
+    policy: PolicySpec = PolicySpec()
+    zero_command: dict[str, SignalValue] = Field(default_factory=dict)
+    faults: dict[str, FaultSpec] = Field(default_factory=dict)
+    sim_model: str | None = None
+    every_frame: bool = False
+    """Whether the device must see every frame it sends, even the older ones a
+    drain finds behind a newer frame of the same id (events, counters kept by
+    the plugin); by default only the newest is decoded (``rx.coalesce``)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_schema(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            old = [key for key in OLD_SCHEMA_KEYS if key in data]
+            if old:
+                moved = "; ".join(f"{key!r} -> {OLD_SCHEMA_KEYS[key]}" for key in old)
+                raise LocatedValueError(f"device type {data.get('name', '?')!r} uses the schema "
+                                        f"before per-message roles: {moved} (see "
+                                        f"docs/writing-a-plugin.md, 'Migrating a device type')",
+                                        (old[0],))
+        return data
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return _identifier(value)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DeviceTypeSpec:
+        for group, names in (("feedback", self.feedback), ("commands", self.commands),
+                             ("actions", self.actions), ("state_interfaces", self.state_interfaces),
+                             ("command_interfaces", self.command_interfaces),
+                             ("faults", self.faults)):
+            for name in names:
+                if not _NAME.match(name):
+                    raise LocatedValueError(f"{group} name: expected an identifier "
+                                            f"([A-Za-z_][A-Za-z0-9_]*), got {name!r}", (group, name))
+        for event in ("on_activate", "on_deactivate", "on_watchdog", "on_fault", "on_recover"):
+            for index, action in enumerate(getattr(self, event) or ()):
+                if action not in self.actions:
+                    raise LocatedValueError(f"expected an action of the type ({sorted(self.actions)}), "
+                                            f"got {action!r}", (event, index))
+        for group, items in (("commands", self.commands), ("actions", self.actions)):
+            for name, item in items.items():
+                if item.reply is None:
+                    continue
+                stream = self.feedback.get(item.reply)
+                if stream is None or stream.kind != "reply":
+                    replies = sorted(n for n, s in self.feedback.items() if s.kind == "reply")
+                    found = (f"{item.reply!r}, a {stream.kind} stream" if stream is not None
+                             else f"{item.reply!r}, no stream of the type")
+                    raise LocatedValueError(f"expected a feedback stream of kind reply "
+                                            f"({replies or 'none declared'}), found {found}",
+                                            (group, name, "reply"))
+        for name, iface in self.state_interfaces.items():
+            if iface.stream is not None and iface.stream not in self.feedback:
+                raise LocatedValueError(f"expected a feedback stream ({sorted(self.feedback)}), "
+                                        f"got {iface.stream!r}", ("state_interfaces", name, "stream"))
+        for name, ciface in self.command_interfaces.items():
+            if ciface.command is not None and ciface.command not in self.commands:
+                raise LocatedValueError(f"expected a command ({sorted(self.commands)}), got "
+                                        f"{ciface.command!r}", ("command_interfaces", name, "command"))
+        if self.command_interfaces and not self.commands:
+            raise LocatedValueError("command_interfaces need a command message: add 'commands'",
+                                    ("command_interfaces",))
+        if self.state_interfaces and not self.feedback:
+            raise LocatedValueError("state_interfaces need a feedback stream: add 'feedback'",
+                                    ("state_interfaces",))
+        for name, fault in self.faults.items():
+            if fault.stream is not None and fault.stream not in self.feedback:
+                raise LocatedValueError(f"expected a feedback stream ({sorted(self.feedback)}), "
+                                        f"got {fault.stream!r}", ("faults", name, "stream"))
+        unknown = sorted(set(self.zero_command) - set(self.command_interfaces))
+        if unknown:
+            raise LocatedValueError(f"expected command interfaces ({sorted(self.command_interfaces)}), "
+                                    f"got {unknown}", ("zero_command", unknown[0]))
+        return self
+
+    @property
+    def recover_actions(self) -> tuple[str, ...]:
+        """The actions that re-enable the device: ``on_recover``, else ``on_activate``."""
+        return self.on_activate if self.on_recover is None else self.on_recover
+
+    def actions_for(self, event: LifecycleEvent) -> tuple[str, ...]:
+        """The action names sent for ``event``."""
+        if event == "recover":
+            return self.recover_actions
+        names: tuple[str, ...] = getattr(self, f"on_{event}")
+        return names
+
+    def addressing_of(self, message: str) -> AddressingSpec | None:
+        """The addressing of DBC message ``message``: its own, else the type's."""
+        return self.message_addressing.get(message, self.addressing)
+
+    def messages_used(self) -> set[str]:
+        """Every DBC message the type names, in any role."""
+        names = {s.message for s in self.feedback.values()}
+        names.update(s.request for s in self.feedback.values() if s.request is not None)
+        names.update(c.message for c in self.commands.values())
+        names.update(a.message for a in self.actions.values())
+        return names
+
+    def stream_counts_for_health(self, name: str) -> bool:
+        """Whether stream ``name``'s freshness counts in the device's health."""
+        stream = self.feedback[name]
+        if stream.health is not None:
+            return stream.health
+        if stream.kind != "query":
+            return True
+        return all(s.kind == "query" for s in self.feedback.values())
+
+    @property
+    def summary(self) -> str:
+        """Its roles in a few words, e.g. ``reply + 2 broadcast + 3 query; 1
+        command with reply, 2 fire-and-forget; 4 actions``."""
+        kinds: dict[str, int] = {}
+        for stream in self.feedback.values():
+            kinds[stream.kind] = kinds.get(stream.kind, 0) + 1
+        rx = " + ".join(f"{n} {k}" if n > 1 else k for k, n in kinds.items()) or "no feedback"
+        with_reply = sum(c.reply is not None for c in self.commands.values())
+        parts = []
+        if with_reply:
+            parts.append(f"{with_reply} command{'s' if with_reply > 1 else ''} with reply")
+        if len(self.commands) - with_reply:
+            parts.append(f"{len(self.commands) - with_reply} fire-and-forget")
+        tx = ", ".join(parts) or "no commands"
+        return f"{rx}; {tx}; {len(self.actions)} action{'s' if len(self.actions) != 1 else ''}"
+
+
