@@ -69,8 +69,11 @@ no host jitter (the host is exact, as under canplug's FakeClock); the
 searches scan the delay down / the rate up in small geometric steps and
 bisect the first failure, so an unstable band narrower than a step between
 two stable points is not seen; a backlog that grows slower than ``cycles``
-cycles reveal is not seen either (a load check on the wire and on each
-parser catches the sustained cases).
+cycles reveal is not seen either (checks of the wire's and each parser's
+work per cycle, and of ``N * d`` against the period, catch the sustained
+cases). The steady state is judged: with ``startup`` the enable frames go
+first, as canplug's ``activate()`` sends them, and ``judge_from`` says from
+which cycle on the run is judged.
 """
 
 from __future__ import annotations

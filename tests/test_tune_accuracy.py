@@ -1,15 +1,21 @@
-"""The tune-accuracy benchmark's event model (issue 23;
-benchmarks/event_model.py, independent of canplug.sim) against cases worked
-out by hand and against its own closed forms."""
+"""The tune-accuracy benchmark (issue 23): its event model
+(benchmarks/event_model.py, independent of canplug.sim) against cases worked
+out by hand and against its own closed forms, and the script itself on a
+tiny run. No timing is asserted; the script's figures are what it prints."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+
+import canplug
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
@@ -163,3 +169,35 @@ def test_the_start_up_is_judged_only_when_asked() -> None:
     started = em.simulate(setup, 500, 0, cycles=6, startup=True)
     assert steady.late == 0 and started.late > 0
     assert em.simulate(setup, 500, 0, cycles=6, startup=True, judge_from=3).late == 0
+
+
+def test_the_script_runs_on_limits_of_its_own(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "tune_accuracy.py"), "--name", "one", "--devices", "1",
+         "--parse-us", "150", "--latency-us", "200", "--fifo", "2", "--clock", "sim",
+         "--window", "0.2", "--no-points", "--keep", str(tmp_path / "kept")],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, (result.stdout[-3000:], result.stderr[-3000:])
+    lines = result.stdout.splitlines()
+    # the first line says which canplug was measured: the one these tests import
+    assert str(Path(canplug.__file__).resolve().parent.parent) in lines[0], lines[0]
+    summary = json.loads(lines[-1])
+    assert summary["benchmark"] == "tune_accuracy"
+    run = summary["presets"]["one"]["runs"][0]
+    assert run["clock"] == "sim" and run["true"]["rate_physical_hz"] == pytest.approx(1e6 / 620, abs=0.05)
+    assert {row["what"].split(" @")[0] for row in run["rows"]} == {"delay edge", "rate edge",
+                                                                   "frame timeout"}
+    kept = tmp_path / "kept"
+    assert (kept / "one.yaml").is_file() and (kept / "one-0-sim.json").is_file()
+
+
+def test_the_cpu_hogs_are_stopped(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # the script imports its neighbours by name
+    hogs = _load("tune_accuracy")
+    with hogs.cpu_hogs(2) as pids:
+        assert len(pids) == 2
+        for pid in pids:
+            os.kill(pid, 0)  # running
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
