@@ -138,6 +138,10 @@ class MonotonicClock:
     ``spin_threshold_ns`` fixes the threshold instead.
     """
 
+    real_time = True
+    """Its time passes as the wall clock's does: a frame stamped on the wall
+    clock can be placed on it (see :func:`is_real_time`)."""
+
     def __init__(self, spin_threshold_ns: int | None = None, *, spin_quantile: float = 0.9,
                  spin_ceiling_ns: int = 200_000) -> None:
         self.spin = SpinThreshold(fixed_ns=spin_threshold_ns, quantile=spin_quantile,
@@ -170,6 +174,8 @@ class FakeClock:
     check pacing without sleeping.
     """
 
+    real_time = False
+
     def __init__(self, start_ns: int = 1_000_000_000) -> None:
         self._now = start_ns
         self.waits: list[int] = []
@@ -195,3 +201,11 @@ class FakeClock:
         if now_ns < self._now:
             raise ValueError(f"FakeClock.set_ns: time may not go back ({now_ns} < {self._now})")
         self._now = now_ns
+
+
+def is_real_time(clock: object) -> bool:
+    """Whether ``clock``'s time passes as the wall clock's (its ``real_time``
+    attribute; ``False`` for a clock that does not say): only then is a
+    frame stamped on the wall clock (SocketCAN's, udp_multicast's kernel
+    stamps) placed on it by the wall clock's offset."""
+    return bool(getattr(clock, "real_time", False))

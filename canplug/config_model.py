@@ -437,6 +437,7 @@ class PolicyOverride(_Strict):
     stale_timeout_ms: _Timeout | None = None
     lost_timeout_ms: _Timeout | None = None
     max_missed: _Count | None = None
+    max_late: _Count | None = None
     recover_after: _Count | None = None
     on_stale: OnStale | None = None
 

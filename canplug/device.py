@@ -21,14 +21,15 @@ reason in ``last_error``.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import can
 
 from canplug.bus import CLOCK_STEP_S
-from canplug.device_parts import (Action, Command, FrameHandler, Query, Route, RxStream,
-                                  owe_replies)
+from canplug.device_parts import (MAX_PENDING, Action, Command, FrameHandler, Query, Route,
+                                  RxStream, owe_replies)
 from canplug.device_type import DeviceType
 from canplug.errors import EncodeError, FrameError, PluginError
 from canplug.freshness import FreshnessCounters, Health
@@ -44,10 +45,33 @@ if TYPE_CHECKING:
 __all__ = ["Health", "Route", "RxStream", "Query", "Command", "Action", "Device", "CLOCK_STEP_S"]
 
 _NAN = math.nan
+_STEP_NS = round(CLOCK_STEP_S * 1e9)
+_WALL_SLACK_NS = 1_000_000  # a wall stamp up to 1 ms ahead of the host's reading of it
 _WORST = {Health.OK: 0, Health.STALE: 1, Health.LOST: 2}
 
 QueryListener = Callable[["Device", str, int], None]
 """Told (device, query name, drain time) when a query's answer arrives."""
+
+
+def arrival_ns(stamp: object, now_ns: int, wall: bool = False) -> int:
+    """When a frame drained at ``now_ns`` (the host's clock) arrived: its own
+    stamp when that is on the host's clock (the simulator's, a replay's) or,
+    with ``wall`` (the host's clock runs in real time), on the wall clock
+    (SocketCAN's and udp_multicast's kernel stamps), within
+    :data:`CLOCK_STEP_S` before the drain; else the drain's time (an
+    adapter's own clock, no stamp)."""
+    if type(stamp) is not float:
+        if not isinstance(stamp, int | float) or isinstance(stamp, bool):
+            return now_ns
+        stamp = float(stamp)
+    ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
+    if now_ns - _STEP_NS <= ns <= now_ns:
+        return int(ns)
+    if wall and ns > 0:
+        ns -= time.time_ns() - now_ns  # the wall clock's time on the host's
+        if now_ns - _STEP_NS <= ns <= now_ns + _WALL_SLACK_NS:
+            return min(int(ns), now_ns)
+    return now_ns
 
 
 def _range_covers_field(sig: SignalCodec) -> bool:
@@ -139,6 +163,8 @@ class Device:
         # this cycle's frames: id(frame) -> (frame, kind, reply stream or None, action name)
         self._cycle: dict[int, tuple[can.Message, str, RxStream | None, str | None]] = {}
         self._owed: dict[RxStream, int] = {}
+        self._now_ns = 0  # the host's time as the device last saw it (a read(), a write())
+        self._owe_ns = 0  # when this cycle's frames owing replies went out
         self.reuse_frames = False
         """Whether :meth:`frames_for_cycle` may hand out the same frame object
         for a command cycle after cycle, its payload replaced: only when every
@@ -146,6 +172,10 @@ class Device:
         it (see :attr:`~canplug.bus.CanBus.reads_frames_only`). Set by
         :class:`~canplug.system.CanSystem`."""
         self._frames: dict[int, can.Message] = {}  # the reused frame of each command, by id(command)
+        self.wall_stamps = False
+        """Whether a frame stamped on the wall clock is placed on the host's
+        clock by the wall clock's offset (the host's clock runs in real time;
+        see :func:`arrival_ns`). Set by :class:`~canplug.system.CanSystem`."""
         self._reject_feedback = policy.feedback_out_of_range == "reject"
 
     # ---- summaries -----------------------------------------------------
@@ -196,6 +226,11 @@ class Device:
         return sum(s.freshness.counters.missed for s in self.streams)
 
     @property
+    def late(self) -> int:
+        """Replies that came after the next frame owing one had gone out."""
+        return sum(s.freshness.counters.late for s in self.streams)
+
+    @property
     def fault(self) -> str | None:
         """The confirmed faults' names, joined, or ``None`` when there is none."""
         names = [n for monitor in self.fault_monitors for n in monitor.active]
@@ -222,6 +257,7 @@ class Device:
         for stream in self.streams:
             c = stream.freshness.counters
             total.missed += c.missed
+            total.late += c.late
             total.stale_events += c.stale_events
             total.lost_events += c.lost_events
             total.recoveries += c.recoveries
@@ -294,6 +330,7 @@ class Device:
         only = streams[0]
         pairs = tuple(only.signals.items())
         freshness = only.freshness
+        step_ns = _STEP_NS
 
         def validate(signals: Mapping[str, float]) -> None:
             """Validate first: a malformed frame is malformed, however it is stamped."""
@@ -361,11 +398,16 @@ class Device:
                 self.rx += 1
                 state.update(values)
                 self.dirty = True
+                if only.pending:  # a reply owed: which frame it answers, on time or late
+                    stamp = msg.timestamp
+                    # arrival_ns's first case inlined: a stamp on the host's clock
+                    at = stamp * 1e9 if type(stamp) is float else -1.0
+                    only.answer(int(at) if now_ns - step_ns <= at <= now_ns
+                                else arrival_ns(stamp, now_ns, self.wall_stamps), 1 + skipped)
                 freshness.on_good_frame(now_ns)
                 only.rx += 1
                 if skipped:
                     only.coalesced += skipped
-                only.awaiting = False
                 if monitors:
                     observe_faults(signals, streams)
                 return True
@@ -402,11 +444,13 @@ class Device:
             for stream, values in converted:
                 state.update(values)
                 self.dirty = True
+                if stream.pending:
+                    stream.answer(arrival_ns(msg.timestamp, now_ns, self.wall_stamps),
+                                  1 + skipped)
                 stream.freshness.on_good_frame(now_ns)
                 stream.rx += 1
                 if skipped:
                     stream.coalesced += skipped
-                stream.awaiting = False
                 if stream.query is not None and self.query_listener is not None:
                     self.query_listener(self, stream.query, now_ns)
             if monitors:
@@ -460,7 +504,10 @@ class Device:
         """Advance every stream's state machine to ``now_ns``; return the worst
         of those that count for health."""
         worst = Health.OK
+        self._now_ns = now_ns
         for stream in self.streams:
+            if stream.pending:
+                stream.settle(now_ns)  # owed frames no reply can answer any more: missed
             state = stream.freshness.evaluate(now_ns)
             if stream.counts_for_health and _WORST[state] > _WORST[worst]:
                 worst = state
@@ -472,15 +519,21 @@ class Device:
         """Set a command interface value (NaN clears it)."""
         self.commands[local] = value
 
-    def frames_for_cycle(self, due: Sequence[Command] | None = None) -> list[can.Message]:
+    def frames_for_cycle(self, due: Sequence[Command] | None = None,
+                         now_ns: int | None = None) -> list[can.Message]:
         """This cycle's frames for the device: the ``due`` commands (default:
         all), with its ``on_stale`` policy applied to the health judged by the
         last ``read()``, re-enabling actions first when due, and the actions of
         faults confirmed since the last cycle. A command that fails to encode
-        is skipped and counted (see :attr:`cycle_failed`)."""
+        is skipped and counted (see :attr:`cycle_failed`). ``now_ns``: when
+        they go out, on the host's clock (default: the last ``read()``'s
+        time), the time the replies they owe are matched against."""
         self._cycle.clear()
         self._owed.clear()
         self._cycle_error = False
+        if now_ns is not None:
+            self._now_ns = now_ns
+        self._owe_ns = self._now_ns
         commands = self.command_messages if due is None else due
         degraded = self.health_state is not Health.OK
         if not degraded and not self._disabled and not self._pending_actions:
@@ -509,7 +562,7 @@ class Device:
                 self._note(frames, msg, _COMMAND, command.reply, None)
             if commands and not zero:
                 self.last_command = dict(self.commands) if sent_any else None
-        owe_replies(self._owed)
+        owe_replies(self._owed, self._owe_ns)
         self.tx += len(frames)
         return frames
 
@@ -552,7 +605,14 @@ class Device:
                 owed[reply] = owed.get(reply, 0) + 1
         if commands:
             self.last_command = dict(values) if frames else None
-        owe_replies(owed)
+        if owed:
+            sent = self._owe_ns
+            for stream, count in owed.items():
+                pending = stream.pending
+                if count == 1 and len(pending) < MAX_PENDING:
+                    pending.append(sent)  # RxStream.owe, inlined: once per command
+                else:
+                    stream.owe(sent, count)
         self.tx += len(frames)
         return frames
 
@@ -647,10 +707,7 @@ class Device:
         self.tx -= 1
         self.unsent += 1
         if reply is not None:
-            left = self._owed.get(reply, 0) - 1
-            self._owed[reply] = left
-            if left <= 0:
-                reply.awaiting = False
+            reply.withdraw(self._owe_ns)
         if kind == _ENABLE:
             self._disabled = True
         elif kind == _ACTION and action in self.device_type.spec.on_fault and action is not None:
@@ -662,10 +719,12 @@ class Device:
         command."""
         self._disabled = True
 
-    def safe_frames(self) -> list[can.Message]:
+    def safe_frames(self, owe_ns: int | None = None) -> list[can.Message]:
         """What the command watchdog sends: the zero command (of every command
-        the zero command sets), then the ``on_watchdog`` actions."""
+        the zero command sets), then the ``on_watchdog`` actions. With
+        ``owe_ns`` (when they go out), the replies they owe are owed."""
         frames: list[can.Message] = []
+        owed: dict[RxStream, int] = {}
         if self.zero_command:
             values = {**self.commands, **self.zero_command}
             for command in self.command_messages:
@@ -673,20 +732,33 @@ class Device:
                     msg = self.encode_command(command, values)
                     if msg is not None:
                         frames.append(msg)
-        frames.extend(self.lifecycle_messages("watchdog"))
+                        if command.reply is not None:
+                            owed[command.reply] = owed.get(command.reply, 0) + 1
+        if owe_ns is not None and owed:
+            owe_replies(owed, owe_ns)
+        frames.extend(self.lifecycle_messages("watchdog", owe_ns))
         return frames
 
-    def lifecycle_messages(self, event: LifecycleEvent) -> list[can.Message]:
-        """The frames of the device type's actions for ``event``."""
-        return [self.actions[name].frame() for name in self.device_type.spec.actions_for(event)]
+    def lifecycle_messages(self, event: LifecycleEvent, owe_ns: int | None = None) -> list[can.Message]:
+        """The frames of the device type's actions for ``event``. With
+        ``owe_ns`` (when they go out) the replies they owe are owed: a reply
+        nobody owes would be matched to the next command's debt."""
+        names = self.device_type.spec.actions_for(event)
+        if owe_ns is not None:
+            owe_replies([a.reply for n in names if (a := self.actions[n]).reply is not None], owe_ns)
+        return [self.actions[name].frame() for name in names]
 
-    def action_frame(self, name: str) -> can.Message:
-        """A frame of action ``name``; :class:`KeyError` naming the known ones."""
+    def action_frame(self, name: str, owe_ns: int | None = None) -> can.Message:
+        """A frame of action ``name`` (its reply owed at ``owe_ns``, if given);
+        :class:`KeyError` naming the known ones."""
         try:
-            return self.actions[name].frame()
+            action = self.actions[name]
         except KeyError:
             raise KeyError(f"device {self.name!r} has no action {name!r}; known: "
                            f"{sorted(self.actions)}") from None
+        if owe_ns is not None and action.reply is not None:
+            action.reply.owe(owe_ns)
+        return action.frame()
 
     def query_message(self, query: Query) -> can.Message:
         """The request frame of ``query``: a data frame, or a remote frame on

@@ -146,11 +146,12 @@ def _unknown_signal(signal: str, codec: MessageCodec, source: str) -> str:
 
 
 def _merged_policy(type_spec: DeviceTypeSpec, spec: DeviceSpec) -> PolicySpec:
-    # A key the config leaves out, or sets to null, keeps the type's value;
-    # but max_missed: null means something, "never stale by count", and is kept.
+    # A key the config leaves out, or sets to null, keeps the type's value; but
+    # max_missed: null and max_late: null mean something, "never stale by count",
+    # and are kept.
     given = spec.policy.model_dump(exclude_unset=True)
     merged = {**type_spec.policy.model_dump(),
-              **{k: v for k, v in given.items() if v is not None or k == "max_missed"}}
+              **{k: v for k, v in given.items() if v is not None or k in ("max_missed", "max_late")}}
     try:
         return PolicySpec.model_validate(merged)  # the type's defaults and the overrides together
     except ValidationError as exc:
@@ -176,7 +177,8 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
             stale = round(fb.stale_timeout_ms * 1e6) if fb.stale_timeout_ms is not None else stale_ns
             freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, stale),
                                   max_missed=policy.max_missed, recover_after=policy.recover_after,
-                                  name=f"device {comp.device_name}, stream {name}")
+                                  name=f"device {comp.device_name}, stream {name}",
+                                  max_late=policy.max_late)
             streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
         elif fb.kind == "broadcast":
             period_ms = fb.period_ms if fb.period_ms is not None else route.codec.cycle_time_ms

@@ -6,7 +6,8 @@ pydantic or cantools."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -20,7 +21,22 @@ if TYPE_CHECKING:
     from canplug.device_type import FeedbackSpec, StreamKind
     from canplug.freshness import Freshness
 
-__all__ = ["FrameHandler", "Route", "RxStream", "Query", "Command", "Action", "owe_replies"]
+__all__ = ["FrameHandler", "Route", "RxStream", "Query", "Command", "Action", "owe_replies",
+           "VerdictListener", "ON_TIME", "LATE", "MISSED", "UNKNOWN_LAG", "MAX_PENDING"]
+
+ON_TIME = "on_time"
+LATE = "late"
+MISSED = "missed"
+UNKNOWN_LAG = 2
+"""Before a stream's first reply: how many newer frames owing a reply may
+have gone out before an owed frame is written off (a device late by up to
+two cycles from its start is matched in order)."""
+MAX_PENDING = 16
+"""The most owed frames a stream keeps; older ones are missed."""
+
+VerdictListener = Callable[[int, str], None]
+"""Told ``(sent_ns, verdict)``: an owed frame sent at ``sent_ns`` was answered
+on time, late, or missed (:data:`ON_TIME`, :data:`LATE`, :data:`MISSED`)."""
 
 
 FrameHandler = RxHandler
@@ -69,9 +85,35 @@ class RxStream:
     """One feedback stream: a message (or the frames of it whose signals
     equal ``match``), its kind, the state interfaces it feeds (local name ->
     signal), its freshness, and whether that counts in the device's health.
+    ``period_ns``: a broadcast's period.
 
-    ``awaiting``: a reply stream owed an answer to a frame sent (a miss when
-    the next one goes out first). ``period_ns``: a broadcast's period.
+    A reply stream matches replies to the frames that owe them (see
+    :meth:`owe`, :meth:`answer`, :meth:`settle`): each owed frame ends
+    answered on time, answered **late** (after the next frame owing a reply
+    went out: it answers an older command) or **missed** (written off, no
+    reply for it will be taken).
+
+    Replies carry no sequence number, so which frame a reply answers is
+    judged by time: a device answers its frames in order, with a round trip
+    (send to drain) that changes slowly. A reply is matched to the owed frame
+    whose expected reply (its send time plus the stream's round trip,
+    :attr:`round_trip_ns`, a running mean of the matched replies') is nearest
+    the reply's arrival (the frame's own stamp, when it is on the host's
+    clock or the wall clock, else the time it was drained), among the frames
+    sent at least the quickest round trip yet (:attr:`quickest_ns`) before
+    it: a device cannot answer sooner than it ever did, which keeps a
+    backlog's growing round trips from being matched one frame too new. The
+    owed frames before it are missed. So a
+    dropped reply costs one miss, and later replies on time stay on time (a
+    counter matched first come, first served would call every later reply
+    late), while a device whose replies always come a cycle late is late in
+    every cycle (a flag any reply clears calls it on time).
+
+    Before the first reply the round trip is unknown: replies are matched in
+    order, the oldest owed frame first, and at most :data:`UNKNOWN_LAG`
+    newer frames may have gone out before an owed frame is written off.
+    When frames were written off that way (a device that never answered),
+    the next reply is taken as an answer to the newest owed frame.
     """
 
     name: str
@@ -85,10 +127,143 @@ class RxStream:
     query: str | None = None
     period_ns: int | None = None
     rx: int = 0
-    awaiting: bool = False
     coalesced: int = 0
     """Frames of this stream that a coalescing drain found behind a newer one
     and did not decode (they arrived: a reply among them answered)."""
+    pending: deque[int] = field(default_factory=deque)
+    """The send times (ns, the host's clock) of the frames owing a reply
+    that none has answered yet, oldest first."""
+    round_trip_ns: int | None = None
+    """The running mean of the matched replies' round trips (send to
+    arrival), ``None`` before the first."""
+    quickest_ns: int = 1 << 62
+    """The quickest matched reply's round trip: no reply answers a frame sent
+    less than that before it arrived."""
+    listener: VerdictListener | None = None
+    """Told ``(sent_ns, verdict)`` for every owed frame's verdict (``on_time``,
+    ``late``, ``missed``): for tools that judge by the cycle a frame was sent
+    in (``canplug tune``); ``None`` on the run-time path."""
+    _resync: bool = False
+
+    @property
+    def awaiting(self) -> bool:
+        """Whether a frame sent owes this stream a reply that has not come."""
+        return bool(self.pending)
+
+    def owe(self, sent_ns: int, count: int = 1) -> None:
+        """``count`` frames owing a reply on this stream went out at ``sent_ns``."""
+        pending = self.pending
+        pending.append(sent_ns)
+        for _ in range(count - 1):
+            pending.append(sent_ns)
+        if len(pending) > MAX_PENDING:
+            while len(pending) > MAX_PENDING:
+                self._verdict(pending.popleft(), MISSED)
+
+    def withdraw(self, sent_ns: int) -> bool:
+        """One frame owing a reply, noted at ``sent_ns``, did not go out after
+        all: it owes nothing. Whether it was still owed."""
+        pending = self.pending
+        for index in range(len(pending) - 1, -1, -1):
+            if pending[index] == sent_ns:
+                del pending[index]
+                return True
+        return False
+
+    def answer(self, arrival_ns: int, count: int = 1) -> None:
+        """``count`` replies arrived by ``arrival_ns`` (a coalescing drain's
+        older frames of the stream, then the one it decoded, which arrived
+        then): match them to the owed frames (see the class docstring), each
+        on time or late, and write off the owed frames they passed over."""
+        pending = self.pending
+        n = len(pending)
+        if n == 1 and count == 1 and pending[0] <= arrival_ns:
+            # the common case, one frame owed: this is its reply, in time
+            sent = pending.pop()
+            self.freshness.consecutive_late = 0  # Freshness.on_time, inlined
+            if self.listener is not None:
+                self.listener(sent, ON_TIME)
+            trip = arrival_ns - sent
+            rtt = self.round_trip_ns
+            self.round_trip_ns = trip if rtt is None else (rtt + trip) // 2
+            if trip < self.quickest_ns:
+                self.quickest_ns = trip
+            self._resync = False
+            return
+        # a reply answers a frame sent before it arrived
+        while n and pending[n - 1] > arrival_ns:
+            n -= 1
+        if not n:
+            return  # owed nothing: a reply to a frame written off, or unasked
+        rtt = self.round_trip_ns
+        if rtt is None:
+            newest = n - 1 if self._resync else 0
+        else:
+            # no reply comes sooner after its frame than the quickest one yet: the
+            # newer frames sent less than that before it arrived are not its own
+            limit = arrival_ns - self.quickest_ns
+            m = n
+            while m and pending[m - 1] > limit:
+                m -= 1
+            # the owed frame whose expected reply is nearest (ties: the older);
+            # |arrival - sent - rtt| falls, then rises, along the frames; none
+            # left: the device is quicker than ever, its oldest frame answered
+            newest, best = 0, abs(arrival_ns - pending[0] - rtt)
+            for index in range(1, m):
+                distance = abs(arrival_ns - pending[index] - rtt)
+                if distance >= best:
+                    break
+                newest, best = index, distance
+        if newest < count - 1:
+            newest = min(count, n) - 1  # room for the older replies of a coalesced drain
+        first = newest - count + 1
+        verdict = self._verdict
+        for _ in range(first):
+            verdict(pending.popleft(), MISSED)
+        sent = 0
+        for index in range(max(first, 0), newest + 1):
+            sent = pending.popleft()
+            # late: a newer frame owing a reply went out before this one arrived
+            verdict(sent, LATE if index < n - 1 else ON_TIME)
+        trip = arrival_ns - sent
+        # a mean of the last few (half weight on the newest): a growing backlog is
+        # followed a reply behind, and one odd reply moves it only half way
+        self.round_trip_ns = trip if rtt is None else (rtt + trip) // 2
+        if trip < self.quickest_ns:
+            self.quickest_ns = trip
+        self._resync = False
+
+    def settle(self, now_ns: int) -> None:
+        """At a drain (``now_ns``: every reply that arrived by then is
+        answered): write off the owed frames no reply can answer any more,
+        those a reply arriving from now on would be matched past (its time is
+        nearer the next owed frame's expected reply, and the next frame went
+        out longer ago than the quickest round trip)."""
+        pending = self.pending
+        if len(pending) < 2:
+            return
+        rtt = self.round_trip_ns
+        verdict = self._verdict
+        if rtt is None:
+            while len(pending) > UNKNOWN_LAG + 1:
+                verdict(pending.popleft(), MISSED)
+                self._resync = True  # the order is lost: take the next reply as the newest's
+            return
+        quickest = self.quickest_ns
+        while (len(pending) >= 2 and 2 * (now_ns - rtt) >= pending[0] + pending[1]
+               and now_ns - pending[1] >= quickest):
+            verdict(pending.popleft(), MISSED)
+
+    def _verdict(self, sent_ns: int, verdict: str) -> None:
+        freshness = self.freshness
+        if verdict is MISSED:
+            freshness.on_missed()
+        elif verdict is LATE:
+            freshness.on_late()
+        else:
+            freshness.on_time()
+        if self.listener is not None:
+            self.listener(sent_ns, verdict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,10 +314,13 @@ class Action:
         return self.route.frame(self.payload)
 
 
-def owe_replies(streams: Iterable[RxStream]) -> None:
-    """Frames owing a reply on each of ``streams`` went out: each is owed one
-    now, and one still owed from before the frames counts as missed."""
-    for stream in streams:
-        if stream.awaiting:
-            stream.freshness.on_missed()
-        stream.awaiting = True
+def owe_replies(streams: Mapping[RxStream, int] | Iterable[RxStream], sent_ns: int) -> None:
+    """Frames owing a reply on each of ``streams`` (with how many each, or one)
+    went out at ``sent_ns``."""
+    if type(streams) is dict or isinstance(streams, Mapping):
+        for stream, count in streams.items():
+            if count > 0:
+                stream.owe(sent_ns, count)
+    else:
+        for stream in streams:
+            stream.owe(sent_ns)

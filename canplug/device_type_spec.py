@@ -344,13 +344,19 @@ class PolicySpec(_Strict):
     """Freshness and safety defaults of a device type; a device may override.
 
     ``max_missed``: consecutive expected replies that may be missing before the
-    device is stale (``None``: never by count). ``recover_after``: consecutive
-    good frames that bring a stale or lost device back to ok.
+    device is stale (``None``: never by count). ``max_late``: consecutive
+    replies that may come late (after the next command that owes one went
+    out: they answer an older command, the feedback is a cycle old) before
+    the device is stale (``None``: never by lateness); a device whose
+    replies come in time is never late, so the default changes nothing for
+    it. ``recover_after``: consecutive good frames that bring a stale or
+    lost device back to ok.
     """
 
     stale_timeout_ms: Ms = 20.0
     lost_timeout_ms: Ms = 500.0
     max_missed: int | None = Field(default=3, ge=1, le=1_000_000)
+    max_late: int | None = Field(default=3, ge=1, le=1_000_000)
     recover_after: int = Field(default=3, ge=1, le=1_000_000)
     on_stale: OnStale = "hold"
     feedback_out_of_range: FeedbackOutOfRange = "accept"

@@ -2,7 +2,9 @@
 
 - **stale** when the newest feedback is older than ``stale_timeout``, or when
   ``max_missed`` consecutive expected replies did not come (command-response:
-  a command went out and no reply came before the next write);
+  a command went out and its reply never came), or when ``max_late``
+  consecutive replies came late (after the next frame owing one had gone
+  out: the feedback they carry is a cycle old);
 - **lost** when the newest feedback is older than ``lost_timeout`` (or none
   ever came);
 - back to **ok** only after ``recover_after`` consecutive good frames while
@@ -43,6 +45,7 @@ class FreshnessCounters:
     """Events of one freshness state machine."""
 
     missed: int = 0
+    late: int = 0
     stale_events: int = 0
     lost_events: int = 0
     recoveries: int = 0
@@ -57,20 +60,26 @@ class Freshness:
     in the log (``device m1, stream reply``)."""
 
     def __init__(self, *, stale_timeout_ns: int, lost_timeout_ns: int, max_missed: int | None,
-                 recover_after: int, name: str = "a feedback stream") -> None:
+                 recover_after: int, name: str = "a feedback stream",
+                 max_late: int | None = None) -> None:
         if recover_after < 1:
             raise ValueError(f"Freshness: expected recover_after >= 1, got {recover_after}")
+        if max_late is not None and max_late < 1:
+            raise ValueError(f"Freshness: expected max_late >= 1 or None, got {max_late}")
         self.stale_timeout_ns = stale_timeout_ns
         self.lost_timeout_ns = lost_timeout_ns
         self.max_missed = max_missed
+        self.max_late = max_late
         self.recover_after = recover_after
         self.name = name
         self.state = Health.LOST
         self.stamp_ns: int | None = None
         self.consecutive_missed = 0
+        self.consecutive_late = 0
         self.counters = FreshnessCounters()
         self._good_run = 0
         self._missed_peak = 0
+        self._late_peak = 0
         self._ever_ok = False
         self._left_ok_ns: int | None = None  # when it last stopped being ok
         self._silent_since_ns: int | None = None  # first judged with nothing received
@@ -98,6 +107,26 @@ class Freshness:
         self._missed_peak = max(self._missed_peak, self.consecutive_missed)
         self._good_run = 0
 
+    def on_late(self) -> None:
+        """A reply came, but after the next frame owing one had gone out (it
+        answers an older command: its feedback is stale for this cycle); its
+        :meth:`on_good_frame` follows. With ``max_late``, a run of that many
+        makes the stream stale, and each late reply from then on restarts the
+        good run a recovery needs (it does not count in it)."""
+        self.counters.late += 1
+        late = self.consecutive_late = self.consecutive_late + 1
+        if late > self._late_peak:
+            self._late_peak = late
+        if self.max_late is not None:
+            self._quiet_until_ns = 0
+            if late >= self.max_late:
+                self._good_run = -1  # the reply's own on_good_frame follows: it does not count
+
+    def on_time(self) -> None:
+        """A reply came before the next frame owing one went out: a run of late
+        replies ends."""
+        self.consecutive_late = 0
+
     def evaluate(self, now_ns: int) -> Health:
         """Advance the state machine to ``now_ns`` and return the state."""
         if now_ns < self._quiet_until_ns:
@@ -106,13 +135,16 @@ class Freshness:
         # the longest run of misses since the last judgement, even if a reply ended it since
         missed = max(self._missed_peak, self.consecutive_missed)
         self._missed_peak = 0
+        late = max(self._late_peak, self.consecutive_late)
+        self._late_peak = 0
+        too_late = self.max_late is not None and late >= self.max_late
         if age is None or age > self.stale_timeout_ns:
             self._good_run = 0  # a run of good frames must be a fresh one
         if age is None or age > self.lost_timeout_ns:
             target = Health.LOST
             if age is None and not self._silence_logged:
                 self._note_silence(now_ns)
-        elif age > self.stale_timeout_ns or (
+        elif age > self.stale_timeout_ns or too_late or (
             self.max_missed is not None and missed >= self.max_missed
         ):
             target = Health.STALE
@@ -121,7 +153,7 @@ class Freshness:
         state = self.state
         if target is Health.OK:
             if state is Health.OK:
-                if not missed and self.stamp_ns is not None:
+                if not missed and not too_late and self.stamp_ns is not None:
                     self._quiet_until_ns = self.stamp_ns + self.stale_timeout_ns
                 return state
             if self._good_run < self.recover_after:
@@ -144,15 +176,22 @@ class Freshness:
                 _log.warning("%s: lost: %s", self.name,
                              "nothing received" if age is None else
                              f"no frame for {_ms(age)} ms (lost timeout {_ms(self.lost_timeout_ns)} ms)")
-        elif state is Health.OK:  # target stale; a lost device stays lost until it recovers
+        elif state is Health.OK or (state is Health.LOST and too_late):
+            # target stale; a lost device stays lost until it recovers, unless its
+            # replies come, fresh, but late: it is heard, its feedback is old
             self.counters.stale_events += 1
             self.state = Health.STALE
-            self._left_ok_ns = now_ns
+            if state is Health.OK:
+                self._left_ok_ns = now_ns
             assert age is not None
-            _log.warning("%s: stale: %s", self.name,
-                         f"no frame for {_ms(age)} ms (stale timeout {_ms(self.stale_timeout_ns)} ms)"
-                         if age > self.stale_timeout_ns else f"{missed} replies missed in a row "
-                         f"(max_missed {self.max_missed})")
+            if age > self.stale_timeout_ns:
+                why = f"no frame for {_ms(age)} ms (stale timeout {_ms(self.stale_timeout_ns)} ms)"
+            elif self.max_missed is not None and missed >= self.max_missed:
+                why = f"{missed} replies missed in a row (max_missed {self.max_missed})"
+            else:
+                why = (f"{late} replies late in a row, each after the next command (max_late "
+                       f"{self.max_late}): the feedback is a cycle old")
+            _log.warning("%s: stale: %s", self.name, why)
         return self.state
 
     def _note_silence(self, now_ns: int) -> None:

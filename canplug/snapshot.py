@@ -54,6 +54,8 @@ class StreamSnapshot(TypedDict):
     rx: int
     coalesced: int
     missed: int
+    late: int
+    round_trip_s: float | None
 
 
 class FaultSignalSnapshot(TypedDict):
@@ -94,6 +96,7 @@ class DeviceSnapshot(TypedDict):
     tx: int
     unsent: int
     missed: int
+    late: int
     stale_events: int
     lost_events: int
     recoveries: int
@@ -374,7 +377,7 @@ class SnapshotBuilder:
         for plan in self.plans:
             device = plan.device
             streams: dict[str, StreamSnapshot] = {}
-            missed = stale_events = lost_events = recoveries = 0
+            missed = late = stale_events = lost_events = recoveries = 0
             oldest: int | None = None  # the stalest health stream's age
             never = False  # a health stream never received
             fresh = False
@@ -384,6 +387,7 @@ class SnapshotBuilder:
                 age = None if stamp is None else now - stamp
                 counters = freshness.counters
                 missed += counters.missed
+                late += counters.late
                 stale_events += counters.stale_events
                 lost_events += counters.lost_events
                 recoveries += counters.recoveries
@@ -391,7 +395,9 @@ class SnapshotBuilder:
                                  "counts_for_health": counts,
                                  "age_s": None if age is None else age / 1e9,
                                  "rx": stream.rx, "coalesced": stream.coalesced,
-                                 "missed": counters.missed}
+                                 "missed": counters.missed, "late": counters.late,
+                                 "round_trip_s": (None if stream.round_trip_ns is None
+                                                  else stream.round_trip_ns / 1e9)}
                 if counts:
                     health_streams += 1
                     if age is None:
@@ -428,6 +434,7 @@ class SnapshotBuilder:
                 "tx": device.tx,
                 "unsent": device.unsent,
                 "missed": missed,
+                "late": late,
                 "stale_events": stale_events,
                 "lost_events": lost_events,
                 "recoveries": recoveries,

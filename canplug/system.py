@@ -26,7 +26,7 @@ import can
 
 from canplug.bus import CanBus
 from canplug.bus_open import check_bus_arguments, open_python_can_bus
-from canplug.clock import Clock, MonotonicClock
+from canplug.clock import Clock, MonotonicClock, is_real_time
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
 from canplug.device_build import build_device
@@ -252,8 +252,10 @@ class CanSystem:
             for bus in self.buses.values():
                 bus.start_rx_thread()
         self._polled = [bus for bus in self.buses.values() if not bus.rx_threaded]
+        wall = is_real_time(self.clock)
         for device in self.devices:  # a scheduled plan's frames outlive write(): never reused
             device.reuse_frames = not self._scheduled_tx and self.buses[device.bus].reads_frames_only
+            device.wall_stamps = wall
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
 
@@ -336,9 +338,11 @@ class CanSystem:
 
     def _lifecycle_frames(self, event: LifecycleEvent) -> dict[str, list[can.Message]]:
         frames: dict[str, list[can.Message]] = {}
+        now = self.clock.now_ns()
         for device in self.devices:
             try:
-                out = device.lifecycle_messages(event)
+                with self.buses[device.bus].lock:  # the replies owed are the receive path's too
+                    out = device.lifecycle_messages(event, now)
             except Exception as exc:  # one device's fault costs that device's frames only
                 self.shutdown_errors.append(f"{event} frames of {device.name}: "
                                             f"{type(exc).__name__}: {exc}")
@@ -546,10 +550,11 @@ class CanSystem:
                         device.require_reenable()
             frames: dict[str, list[can.Message]] = {}
             owners: _Owners = {}
+            now = self.clock.now_ns()  # when this cycle's frames go out: their replies are owed from then
 
             def build(device: Device, commands: Sequence[Command]) -> list[can.Message]:
                 nonlocal failed
-                out = device.frames_for_cycle(commands)
+                out = device.frames_for_cycle(commands, now)
                 failed = failed or device.cycle_failed
                 return out
 
@@ -606,7 +611,7 @@ class CanSystem:
             frames: dict[str, list[can.Message]] = {}
             for device in self.devices:
                 with self.buses[device.bus].lock:
-                    frames.setdefault(device.bus, []).extend(device.safe_frames())
+                    frames.setdefault(device.bus, []).extend(device.safe_frames(self.clock.now_ns()))
             for executor in self.executors.values():
                 executor.cancel()
             self._execute(frames)
@@ -619,7 +624,8 @@ class CanSystem:
         for an unknown device or action."""
         self._require(LifecycleState.INACTIVE, LifecycleState.ACTIVE)
         target = self.device(device)
-        frame = target.action_frame(action)
+        with self.buses[target.bus].lock:
+            frame = target.action_frame(action, self.clock.now_ns())
         with self._tx_lock:
             return self.executors[target.bus].execute(self._plan([frame]))
 

@@ -157,7 +157,7 @@ def test_the_plain_line(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> Non
     parts = line.split(" | ")
     devices = parts[1:11]
     for name, part in zip(snapshot["devices"], devices):
-        assert re.match(rf"{name} (ok|stale|lost) [\d./-]+ms rx \d+/s tx \d+/s missed \d+$", part), part
+        assert re.match(rf"{name} (ok|stale|lost) [\d./-]+ms rx \d+/s tx \d+/s missed \d+ late \d+$", part), part
     assert re.match(r"bus front: load \d+\.\d% \(budget \d+\.\d%\), rx \d+/s tx \d+/s", parts[11])
     assert parts[12].startswith("bus rear: load")
     assert parts[-1] == "display dropped 2"

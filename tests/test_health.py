@@ -67,7 +67,7 @@ def test_initial_state_is_lost_without_an_age() -> None:
     assert machine.evaluate(0) is Health.LOST
     assert machine.evaluate(10_000) is Health.LOST
     # staying lost from the start is not a lost event
-    assert _counters(machine) == {"missed": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
+    assert _counters(machine) == {"missed": 0, "late": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
 
 
 def test_startup_needs_recover_after_frames_and_is_not_a_recovery() -> None:
@@ -80,7 +80,7 @@ def test_startup_needs_recover_after_frames_and_is_not_a_recovery() -> None:
     machine.on_good_frame(2)
     assert machine.evaluate(2) is Health.OK
     assert machine.stamp_ns == 2
-    assert _counters(machine) == {"missed": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
+    assert _counters(machine) == {"missed": 0, "late": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
 
 
 def test_startup_with_recover_after_one() -> None:
@@ -95,7 +95,7 @@ def test_never_answering_device_stays_lost_and_counts_misses() -> None:
     for t in range(10):
         assert _cycle(machine, t, replied=False) is Health.LOST  # lost, never stale
     assert machine.consecutive_missed == 10
-    assert _counters(machine) == {"missed": 10, "stale_events": 0, "lost_events": 0, "recoveries": 0}
+    assert _counters(machine) == {"missed": 10, "late": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
 
 
 def test_recover_after_below_one_is_refused() -> None:
@@ -120,14 +120,14 @@ def test_silent_device_goes_stale_then_lost() -> None:
     assert {states[t] for t in range(last + STALE + 1, last + LOST + 1)} == {Health.STALE}
     assert {states[t] for t in range(last + LOST + 1, last + 600)} == {Health.LOST}
     assert machine.age_ns(last + 600) == 600
-    assert _counters(machine) == {"missed": 0, "stale_events": 1, "lost_events": 1, "recoveries": 0}
+    assert _counters(machine) == {"missed": 0, "late": 0, "stale_events": 1, "lost_events": 1, "recoveries": 0}
 
 
 def test_silent_device_judged_late_goes_straight_to_lost() -> None:
     machine = _machine()
     last = _make_ok(machine)
     assert machine.evaluate(last + LOST + 1) is Health.LOST
-    assert _counters(machine) == {"missed": 0, "stale_events": 0, "lost_events": 1, "recoveries": 0}
+    assert _counters(machine) == {"missed": 0, "late": 0, "stale_events": 0, "lost_events": 1, "recoveries": 0}
 
 
 def test_lost_device_stays_lost_until_it_recovers() -> None:
@@ -144,7 +144,7 @@ def test_lost_device_stays_lost_until_it_recovers() -> None:
     assert _counters(machine)["stale_events"] == 0
     states = [_cycle(machine, t + STALE + i, replied=True) for i in range(1, 4)]
     assert states == [Health.LOST, Health.LOST, Health.OK]
-    assert _counters(machine) == {"missed": 1, "stale_events": 0, "lost_events": 1, "recoveries": 1}
+    assert _counters(machine) == {"missed": 1, "late": 0, "stale_events": 0, "lost_events": 1, "recoveries": 1}
 
 
 # ---- missed replies ---------------------------------------------------------------
@@ -157,7 +157,7 @@ def test_max_missed_consecutive_misses_make_it_stale() -> None:
     assert _cycle(machine, last + 3, replied=False) is Health.STALE  # third miss, age 3 only
     assert machine.age_ns(last + 3) == 3
     assert machine.consecutive_missed == 3
-    assert _counters(machine) == {"missed": 3, "stale_events": 1, "lost_events": 0, "recoveries": 0}
+    assert _counters(machine) == {"missed": 3, "late": 0, "stale_events": 1, "lost_events": 0, "recoveries": 0}
     # more misses: still one stale event
     assert _cycle(machine, last + 4, replied=False) is Health.STALE
     assert machine.counters.stale_events == 1
@@ -171,7 +171,7 @@ def test_misses_that_are_not_consecutive_do_not_make_it_stale() -> None:
             t += 1
             assert _cycle(machine, t, replied) is Health.OK
     assert machine.consecutive_missed == 0
-    assert _counters(machine) == {"missed": 40, "stale_events": 0, "lost_events": 0, "recoveries": 0}
+    assert _counters(machine) == {"missed": 40, "late": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
 
 
 def test_max_missed_none_never_goes_stale_by_count() -> None:
@@ -207,7 +207,7 @@ def test_every_third_reply_dropped(max_missed: int, recover_after: int, expected
         states.append(_cycle(machine, t, replied=(i + 1) % 3 != 0))
     assert set(states[2:]) == expected_states
     assert states[:2] == [Health.OK, Health.OK]
-    assert _counters(machine) == {"missed": 100, "stale_events": stale_events, "lost_events": 0,
+    assert _counters(machine) == {"missed": 100, "late": 0, "stale_events": stale_events, "lost_events": 0,
                                   "recoveries": recoveries}
 
 
@@ -254,7 +254,7 @@ def test_one_lucky_frame_does_not_make_it_ok() -> None:
     assert _cycle(machine, t + 3, replied=False) is Health.STALE  # a miss restarts the run
     states = [_cycle(machine, t + 3 + i, replied=True) for i in (1, 2, 3)]
     assert states == [Health.STALE, Health.STALE, Health.OK]
-    assert _counters(machine) == {"missed": 2, "stale_events": 1, "lost_events": 0, "recoveries": 1}
+    assert _counters(machine) == {"missed": 2, "late": 0, "stale_events": 1, "lost_events": 0, "recoveries": 1}
 
 
 def test_a_gap_longer_than_the_stale_timeout_restarts_the_run() -> None:
@@ -306,7 +306,7 @@ def test_counters_over_several_episodes() -> None:
     t += LOST + 1
     assert [_cycle(machine, t + i, replied=True) for i in (0, 1)] == [Health.LOST, Health.OK]
     assert machine.counters == FreshnessCounters(missed=2, stale_events=2, lost_events=2, recoveries=3)
-    assert _counters(machine) == {"missed": 2, "stale_events": 2, "lost_events": 2, "recoveries": 3}
+    assert _counters(machine) == {"missed": 2, "late": 0, "stale_events": 2, "lost_events": 2, "recoveries": 3}
 
 
 def test_evaluate_is_idempotent_at_one_time() -> None:

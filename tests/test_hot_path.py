@@ -218,8 +218,8 @@ def _cycle_frames(system: CanSystem, sim: object, values: list[float]) -> list[c
     seen = []
     original = device.frames_for_cycle
 
-    def spy(due: object = None) -> list[can.Message]:
-        frames = original(due)  # type: ignore[arg-type]
+    def spy(due: object = None, now_ns: int | None = None) -> list[can.Message]:
+        frames = original(due, now_ns)  # type: ignore[arg-type]
         seen.extend(frames)
         return frames
 

@@ -222,7 +222,7 @@ def test_a_reply_stamped_an_hour_ahead_does_not_make_its_device_lost(
 
 def test_a_device_whose_exit_frames_fail_costs_only_its_own(
         mixed: CanSystem, listener_bus: can.BusABC) -> None:
-    def broken(event: str) -> list[can.Message]:
+    def broken(event: str, owe_ns: int | None = None) -> list[can.Message]:
         raise AttributeError("plugin bug at deactivate")
 
     mixed.device("good").lifecycle_messages = broken  # type: ignore[method-assign, assignment]

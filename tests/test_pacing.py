@@ -9,6 +9,7 @@ import pytest
 
 from canplug import (CanBus, CanSystem, ConfigError, ControlLoop, FakeClock, FrameExecutor, Registry,
                      WritePlan, load_config_text)
+from canplug.device_parts import UNKNOWN_LAG
 from canplug.executor import ScheduledTxThread
 
 from conftest import arm_yaml, drain
@@ -204,8 +205,8 @@ def test_a_device_whose_command_was_skipped_owes_no_reply(
     # plan's last frame): not every frame fits, and a device whose frame was
     # skipped goes first next cycle, so the cuts go round: over 5 cycles each
     # device sends 3 and loses 2 (before, m4's frame never fitted, every cycle).
-    # Nobody answers: a frame sent is a reply missed once the next is built,
-    # but a frame that never left owes none, and is not counted as sent.
+    # Nobody answers: a frame sent owes a reply until it is written off as
+    # missed, but a frame that never left owes none, and is not counted as sent.
     system = _system(registry, channel, clock, "tx: {mode: scheduled, inter_frame_delay_us: 400}\n")
     try:
         for i in range(1, 5):
@@ -215,7 +216,11 @@ def test_a_device_whose_command_was_skipped_owes_no_reply(
         assert {name: (d["tx"], d["unsent"]) for name, d in devices.items()} == {
             name: (3, 2) for name in ("m1", "m2", "m3", "m4")}
         for name, device in devices.items():
-            assert 2 <= device["missed"] <= device["tx"], name  # never one for a frame not sent
+            # every frame sent (the activation's enter-motor-mode too, which tx does
+            # not count) is missed or still owed (a device that never answered is
+            # written off UNKNOWN_LAG frames behind at a read), never one that was not sent
+            owed = len(system.device(name).stream_named("reply").pending)
+            assert device["missed"] + owed == device["tx"] + 1 and owed <= UNKNOWN_LAG + 2, name
     finally:
         system.shutdown()
 

@@ -290,9 +290,11 @@ def test_drop_every_third_reply_with_max_missed_two_stays_ok(rig_factory: RigFac
     actuator = _actuator(rig.sim, "m2")
     m2 = rig.system.device("m2")
     # replies are counted from the enter-motor-mode reply: the 3rd, 6th, ... are
-    # lost, i.e. those to the commands of cycles 2, 5, ..., 29
+    # lost, i.e. those to the commands of cycles 2, 5, ..., 29; a miss is known
+    # once the next command's reply could have come instead (read k + 2), so
+    # cycle 29's is not yet
     assert actuator.replies_dropped == 10
-    assert m2.missed == 10
+    assert m2.missed == 9 and m2.late == 0
     # ok at start-up after two good frames (the replies to enter and cycle 1),
     # then one lost reply at a time is tolerated
     assert [c.health for c in cycles[:2]] == ["lost", "ok"]
@@ -303,16 +305,18 @@ def test_drop_every_third_reply_with_max_missed_two_stays_ok(rig_factory: RigFac
 
 def test_drop_every_third_reply_with_max_missed_one_goes_stale(rig_factory: RigFactory) -> None:
     """With max_missed 1 every lost reply is one miss too many. Replies 4, 8, ...
-    are lost (those to cycles 3, 7, ..., 39); each miss is noted at the next
-    write, so reads 5, 9, ..., 37 judge the device stale, and 2 good frames
-    later it is ok again. The loss of cycle 39 is noted but not yet judged."""
+    are lost (those to cycles 3, 7, ..., 39); each miss is noted at the read
+    after the next (when the next command's reply could have come instead:
+    the lost one cannot come late any more), so reads 5, 9, ..., 37 judge the
+    device stale, and 2 good frames later it is ok again. The loss of cycle
+    39 is not yet noted."""
     rig = rig_factory("policy: {max_missed: 1, recover_after: 2}, sim: {drop_every: 4}")
     rig.start()
     _set_position(rig.system)
     cycles = rig.run(40)
     m2 = rig.system.device("m2")
     assert _actuator(rig.sim, "m2").replies_dropped == 10
-    assert m2.missed == 10
+    assert m2.missed == 9 and m2.late == 0
     assert [c.k for c in cycles if c.health == "stale"] == list(range(5, 40, 4))
     assert m2.freshness.counters.stale_events == 9
     assert m2.freshness.counters.recoveries == 9
@@ -793,4 +797,4 @@ def test_end_to_end_unplugged_device_with_zero_policy(channel: str, registry: Re
     assert {k: counters[k] for k in ("stale_events", "lost_events", "recoveries")} == {
         "stale_events": 1, "lost_events": 1, "recoveries": 1}
     assert app.system.device("m1").freshness.counters.as_dict() == {
-        "missed": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}
+        "missed": 0, "late": 0, "stale_events": 0, "lost_events": 0, "recoveries": 0}

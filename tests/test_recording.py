@@ -397,6 +397,7 @@ def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
     for name, live in final["devices"].items():
         slack = 3 + live["unsent"]
         assert abs(replayed[name]["missed"] - live["missed"]) <= slack, (name, replayed[name], live)
+        assert abs(replayed[name]["late"] - live["late"]) <= slack, (name, replayed[name], live)
 
 
 def test_mf4_records_and_reads_back(tmp_path: Path, channel: str,

@@ -247,7 +247,7 @@ def test_replay_json_and_csv(recorded: tuple[Path, Path], tmp_path: Path,
     assert summary["sent"] == summary["devices"]["m1"]["sent"] + summary["devices"]["m2"]["sent"]
     with out.open(encoding="utf-8", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["t_s", "device", "health", "rx", "missed", "position", "velocity",
+    assert list(rows[0]) == ["t_s", "device", "health", "rx", "missed", "late", "position", "velocity",
                              "effort", "temperature", "error_code"]
     assert len(rows) == 2 * 501  # one per device per step
     m2 = [r for r in rows if r["device"] == "m2"]

@@ -249,8 +249,9 @@ def test_silent_device_goes_stale_then_lost(sim_system: tuple[CanSystem, Simulat
     assert 500 <= first_lost <= 501
     assert set(health[first_stale - 1: first_lost - 1]) == {"stale"}
     assert set(health[first_lost - 1:]) == {"lost"}
-    # every silent command was missed, the others answered
-    assert m2.missed == 520
+    # every silent command was missed, the others answered (the last one's
+    # miss is known at the next read, when the next command's reply is due)
+    assert m2.missed == 519
     assert all(system.device(n).missed == 0 for n in ("m1", "m3", "m4"))
 
 
@@ -261,18 +262,20 @@ def test_missed_counts_commands_without_reply(sim_system: tuple[CanSystem, Simul
     _cycle(system, clock, sim)
     _cycle(system, clock, sim)
     assert [d.missed for d in system.devices] == [0, 0, 0, 0]
-    # no reply before the next write: missed
+    # no reply to the commands of cycles 3 and 4 (the simulator is not pumped):
+    # cycle 3's is missed once a reply could only be cycle 4's (the read of cycle 5)
     _cycle(system, clock, None)
+    _cycle(system, clock, None)
+    assert [d.missed for d in system.devices] == [0, 0, 0, 0]
     _cycle(system, clock, None)
     assert [d.missed for d in system.devices] == [1, 1, 1, 1]
-    _cycle(system, clock, None)
-    assert [d.missed for d in system.devices] == [2, 2, 2, 2]
-    # replies resume: the counter stops growing
+    # the simulator answers the three queued commands: cycle 4's reply is late
+    # (cycle 5's went out first), cycle 5's on time; cycle 3's was written off
     sim.pump()
     _cycle(system, clock, sim)
     _cycle(system, clock, sim)
-    assert [d.missed for d in system.devices] == [2, 2, 2, 2]
-    assert system.snapshot()["devices"]["m3"]["missed"] == 2
+    assert [(d.missed, d.late) for d in system.devices] == [(1, 1)] * 4
+    assert system.snapshot()["devices"]["m3"]["missed"] == 1
 
 
 def test_never_answered_device_is_lost(fresh_system: CanSystem, clock: FakeClock) -> None:

@@ -98,13 +98,16 @@ def test_a_lost_enable_frame_of_a_recovering_device_is_sent_again(
         device.health_state = Health.OK
         enable, command = device.frames_for_cycle()
         device.withdraw_frame(enable)  # e.g. superseded before it went
+        reply = device.stream_named("reply")
+        before = len(reply.pending)  # what the earlier cycles still owe
         again = device.frames_for_cycle()
         assert [bytes(m.data) for m in again[:-1]] == [bytes(enable.data)]
+        assert len(reply.pending) == before + 2
         device.withdraw_frame(again[-1])
         # the command never left, but enter-motor-mode did, and the firmware answers it
-        assert device.awaiting_reply
+        assert len(reply.pending) == before + 1
         device.withdraw_frame(again[0])
-        assert not device.awaiting_reply  # neither left: no reply owed
+        assert len(reply.pending) == before  # neither left: this cycle owes no reply
     finally:
         system.shutdown()
 

@@ -158,7 +158,7 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
                 *, dropped: int = 0) -> str:
     """One plain line for ``snapshot`` (no table, no escape code, no line
     break): ``canplug t=1.25s loop 999.8/1000Hz p50 1000us p99 1040us
-    overruns 0 | shoulder_yaw ok 1.0ms rx 1000/s tx 1000/s missed 0 | ... |
+    overruns 0 | shoulder_yaw ok 1.0ms rx 1000/s tx 1000/s missed 0 late 0 | ... |
     bus arm: load 88.8% (budget 88.8%), rx 4000/s tx 4000/s``. Rates are
     since ``previous`` (over the run without it); ages per stream, ``/``
     between. Every name and error text escaped."""
@@ -175,7 +175,7 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
         rx = rates.of(_number(device.get("rx")), ("devices", name, "rx"))
         tx = rates.of(_number(device.get("tx")), ("devices", name, "tx"))
         text = (f"{escape(name)} {device.get('health')} {ages}ms rx {_fmt(rx, '.0f')}/s "
-                f"tx {_fmt(tx, '.0f')}/s missed {device.get('missed', 0)}")
+                f"tx {_fmt(tx, '.0f')}/s missed {device.get('missed', 0)} late {device.get('late', 0)}")
         if device.get("fault"):
             text += f" fault {escape(str(device['fault']))}"
         parts.append(text)
@@ -191,14 +191,14 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
 
 COLUMNS: tuple[tuple[str, str], ...] = (
     ("device", "left"), ("health", "left"), ("age ms", "left"), ("fault", "left"),
-    ("rx/s", "right"), ("missed", "right"), ("tx/s", "right"), ("joint", "left"),
+    ("rx/s", "right"), ("missed", "right"), ("late", "right"), ("tx/s", "right"), ("joint", "left"),
     ("position", "right"), ("target", "right"), ("velocity", "right"), ("effort", "right"),
     ("temp °C", "right"),
 )
 """The table's columns by priority: on a narrow terminal the last ones go first."""
 _GAP = 3  # between two columns: a space of padding each side and the (blank) divider
 _FAULT_WIDTH = 24
-_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "fault", "position",
+_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "late", "fault", "position",
           "target", "velocity", "effort", "temp °C")  # left to right
 
 
@@ -246,6 +246,8 @@ class StatusTable:
                 "tx/s": Text(_fmt(tx, ".0f")),
                 "missed": Text(str(device.get("missed", 0)),
                                style="yellow" if device.get("missed") else ""),
+                "late": Text(str(device.get("late", 0)),
+                             style="yellow" if device.get("late") else ""),
                 "fault": Text(escape(str(fault)), style="red") if fault else Text("-"),
                 "position": Text(_fmt(state.get("position"), "+.3f")),
                 "target": Text(_fmt(state.get("command_position"), "+.3f")),

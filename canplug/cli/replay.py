@@ -76,7 +76,7 @@ def _state_text(t_s: float, device: Device, counters: dict[str, int]) -> str:
     values = " ".join(f"{name}={'-' if v is None else format(v, '+.4f')}"
                       for name, v in _states(device).items())
     return (f"{t_s:9.3f}  {device.name}  {device.health_state.value:<5}  {values}  "
-            f"rx {counters['rx']} missed {counters['missed']}")
+            f"rx {counters['rx']} missed {counters['missed']} late {counters['late']}")
 
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
@@ -108,7 +108,7 @@ def _replay(replay: Replay, args: argparse.Namespace, out: _Out, sink: TextIO | 
     writer = None
     if sink is not None:
         writer = csv.writer(sink)
-        writer.writerow(["t_s", "device", "health", "rx", "missed", *locals_])
+        writer.writerow(["t_s", "device", "health", "rx", "missed", "late", *locals_])
     if not out.json:
         out.emit({}, f"replay of {args.log} with {args.config}: read() at {replay.rate_hz:g} Hz")
     every = round(args.interval * 1e9)
@@ -128,7 +128,7 @@ def _replay(replay: Replay, args: argparse.Namespace, out: _Out, sink: TextIO | 
             for device in devices:
                 counters = device_counters(device)
                 writer.writerow([f"{step.t_s:.6f}", device.name, device.health_state.value,
-                                 counters["rx"], counters["missed"],
+                                 counters["rx"], counters["missed"], counters["late"],
                                  *(_csv(device.state.get(local)) for local in locals_)])
     if step is not None:
         _rows(out, step.t_s, devices)  # the final state
@@ -164,7 +164,8 @@ def _summary(replay: Replay, out: _Out) -> None:
     out.emit(record, f"frames: {replay.frames} ({replay.received} received, {replay.sent} sent) "
                      f"over {span:.3f} s")
     for name, c in devices.items():
-        out.emit(record, f"{name}: rx {c['rx']}, sent {c['sent']}, missed {c['missed']}, stale "
+        out.emit(record, f"{name}: rx {c['rx']}, sent {c['sent']}, missed {c['missed']}, late "
+                         f"{c['late']}, stale "
                          f"{c['stale_events']}, lost {c['lost_events']}, recoveries "
                          f"{c['recoveries']}, malformed {c['malformed']}, faults {c['faults']}")
     for name, b in buses.items():

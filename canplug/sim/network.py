@@ -389,6 +389,7 @@ class PumpingClock:
     def __init__(self, inner: Clock, sim: Simulation) -> None:
         self.inner = inner
         self._sim = sim
+        self.real_time = bool(getattr(inner, "real_time", False))
 
     def now_ns(self) -> int:
         """The inner clock's time, the simulation brought up to it."""

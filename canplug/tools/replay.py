@@ -26,16 +26,19 @@ live cycle drained, the frames received up to it, even when the live loop's
 period jittered; a log without command frames is stepped at the nominal
 period from its first frame.
 
-Missed replies: the live engine counts a reply as missed when the device's
-next command that owes one goes out before it came (``max_missed`` makes a
-device stale before its ``stale_timeout``). A replay sends nothing, so it
-takes the commands from the log: after each step's ``read()``, every
-command frame the log says was sent in that step's cycle marks its reply
-stream as owed, and one still owed from before counts as missed, as
-``Device.frames_for_cycle`` does. Action frames owe nothing in a replay: the
-log does not tell an action the cycle sent (re-enabling, a fault's action),
-which owes its reply, from one the activation, deactivation or watchdog
-sent, which does not.
+Missed and late replies: the live engine matches each reply to the frame
+that owes it (``RxStream.answer``: by the drain time against each owed
+frame's send time and the stream's round trip) and counts an owed frame
+as answered on time, late (after the next frame owing a reply went out) or
+missed (``max_missed`` and ``max_late`` make a device stale before its
+``stale_timeout``). A replay sends nothing, so it takes the frames from the
+log: after each step's ``read()``, every command and action frame the log
+says was sent in that step's cycle owes its reply from the step's time, as
+the live ``write()`` owes them from its own (activation, deactivation and
+the watchdog's frames owe theirs too, live and replayed). The replay drains
+at the live cycles' times, so it matches as the live run did, within what
+the log holds: a frame the log lost, or a live drain the replay's steps do
+not reproduce (a cycle without commands), moves the verdicts.
 
 Steps during which every device is lost and no frame comes for more than a
 second are skipped (nothing can change in them), so a long quiet stretch
@@ -91,7 +94,11 @@ class LogBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         frames = self._frames
         if frames and frames[0][0] <= self._clock.now_ns():
-            return frames.popleft()[1], False
+            due, msg = frames.popleft()
+            # stamped on the replay's clock, as the live frame was on the live one
+            # (the log's times, moved to the replay's start: order and ties kept)
+            msg.timestamp = due / 1e9
+            return msg, False
         return None, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -126,7 +133,8 @@ class Step:
 def device_counters(device: Device) -> dict[str, int]:
     """A device's receive-side counters, as the snapshot names them."""
     counters = device.counters()
-    return {"rx": device.rx, "missed": counters.missed, "stale_events": counters.stale_events,
+    return {"rx": device.rx, "missed": counters.missed, "late": counters.late,
+            "stale_events": counters.stale_events,
             "lost_events": counters.lost_events, "recoveries": counters.recoveries,
             "malformed": device.malformed, "duplicates": device.duplicates,
             "out_of_order": device.out_of_order, "unmatched": device.unmatched,
@@ -251,14 +259,23 @@ class Replay:
                 pending = None
             step = Step((t - _START_NS) / 1e9, t)
             kept: list[_Held] = []
+            before_read: list[_Held] = []  # sent frames logged before a frame this read drains
             for entry in held:
                 due, frame, _ = entry
                 if not frame.sent and due <= t:
                     self.buses[frame.bus].feed(due, frame.msg)
                     self.received += 1
                     step.received += 1
+                    before_read += [e for e in kept if e[1].sent and e[2] is not None]
+                    kept = [e for e in kept if not (e[1].sent and e[2] is not None)]
                 else:
                     kept.append(entry)
+            # frames the log has before a frame this read drains (the activation's,
+            # before the first read) went out before the read: their replies are
+            # owed before it, as live (from their own time)
+            if before_read:
+                self._account([(f, d) for _, f, d in before_read if d is not None], step,
+                              min(due for due, _, _ in before_read))
             self.clock.set_ns(max(t, self.clock.now_ns()))
             self.system.read()
             for device in self.system.devices:
@@ -271,7 +288,7 @@ class Replay:
             following, sent_now = self._cycle(kept, t, t + period, horizon)
             chosen = {id(frame) for frame, _ in sent_now}
             held = [entry for entry in kept if id(entry[1]) not in chosen]
-            self._account(sent_now, step)
+            self._account(sent_now, step, t)
             yield step
             if exhausted and not held:
                 return
@@ -306,10 +323,10 @@ class Replay:
             seen.add(ident)
         return nominal, [(f, d) for due, f, d in ordered if d is not None and due < nominal]
 
-    def _account(self, frames: list[tuple[LogFrame, Decoded]], step: Step) -> None:
+    def _account(self, frames: list[tuple[LogFrame, Decoded]], step: Step, sent_ns: int) -> None:
         """The log's sent ``frames`` of this step: counted, and the replies
-        they owe marked owed (one still owed counts as missed)."""
-        owed: dict[RxStream, None] = {}
+        they owe owed from ``sent_ns`` (the replay's clock)."""
+        owed: dict[RxStream, int] = {}
         for frame, decoded in frames:
             step.sent.append((frame, decoded))
             self.sent += 1
@@ -319,9 +336,12 @@ class Replay:
             self.sent_by_device[role.device.name] += 1
             if decoded.status != "ok":
                 continue
-            if role.command is not None and role.command.reply is not None:
-                owed[role.command.reply] = None
-        owe_replies(owed)  # as Device.frames_for_cycle does for the frames it sends
+            reply = (role.command.reply if role.command is not None else
+                     role.action.reply if role.action is not None else None)
+            if reply is not None:
+                owed[reply] = owed.get(reply, 0) + 1
+        # as the live write() does for the frames it sends: owed from the cycle's time
+        owe_replies(owed, sent_ns)
 
     def close(self) -> None:
         """Shut the system down (the log buses close). Safe to call twice."""
