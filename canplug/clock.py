@@ -15,7 +15,8 @@ import time
 from collections import deque
 from typing import Protocol
 
-__all__ = ["Clock", "MonotonicClock", "SpinThreshold", "FakeClock", "reduce_timer_slack"]
+__all__ = ["Clock", "MonotonicClock", "SpinThreshold", "FakeClock", "reduce_timer_slack",
+           "is_real_time", "arrival_ns"]
 
 _PR_SET_TIMERSLACK = 29
 
@@ -209,3 +210,29 @@ def is_real_time(clock: object) -> bool:
     frame stamped on the wall clock (SocketCAN's, udp_multicast's kernel
     stamps) placed on it by the wall clock's offset."""
     return bool(getattr(clock, "real_time", False))
+
+
+_WALL_SLACK_NS = 1_000_000  # a wall stamp up to 1 ms ahead of the host's reading of it
+
+
+def arrival_ns(stamp: object, now_ns: int, wall: bool = False, *,
+               window_ns: int = 1_000_000_000) -> int:
+    """When a frame drained at ``now_ns`` (the host's clock) arrived: its own
+    stamp when that is on the host's clock (the simulator's, a replay's) or,
+    with ``wall`` (the host's clock runs in real time), on the wall clock
+    (SocketCAN's and udp_multicast's kernel stamps), within ``window_ns``
+    before the drain (1 s: :data:`canplug.bus.CLOCK_STEP_S`, no receive
+    path delays a frame longer); else the drain's time (an adapter's own
+    clock, no stamp)."""
+    if type(stamp) is not float:
+        if not isinstance(stamp, int | float) or isinstance(stamp, bool):
+            return now_ns
+        stamp = float(stamp)
+    ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
+    if now_ns - window_ns <= ns <= now_ns:
+        return int(ns)
+    if wall and ns > 0:
+        ns -= time.time_ns() - now_ns  # the wall clock's time on the host's
+        if now_ns - window_ns <= ns <= now_ns + _WALL_SLACK_NS:
+            return min(int(ns), now_ns)
+    return now_ns

@@ -220,6 +220,13 @@ class ConverterSpec(_Strict):
     frames_per_poll: _Frames | None = None
     buffer: _Frames = 16
     rx_buffer: _Frames = 64
+    drift_ppm: Annotated[float, Field(allow_inf_nan=False),
+                         _within(-10_000.0, 10_000.0, "ppm", low_note="-1 %", high_note="1 %")] = 0.0
+    """The converter's clock against the host's: its polls come every
+    ``poll_interval_us * (1 + drift_ppm / 1e6)`` of the host's time, so the
+    host's cycles meet the polls at a phase that moves (a real converter's
+    crystal is not the host's; ``canplug tune --fast`` sets it to sweep a
+    poll per step when it is unset, see docs/tuning.md)."""
 
 
 class BusSimSpec(_Strict):
@@ -232,7 +239,9 @@ class BusSimSpec(_Strict):
     a receiver sees a frame only once it is complete, stamped then. Off (the
     default without a converter), frames arrive the moment they are sent.
     ``tx_queue``: depth of the host's CAN controller queue on a direct bus (a
-    frame finding it full is dropped and counted). ``converter``: a USB-CAN
+    send finding it full is refused, as SocketCAN's ENOBUFS, and retried until
+    the frame timeout, in a simulation pumped inline; across a transport, where
+    the simulated side cannot refuse a send, dropped and counted). ``converter``: a USB-CAN
     converter between host and bus (it needs the wire: ``wire`` is on with it)."""
 
     wire: bool | None = None

@@ -21,13 +21,13 @@ reason in ``last_error``.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import can
 
 from canplug.bus import CLOCK_STEP_S
+from canplug.clock import arrival_ns
 from canplug.device_parts import (MAX_PENDING, Action, Command, FrameHandler, Query, Route,
                                   RxStream, owe_replies)
 from canplug.device_type import DeviceType
@@ -46,32 +46,10 @@ __all__ = ["Health", "Route", "RxStream", "Query", "Command", "Action", "Device"
 
 _NAN = math.nan
 _STEP_NS = round(CLOCK_STEP_S * 1e9)
-_WALL_SLACK_NS = 1_000_000  # a wall stamp up to 1 ms ahead of the host's reading of it
 _WORST = {Health.OK: 0, Health.STALE: 1, Health.LOST: 2}
 
 QueryListener = Callable[["Device", str, int], None]
 """Told (device, query name, drain time) when a query's answer arrives."""
-
-
-def arrival_ns(stamp: object, now_ns: int, wall: bool = False) -> int:
-    """When a frame drained at ``now_ns`` (the host's clock) arrived: its own
-    stamp when that is on the host's clock (the simulator's, a replay's) or,
-    with ``wall`` (the host's clock runs in real time), on the wall clock
-    (SocketCAN's and udp_multicast's kernel stamps), within
-    :data:`CLOCK_STEP_S` before the drain; else the drain's time (an
-    adapter's own clock, no stamp)."""
-    if type(stamp) is not float:
-        if not isinstance(stamp, int | float) or isinstance(stamp, bool):
-            return now_ns
-        stamp = float(stamp)
-    ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
-    if now_ns - _STEP_NS <= ns <= now_ns:
-        return int(ns)
-    if wall and ns > 0:
-        ns -= time.time_ns() - now_ns  # the wall clock's time on the host's
-        if now_ns - _STEP_NS <= ns <= now_ns + _WALL_SLACK_NS:
-            return min(int(ns), now_ns)
-    return now_ns
 
 
 def _range_covers_field(sig: SignalCodec) -> bool:

@@ -304,6 +304,74 @@ def test_the_converter_drops_what_its_full_buffer_cannot_take() -> None:
     assert len(device.handled) == 4
 
 
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_frame_sent_on_a_poll_waits_for_the_next_however_it_reaches_the_model(
+        batched: bool) -> None:
+    """Issue 23 item 4, the tie: a frame sent exactly on a poll waits for the
+    next one (the first poll strictly after its send), also when the frame
+    before it, sent on the poll before, reached the model in the same batch
+    (a pump after both sends) and so scheduled that poll after it."""
+    device = _Stub("d", keys=[0x101])
+    converter = ConverterSpec(poll_interval_us=930, buffer=3)
+    model, _, trace = _model([device], BusSimSpec(converter=converter))
+    poll = 930 * US
+    model.host_frame(poll, _host(0x101))
+    if not batched:
+        model.run_until(2 * poll - 1)
+    model.host_frame(2 * poll, _host(0x102))
+    model.run_until(10**8)
+    starts = [(t, i) for what, t, i in trace if what == "wire_start"]
+    assert starts == [(2 * poll, 0x101), (3 * poll, 0x102)]
+    assert model.converter_counters.largest_burst == 1
+
+
+def test_the_converter_clock_drifts_against_the_hosts() -> None:
+    device = _Stub("d", keys=[0x101])
+    converter = ConverterSpec(poll_interval_us=1000, drift_ppm=500)
+    model, _, trace = _model([device], BusSimSpec(converter=converter))
+    for k in range(4):
+        model.host_frame(k * 1000 * US + 600 * US, _host(0x101))
+    model.run_until(10**8)
+    starts = [t for what, t, _ in trace if what == "wire_start"]
+    assert starts == [(k + 1) * 1_000_500 for k in range(4)]  # 1000.5 µs a poll
+
+
+def test_the_time_a_host_frame_spends_until_it_is_on_the_wire_is_measured() -> None:
+    device = _Stub("d", keys=[0x101])
+    model, _, _ = _model([device], BusSimSpec(converter=ConverterSpec(poll_interval_us=500)))
+    model.host_frame(100 * US, _host(0x101))
+    model.host_frame(100 * US, _host(0x101))
+    model.run_until(10**8)
+    # both wait for the poll at 500 µs; the second goes on the wire after the first
+    assert model.counters.host_residence_max_ns == 500 * US + 2 * WORST_8 - 100 * US
+
+
+def test_a_send_to_a_full_host_queue_waits_for_room_until_its_frame_timeout(
+        channel: str, clock: FakeClock, registry: Registry) -> None:
+    """A controller queue of 1 beside the frame on the wire: of a plan of 3
+    commands at once, the third is refused, retried, and sent once the wire
+    takes the second (135 µs later); with a frame timeout shorter than that
+    it is refused for good and owes no reply (unsent)."""
+    for timeout_ms, unsent in ((1.0, 0), (0.1, 1)):
+        text = _config(f"{channel}-{timeout_ms:g}", 3, bus_sim="wire: true, tx_queue: 1",
+                       rate_hz=100).replace("tx: {", f"tx: {{frame_timeout_ms: {timeout_ms}, ")
+        with _rig(text, registry, FakeClock()) as (system, sim):
+            fake = system.clock
+            assert isinstance(fake, FakeClock)
+            system.activate()  # 3 enable frames: waits too
+            for i in range(1, 4):
+                system.set_command(f"j{i}/position", 0.0)
+            fake.advance(0.01)
+            sim.pump()
+            system.read()
+            system.write()
+            stats = sim.stats()["can0"]["bus"]
+            devices = system.snapshot()["devices"]
+            assert sum(d["unsent"] for d in devices.values()) == unsent, timeout_ms
+            assert stats["host_tx_refused"] > 0 and stats["host_tx_dropped"] == 0
+            assert system.buses["can0"].counters.tx_retries > 0
+
+
 def test_frames_from_the_bus_reach_the_host_at_the_polls() -> None:
     device = _Stub("d", keys=[0x101], reply_id=0x181)
     model, delivered, trace = _model([device], BusSimSpec(converter=ConverterSpec(poll_interval_us=500)))

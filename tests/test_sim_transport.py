@@ -92,3 +92,66 @@ def test_another_kind_of_bus_keeps_its_own_send(channel: str) -> None:
         assert _virtual_sender(bus) is None
     finally:
         bus.shutdown()
+
+
+class _Queued(can.BusABC):
+    """A transport holding frames that reached it while the simulator was
+    busy, each with the receive stamp its kernel gave it (the wall clock)."""
+
+    def __init__(self, frames: list[can.Message]) -> None:
+        super().__init__(channel="queued")
+        self.frames = frames
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self.frames.pop(0) if self.frames else None), False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+
+def test_across_a_transport_frames_keep_the_time_they_arrived_not_when_they_were_read() -> None:
+    """Issue 23 item 4: a simulator process that stalls reads a backlog at
+    once; taken at the time it read them, three commands paced 1 ms apart
+    would reach its bus model as one burst. The transport's stamp (the
+    kernel's receive time on the wall clock, as udp_multicast's and
+    SocketCAN's) keeps their spacing."""
+    from canplug.clock import MonotonicClock
+    from canplug.config_model import BusSimSpec, BusSpec
+    from canplug.sim.network import SimNetwork
+
+    device = _Listener()
+    frames: list[can.Message] = []
+    clock = MonotonicClock()
+    network = SimNetwork("queued", [device], clock, bus_spec=BusSpec(
+        channel="queued", bitrate=1_000_000, sim=BusSimSpec(wire=True)), transport=_Queued(frames))
+    time.sleep(0.005)  # the simulator busy elsewhere while the frames come in
+    now = time.time()
+    frames += [can.Message(arbitration_id=0x101, data=bytes(8), timestamp=now - 0.004 + 0.001 * k)
+               for k in range(3)]
+    hosts: list[int] = []
+    assert network.model is not None
+    network.model.trace = lambda what, t, msg: hosts.append(t) if what == "host" else None
+    try:
+        network.pump()
+    finally:
+        network.close()
+    assert len(hosts) == 3
+    gaps = [b - a for a, b in zip(hosts, hosts[1:])]
+    assert all(0.9e6 <= gap <= 1.1e6 for gap in gaps), gaps  # 1 ms apart, as they arrived
+
+
+class _Listener:
+    name = "d"
+    origin_ns = 0
+
+    def listen_keys(self) -> list[int]:
+        return [0x101]
+
+    def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
+        return None
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        return []
+
+    def next_tick_ns(self) -> int | None:
+        return None

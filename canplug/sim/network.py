@@ -20,6 +20,7 @@ next event is due.
 
 from __future__ import annotations
 
+import errno
 import queue
 import threading
 import time
@@ -30,7 +31,7 @@ import can
 import can.interfaces.virtual as virtual
 
 from canplug.bus import route_key
-from canplug.clock import Clock
+from canplug.clock import Clock, arrival_ns, is_real_time
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
 from canplug.sim.wire import BusModel
 
@@ -64,13 +65,22 @@ class SimDevice(Protocol):
 
 class _ArrivalQueue(queue.Queue[Any]):
     """A virtual bus's receive queue that stamps each frame with ``clock``
-    as it is put, which happens inside the sender's ``send``."""
+    as it is put, which happens inside the sender's ``send``.
+
+    ``admit``, when set, is asked first (inside the send) whether the frame
+    finds room on the host's side of the simulated bus; a ``False`` refuses
+    the send with ENOBUFS, as a full SocketCAN queue does."""
 
     def __init__(self, clock: Clock) -> None:
         super().__init__()
         self._clock = clock
+        self.admit: Callable[[], bool] | None = None
 
     def _put(self, item: Any) -> None:
+        admit = self.admit
+        if admit is not None and not admit():
+            raise can.CanOperationError("simulated host TX queue full: no buffer space available",
+                                        error_code=errno.ENOBUFS)
         self.queue.append((self._clock.now_ns(), item))
 
 
@@ -159,12 +169,17 @@ class SimNetwork:
                                 preserve_timestamps=self.timed)
         self._bus = transport
         self._arrivals = _stamp_arrivals(transport, clock)
+        self._wall_stamps = is_real_time(clock)
         self._send_frame = _virtual_sender(transport) or transport.send
         self.model: BusModel | None = None
         if self.timed:
             self.model = BusModel(self.devices, self.specs, sim, bitrate=self.bus_spec.bitrate,
                                   data_bitrate=self.bus_spec.data_bitrate, origin_ns=origin,
                                   deliver=self._send)
+            if self._arrivals is not None and sim.timed:
+                # the host's send waits for room, as on a real bus (refused while its
+                # queue is full, retried until its frame timeout), while pumped inline
+                self._arrivals.admit = self._admit
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.frames_handled = 0
@@ -194,7 +209,14 @@ class SimNetwork:
                 return None
             return stamped
         msg = self._bus.recv(timeout=timeout_s)
-        return None if msg is None else (self._clock.now_ns(), msg)
+        if msg is None:
+            return None
+        # the frame's own stamp where the transport gives one on the wall clock
+        # (udp_multicast's and SocketCAN's kernel receive stamps: when it reached
+        # this process's socket, however late this process got to it), so a stall
+        # of the simulator does not bunch evenly paced frames; else now
+        now = self._clock.now_ns()
+        return arrival_ns(msg.timestamp, now, self._wall_stamps), msg
 
     def _send(self, msg: can.Message) -> None:
         try:
@@ -202,6 +224,19 @@ class SimNetwork:
             self.frames_sent += 1
         except can.CanError:
             self.errors += 1
+
+    def _admit(self) -> bool:
+        """Inside the host's send (pumped inline only: the host's thread runs
+        the model): bring the model up to now, and whether the frame finds
+        room on the host's side; counted when it does not."""
+        model = self.model
+        if model is None or self._thread is not None:
+            return True  # a background thread runs the model: a full queue drops
+        self.pump()
+        if model.host_has_room():
+            return True
+        model.counters.host_tx_refused += 1
+        return False
 
     def pump(self) -> int:
         """Do what is due up to now: take every frame that has arrived, send

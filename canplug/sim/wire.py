@@ -22,7 +22,8 @@ real clock only *when* a frame reaches the host depends on scheduling, not
   time, reply latency, TX queue.
 - **Converter** (``bus.sim.converter``): frames the host sends wait in the
   host-side queue until the next USB poll (a grid of ``poll_interval_us``
-  from the model's origin), which moves them, up to ``frames_per_poll``,
+  from the model's origin, stretched by ``drift_ppm``: the converter's
+  clock against the host's), which moves them, up to ``frames_per_poll``,
   into the converter's buffer: they reach the wire in bursts. The buffer
   drains onto the wire at the bitrate; frames that find it full are
   dropped. Frames from the bus wait in the converter's RX buffer and reach
@@ -51,10 +52,14 @@ __all__ = ["BusModel", "BusModelCounters", "ConverterCounters", "ModelDevice", "
            "wire_time_ns"]
 
 # event kinds, in the order they are taken at one instant: a parse that ends
-# frees its FIFO slot for a frame arriving then; frames enter queues; then the
-# wire arbitrates among everything pending
+# frees its FIFO slot for a frame arriving then; a USB poll takes what waited
+# before it (a frame sent, or complete on the wire, at the poll's very instant
+# waits for the next one, however the frames reached the model: one at a time,
+# or a batch at a later pump); frames enter queues; then the wire arbitrates
+# among everything pending
 _HOST, _POLL, _WIRE_END, _PARSE_END, _QUEUE_TX, _ARBITRATE = range(6)
-_PRIORITY = {_PARSE_END: 0, _HOST: 1, _POLL: 1, _WIRE_END: 1, _QUEUE_TX: 1, _ARBITRATE: 2}
+_PRIORITY = {_PARSE_END: 0, _POLL: 1, _HOST: 2, _WIRE_END: 2, _QUEUE_TX: 2, _ARBITRATE: 3}
+_TIMERS = 2  # the devices' own timers: after the polls, before the frames of the instant
 _HOST_NODE = -1
 
 
@@ -135,6 +140,14 @@ class BusModelCounters:
     """Frames the host sent (as they reached the model)."""
     host_tx_dropped: int = 0
     """Host frames that found the host's controller queue full (direct bus)."""
+    host_tx_refused: int = 0
+    """Sends refused for want of room in the host's side (its controller queue,
+    or before a converter its USB queue), the host retrying until its frame
+    timeout (an in-process simulation pumped inline: see
+    :meth:`BusModel.host_has_room`)."""
+    host_residence_max_ns: int = 0
+    """The longest time a host frame spent from its send until it was complete
+    on the wire (queues, USB polls, arbitration and its own wire time)."""
     frames_on_wire: int = 0
     wire_busy_ns: int = 0
     to_host: int = 0
@@ -188,7 +201,10 @@ class BusModel:
         # converter
         self._usb_out: deque[can.Message] = deque()
         self._usb_in: deque[can.Message] = deque()
-        self._poll_ns = 0 if sim.converter is None else round(sim.converter.poll_interval_us * 1e3)
+        # the converter's clock is not the host's: drift_ppm stretches its poll grid
+        self._poll_ns = 0 if sim.converter is None else round(
+            sim.converter.poll_interval_us * 1e3 * (1 + sim.converter.drift_ppm * 1e-6))
+        self._sent_at: dict[int, int] = {}  # id(host frame) -> when the host sent it
         self._poll_due: int | None = None
         self._tick_floor = [0] * len(self.devices)
         self.trace: Callable[[str, int, can.Message], None] | None = None
@@ -204,6 +220,17 @@ class BusModel:
             self.counters.late_arrivals += 1
             t_ns = self.now_ns
         self._push(t_ns, _HOST, 0, msg)
+
+    def host_has_room(self) -> bool:
+        """Whether a frame the host sends now (at :attr:`now_ns`, everything
+        up to then carried out) finds room on the host's side: the
+        controller's queue on a direct bus, the USB driver's queue before a
+        converter (always, without a wire)."""
+        if not self._wire:
+            return True
+        if self.converter is not None:
+            return len(self._usb_out) < self.converter.host_queue
+        return len(self._host_q) < self._host_depth
 
     def next_event_ns(self) -> int | None:
         """When the model next has something to do (``None``: nothing, until
@@ -231,7 +258,7 @@ class BusModel:
                     if tick_at is None or due < tick_at:
                         tick_at = due
             if tick_at is not None and tick_at <= now_ns and (
-                    not events or (tick_at, 1) <= (events[0][0], events[0][1])):
+                    not events or (tick_at, _TIMERS) <= (events[0][0], events[0][1])):
                 self.now_ns = max(self.now_ns, tick_at)
                 for index, device in enumerate(devices):
                     due = device.next_tick_ns()
@@ -281,6 +308,7 @@ class BusModel:
                 self.converter_counters.host_queue_dropped += 1
                 self._note("drop_host_queue", t, msg)
                 return
+            self._sent_at[id(msg)] = t
             self._usb_out.append(msg)
             self._schedule_poll(t)
         else:
@@ -288,6 +316,7 @@ class BusModel:
                 self.counters.host_tx_dropped += 1
                 self._note("drop_host_tx", t, msg)
                 return
+            self._sent_at[id(msg)] = t
             self._host_q.append((arbitration_key(msg), msg))
             self._want_arbitration(t)
 
@@ -335,6 +364,10 @@ class BusModel:
     def _wire_end(self, t: int, sender: int, msg: can.Message) -> None:
         self._wire_busy = False
         self._note("wire_end", t, msg)
+        if sender == _HOST_NODE:
+            sent = self._sent_at.pop(id(msg), None)
+            if sent is not None and t - sent > self.counters.host_residence_max_ns:
+                self.counters.host_residence_max_ns = t - sent
         self._arrive(t, msg, sender)
         self._want_arbitration(t)
 
@@ -427,6 +460,7 @@ class BusModel:
             moved += 1
             if len(self._host_q) >= spec.buffer:
                 counters.buffer_dropped += 1
+                self._sent_at.pop(id(msg), None)
                 self._note("drop_buffer", t, msg)
                 continue
             counters.to_bus += 1
