@@ -223,20 +223,32 @@ class TuneRun:
         return [] if rec is None else list(rec.get("rate_limited_by", []))
 
     def frame_timeout_us(self) -> float | None:
-        """The tune's recommended frame timeout, if it makes one (issue 23 item 3)."""
+        """The frame timeout's edge the tune measured (issue 23 item 3): the
+        longest time a command spent from its send until it was complete on
+        the wire, before the margin (what the model's figure is), else the
+        recommended timeout itself."""
         rec = self.rec
         if rec is None:
             return None
-        for key, scale in (("frame_timeout_us", 1.0), ("frame_timeout_ms", 1e3)):
+        for key, scale in (("frame_timeout_edge_us", 1.0), ("frame_timeout_us", 1.0),
+                           ("frame_timeout_ms", 1e3)):
             if rec.get(key) is not None:
                 return float(rec[key]) * scale
         return None
+
+    def frame_timeout_ms(self) -> float | None:
+        """The recommended tx.frame_timeout_ms (the edge, at least one cycle's
+        frames on the wire, times the margin)."""
+        rec = self.rec
+        return None if rec is None or rec.get("frame_timeout_ms") is None else float(rec["frame_timeout_ms"])
 
     def host_limits_rate(self) -> bool:
         """Whether the tune says the host set its rate edge: the overrun
         criterion failed above it (the host's own period), or a limit names
         the host."""
-        return any(x == "overruns" or "host" in x.lower() for x in self.limited_by())
+        rec = self.rec
+        return bool(rec and rec.get("host_limited")) or any(
+            x == "overruns" or "host" in x.lower() for x in self.limited_by())
 
     def host_is_the_answer(self) -> bool:
         """Whether a tune without a recommendation says plainly that the host
@@ -266,6 +278,7 @@ class TuneRun:
                    delay_edge_us=self.delay_edge(), rate_delay_us=self.rate_delay(),
                    rate_edge_hz=self.rate_edge(), limited_by=self.limited_by(),
                    frame_timeout_us=self.frame_timeout_us(),
+                   frame_timeout_ms=self.frame_timeout_ms(),
                    host_limits_rate=self.host_limits_rate(),
                    host_is_the_answer=self.host_is_the_answer(), stall_note=self.stall_note(),
                    recommendation=None if self.rec is None else {
@@ -350,9 +363,9 @@ class Truth:
     rate_startup_hz: float | None = None
     """The model's rate limit when the start-up (the enable frames, then the
     first cycle one delay behind) is run and cycles from the second on are
-    judged: what today's tune judges (its 2 warm-up cycles leave out the
-    misses counted in them, which are the enable frames' and the first
-    cycle's; the second cycle's misses are counted at the third's write)."""
+    judged: what a tune with a fixed warm-up of two cycles would judge (the
+    tune before issue 23; the tune now leaves the start-up's backlog out,
+    cycle by cycle, up to a fifth of its window)."""
 
 
 def truth_for(limits: Limits, run: TuneRun, load_percent: float) -> Truth | None:
@@ -509,12 +522,15 @@ def rows_for(preset: str, run: TuneRun, truth: Truth | None) -> list[Row]:
     ft = run.frame_timeout_us()
     ft_err = _err(ft, truth.frame_timeout_us)
     rec = run.rec
+    ft_ms = run.frame_timeout_ms()
     rows.append(Row(preset, run.clock, run.start,
                     "frame timeout" + ("" if rec is None else f" @ {rec['rate_hz']:g} Hz"),
                     "not tuned" if ft is None else f"{ft:g} µs",
                     "-" if truth.frame_timeout_us is None else f"{truth.frame_timeout_us:.1f} µs",
                     ft_err, "not tuned" if ft is None else verdict(ft_err, None),
-                    "issue 23 item 3" if ft is None else ""))
+                    "issue 23 item 3" if ft is None else
+                    ("send to wire end, before the margin" + (f"; recommended {ft_ms:g} ms"
+                                                              if ft_ms is not None else ""))))
     return rows
 
 
@@ -717,7 +733,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{run.load_before:.2f} -> {run.load_after:.2f}")
                 if truth.rate_startup_hz is not None:
                     print(f"        model rate limit with the start-up judged from the second cycle "
-                          f"(today's warm-up): {truth.rate_startup_hz:.1f} Hz")
+                          f"(a fixed 2-cycle warm-up): {truth.rate_startup_hz:.1f} Hz")
                 if at:
                     print(f"        at the recommendation ({at['rate_hz']:g} Hz, {at['delay_us']:g} µs) "
                           f"the model has {at['late']} late and {at['missed']} missed of "

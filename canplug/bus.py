@@ -112,6 +112,10 @@ class BusCounters:
     tx: int = 0
     tx_errors: int = 0
     tx_retries: int = 0
+    tx_wait_max_ns: int = 0
+    """The longest a send waited for the TX path to take its frame: from its
+    first refusal (a full queue) until it was taken or given up (with
+    :attr:`CanBus.time_sends`, every send's whole call)."""
     reopens: int = 0
     reopen_failures: int = 0
     wire_bits: float = 0
@@ -233,6 +237,9 @@ class CanBus:
         self._state: can.BusState | None = None
         self._state_failing = False
         self.lock = threading.RLock()
+        self.time_sends = False
+        """Time every send's whole call into ``counters.tx_wait_max_ns`` (a
+        clock read each side of it; off: only the sends a full queue refused)."""
         """Held while an observer runs; hold it to read what observers write."""
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
@@ -639,6 +646,8 @@ class CanBus:
             return False
         if not self._reads_only and type(msg.data) is not bytearray:
             msg.data = bytearray(msg.data)  # what this backend may write to
+        if self.time_sends:
+            return self._timed_send(bus, msg, timeout_s)
         try:
             bus.send(msg, timeout=timeout_s)
         except Exception as exc:  # the rare path: retries, counting, loss
@@ -651,11 +660,44 @@ class CanBus:
             self._tell_tap(msg, True)
         return True
 
-    def _send_failed(self, msg: can.Message, timeout_s: float, exc: Exception) -> bool:
+    def _timed_send(self, bus: can.BusABC, msg: can.Message, timeout_s: float) -> bool:
+        """:meth:`send` with its whole call timed (:attr:`time_sends`): a driver
+        that blocks inside its own send for room (SocketCAN with a timeout)."""
+        clock = self._clock
+        start = clock.now_ns()
+        try:
+            bus.send(msg, timeout=timeout_s)
+        except Exception as exc:
+            return self._send_failed(msg, timeout_s, exc, start)
+        waited = clock.now_ns() - start
+        counters = self.counters
+        if waited > counters.tx_wait_max_ns:
+            counters.tx_wait_max_ns = waited
+        counters.tx += 1
+        counters.wire_bits += self._frame_bits(msg)
+        self.tx_healthy = True
+        if self.tap is not None:
+            self._tell_tap(msg, True)
+        return True
+
+    def _send_failed(self, msg: can.Message, timeout_s: float, exc: Exception,
+                     start_ns: int | None = None) -> bool:
         """After a first send raised: retry transient errors until the frame's
         timeout (counted from now), else count the failure."""
         clock = self._clock
-        deadline = clock.now_ns() + round(timeout_s * 1e9)
+        first = clock.now_ns()
+        deadline = first + round(timeout_s * 1e9)
+        if start_ns is not None:
+            first = start_ns
+        try:
+            return self._retry(msg, exc, deadline)
+        finally:
+            waited = clock.now_ns() - first
+            if waited > self.counters.tx_wait_max_ns:
+                self.counters.tx_wait_max_ns = waited
+
+    def _retry(self, msg: can.Message, exc: Exception, deadline: int) -> bool:
+        clock = self._clock
         while True:
             now = clock.now_ns()
             if is_transient(exc) and now < deadline:

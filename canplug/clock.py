@@ -230,9 +230,9 @@ def arrival_ns(stamp: object, now_ns: int, wall: bool = False, *,
         stamp = float(stamp)
     ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
     if now_ns - window_ns <= ns <= now_ns:
-        return int(ns)
+        return round(ns)  # a stamp of whole ns (the simulator's) comes back whole
     if wall and ns > 0:
         ns -= time.time_ns() - now_ns  # the wall clock's time on the host's
         if now_ns - window_ns <= ns <= now_ns + _WALL_SLACK_NS:
-            return min(int(ns), now_ns)
+            return min(round(ns), now_ns)
     return now_ns

@@ -380,7 +380,7 @@ class Device:
                     stamp = msg.timestamp
                     # arrival_ns's first case inlined: a stamp on the host's clock
                     at = stamp * 1e9 if type(stamp) is float else -1.0
-                    only.answer(int(at) if now_ns - step_ns <= at <= now_ns
+                    only.answer(round(at) if now_ns - step_ns <= at <= now_ns
                                 else arrival_ns(stamp, now_ns, self.wall_stamps), 1 + skipped)
                 freshness.on_good_frame(now_ns)
                 only.rx += 1

@@ -34,6 +34,7 @@ two cycles from its start is matched in order)."""
 MAX_PENDING = 16
 """The most owed frames a stream keeps; older ones are missed."""
 
+
 VerdictListener = Callable[[int, str], None]
 """Told ``(sent_ns, verdict)``: an owed frame sent at ``sent_ns`` was answered
 on time, late, or missed (:data:`ON_TIME`, :data:`LATE`, :data:`MISSED`)."""
@@ -99,11 +100,9 @@ class RxStream:
     whose expected reply (its send time plus the stream's round trip,
     :attr:`round_trip_ns`, a running mean of the matched replies') is nearest
     the reply's arrival (the frame's own stamp, when it is on the host's
-    clock or the wall clock, else the time it was drained), among the frames
-    sent at least the quickest round trip yet (:attr:`quickest_ns`) before
-    it: a device cannot answer sooner than it ever did, which keeps a
-    backlog's growing round trips from being matched one frame too new. The
-    owed frames before it are missed. So a
+    clock or the wall clock, else the time it was drained); the owed frames
+    before it are missed, and the older replies of a coalescing drain answer
+    the frames just before it. So a
     dropped reply costs one miss, and later replies on time stay on time (a
     counter matched first come, first served would call every later reply
     late), while a device whose replies always come a cycle late is late in
@@ -136,9 +135,6 @@ class RxStream:
     round_trip_ns: int | None = None
     """The running mean of the matched replies' round trips (send to
     arrival), ``None`` before the first."""
-    quickest_ns: int = 1 << 62
-    """The quickest matched reply's round trip: no reply answers a frame sent
-    less than that before it arrived."""
     listener: VerdictListener | None = None
     """Told ``(sent_ns, verdict)`` for every owed frame's verdict (``on_time``,
     ``late``, ``missed``): for tools that judge by the cycle a frame was sent
@@ -186,8 +182,6 @@ class RxStream:
             trip = arrival_ns - sent
             rtt = self.round_trip_ns
             self.round_trip_ns = trip if rtt is None else (rtt + trip) // 2
-            if trip < self.quickest_ns:
-                self.quickest_ns = trip
             self._resync = False
             return
         # a reply answers a frame sent before it arrived
@@ -196,27 +190,20 @@ class RxStream:
         if not n:
             return  # owed nothing: a reply to a frame written off, or unasked
         rtt = self.round_trip_ns
-        if rtt is None:
-            newest = n - 1 if self._resync else 0
+        if rtt is None:  # in order: the oldest owed frames, one for each reply
+            newest = n - 1 if self._resync else min(count, n) - 1
         else:
-            # no reply comes sooner after its frame than the quickest one yet: the
-            # newer frames sent less than that before it arrived are not its own
-            limit = arrival_ns - self.quickest_ns
-            m = n
-            while m and pending[m - 1] > limit:
-                m -= 1
             # the owed frame whose expected reply is nearest (ties: the older);
-            # |arrival - sent - rtt| falls, then rises, along the frames; none
-            # left: the device is quicker than ever, its oldest frame answered
+            # |arrival - sent - rtt| falls, then rises, along the frames
             newest, best = 0, abs(arrival_ns - pending[0] - rtt)
-            for index in range(1, m):
+            for index in range(1, n):
                 distance = abs(arrival_ns - pending[index] - rtt)
                 if distance >= best:
                     break
                 newest, best = index, distance
-        if newest < count - 1:
-            newest = min(count, n) - 1  # room for the older replies of a coalesced drain
-        first = newest - count + 1
+        # the older replies of a coalesced drain answer the frames before; more of
+        # them than frames before: they answered frames already written off
+        first = max(newest - count + 1, 0)
         verdict = self._verdict
         for _ in range(first):
             verdict(pending.popleft(), MISSED)
@@ -229,16 +216,14 @@ class RxStream:
         # a mean of the last few (half weight on the newest): a growing backlog is
         # followed a reply behind, and one odd reply moves it only half way
         self.round_trip_ns = trip if rtt is None else (rtt + trip) // 2
-        if trip < self.quickest_ns:
-            self.quickest_ns = trip
         self._resync = False
 
     def settle(self, now_ns: int) -> None:
         """At a drain (``now_ns``: every reply that arrived by then is
-        answered): write off the owed frames no reply can answer any more,
-        those a reply arriving from now on would be matched past (its time is
-        nearer the next owed frame's expected reply, and the next frame went
-        out longer ago than the quickest round trip)."""
+        answered): write off the owed frames no reply can answer any more:
+        those whose next owed frame's reply is due (its send time plus the
+        round trip has passed), for a reply to the older one, answered in
+        order, would have come before it."""
         pending = self.pending
         if len(pending) < 2:
             return
@@ -249,9 +234,9 @@ class RxStream:
                 verdict(pending.popleft(), MISSED)
                 self._resync = True  # the order is lost: take the next reply as the newest's
             return
-        quickest = self.quickest_ns
-        while (len(pending) >= 2 and 2 * (now_ns - rtt) >= pending[0] + pending[1]
-               and now_ns - pending[1] >= quickest):
+        # the next owed frame's reply is due: a reply to the one before would come
+        # before it (in order), and none did
+        while len(pending) >= 2 and now_ns - rtt >= pending[1]:
             verdict(pending.popleft(), MISSED)
 
     def _verdict(self, sent_ns: int, verdict: str) -> None:

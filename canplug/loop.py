@@ -229,6 +229,11 @@ class ControlLoop:
         self._stop = False
 
     @property
+    def cycle_start_ns(self) -> int | None:
+        """When the newest cycle began (its ``read()``), on the loop's clock."""
+        return self._last_ns
+
+    @property
     def last_cycle_s(self) -> float | None:
         """Start of the newest cycle, in seconds since the first one began."""
         if self._first_ns is None or self._last_ns is None:

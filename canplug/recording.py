@@ -19,9 +19,13 @@ channel number (``.asc``, ``.blf``, ``.trc``, ``.mf4``; they write it
 Timestamps, by default: a received frame keeps the one its driver gave it
 (python-can's ``virtual`` bus and SocketCAN stamp with the wall clock,
 ``time.time()``) when that is within :data:`OWN_STAMP_TOLERANCE_S` of the
-wall clock at the drain, else (a driver or a simulator stamping on a clock
-of its own: a device's uptime, the host's monotonic clock; a stamp of 0) it
-is stamped with ``time.time()`` when it was drained, and counted in
+wall clock at the drain; one on the host's monotonic clock
+(``time.perf_counter``: canplug's simulator stamps its frames with the time
+they were complete on its wire) is kept, moved to the wall clock by the
+offset between the two at the drain (so a replay matches replies to
+commands on the times the live run had); else (a driver stamping on a clock
+of its own: a device's uptime; a stamp of 0) it is stamped with
+``time.time()`` when it was drained, and counted in
 :attr:`RecorderStats.restamped`; a sent frame is stamped with
 ``time.time()`` when :meth:`CanBus.send` succeeded. So the file has one
 clock, the one outside tools expect. ``stamp=`` stamps
@@ -163,7 +167,7 @@ the drain, in seconds, and still be written: a frame waits in a receive
 queue for milliseconds (a backlog: tens), a stamp on another clock is off by
 the clock's whole epoch."""
 
-_HEAD: Final = struct.Struct("<ddI???????BB")
+_HEAD: Final = struct.Struct("<dddI???????BB")
 """A queued frame's fixed part: the stamp, the frame's own timestamp, its id,
 extended, remote, error, fd, bitrate switch, error state indicator, sent,
 its dlc and its bus's index; its data follows. One ``bytes`` per frame: the
@@ -242,11 +246,12 @@ class Recorder:
         index = self.bus_names.index(bus_name)
         append = self._queue.append
         clock = self._stamp if self._stamp is not None else time.time
+        monotonic = time.perf_counter  # MonotonicClock's: a simulator's stamps
 
         pack = _HEAD.pack
 
         def tap(msg: can.Message, sent: bool) -> None:
-            append(pack(clock(), msg.timestamp, msg.arbitration_id, msg.is_extended_id,
+            append(pack(clock(), monotonic(), msg.timestamp, msg.arbitration_id, msg.is_extended_id,
                         msg.is_remote_frame, msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
                         msg.error_state_indicator, sent, msg.dlc, index) + msg.data)
 
@@ -271,11 +276,15 @@ class Recorder:
         thread fills anew for each frame (python-can's writers take what they
         need at once and keep no reference; a new ``can.Message`` per frame
         would cost as much as the writing)."""
-        (stamp, own, ident, extended, remote, error, fd, brs, esi, sent, dlc,
+        (stamp, mono, own, ident, extended, remote, error, fd, brs, esi, sent, dlc,
          index) = self._unpack(entry)
         if not sent and self._stamp is None:
             if -OWN_STAMP_TOLERANCE_S <= stamp - own <= OWN_STAMP_TOLERANCE_S:
                 stamp = own  # the driver's own stamp of a received frame, on the wall clock
+            elif 0 <= mono - own <= OWN_STAMP_TOLERANCE_S:
+                # on the host's monotonic clock (canplug's simulator: when the frame was
+                # complete on its wire): kept, moved to the wall clock by the offset then
+                stamp = own + (stamp - mono)
             else:
                 self._restamped += 1  # another clock's (or none): the drain's wall-clock time
         out = self._scratch

@@ -156,6 +156,7 @@ class BusSnapshot(TypedDict):
     tx: int
     tx_errors: int
     tx_retries: int
+    tx_wait_max_ns: int
     reopens: int
     reopen_failures: int
     wire_bits: float

@@ -343,11 +343,12 @@ def test_the_example_configs_record(tmp_path: Path, channel: str,
 
 
 def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: Path) -> None:
-    """A driver (or the simulator's converter model) stamping on a clock of its
-    own (uptime, the monotonic clock), or with 0 or NaN, would put its frames
-    hours away from the sent ones in the file: such a frame is written with the
-    wall-clock time it was drained, and counted; a stamp on the wall clock is
-    kept as the driver gave it."""
+    """A driver stamping on a clock of its own (uptime), or with 0 or NaN,
+    would put its frames hours away from the sent ones in the file: such a
+    frame is written with the wall-clock time it was drained, and counted; a
+    stamp on the wall clock is kept as the driver gave it, and one on the
+    host's monotonic clock (the simulator's bus model) is moved onto the wall
+    clock by the offset at the drain (its time kept, not the drain's)."""
     log = tmp_path / "run.log"
     recorder = Recorder(log, ["can0"])
     tap = recorder.tap_for("can0")
@@ -361,10 +362,11 @@ def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: P
     tap(can.Message(arbitration_id=6, data=b"", is_extended_id=False, timestamp=12.5), True)
     after = time.time()
     stats = recorder.close()
-    assert stats.restamped == 4 and stats.written == 6
+    assert stats.restamped == 3 and stats.written == 6
     stamps = {m.arbitration_id: m.timestamp for m in _read(log)}
     assert stamps[4] == pytest.approx(kept, abs=1e-6)
-    assert all(before <= stamps[i] <= after for i in (1, 2, 3, 5, 6))  # 6: sent, the tap's time
+    assert all(before <= stamps[i] <= after for i in (2, 3, 5, 6))  # 6: sent, the tap's time
+    assert before - 0.001 <= stamps[1] <= after  # its own time, on the wall clock
 
 
 def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,

@@ -21,7 +21,8 @@ import yaml
 
 from canplug import FakeClock, Registry
 from canplug.cli import main
-from canplug.tools.tune import Criteria, Step, Tuner, TuneObserver, TuneSettings, judge, tune
+from canplug.tools.tune import (WARMUP_CYCLES, Criteria, Step, Tuner, TuneObserver, TuneSettings,
+                                judge, tune)
 from canplug.tools.tune_config import update_config_text, write_recommendation
 
 from conftest import EXAMPLES
@@ -69,22 +70,35 @@ def true_delay_limit(parse_us: float, frames: int, fifo: int = 2) -> float:
     return parse_us * (frames - fifo) / (frames - 1)
 
 
-def _run_fixed(path: Path, registry: Registry, seconds: float) -> dict[str, Any]:
-    """Run the engine on ``path`` for ``seconds`` of simulated time; the snapshot."""
+def _run_fixed(path: Path, registry: Registry, seconds: float, *,
+               warmup: int = 0) -> dict[str, Any]:
+    """Run the engine on ``path`` for ``seconds`` of simulated time; the
+    snapshot, with ``startup_missed`` per device: what its first ``warmup``
+    cycles missed (the enable frames and the first commands, back to back)."""
     from canplug.app import build_app
+
+    from canplug.tools.tune import counters
 
     app = build_app(path, registry, clock=FakeClock())
     try:
         app.start()
+        app.loop.run(cycles=warmup)
+        early = {d.name: d.missed for d in app.system.devices}
+        baseline = counters(app)
         app.loop.run(duration_s=seconds)
         snapshot = app.snapshot()
     finally:
         app.stop()
+    for name, device in snapshot["devices"].items():
+        device["startup_missed"] = early[name]
+    snapshot["baseline"] = baseline
     return snapshot
 
 
-def _missed(snapshot: dict[str, Any]) -> int:
-    return sum(d["missed"] for d in snapshot["devices"].values())
+def _missed(snapshot: dict[str, Any], *, steady: bool = False) -> int:
+    """Replies missed, all devices (``steady``: those of the start-up left out)."""
+    return sum(d["missed"] - (d["startup_missed"] if steady else 0)
+               for d in snapshot["devices"].values())
 
 
 # ---- the recommendation against known limits -----------------------------------
@@ -97,14 +111,17 @@ def test_the_recommended_delay_lands_within_10_percent_of_the_firmware_limit(
     config = tmp_path / "soft.yaml"
     config.write_text(_soft_filter_config(channel, parse_us), encoding="utf-8")
     # the derivation, checked against the model itself: at the limit no reply
-    # is missed, 5 % below it replies are
+    # is missed, 5 % below it replies are (after the start-up, whose burst of
+    # enable frames and first commands loses a command up to p (2n-2)/(2n-1);
+    # its miss is known two reads later)
     for delay, expect_missed in ((limit, False), (0.95 * limit, True)):
         text = _soft_filter_config(channel, parse_us).replace(
             "inter_frame_delay_us: 0", f"inter_frame_delay_us: {delay:.4f}").replace(
             "rate_hz: 1000", "rate_hz: 100")
         fixed = tmp_path / "fixed.yaml"
         fixed.write_text(text, encoding="utf-8")
-        assert (_missed(_run_fixed(fixed, registry, 0.3)) > 0) is expect_missed, delay
+        snapshot = _run_fixed(fixed, registry, 0.3, warmup=WARMUP_CYCLES + 3)
+        assert (_missed(snapshot, steady=True) > 0) is expect_missed, delay
 
     result = tune(config, registry, TuneSettings(window_s=0.5), fake_clock=True)
     rec = result.recommendation
@@ -179,14 +196,19 @@ def test_a_device_that_does_not_answer_fails_the_verification(
     config = tmp_path / "silent.yaml"
     config.write_text(text, encoding="utf-8")
     result = tune(config, registry, TuneSettings(window_s=0.2), fake_clock=True)
-    assert result.recommendation is None and len(result.steps) == 1
+    assert result.recommendation is None
     step = result.steps[0]
-    # every reply missed but the last command's, still owed when the window ends
+    # every reply missed but the last commands', still owed when the window ends
     assert step.phase == "verify" and step.worst_device == "m2" and step.unhealthy == ["m2"]
     assert step.failed == ["missed", "stale"]
     assert step.reply_ratio is not None and step.reply_ratio < 0.1
-    assert result.reason is not None and "not stable at the starting point" in result.reason
-    assert "(m2)" in result.reason
+    # a start below a FIFO's delay edge fails too: the delay is searched up, in
+    # vain (at most the delay where a cycle's frames span half the period)
+    assert [s.phase for s in result.steps[1:]] == ["delay"] * (len(result.steps) - 1)
+    assert all(s.worst_device == "m2" and "missed" in s.failed for s in result.steps)
+    assert result.steps[-1].delay_us == 5000  # 2 frames, half of 10 ms
+    assert result.reason is not None and result.reason.startswith("no delay from 0 to 5000 µs")
+    assert "(m2)" in result.reason and "powered and wired" in result.reason
 
 
 def test_frames_a_plan_cannot_send_within_the_period_count_as_missed(
@@ -220,14 +242,15 @@ def test_each_criterion_has_its_threshold(tmp_path: Path, channel: str, registry
     config = tmp_path / "base.yaml"
     config.write_text(_soft_filter_config(channel, 10, devices=2, latency_us=10).replace(
         "rate_hz: 1000", "rate_hz: 200"), encoding="utf-8")
-    snapshot = _run_fixed(config, registry, 0.5)
-    assert snapshot["loop"]["cycles"] == 100
+    snapshot = _run_fixed(config, registry, 0.5, warmup=5)
+    baseline = snapshot["baseline"]  # the start-up's counters: the enable's reply is late
+    assert snapshot["loop"]["cycles"] - baseline["loop"]["cycles"] == 100
 
     def judged(criteria: Criteria, **loop: int) -> Step:
         snap = json.loads(json.dumps(snapshot))
         snap["loop"].update(loop)
         step = Step(1, "rate", 200, 0, 0.5)
-        judge(step, snap, criteria, {"b": 70.0})
+        judge(step, snap, criteria, {"b": 70.0}, baseline=baseline)
         return step
 
     assert judged(Criteria()).stable
@@ -237,19 +260,28 @@ def test_each_criterion_has_its_threshold(tmp_path: Path, channel: str, registry
     load = snapshot["buses"]["b"]["load_percent_measured"]
     assert judged(Criteria(max_load_percent=load * 0.9)).failed == []  # ceilings are given per bus
     step = Step(1, "rate", 200, 0, 0.5)
-    judge(step, snapshot, Criteria(), {"b": load * 0.9})
+    judge(step, snapshot, Criteria(), {"b": load * 0.9}, baseline=baseline)
     assert step.failed == ["load"] and "(bus b)" in step.failures[0]
     snap = json.loads(json.dumps(snapshot))
-    snap["devices"]["m2"]["missed"] = 1
+    snap["devices"]["m2"]["missed"] += 1
     step = Step(1, "rate", 200, 0, 0.5)
-    judge(step, snap, Criteria(), {"b": 70.0})
+    judge(step, snap, Criteria(), {"b": 70.0}, baseline=baseline)
     assert step.failed == ["missed"] and step.worst_device == "m2"  # 1 of 100 > 0.1 %
     step = Step(1, "rate", 200, 0, 0.5)
-    judge(step, snap, Criteria(max_missed_ratio=0.01), {"b": 70.0})
+    judge(step, snap, Criteria(max_missed_ratio=0.01), {"b": 70.0}, baseline=baseline)
     assert step.stable
-    snap["devices"]["m1"]["stale_events"] = 1
+    snap["devices"]["m1"]["late"] += 1
     step = Step(1, "rate", 200, 0, 0.5)
-    judge(step, snap, Criteria(max_missed_ratio=0.01), {"b": 70.0})
+    judge(step, snap, Criteria(max_missed_ratio=0.01), {"b": 70.0}, baseline=baseline)
+    assert step.failed == ["late"] and step.worst_late_device == "m1"
+    step = Step(1, "rate", 200, 0, 0.5)
+    judge(step, snap, Criteria(max_missed_ratio=0.01, max_late_ratio=0.01), {"b": 70.0},
+          baseline=baseline)
+    assert step.stable
+    snap["devices"]["m1"]["stale_events"] += 1
+    step = Step(1, "rate", 200, 0, 0.5)
+    judge(step, snap, Criteria(max_missed_ratio=0.01, max_late_ratio=0.01), {"b": 70.0},
+          baseline=baseline)
     assert step.failed == ["stale"]
 
 
@@ -304,7 +336,8 @@ def test_the_start_up_is_shown_not_judged(tmp_path: Path, channel: str, registry
 
 def test_bad_settings_are_refused_by_name() -> None:
     for settings, word in ((TuneSettings(margin=0.5), "margin"),
-                           (TuneSettings(min_delay_us=2000), "min_delay_us"),
+                           (TuneSettings(start_delay_us=100, min_delay_us=2000), "min_delay_us"),
+                           (TuneSettings(start_delay_us=-1), "start_delay_us"),
                            (TuneSettings(start_rate_hz=500, max_rate_hz=100), "max_rate_hz"),
                            (TuneSettings(criteria=Criteria(max_load_percent=120)), "max_load")):
         with pytest.raises(ValueError, match=word):
@@ -446,7 +479,9 @@ def test_cli_write_keeps_the_comments_and_changes_only_the_tuned_lines(
     old_lines, new_lines = before.splitlines(), after.splitlines()
     assert len(old_lines) == len(new_lines)
     changed = [(a, b) for a, b in zip(old_lines, new_lines) if a != b]
-    assert [a for a, _ in changed] == ["  rate_hz: 1000"]  # the delay stays 0
+    # the delay stays 0; the frame timeout is tuned (1 ms configured)
+    assert [a for a, _ in changed] == ["  rate_hz: 1000", "  frame_timeout_ms: 1"]
+    assert f"tx.frame_timeout_ms = {yaml.safe_load(after)['tx']['frame_timeout_ms']:g}" in out
     assert [line for line in old_lines if line.lstrip().startswith("#")] == \
         [line for line in new_lines if line.lstrip().startswith("#")]
 

@@ -31,7 +31,7 @@ NAME = "tune"
 _percent = bounded("a percentage 0 <= p < 100", lambda v: 0 <= v < 100, suffix="%")
 _load = bounded("a percentage 0 < p <= 100", lambda v: 0 < v <= 100, suffix="%")
 _delay = bounded("microseconds 0 .. 100000", lambda v: 0 <= v <= 100_000)
-_start_delay = bounded("microseconds > 0 and <= 100000", lambda v: 0 < v <= 100_000)
+_start_delay = _delay
 _count = bounded("a whole number >= 0", lambda v: v >= 0, parse=whole)
 _factor = bounded("a factor 1 .. 10", lambda v: 1 <= v <= 10)
 
@@ -42,15 +42,16 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
         "tune", formatter_class=argparse.RawDescriptionHelpFormatter,
         help="find the command rate and inter-frame delay the bus and devices hold",
         description=plain(
-            "Tune CONFIG's command rate and tx.inter_frame_delay_us on its own bus (simulated\n"
-            "or real): verify every device answers at a conservative point, step the delay\n"
-            "down, then the rate up, with every device enabled, each step the engine of\n"
+            "Tune CONFIG's command rate, tx.inter_frame_delay_us and tx.frame_timeout_ms on\n"
+            "its own bus (simulated or real): verify every device answers at a starting point,\n"
+            "find the delay edge (down from a start that holds, up from one that does not),\n"
+            "then the rate edge, with every device enabled, each step the engine of\n"
             "``canplug run`` (and its demo controller: on hardware the joints move) for\n"
-            "--window seconds; stop at the edge of the stable region (missed replies, stale\n"
-            "events, loop overruns, bus load) and recommend values with a margin. Each step's\n"
-            "devices get their exit frames before the next; a signal (SIGINT, SIGTERM,\n"
-            "SIGHUP) ends the step that way and exits 130, 143 or 129. Exit 1 when no\n"
-            "stable point was found. See docs/tuning.md."))
+            "--window seconds; stop at the edge of the stable region (missed and late replies,\n"
+            "stale events, loop overruns, bus load; the host's own stalls judged apart) and\n"
+            "recommend values with a margin. Each step's devices get their exit frames before\n"
+            "the next; a signal (SIGINT, SIGTERM, SIGHUP) ends the step that way and exits 130,\n"
+            "143 or 129. Exit 1 when no stable point was found. See docs/tuning.md."))
     parser.add_argument("config", type=Path)
     parser.add_argument("--fast", action="store_true",
                         help="simulated time (a FakeClock per step): deterministic and quick; "
@@ -66,8 +67,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                         help="the highest rate tried (default twice the configured rate, at "
                              "least 1000 Hz; with per-device command rates the loop rate)")
     parser.add_argument("--start-delay", type=_start_delay, default=None, metavar="US",
-                        help="the generous inter-frame delay to start from (default 1000 µs, "
-                             "less if a cycle's frames would span over half the period)")
+                        help="the inter-frame delay to start from (default 0: no wait inside a "
+                             "plan; a start below the devices' edge is searched upward)")
     parser.add_argument("--min-delay", type=_delay, default=0.0, metavar="US",
                         help="the smallest inter-frame delay tried (default 0)")
     parser.add_argument("--margin", type=_factor, default=None, metavar="X",
@@ -75,6 +76,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--max-missed", type=_percent, default=0.1, metavar="PCT",
                         help="most commands without a reply, %% of the worst device's "
                              "(default 0.1)")
+    parser.add_argument("--max-late", type=_percent, default=0.1, metavar="PCT",
+                        help="most commands whose reply came after the next command, %% of the "
+                             "worst device's (default 0.1)")
     parser.add_argument("--max-stale", type=_count, default=0, metavar="N",
                         help="most stale or lost events per step (default 0)")
     parser.add_argument("--max-overruns", type=_percent, default=1.0, metavar="PCT",
@@ -87,8 +91,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "stable region (default none)")
     parser.add_argument("--write", action="store_true",
                         help="write the recommendation into CONFIG (loop.rate_hz or the "
-                             "devices' command_rate_hz, tx.inter_frame_delay_us), keeping "
-                             "its comments and layout")
+                             "devices' command_rate_hz, tx.inter_frame_delay_us, "
+                             "tx.frame_timeout_ms), keeping its comments and layout")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object (settings, every step, the "
                              "recommendation) instead of the table")
@@ -120,7 +124,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         start_delay_us=args.start_delay, min_delay_us=args.min_delay,
         window_s=args.window, confirm_s=args.confirm, grid=args.grid,
         **({} if args.margin is None else {"margin": args.margin}),
-        criteria=Criteria(max_missed_ratio=args.max_missed / 100, max_stale_events=args.max_stale,
+        criteria=Criteria(max_missed_ratio=args.max_missed / 100,
+                          max_late_ratio=args.max_late / 100, max_stale_events=args.max_stale,
                           max_overrun_ratio=args.max_overruns / 100,
                           max_load_percent=args.max_load))
     try:
@@ -207,7 +212,7 @@ def _write(config: Path, result: TuneResult) -> list[str]:
 
 
 _COLUMNS = (("step", 4), ("phase", 8), ("rate Hz", 8), ("delay µs", 9), ("replies", 8),
-            ("missed", 7), ("stale", 6), ("load %", 7), ("overruns", 9))
+            ("missed", 7), ("late", 6), ("stale", 6), ("load %", 7), ("overruns", 9))
 
 
 def _row(values: list[str], verdict: str, extra: str | None) -> str:
@@ -240,14 +245,18 @@ class _Table:
         ratio = step.reply_ratio
         verdict = ("interrupted" if step.interrupted else "stable" if step.stable
                    else "unstable: " + "; ".join(step.failures))
-        if step.startup_missed:
-            verdict += f" (start-up: {step.startup_missed} missed)"
+        if step.startup_missed or step.startup_late:
+            verdict += (f" (start-up: {step.startup_missed} missed, {step.startup_late} late, "
+                        f"{step.warmup_cycles} cycles)")
+        if step.host_stalls:
+            verdict += (f" (host: {step.host_stalls} cycles stalled, {step.host_missed} missed, "
+                        f"{step.host_late} late apart)")
         if step.attempt > 1:
             verdict = f"(attempt {step.attempt}) {verdict}"
         self._print(_row([
             str(step.index), step.phase, f"{step.rate_hz:g}", f"{step.delay_us:g}",
             "-" if ratio is None else f"{100 * ratio:.2f}%",
-            str(step.missed), str(step.stale_events),
+            str(step.missed), str(step.late), str(step.stale_events),
             "-" if step.load_percent is None else f"{step.load_percent:.1f}",
             f"{100 * step.overrun_ratio:.2f}%"], verdict,
             (str(step.sim_rx_dropped) if simulated else "-") if self._sim else None))
@@ -266,15 +275,29 @@ class _Table:
         self._print(f"edges: smallest stable delay {rec.delay_edge_us:g} µs"
                     + ("" if rec.delay_edge_found else " (the smallest tried)")
                     + f", highest stable rate {rec.rate_edge_hz:g} Hz (above it: "
-                    + ", ".join(rec.rate_limited_by) + ")")
+                    + ", ".join(rec.rate_limited_by) + ")"
+                    + ("" if rec.frame_timeout_edge_us is None else
+                       f", longest in the TX path {rec.frame_timeout_edge_us:g} µs"))
+        timeout = ("" if rec.frame_timeout_ms is None
+                   else f", tx.frame_timeout_ms {rec.frame_timeout_ms:g}")
         self._print(f"recommended: {rate_key} {rec.rate_hz:g}, tx.inter_frame_delay_us "
-                    f"{rec.delay_us:g} (margin {rec.margin:g}: {rec.rule}); "
+                    f"{rec.delay_us:g}{timeout} (margin {rec.margin:g}: {rec.rule}"
+                    + (f"; timeout: {rec.frame_timeout_rule}" if timeout and rec.frame_timeout_rule
+                       else "") + "); "
                     + ("confirmed" if rec.confirmed else "not confirmed")
                     + f" for {result.settings.confirm_window_s:g} s")
+        if rec.host_limited:
+            self._print("the host is the limit: the rate above is what this host's loop holds, "
+                        "not the devices' edge (see the note)")
+        elif rec.host_ceiling_hz is not None:
+            self._print(f"host: its loop failed its deadlines at {rec.host_ceiling_hz:g} Hz")
         for note in rec.notes:
             self._print(f"note: {note}")
         if written:
             self._print(f"written to {result.config}: {', '.join(written)}")
+        else:
+            self._print(f"not written: --write puts these values into {result.config} "
+                        "(comments and layout kept)")
         if plot is not None:
             self._print(f"plot: {plot}")
 

@@ -1,33 +1,46 @@
 """The tuning procedure of the design article, automated (``canplug tune``).
 
-The right command rate and inter-frame delay depend on the adapter, the bus
-and each device's firmware, so they are measured, not guessed. Against the
-configured bus (simulated with ``simulate: true``, or real), with every
-device enabled at every step, :class:`Tuner`:
+The right command rate, inter-frame delay and frame timeout depend on the
+adapter, the bus and each device's firmware, so they are measured, not
+guessed. Against the configured bus (simulated with ``simulate: true``, or
+real), with every device enabled at every step, :class:`Tuner`:
 
-1. **verify**: runs the engine at a conservative point (a low command rate,
-   a generous ``tx.inter_frame_delay_us``) and checks every device answers;
-2. **delay**: at that rate, steps the delay down (divided by ``delay_step``
-   each step) until a step fails, then bisects between the last stable and
-   the first unstable delay: the smallest stable delay is the delay edge;
+1. **verify**: runs the engine at a starting point (a low command rate, no
+   inter-frame delay by default: no wait inside a plan, a start that
+   cannot overrun on its own) and checks every device answers in time;
+2. **delay**: finds the delay edge at that rate. From a start that holds,
+   the delay is stepped down (divided by ``delay_step``) until a step fails;
+   from one that does not (the start is below the devices' edge), it is
+   stepped up (times ``delay_step``, from 50 µs) until one holds; then
+   bisection between the two. The smallest stable delay is the edge;
 3. **rate**: at the recommended delay (the edge times the margin), steps
    the rate up (times ``rate_step``) until a step fails, and bisects: the
    highest stable rate is the rate edge;
-4. **confirm**: runs the recommendation (the rate edge divided by the margin)
-   for a longer window; if it fails, lowers the rate by the margin again.
+4. **confirm**: runs the recommendation (the rate edge divided by the
+   margin) for a longer window; if it fails, lowers the rate by the margin
+   again. It measures how long a command stayed in the host's TX path;
+5. **timeout**: the frame timeout is that time (on a simulated bus, until the
+   frame was complete on the wire; else the longest send), at least one
+   cycle's frames on the wire, times the margin, run once at the
+   recommendation to check no send was refused.
+
+Steps 2 and 3 are one edge search (:meth:`Tuner._edge`): step from a point
+until the verdict changes, then bisect between the last two.
 
 A step is the real engine (:func:`canplug.app.build_app` on the configuration
 with the step's rate and delay, the demo controller of ``canplug run``) for
-a short window, judged by four criteria, each with a threshold
-(:class:`Criteria`): missed replies (the worst device's share of commands
-without a reply), stale events, loop overruns (share of cycles) and the
-measured bus load against a ceiling. Every step's system is shut down (its
+a short window, judged by the criteria of :class:`Criteria`: missed and late
+replies (the worst device's share of its commands), stale events, loop
+overruns (share of cycles) and the measured bus load against a ceiling,
+each over the cycles after the start-up, the host's own stalls set apart
+(:mod:`canplug.tools.tune_step`). Every step's system is shut down (its
 devices' exit frames sent) before the next is built, and :meth:`Tuner.stop`
 (a signal handler may call it) ends the current step the same way.
 
 Under a :class:`canplug.FakeClock` (``fake_clock=True``, simulated
 configurations only) a tune is deterministic and takes no real time beyond
-the engine's own work; on the real clock it measures what the host can hold.
+the engine's own work; on the real clock it measures what the host can hold,
+and says so when the host, not the devices, is what limits.
 See ``docs/tuning.md``.
 """
 
@@ -35,7 +48,7 @@ from __future__ import annotations
 
 import math
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -43,6 +56,8 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from canplug.errors import ConfigError
+from canplug.tools.tune_step import (WARMUP_CYCLES, Criteria, Recorder, Step, counters, judge,
+                                     measure)
 
 if TYPE_CHECKING:
     from canplug.app import App
@@ -54,51 +69,22 @@ __all__ = ["Criteria", "TuneSettings", "Step", "Recommendation", "TuneResult", "
 
 DEFAULT_MARGIN = 1.25
 """The default safety margin: the recommended delay is the smallest stable
-delay times it, the recommended rate the highest stable rate divided by it."""
+delay times it, the recommended rate the highest stable rate divided by it,
+the frame timeout the longest time in the TX path times it."""
 
 
 _DELAY_FLOOR_US = 4.0
 """Below this a delay step goes straight to the smallest delay (0 by
 default): a few microseconds are within a host's timing noise."""
-WARMUP_CYCLES = 2
-"""Cycles after the enable frames that a step does not judge: the first
-commands follow the enable frames one delay behind, the enable replies
-among them, and the first cycle's misses are counted in the second."""
+_DELAY_UP_FROM_US = 50.0
+"""The first delay of an upward search from a start of 0."""
 _CONFIRM_TRIES = 3
-_DEFAULT_START_DELAY_US = 1000.0
-_TIMING = ("missed", "stale", "overruns")
+_TIMING = ("missed", "late", "stale", "overruns", "host")
 """The criteria whose edge moves with the hardware's and the host's timing:
 the margin is taken from them. The bus-load ceiling is a bound of its own."""
-
-
-@dataclass(frozen=True)
-class Criteria:
-    """When a step is stable: every threshold holds."""
-
-    max_missed_ratio: float = 0.001
-    """Most commands without a reply, as a share of a device's commands (the
-    worst device's): a miss is a command whose reply did not come before the
-    next command, or a command that was never sent (a skipped frame)."""
-    max_stale_events: int = 0
-    """Most stale and lost events, all devices together (a device not ``ok``
-    when a step ends counts as one)."""
-    max_overrun_ratio: float = 0.01
-    """Most loop overruns, as a share of cycles."""
-    max_load_percent: float | None = None
-    """Ceiling of the measured bus load (per bus, nominal bits); ``None``:
-    each bus's ``warn_load_percent`` (70 % by default)."""
-
-    def check(self) -> None:
-        """Raise :class:`ValueError` naming a threshold out of its range."""
-        if not (math.isfinite(self.max_missed_ratio) and 0 <= self.max_missed_ratio < 1):
-            raise ValueError(f"max_missed_ratio: expected 0 <= ratio < 1, found {self.max_missed_ratio}")
-        if self.max_stale_events < 0:
-            raise ValueError(f"max_stale_events: expected >= 0, found {self.max_stale_events}")
-        if not (math.isfinite(self.max_overrun_ratio) and 0 <= self.max_overrun_ratio < 1):
-            raise ValueError(f"max_overrun_ratio: expected 0 <= ratio < 1, found {self.max_overrun_ratio}")
-        load = self.max_load_percent
-        if load is not None and not (math.isfinite(load) and 0 < load <= 100):
-            raise ValueError(f"max_load_percent: expected 0 < percent <= 100, found {load}")
+_HOST = ("overruns", "host")
+"""The criteria that are the host's: its loop's own deadlines."""
+_MAX_FRAME_TIMEOUT_MS = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -113,14 +99,18 @@ class TuneSettings:
     """The highest rate tried; ``None``: twice the configured rate, at least
     1000 Hz (with per-device command rates: the loop rate)."""
     start_delay_us: float | None = None
-    """The generous inter-frame delay of the first step; ``None``: 1000 µs, or
-    less if a cycle's frames would then span more than half the period (of
-    the loop at the starting rate, or of the fixed loop with per-device
-    command rates)."""
+    """The inter-frame delay of the first step; ``None``: 0 (no wait inside
+    a plan, so the start cannot overrun on its own, however busy the host);
+    a start below the devices' delay edge fails and the delay is searched
+    upward from it."""
     min_delay_us: float = 0.0
     """The smallest delay tried."""
+    max_delay_us: float | None = None
+    """The largest delay an upward search tries; ``None``: the delay at which
+    a cycle's frames span half the period at the starting rate (of the fixed
+    loop, with per-device command rates), at most 100 ms."""
     delay_step: float = 2.0
-    """Each delay step divides the delay by this."""
+    """Each delay step divides (or, upward, multiplies) the delay by this."""
     rate_step: float = 1.5
     """Each rate step multiplies the rate by this."""
     precision: float = 0.02
@@ -141,6 +131,8 @@ class TuneSettings:
     every attempt fails: on the real clock one stall of the host is not the
     bus's edge. ``None``: 1 on the real clock, 0 under a fake clock (whose
     runs are exact: a second attempt is the same run)."""
+    tune_frame_timeout: bool = True
+    """Whether the frame timeout is tuned (steps 4 and 5)."""
 
     @property
     def confirm_window_s(self) -> float:
@@ -159,11 +151,19 @@ class TuneSettings:
         positive("max_rate_hz", self.max_rate_hz)
         positive("window_s", self.window_s, upper=3600)
         positive("confirm_s", self.confirm_s, upper=3600)
-        positive("start_delay_us", self.start_delay_us, upper=100_000)
-        start = _DEFAULT_START_DELAY_US if self.start_delay_us is None else self.start_delay_us
-        if not (math.isfinite(self.min_delay_us) and 0 <= self.min_delay_us <= start):
-            raise ValueError(f"min_delay_us: expected 0 <= delay <= the start delay "
-                             f"({start:g} µs), found {self.min_delay_us}")
+        positive("max_delay_us", self.max_delay_us, upper=100_000)
+        start = self.start_delay_us
+        if start is not None and not (math.isfinite(start) and 0 <= start <= 100_000):
+            raise ValueError(f"start_delay_us: expected 0 <= delay <= 100000 µs, found {start}")
+        if not (math.isfinite(self.min_delay_us) and 0 <= self.min_delay_us <= 100_000):
+            raise ValueError(f"min_delay_us: expected 0 <= delay <= 100000 µs, found "
+                             f"{self.min_delay_us}")
+        if start is not None and self.min_delay_us > start:
+            raise ValueError(f"min_delay_us: expected at most the start delay ({start:g} µs), "
+                             f"found {self.min_delay_us:g}")
+        if self.max_delay_us is not None and self.max_delay_us < max(self.min_delay_us, start or 0):
+            raise ValueError(f"max_delay_us: expected at least the start and the smallest delay, "
+                             f"found {self.max_delay_us:g}")
         if (self.start_rate_hz is not None and self.max_rate_hz is not None
                 and self.max_rate_hz < self.start_rate_hz):
             raise ValueError(f"max_rate_hz: expected at least start_rate_hz "
@@ -180,75 +180,6 @@ class TuneSettings:
         if not 0 <= self.grid <= 20:
             raise ValueError(f"grid: expected 0 (none) to 20 points a side, found {self.grid}")
         self.criteria.check()
-
-
-@dataclass
-class Step:
-    """One run of the engine at one point, and its verdict."""
-
-    index: int
-    phase: str
-    """``verify``, ``delay``, ``rate``, ``confirm`` or ``grid``."""
-    rate_hz: float
-    delay_us: float
-    window_s: float
-    cycles: int = 0
-    commands: int = 0
-    """Commands owing a reply, every device together (sent or not)."""
-    missed: int = 0
-    startup_missed: int = 0
-    """Replies missed in the first :data:`WARMUP_CYCLES` cycles (the enable
-    frames and the first commands, back to back): shown, not judged."""
-    worst_missed_ratio: float | None = None
-    """The worst device's share of commands without a reply (``None``: no
-    device owes replies)."""
-    worst_device: str | None = None
-    stale_events: int = 0
-    """Stale and lost events, plus one for each device not ``ok`` when the
-    step ends (a device that never became healthy has no event of its own)."""
-    unhealthy: list[str] = field(default_factory=list)
-    """The devices not ``ok`` when the step ended."""
-    overruns: int = 0
-    period_max_us: float | None = None
-    """The loop's longest period: far above the nominal one, the host stalled."""
-    load_percent: float | None = None
-    """The most loaded bus's measured load, % of its bitrate (nominal bits)."""
-    load_bus: str | None = None
-    sim_rx_dropped: int | None = None
-    """Simulated configurations: frames the devices' firmware dropped (a
-    cause, not a criterion: the host cannot see it on hardware)."""
-    failures: list[str] = field(default_factory=list)
-    """The criteria that failed, each ``name: measured > threshold``."""
-    failed: list[str] = field(default_factory=list)
-    """Their names (``missed``, ``stale``, ``overruns``, ``load``, ``budget``)."""
-    interrupted: bool = False
-    attempt: int = 1
-    """Which attempt at this point it is (see :attr:`TuneSettings.retries`)."""
-    retried: bool = False
-    """It failed and was run again: the point's verdict is the next attempt's."""
-
-    @property
-    def stable(self) -> bool:
-        """Whether every criterion held (and the step ran to its end)."""
-        return not self.failed and not self.interrupted
-
-    @property
-    def reply_ratio(self) -> float | None:
-        """The worst device's share of commands answered."""
-        return None if self.worst_missed_ratio is None else 1.0 - self.worst_missed_ratio
-
-    @property
-    def overrun_ratio(self) -> float:
-        """Overruns as a share of cycles."""
-        return self.overruns / self.cycles if self.cycles else 0.0
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready, with the verdict."""
-        out = asdict(self)
-        out["stable"] = self.stable
-        out["reply_ratio"] = self.reply_ratio
-        out["overrun_ratio"] = self.overrun_ratio
-        return out
 
 
 @dataclass
@@ -275,6 +206,20 @@ class Recommendation:
     """How the recommendation follows from the edges, in words."""
     confirmed: bool
     notes: list[str] = field(default_factory=list)
+    frame_timeout_ms: float | None = None
+    """The recommended ``tx.frame_timeout_ms`` (``None``: not tuned, or it did
+    not hold: the configuration's stays)."""
+    frame_timeout_edge_us: float | None = None
+    """The longest time a command spent in the host's TX path at the
+    recommendation, µs: on a simulated bus until it was complete on the wire,
+    else the longest send."""
+    frame_timeout_rule: str | None = None
+    host_limited: bool = False
+    """Whether the host's own loop, not the devices, set the rate edge
+    (overruns, or cycles it stalled, just above it)."""
+    host_ceiling_hz: float | None = None
+    """The lowest rate at which the host's loop failed its own deadlines
+    (``None``: it held every rate tried)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -294,6 +239,9 @@ class TuneResult:
     recommendation: Recommendation | None = None
     reason: str | None = None
     """Why there is no recommendation, when there is none."""
+    host_limited: bool = False
+    """Whether the host is why (its loop could not hold the start, or what
+    it held left the devices unjudged)."""
     interrupted: bool = False
     start_rate_hz: float | None = None
     """The starting point and the highest rate, as the procedure chose them."""
@@ -326,6 +274,7 @@ class TuneResult:
             "loop_time_s": self.loop_time_s,
             "recommendation": None if self.recommendation is None else self.recommendation.as_dict(),
             "reason": self.reason,
+            "host_limited": self.host_limited,
             "interrupted": self.interrupted,
             "warnings": self.warnings,
         }
@@ -400,6 +349,17 @@ def _fmt(value: float) -> str:
     return f"{value:g}"
 
 
+@dataclass
+class _Edge:
+    """Where an edge search ended: the last value that held and the first
+    beside it that did not (``None``: the search ran out of values first)."""
+
+    good: float | None
+    good_step: Step | None
+    bad: float | None
+    bad_step: Step | None
+
+
 class Tuner:
     """Runs the procedure of the module docstring on the configuration at
     ``config``. ``fake_clock``: every step on its own :class:`FakeClock`
@@ -415,7 +375,7 @@ class Tuner:
         self.observer = observer if observer is not None else TuneObserver()
         self._stop = False
         self._app: App | None = None
-        self._cache: dict[tuple[float, float], Step] = {}
+        self._cache: dict[tuple[float, float, float | None], Step] = {}
         self._steps: list[Step] = []
         self._data: dict[str, Any] = {}
         self._workdir: Path | None = None
@@ -491,53 +451,131 @@ class Tuner:
             max(2 * configured, 1000.0), MAX_RATE_HZ)
         return _nice_rate(start, down=False), _nice_rate(max(top, start), down=False)
 
+    def _edge(self, start: float, first: Step, test: Callable[[float], Step],
+              next_value: Callable[[float], float | None],
+              between: Callable[[float, float], float | None]) -> _Edge:
+        """The one edge search of the procedure: from ``start`` (its step
+        ``first``), step to ``next_value`` while the verdict stays ``first``'s;
+        at the first change, bisect between the two (``between``: a value
+        strictly between, or ``None`` when they are close enough)."""
+        holds = first.stable
+        value, step = start, first
+        changed: tuple[float, Step] | None = None
+        while (nxt := next_value(value)) is not None:
+            trial = test(nxt)
+            if trial.stable != holds:
+                changed = (nxt, trial)
+                break
+            value, step = nxt, trial
+        if changed is None:
+            return _Edge(value, step, None, None) if holds else _Edge(None, None, value, step)
+        same, other = (value, step), changed
+        while (mid := between(same[0], other[0])) is not None:
+            trial = test(mid)
+            if trial.stable == holds:
+                same = (mid, trial)
+            else:
+                other = (mid, trial)
+        good, bad = (same, other) if holds else (other, same)
+        return _Edge(good[0], good[1], bad[0], bad[1])
+
+    def _delay_between(self, a: float, b: float) -> float | None:
+        lo, hi = min(a, b), max(a, b)
+        if hi - lo <= max(self.settings.precision * hi, 1.0):
+            return None
+        mid = round((lo + hi) / 2, 1)
+        return mid if lo < mid < hi else None
+
+    def _delay_down(self, d: float) -> float | None:
+        settings = self.settings
+        if d <= settings.min_delay_us:
+            return None
+        lower = d / settings.delay_step
+        if lower < max(_DELAY_FLOOR_US, settings.min_delay_us):
+            lower = settings.min_delay_us
+        return round(lower, 1)
+
+    def _delay_up(self, d: float, ceiling: float) -> float | None:
+        if d >= ceiling:
+            return None
+        higher = d * self.settings.delay_step if d > 0 else max(_DELAY_UP_FROM_US,
+                                                                self.settings.min_delay_us)
+        return round(min(higher, ceiling), 1)
+
+    def _rate_up(self, r: float, top: float) -> float | None:
+        target = self._target
+        nxt = min(r * self.settings.rate_step, top)
+        nxt = target.down(nxt) if target.per_device else _nice_rate(nxt, down=False)
+        return nxt if nxt > r else None
+
+    def _rate_between(self, a: float, b: float) -> float | None:
+        return self._target.between(min(a, b), max(a, b), self.settings.precision)
+
+    def _host_words(self, step: Step) -> str:
+        """What a step's failure says of the host (the real clock) or, under
+        a fake clock, of the plan (the engine takes no time there: only its
+        own waits overrun)."""
+        period = 1e3 / step.rate_hz
+        longest = "-" if step.period_max_us is None else f"{step.period_max_us / 1e3:.1f} ms"
+        if self.fake_clock:
+            return (f"the plan does not fit the period ({100 * step.overrun_ratio:.1f} % of cycles "
+                    f"overran; longest period {longest} against {period:.1f} ms)")
+        return (f"the host could not hold its own loop ({100 * step.overrun_ratio:.1f} % of cycles "
+                f"overran, {step.host_stalls} stalled; longest period {longest} against "
+                f"{period:.1f} ms)")
+
     def _procedure(self, spec: SystemSpec, result: TuneResult) -> None:
         settings = self.settings
         margin = settings.margin
         target = self._target
         r0, r_max = self._start_and_max(spec)
-        d0 = settings.start_delay_us
-        if d0 is None:
-            # generous, but a cycle's frames within half the period
-            frames = _frames_per_cycle(spec)
-            period_us = 1e6 / (target.loop_rate_hz if target.per_device else r0)
-            d0 = _DEFAULT_START_DELAY_US
-            if frames > 1:
-                d0 = min(d0, math.floor(period_us / 2 / (frames - 1)))
-            d0 = max(d0, settings.min_delay_us)
+        frames = _frames_per_cycle(spec)
+        period_us = 1e6 / (target.loop_rate_hz if target.per_device else r0)
+        d0 = max(settings.start_delay_us or 0.0, settings.min_delay_us)
+        # an upward search stops where a cycle's frames span half the period
+        d_top = settings.max_delay_us if settings.max_delay_us is not None else (
+            min(100_000.0, math.floor(period_us / 2 / (frames - 1))) if frames > 1 else d0)
+        d_top = max(d_top, d0)
         result.start_rate_hz, result.max_rate_hz, result.start_delay_us = r0, r_max, d0
 
-        # 1. verify: every device answers at the conservative point
+        # 1. verify: every device answers in time at the starting point
         first = self._test("verify", r0, d0)
-        if not first.stable:
+        if not first.stable and first.host_only and not self.fake_clock:
+            result.host_limited = True
+            result.reason = (f"the host is the limit: at the starting point ({_fmt(r0)} Hz, "
+                             f"{_fmt(d0)} µs) {self._host_words(first)}; the devices held over the "
+                             "cycles it met, but no edge can be found while the host misses its "
+                             "own deadlines: tune on a quieter machine, lower --start-rate, or see "
+                             "docs/timing.md (precise waits, priority)")
+            return
+        if not first.stable and d0 >= d_top:
             result.reason = (f"not stable at the starting point ({_fmt(r0)} Hz, {_fmt(d0)} µs): "
-                             f"{'; '.join(first.failures)}; lower the start rate or raise the "
-                             "start delay, and check that every device is powered and wired")
+                             f"{'; '.join(first.failures)}"
+                             + ("" if frames > 1 else "; a single device: no delay can help")
+                             + "; lower the start rate, and check that every device is powered "
+                               "and wired")
             return
 
-        # 2. delay: step down at the starting rate, then bisect
-        stable_d, unstable_d = d0, None
-        while stable_d > settings.min_delay_us:
-            d = stable_d / settings.delay_step
-            if d < max(_DELAY_FLOOR_US, settings.min_delay_us):
-                d = settings.min_delay_us
-            step = self._test("delay", r0, round(d, 1))
-            if step.stable:
-                stable_d = step.delay_us
-            else:
-                unstable_d = step.delay_us
-                break
-        if unstable_d is not None:
-            while True:
-                lo, hi = unstable_d, stable_d
-                if hi - lo <= max(settings.precision * hi, 1.0):
-                    break
-                step = self._test("delay", r0, round((lo + hi) / 2, 1))
-                if step.stable:
-                    stable_d = step.delay_us
-                else:
-                    unstable_d = step.delay_us
-        delay_edge_found = unstable_d is not None
+        # 2. delay: down from a start that holds, up from one that does not
+        def at_r0(delay: float) -> Step:
+            return self._test("delay", r0, delay)
+
+        if first.stable:
+            edge = self._edge(d0, first, at_r0, self._delay_down, self._delay_between)
+        else:
+            edge = self._edge(d0, first, at_r0, lambda d: self._delay_up(d, d_top),
+                              self._delay_between)
+        if edge.good is None:
+            bad = edge.bad_step or first
+            result.reason = (f"no delay from {_fmt(d0)} to {_fmt(d_top)} µs held at {_fmt(r0)} Hz "
+                             f"(at {_fmt(edge.bad or d0)} µs: {'; '.join(bad.failures)}); lower the "
+                             "start rate, and check that every device is powered and wired")
+            if bad.host_only and not self.fake_clock:
+                result.host_limited = True
+                result.reason = f"the host is the limit: {self._host_words(bad)}; " + result.reason
+            return
+        stable_d = edge.good
+        delay_edge_found = edge.bad is not None
         d_rec = float(math.ceil(stable_d * margin)) if delay_edge_found else stable_d
         d_rec = min(d_rec, 100_000.0)
 
@@ -549,30 +587,13 @@ class Tuner:
                              f"{_fmt(stable_d)} µs was: the stable delays do not form one range "
                              "here; try a larger margin or start delay")
             return
-        stable_r = r0
-        unstable: Step | None = None
-        while stable_r < r_max:
-            r = min(stable_r * settings.rate_step, r_max)
-            r = target.down(r) if target.per_device else _nice_rate(r, down=False)
-            if r <= stable_r:
-                break
-            step = self._test("rate", r, d_rec)
-            if step.stable:
-                stable_r = step.rate_hz
-            else:
-                unstable = step
-                break
-        if unstable is not None:
-            while True:
-                mid = target.between(stable_r, unstable.rate_hz, settings.precision)
-                if mid is None:
-                    break
-                step = self._test("rate", mid, d_rec)
-                if step.stable:
-                    stable_r = step.rate_hz
-                else:
-                    unstable = step
+        rate_edge = self._edge(r0, base, lambda r: self._test("rate", r, d_rec),
+                               lambda r: self._rate_up(r, r_max), self._rate_between)
+        assert rate_edge.good is not None  # the base held
+        stable_r = rate_edge.good
+        unstable = rate_edge.bad_step
         limited_by = ["max_rate"] if unstable is None else list(unstable.failed)
+        host_limited = unstable is not None and unstable.host_only and not self.fake_clock
         timing_bound = any(name in _TIMING for name in limited_by)
         if timing_bound:
             r_rec = target.down(stable_r / margin)
@@ -588,53 +609,68 @@ class Tuner:
             rule = rule.replace(f"the smallest stable delay x {margin:g}",
                                 f"stable down to {_fmt(stable_d)} µs, the smallest tried, as is")
         notes: list[str] = []
+        host_steps = [s for s in self._steps if s.host_only and not s.retried]
+        host_ceiling = min((s.rate_hz for s in host_steps), default=None)
+        if host_limited and unstable is not None:
+            notes.append(f"the host limits the rate: above {_fmt(stable_r)} Hz "
+                         f"{self._host_words(unstable)}; the devices held every rate tried up to "
+                         f"{_fmt(unstable.rate_hz)} Hz over the cycles it met, so their own limit "
+                         "is higher; a quieter host (docs/timing.md) moves it")
+        stalled = [s for s in self._steps if s.host_stalls and not s.retried]
+        if stalled and not self.fake_clock:
+            worst = max(stalled, key=lambda s: s.host_stalls / max(s.cycles, 1))
+            notes.append(f"the host stalled in {len(stalled)} step(s) (at {_fmt(worst.rate_hz)} Hz "
+                         f"{worst.host_stalls} of {worst.cycles} cycles, longest period "
+                         f"{(worst.period_max_us or 0) / 1e3:.1f} ms against "
+                         f"{1e3 / worst.rate_hz:.1f} ms): the replies of those cycles were "
+                         "judged apart, as the host's (host_missed, host_late)")
 
         # 4. confirm, with all devices, for longer; lower the rate if it fails
         confirmed = False
         failed_at: list[str] = []
+        confirm: Step | None = None
         for attempt in range(_CONFIRM_TRIES):
-            step = self._test("confirm", r_rec, d_rec, window_s=settings.confirm_window_s)
-            if step.stable:
+            confirm = self._test("confirm", r_rec, d_rec, window_s=settings.confirm_window_s)
+            if confirm.stable:
                 confirmed = True
                 break
-            failed_at.append(f"{_fmt(r_rec)} Hz ({'; '.join(step.failures)})")
+            failed_at.append(f"{_fmt(r_rec)} Hz ({'; '.join(confirm.failures)})")
             lower = target.down(r_rec / margin)
             if lower >= r_rec or attempt + 1 == _CONFIRM_TRIES:
                 break
             notes.append(f"the confirmation at {_fmt(r_rec)} Hz failed "
-                         f"({'; '.join(step.failures)}): lowered to {_fmt(lower)} Hz")
+                         f"({'; '.join(confirm.failures)}): lowered to {_fmt(lower)} Hz")
             r_rec = lower
-        stalls = [s for s in self._steps if "missed" in s.failed and s.period_max_us is not None
-                  and s.period_max_us > 2e6 / s.rate_hz]
-        if stalls and not self.fake_clock:
-            worst = max(stalls, key=lambda s: s.period_max_us or 0.0)
-            notes.append(f"{len(stalls)} step(s) missed replies while the host stalled "
-                         f"(at {_fmt(worst.rate_hz)} Hz the longest period was "
-                         f"{(worst.period_max_us or 0) / 1e3:.1f} ms against "
-                         f"{1e3 / worst.rate_hz:.1f} ms): a cycle that starts late may command "
-                         "before the previous reply is back, so some misses may be the host's, "
-                         "not the bus's; tune on a quiet machine, or see docs/timing.md")
         if not confirmed:
-            stalled = [n for n in notes if "host stalled" in n]
-            result.reason = (f"the recommendation did not hold for {_fmt(settings.confirm_window_s)} s "
-                             f"at {', nor at '.join(failed_at)}"
-                             + (f"; {stalled[0]}" if stalled else "")
+            host = [n for n in notes if "host" in n]
+            result.host_limited = host_limited or (confirm is not None and confirm.host_only
+                                                   and not self.fake_clock)
+            result.reason = (("the host is the limit: " if result.host_limited else "")
+                             + f"the recommendation did not hold for "
+                             f"{_fmt(settings.confirm_window_s)} s at {', nor at '.join(failed_at)}"
+                             + (f"; {host[0]}" if host else "")
                              + ": a longer --window lets the steps see what the confirmation saw")
             return
-        frames = _frames_per_cycle(spec)
+        assert confirm is not None
         if spec.tx.mode == "blocking" and d_rec > 0 and (frames - 1) * d_rec * 1e-6 * r_rec > 0.25:
             notes.append(f"a plan of {frames} frames at {_fmt(d_rec)} µs takes over a quarter of "
                          "the period in tx.mode blocking: tx.mode scheduled gives it back to the "
                          "loop (docs/timing.md)")
-        result.recommendation = Recommendation(
+        rec = Recommendation(
             rate_hz=r_rec, delay_us=d_rec, rate_key=target.key,
             devices=[spec.devices[i].name for i in target.devices],
             delay_edge_us=stable_d, delay_edge_found=delay_edge_found, rate_edge_hz=stable_r,
-            rate_limited_by=limited_by, margin=margin, rule=rule, confirmed=confirmed, notes=notes)
+            rate_limited_by=limited_by, margin=margin, rule=rule, confirmed=confirmed, notes=notes,
+            host_limited=host_limited, host_ceiling_hz=host_ceiling)
+        result.recommendation = rec
 
-        # 5. optionally, a grid over what was explored, to map the stable region
+        # 5. the frame timeout: the longest time in the TX path at the recommendation
+        if settings.tune_frame_timeout:
+            self._frame_timeout(spec, rec, confirm)
+
+        # 6. optionally, a grid over what was explored, to map the stable region
         if settings.grid:
-            ran = [s for s in self._steps if "budget" not in s.failed]
+            ran = [s for s in self._steps if "budget" not in s.failed and s.phase != "timeout"]
             delays = [s.delay_us for s in ran]
             rates = [s.rate_hz for s in ran]
             # the recommendation's row and column too: its cells are measured, not guessed
@@ -650,12 +686,41 @@ class Tuner:
                     result.grid.append((rate, delay))
                     self._test("grid", rate, delay)
 
+    def _frame_timeout(self, spec: SystemSpec, rec: Recommendation, confirm: Step) -> None:
+        """Size the frame timeout from the confirmation's longest time in the
+        TX path, at least one cycle's frames on the wire, times the margin;
+        run it once at the recommendation: no send may be refused."""
+        from canplug.frame_timing import frame_time_ns
+
+        measured = max(confirm.residence_max_us or 0.0, confirm.send_wait_max_us or 0.0)
+        cycle_us = max(
+            2 * sum(1 for d in spec.devices if spec.bus_of(d) == b.name)
+            * frame_time_ns(8, bitrate=b.bitrate, worst_case=True) / 1e3 for b in spec.bus_specs)
+        basis = max(measured, cycle_us)
+        timeout_ms = min(_MAX_FRAME_TIMEOUT_MS, math.ceil(basis * rec.margin / 10) / 100)
+        rec.frame_timeout_edge_us = round(measured, 1)
+        where = ("until it was complete on the wire" if confirm.residence_max_us else
+                 "the longest send")
+        rec.frame_timeout_rule = (
+            f"the longest time a command spent in the host's TX path ({where}): "
+            f"{measured:.0f} µs, at least one cycle's frames on the wire ({cycle_us:.0f} µs), "
+            f"x {rec.margin:g}")
+        check = self._test("timeout", rec.rate_hz, rec.delay_us, frame_timeout_ms=timeout_ms)
+        if check.stable and not check.tx_errors:
+            rec.frame_timeout_ms = timeout_ms
+        else:
+            rec.notes.append(f"the frame timeout {_fmt(timeout_ms)} ms did not hold at the "
+                             f"recommendation ({'; '.join(check.failures) or f'{check.tx_errors} '}"
+                             f"{'sends refused' if check.tx_errors else ''}): tx.frame_timeout_ms "
+                             "is left as configured")
+
     # ---- one step -------------------------------------------------------------
-    def _test(self, phase: str, rate: float, delay: float, *, window_s: float | None = None) -> Step:
+    def _test(self, phase: str, rate: float, delay: float, *, window_s: float | None = None,
+              frame_timeout_ms: float | None = None) -> Step:
         """Run (or recall: a point is run once, except to confirm) one step."""
         if self._stop:
             raise _Stopped
-        key = (rate, delay)
+        key = (rate, delay, frame_timeout_ms)
         if phase != "confirm" and key in self._cache:
             return self._cache[key]
         window = self.settings.window_s if window_s is None else window_s
@@ -664,7 +729,8 @@ class Tuner:
         for attempt in range(attempts):
             if attempt:
                 self._steps[-1].retried = True
-            step = Step(len(self._steps) + 1, phase, rate, delay, window, attempt=attempt + 1)
+            step = Step(len(self._steps) + 1, phase, rate, delay, window, attempt=attempt + 1,
+                        frame_timeout_ms=frame_timeout_ms)
             self.observer.step_started(step.index, phase, rate, delay, window)
             self._run_step(step)
             if self._stop:
@@ -690,6 +756,10 @@ class Tuner:
             data["loop"] = {**(loop if isinstance(loop, dict) else {}), "rate_hz": step.rate_hz}
         tx = data.get("tx")
         data["tx"] = {**(tx if isinstance(tx, dict) else {}), "inter_frame_delay_us": step.delay_us}
+        if step.frame_timeout_ms is not None:
+            data["tx"]["frame_timeout_ms"] = step.frame_timeout_ms
+        if self.fake_clock:
+            _sweep_converter_phases(data, step.window_s)
         assert self._workdir is not None
         path = self._workdir / f"step-{step.index}.yaml"
         path.write_text(yaml.safe_dump(data, sort_keys=False, allow_unicode=True), encoding="utf-8")
@@ -710,118 +780,68 @@ class Tuner:
             raise ConfigError(f"at {_fmt(step.rate_hz)} Hz and {_fmt(step.delay_us)} µs: "
                               f"{exc.message}", file=str(self.config),
                               key_path=exc.key_path) from None
+        recorder: Recorder | None = None
         try:
             self._app = app
             app.open()
             if self._stop:
                 return
+            for bus in app.system.buses.values():
+                bus.time_sends = True  # how long the TX path took each frame: the frame timeout
+            recorder = Recorder(app)
             for warning in app.activate():
                 if warning not in self._warnings:
                     self._warnings.append(warning)
             window = step.window_s
+            last = [0.0]
+            progress_every = max(window / 50, 1e-3) if self.fake_clock else 0.5
 
-            def progress(loop: Any) -> None:
+            def each_cycle(loop: Any) -> None:
+                assert recorder is not None
+                recorder.cycle(loop)
                 elapsed = loop.last_cycle_s or 0.0
-                self.observer.step_progress(min(1.0, elapsed / window) if window else 1.0)
+                # on the real clock, each report costs the loop its time (a progress
+                # bar's refresh is ~0.6 ms): twice a second at most
+                if elapsed - last[0] >= progress_every:
+                    last[0] = elapsed
+                    self.observer.step_progress(min(1.0, elapsed / window) if window else 1.0)
 
-            # on the real clock, each report costs the loop its time (a progress bar's
-            # refresh is ~0.6 ms): twice a second at most; simulated time costs nothing
-            # the start-up (enable frames, then the first commands right behind them)
-            # is counted apart: the window judges the steady state
-            app.loop.run(cycles=WARMUP_CYCLES)
-            baseline = counters(app)
+            # the start-up (enable frames, then the first commands right behind
+            # them) and the backlog it leaves are told apart by measure(): the
+            # window judges the steady state
+            app.loop.run(cycles=WARMUP_CYCLES, on_status=each_cycle, status_interval_s=1e-9)
             if not self._stop:
-                app.loop.run(duration_s=window, on_status=progress,
-                             status_interval_s=max(window / 50, 1e-3) if self.fake_clock else 0.5)
+                app.loop.run(duration_s=window, on_status=each_cycle, status_interval_s=1e-9)
             snapshot = app.snapshot()
             sim_stats = app.sim.stats() if app.sim is not None else None
         finally:
             self._app = None
+            if recorder is not None:
+                recorder.detach()
             app.stop()  # the exit frames, whatever happened
-        judge(step, snapshot, self.settings.criteria, self._ceilings, sim_stats, baseline=baseline)
+        assert recorder is not None
+        period = round(1e9 / app.loop.rate_hz)
+        measured = measure(recorder, period, window_cycles=round(step.window_s * app.loop.rate_hz),
+                           host_stalls=not self.fake_clock)
+        judge(step, snapshot, self.settings.criteria, self._ceilings, sim_stats, window=measured)
 
 
-def counters(app: App) -> dict[str, Any]:
-    """The counters :func:`judge` subtracts, now: the loop's cycles and overruns,
-    each device's commands, misses and freshness events (cheap: no snapshot)."""
-    loop = app.loop
-    devices = {}
-    for device in app.system.devices:
-        events = device.counters()
-        devices[device.name] = {"tx": device.tx, "unsent": device.unsent, "missed": device.missed,
-                                "stale_events": events.stale_events,
-                                "lost_events": events.lost_events}
-    return {"loop": {"cycles": loop.cycles, "overruns": loop.overruns}, "devices": devices}
-
-
-def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
-          load_ceilings: Mapping[str, float], sim_stats: Mapping[str, Any] | None = None, *,
-          baseline: Mapping[str, Any] | None = None) -> None:
-    """Fill ``step`` in from an engine's snapshot (:meth:`canplug.app.App.snapshot`,
-    at the end of the step's window) and judge it by ``criteria``, each bus's
-    load against its entry in ``load_ceilings`` (100 % if absent). The
-    counters of ``baseline`` (:func:`counters`, at the start-up's end) are
-    taken off (what they missed is :attr:`Step.startup_missed`); the
-    simulator's counters (``sim_stats``), if given, add the firmware's drops."""
-    base = baseline if baseline is not None else {}
-    base_loop: Mapping[str, Any] = base.get("loop", {})
-    base_devices: Mapping[str, Any] = base.get("devices", {})
-
-    def was(name: str, key: str) -> int:
-        return int(base_devices.get(name, {}).get(key, 0))
-
-    loop = snapshot["loop"]
-    step.cycles = int(loop["cycles"]) - int(base_loop.get("cycles", 0))
-    step.overruns = int(loop["overruns"]) - int(base_loop.get("overruns", 0))
-    step.period_max_us = loop.get("period_max_us")
-    for name, device in snapshot["devices"].items():
-        step.stale_events += (int(device["stale_events"]) + int(device["lost_events"])
-                              - was(name, "stale_events") - was(name, "lost_events"))
-        if device["health"] != "ok":
-            step.stale_events += 1
-            step.unhealthy.append(name)
-        if not any(s["kind"] == "reply" for s in device["streams"].values()):
+def _sweep_converter_phases(data: dict[str, Any], window_s: float) -> None:
+    """Under simulated time the host's cycles meet a converter's polls at the
+    phases an exact clock repeats (a 10 ms period on a 1 ms poll: one phase
+    only); a real converter's clock drifts against the host's. Unless the
+    configuration says how much, its clock is set to drift one poll per
+    window (slower: at worst the edge found is a little high), so a step
+    meets every phase."""
+    listed = data.get("buses")
+    buses: list[Any] = listed if isinstance(listed, list) else [data.get("bus")]
+    for bus in buses:
+        sim = bus.get("sim") if isinstance(bus, dict) else None
+        converter = sim.get("converter") if isinstance(sim, dict) else None
+        if not isinstance(converter, dict) or converter.get("drift_ppm") is not None:
             continue
-        step.startup_missed += was(name, "missed") + was(name, "unsent")
-        owed = int(device["tx"]) + int(device["unsent"]) - was(name, "tx") - was(name, "unsent")
-        missed = (int(device["missed"]) + int(device["unsent"])
-                  - was(name, "missed") - was(name, "unsent"))
-        step.commands += owed
-        step.missed += missed
-        ratio = missed / owed if owed else 1.0  # owing replies, commanded never: a failure
-        if step.worst_missed_ratio is None or ratio > step.worst_missed_ratio:
-            step.worst_missed_ratio, step.worst_device = ratio, name
-    for name, bus in snapshot["buses"].items():
-        load = bus.get("load_percent_measured")
-        if load is None:
-            continue
-        ceiling = load_ceilings.get(name, 100.0)
-        if step.load_percent is None or load > step.load_percent:
-            step.load_percent, step.load_bus = float(load), name
-        if load > ceiling:
-            if "load" not in step.failed:
-                step.failed.append("load")
-            step.failures.append(f"load {load:.1f} % > {ceiling:g} % (bus {name})")
-    if sim_stats is not None:
-        step.sim_rx_dropped = sum(int(c["rx_dropped"]) for bus in sim_stats.values()
-                                  for c in bus.get("devices", {}).values())
-    worst = step.worst_missed_ratio
-    if worst is not None and worst > criteria.max_missed_ratio:
-        step.failed.insert(0, "missed")
-        step.failures.insert(0, f"missed {100 * worst:.2f} % > {100 * criteria.max_missed_ratio:g} % "
-                                f"({step.worst_device})")
-    if step.stale_events > criteria.max_stale_events:
-        step.failed.append("stale")
-        step.failures.append(f"stale {step.stale_events} > {criteria.max_stale_events}"
-                             + (f" ({', '.join(step.unhealthy)} not ok at the end)"
-                                if step.unhealthy else ""))
-    if step.overrun_ratio > criteria.max_overrun_ratio:
-        step.failed.append("overruns")
-        step.failures.append(f"overruns {100 * step.overrun_ratio:.2f} % > "
-                             f"{100 * criteria.max_overrun_ratio:g} %")
-    if step.cycles == 0:
-        step.failed.append("overruns")
-        step.failures.append("no cycle ran")
+        poll_us = float(converter.get("poll_interval_us", 1000.0))
+        converter["drift_ppm"] = min(10_000.0, round(poll_us / (window_s * 1e6) * 1e6, 3))
 
 
 def _frames_per_cycle(spec: SystemSpec) -> int:
@@ -851,11 +871,3 @@ def tune(config: str | Path, registry: Registry, settings: TuneSettings | None =
          fake_clock: bool = False, observer: TuneObserver | None = None) -> TuneResult:
     """:class:`Tuner` in one call."""
     return Tuner(config, registry, settings, fake_clock=fake_clock, observer=observer).run()
-
-
-# ---- writing the recommendation into the configuration --------------------------
-
-
-# ---- the plot ---------------------------------------------------------------------
-
-

@@ -33,6 +33,8 @@ def config_updates(result: TuneResult, spec: SystemSpec) -> dict[Key, float]:
     if rec is None:
         raise ValueError(f"no recommendation to apply ({result.reason})")
     updates: dict[Key, float] = {("tx", "inter_frame_delay_us"): rec.delay_us}
+    if rec.frame_timeout_ms is not None:
+        updates[("tx", "frame_timeout_ms")] = rec.frame_timeout_ms
     if rec.devices:
         names = {d.name: i for i, d in enumerate(spec.devices)}
         for name in rec.devices:
