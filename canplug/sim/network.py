@@ -400,6 +400,13 @@ class Simulation:
         """Per bus (by the bus's name), :meth:`SimNetwork.stats`."""
         return {str(n.bus_spec.name): n.stats() for n in self.networks}
 
+    def clear_residence(self) -> None:
+        """Start the buses' ``host_residence_max_ns`` afresh (after a start-up
+        whose burst is not what the steady state sends)."""
+        for network in self.networks:
+            if network.model is not None:
+                network.model.counters.host_residence_max_ns = 0
+
     def __enter__(self) -> Simulation:
         return self
 

@@ -20,8 +20,8 @@ real), with every device enabled at every step, :class:`Tuner`:
    margin) for a longer window; if it fails, lowers the rate by the margin
    again. It measures how long a command stayed in the host's TX path;
 5. **timeout**: the frame timeout is that time (on a simulated bus, until the
-   frame was complete on the wire; else the longest send), at least one
-   cycle's frames on the wire, times the margin, run once at the
+   frame was complete on the wire; else the longest send, at least one
+   cycle's frames on the wire) times the margin, run once at the
    recommendation to check no send was refused.
 
 Steps 2 and 3 are one edge search (:meth:`Tuner._edge`): step from a point
@@ -693,18 +693,24 @@ class Tuner:
         from canplug.frame_timing import frame_time_ns
 
         measured = max(confirm.residence_max_us or 0.0, confirm.send_wait_max_us or 0.0)
-        cycle_us = max(
-            2 * sum(1 for d in spec.devices if spec.bus_of(d) == b.name)
-            * frame_time_ns(8, bitrate=b.bitrate, worst_case=True) / 1e3 for b in spec.bus_specs)
-        basis = max(measured, cycle_us)
+        if confirm.residence_max_us:
+            basis = measured
+            rec.frame_timeout_rule = (
+                f"the longest time a command spent in the host's TX path, from its send until "
+                f"it was complete on the wire: {measured:.0f} µs x {rec.margin:g}")
+        else:
+            # the TX path does not say when a frame left: its longest send, at
+            # least the time the bus takes to carry one cycle's frames (what a send
+            # may wait for room while the frames before it go)
+            cycle_us = max(
+                2 * sum(1 for d in spec.devices if spec.bus_of(d) == b.name)
+                * frame_time_ns(8, bitrate=b.bitrate, worst_case=True) / 1e3 for b in spec.bus_specs)
+            basis = max(measured, cycle_us)
+            rec.frame_timeout_rule = (
+                f"the longest send ({measured:.0f} µs), at least one cycle's frames on the wire "
+                f"({cycle_us:.0f} µs), x {rec.margin:g}")
         timeout_ms = min(_MAX_FRAME_TIMEOUT_MS, math.ceil(basis * rec.margin / 10) / 100)
         rec.frame_timeout_edge_us = round(measured, 1)
-        where = ("until it was complete on the wire" if confirm.residence_max_us else
-                 "the longest send")
-        rec.frame_timeout_rule = (
-            f"the longest time a command spent in the host's TX path ({where}): "
-            f"{measured:.0f} µs, at least one cycle's frames on the wire ({cycle_us:.0f} µs), "
-            f"x {rec.margin:g}")
         check = self._test("timeout", rec.rate_hz, rec.delay_us, frame_timeout_ms=timeout_ms)
         if check.stable and not check.tx_errors:
             rec.frame_timeout_ms = timeout_ms
@@ -810,6 +816,12 @@ class Tuner:
             # them) and the backlog it leaves are told apart by measure(): the
             # window judges the steady state
             app.loop.run(cycles=WARMUP_CYCLES, on_status=each_cycle, status_interval_s=1e-9)
+            # the TX path's longest times from here: the enable frames and the first
+            # commands back to back are a burst the steady state never sends
+            if app.sim is not None:
+                app.sim.clear_residence()
+            for bus in app.system.buses.values():
+                bus.counters.tx_wait_max_ns = 0
             if not self._stop:
                 app.loop.run(duration_s=window, on_status=each_cycle, status_interval_s=1e-9)
             snapshot = app.snapshot()
