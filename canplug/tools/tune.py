@@ -511,6 +511,12 @@ class Tuner:
     def _rate_between(self, a: float, b: float) -> float | None:
         return self._target.between(min(a, b), max(a, b), self.settings.precision)
 
+    def _host_failed(self, step: Step) -> bool:
+        """Whether, on the real clock, a step failed the host's own criteria
+        (whatever else it failed: the devices' figures are then the host's
+        stalls' as much as theirs)."""
+        return not self.fake_clock and any(name in _HOST for name in step.failed)
+
     def _host_words(self, step: Step) -> str:
         """What a step's failure says of the host (the real clock) or, under
         a fake clock, of the plan (the engine takes no time there: only its
@@ -540,13 +546,18 @@ class Tuner:
 
         # 1. verify: every device answers in time at the starting point
         first = self._test("verify", r0, d0)
-        if not first.stable and first.host_only and not self.fake_clock:
+        if not first.stable and self._host_failed(first):
+            # a longer delay only adds waits a stalling host overruns: no search
             result.host_limited = True
+            devices = [f for name, f in zip(first.failed, first.failures) if name not in _HOST]
             result.reason = (f"the host is the limit: at the starting point ({_fmt(r0)} Hz, "
-                             f"{_fmt(d0)} µs) {self._host_words(first)}; the devices held over the "
-                             "cycles it met, but no edge can be found while the host misses its "
-                             "own deadlines: tune on a quieter machine, lower --start-rate, or see "
-                             "docs/timing.md (precise waits, priority)")
+                             f"{_fmt(d0)} µs) {self._host_words(first)}; "
+                             + (f"what the devices showed there ({'; '.join(devices)}) cannot be "
+                                "told from the host's stalls, and " if devices else
+                                "the devices held over the cycles it met, but ")
+                             + "no edge can be found while the host misses its own deadlines: tune "
+                               "on a quieter machine, lower --start-rate, or see docs/timing.md "
+                               "(precise waits, priority)")
             return
         if not first.stable and d0 >= d_top:
             result.reason = (f"not stable at the starting point ({_fmt(r0)} Hz, {_fmt(d0)} µs): "
@@ -570,9 +581,13 @@ class Tuner:
             result.reason = (f"no delay from {_fmt(d0)} to {_fmt(d_top)} µs held at {_fmt(r0)} Hz "
                              f"(at {_fmt(edge.bad or d0)} µs: {'; '.join(bad.failures)}); lower the "
                              "start rate, and check that every device is powered and wired")
-            if bad.host_only and not self.fake_clock:
+            if self._host_failed(bad):
                 result.host_limited = True
-                result.reason = f"the host is the limit: {self._host_words(bad)}; " + result.reason
+                result.reason = (f"the host is the limit: at {_fmt(edge.bad or d0)} µs "
+                                 f"{self._host_words(bad)}; " + result.reason.replace(
+                                     "; lower the start rate, and check that every device is "
+                                     "powered and wired", "; tune on a quieter machine, or lower "
+                                     "--start-rate"))
             return
         stable_d = edge.good
         delay_edge_found = edge.bad is not None
@@ -616,6 +631,10 @@ class Tuner:
                          f"{self._host_words(unstable)}; the devices held every rate tried up to "
                          f"{_fmt(unstable.rate_hz)} Hz over the cycles it met, so their own limit "
                          "is higher; a quieter host (docs/timing.md) moves it")
+        elif unstable is not None and self._host_failed(unstable):
+            notes.append(f"above {_fmt(stable_r)} Hz the host also failed its own deadlines "
+                         f"({self._host_words(unstable)}): what the devices showed there is "
+                         "partly its stalls")
         stalled = [s for s in self._steps if s.host_stalls and not s.retried]
         if stalled and not self.fake_clock:
             worst = max(stalled, key=lambda s: s.host_stalls / max(s.cycles, 1))
@@ -643,8 +662,7 @@ class Tuner:
             r_rec = lower
         if not confirmed:
             host = [n for n in notes if "host" in n]
-            result.host_limited = host_limited or (confirm is not None and confirm.host_only
-                                                   and not self.fake_clock)
+            result.host_limited = host_limited or (confirm is not None and self._host_failed(confirm))
             result.reason = (("the host is the limit: " if result.host_limited else "")
                              + f"the recommendation did not hold for "
                              f"{_fmt(settings.confirm_window_s)} s at {', nor at '.join(failed_at)}"
