@@ -200,6 +200,9 @@ class TuneRun:
         rec = self.rec
         if rec is not None:
             return float(rec["delay_edge_us"])
+        edges = (self.result or {}).get("device_edges")
+        if edges:  # the host kept a recommendation from being made: the devices' own
+            return float(edges["delay_edge_us"])
         stable = [s["delay_us"] for s in self.steps("verify", "delay") if s["stable"]]
         return min(stable) if stable else None
 
@@ -215,12 +218,18 @@ class TuneRun:
         rec = self.rec
         if rec is not None:
             return float(rec["rate_edge_hz"])
+        edges = (self.result or {}).get("device_edges")
+        if edges:
+            return float(edges["rate_edge_hz"])
         stable = [s["rate_hz"] for s in self.steps("rate") if s["stable"]]
         return max(stable) if stable else None
 
     def limited_by(self) -> list[str]:
         rec = self.rec
-        return [] if rec is None else list(rec.get("rate_limited_by", []))
+        if rec is None:
+            edges = (self.result or {}).get("device_edges") or {}
+            return list(edges.get("rate_limited_by", []))
+        return list(rec.get("rate_limited_by", []))
 
     def frame_timeout_us(self) -> float | None:
         """The frame timeout's edge the tune measured (issue 23 item 3): the

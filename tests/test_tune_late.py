@@ -217,26 +217,42 @@ def test_replies_the_host_gave_less_than_a_period_are_its_own() -> None:
     assert (exact.tallies["m1"].late, exact.host_stalls) == (1, 0)  # a fake clock: no stall
 
 
-def test_a_host_that_cannot_hold_the_start_is_named(
+def test_a_host_that_cannot_hold_its_loop_is_named(
         tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
-    """On the real clock, a verification that failed only by the host's own
-    criteria (overruns, stalls) ends the tune saying the host is the limit."""
+    """On the real clock the host's overruns are its own: the devices, judged
+    over the cycles it met, still give their edges; when it overran at every
+    rate tried, the tune names it and gives the devices' edges. When it
+    stalled in most cycles at the start, nothing can be judged: it says so
+    at once."""
     config = tmp_path / "late.yaml"
     config.write_text(_config(channel, devices=2, parse_us=50, latency_us=100), encoding="utf-8")
+    stalls = [False]
 
     def busy(self: Tuner, step: Step) -> None:
-        step.cycles, step.overruns, step.period_max_us = 100, 30, 21_000.0
+        step.cycles, step.commands, step.overruns, step.period_max_us = 100, 200, 30, 21_000.0
+        step.worst_missed_ratio = step.worst_late_ratio = 0.0
         step.failed, step.failures = ["overruns"], ["overruns 30.00 % > 1 %"]
+        if stalls[0]:
+            step.host_stalls = 60
+            step.failed.append("host")
+            step.failures.append("host: 60 of 100 cycles stalled")
 
     monkeypatch.setattr(Tuner, "_run_step", busy)
-    result = Tuner(config, registry, TuneSettings(window_s=0.1, retries=0)).run()
+    settings = TuneSettings(window_s=0.1, retries=0, max_rate_hz=400)
+    result = Tuner(config, registry, settings).run()
     assert result.recommendation is None and result.host_limited
-    assert result.reason is not None and result.reason.startswith("the host is the limit")
+    assert result.reason is not None and result.reason.startswith(
+        "the host is the limit: its loop overran at every rate tried")
+    assert result.device_edges is not None and result.device_edges["rate_edge_hz"] == 400
+    stalls[0] = True
+    result = Tuner(config, registry, settings).run()
+    assert result.host_limited and len(result.steps) == 1
+    assert result.reason is not None and result.reason.startswith(
+        "the host is the limit: at the starting point (100 Hz, 0 µs)")
     assert "21.0 ms against 10.0 ms" in result.reason
-    assert len(result.steps) == 1
 
 
-def test_a_rate_edge_set_by_the_host_is_said_plainly(
+def test_a_rate_the_host_cannot_hold_is_lowered_to_the_one_it_held(
         tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
     config = tmp_path / "late.yaml"
     config.write_text(_config(channel, devices=2, parse_us=50, latency_us=100), encoding="utf-8")
@@ -249,11 +265,13 @@ def test_a_rate_edge_set_by_the_host_is_said_plainly(
             step.failed, step.failures = ["overruns"], ["overruns 20.00 % > 1 %"]
 
     monkeypatch.setattr(Tuner, "_run_step", host_bound)
-    settings = TuneSettings(window_s=0.1, retries=0, tune_frame_timeout=False)
+    settings = TuneSettings(window_s=0.1, retries=0, tune_frame_timeout=False, max_rate_hz=1000)
     result = Tuner(config, registry, settings).run()
     rec = result.recommendation
-    assert rec is not None and rec.host_limited and rec.rate_limited_by == ["overruns"]
-    assert rec.host_ceiling_hz is not None and rec.host_ceiling_hz > 300
+    assert rec is not None and rec.host_limited and rec.confirmed
+    assert rec.rate_edge_hz == 1000  # the devices held every rate over the cycles the host met
+    assert rec.host_ceiling_hz is not None and 300 < rec.host_ceiling_hz
+    assert rec.rate_hz <= 300  # the highest rate the host held
     assert any(n.startswith("the host limits the rate") for n in rec.notes)
 
 

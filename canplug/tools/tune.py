@@ -242,6 +242,10 @@ class TuneResult:
     host_limited: bool = False
     """Whether the host is why (its loop could not hold the start, or what
     it held left the devices unjudged)."""
+    device_edges: dict[str, Any] | None = None
+    """The devices' own edges as found (the delay edge at the starting rate,
+    the rate edge at the recommended delay, judged over the cycles the host
+    met), also when the host kept a recommendation from being made."""
     interrupted: bool = False
     start_rate_hz: float | None = None
     """The starting point and the highest rate, as the procedure chose them."""
@@ -275,6 +279,7 @@ class TuneResult:
             "recommendation": None if self.recommendation is None else self.recommendation.as_dict(),
             "reason": self.reason,
             "host_limited": self.host_limited,
+            "device_edges": self.device_edges,
             "interrupted": self.interrupted,
             "warnings": self.warnings,
         }
@@ -382,6 +387,7 @@ class Tuner:
         self._ceilings: dict[str, float] = {}
         self._warnings: list[str] = []
         self._target = _RateTarget("loop.rate_hz", (), 0.0)
+        self._frames = 1
 
     def stop(self) -> None:
         """End the tune: the running step stops (its shutdown sends the exit
@@ -458,12 +464,12 @@ class Tuner:
         ``first``), step to ``next_value`` while the verdict stays ``first``'s;
         at the first change, bisect between the two (``between``: a value
         strictly between, or ``None`` when they are close enough)."""
-        holds = first.stable
+        holds = self._holds(first)
         value, step = start, first
         changed: tuple[float, Step] | None = None
         while (nxt := next_value(value)) is not None:
             trial = test(nxt)
-            if trial.stable != holds:
+            if self._holds(trial) != holds:
                 changed = (nxt, trial)
                 break
             value, step = nxt, trial
@@ -472,7 +478,7 @@ class Tuner:
         same, other = (value, step), changed
         while (mid := between(same[0], other[0])) is not None:
             trial = test(mid)
-            if trial.stable == holds:
+            if self._holds(trial) == holds:
                 same = (mid, trial)
             else:
                 other = (mid, trial)
@@ -511,6 +517,19 @@ class Tuner:
     def _rate_between(self, a: float, b: float) -> float | None:
         return self._target.between(min(a, b), max(a, b), self.settings.precision)
 
+    def _holds(self, step: Step) -> bool:
+        """Whether a step holds for the edge searches: every criterion, but on
+        the real clock the host's overruns are its own (the devices are judged
+        over the cycles it met; its ceiling is reported apart), unless the plan
+        itself cannot fit the period (a cycle's frames at the delay)."""
+        if step.interrupted:
+            return False
+        failed = set(step.failed)
+        if (not self.fake_clock and "overruns" in failed and step.cycles
+                and self._frames * step.delay_us * 1e-6 * step.rate_hz < 1):
+            failed.discard("overruns")
+        return not failed
+
     def _host_failed(self, step: Step) -> bool:
         """Whether, on the real clock, a step failed the host's own criteria
         (whatever else it failed: the devices' figures are then the host's
@@ -535,7 +554,7 @@ class Tuner:
         margin = settings.margin
         target = self._target
         r0, r_max = self._start_and_max(spec)
-        frames = _frames_per_cycle(spec)
+        frames = self._frames = _frames_per_cycle(spec)
         period_us = 1e6 / (target.loop_rate_hz if target.per_device else r0)
         d0 = max(settings.start_delay_us or 0.0, settings.min_delay_us)
         # an upward search stops where a cycle's frames span half the period
@@ -546,7 +565,7 @@ class Tuner:
 
         # 1. verify: every device answers in time at the starting point
         first = self._test("verify", r0, d0)
-        if not first.stable and self._host_failed(first):
+        if not self._holds(first) and "host" in first.failed:
             # a longer delay only adds waits a stalling host overruns: no search
             result.host_limited = True
             devices = [f for name, f in zip(first.failed, first.failures) if name not in _HOST]
@@ -559,7 +578,7 @@ class Tuner:
                                "on a quieter machine, lower --start-rate, or see docs/timing.md "
                                "(precise waits, priority)")
             return
-        if not first.stable and d0 >= d_top:
+        if not self._holds(first) and d0 >= d_top:
             result.reason = (f"not stable at the starting point ({_fmt(r0)} Hz, {_fmt(d0)} µs): "
                              f"{'; '.join(first.failures)}"
                              + ("" if frames > 1 else "; a single device: no delay can help")
@@ -571,7 +590,7 @@ class Tuner:
         def at_r0(delay: float) -> Step:
             return self._test("delay", r0, delay)
 
-        if first.stable:
+        if self._holds(first):
             edge = self._edge(d0, first, at_r0, self._delay_down, self._delay_between)
         else:
             edge = self._edge(d0, first, at_r0, lambda d: self._delay_up(d, d_top),
@@ -581,7 +600,7 @@ class Tuner:
             result.reason = (f"no delay from {_fmt(d0)} to {_fmt(d_top)} µs held at {_fmt(r0)} Hz "
                              f"(at {_fmt(edge.bad or d0)} µs: {'; '.join(bad.failures)}); lower the "
                              "start rate, and check that every device is powered and wired")
-            if self._host_failed(bad):
+            if "host" in bad.failed:
                 result.host_limited = True
                 result.reason = (f"the host is the limit: at {_fmt(edge.bad or d0)} µs "
                                  f"{self._host_words(bad)}; " + result.reason.replace(
@@ -596,7 +615,7 @@ class Tuner:
 
         # 3. rate: step up at the recommended delay, then bisect
         base = self._test("rate", r0, d_rec)
-        if not base.stable:
+        if not self._holds(base):
             result.reason = (f"not stable at {_fmt(r0)} Hz with the recommended delay "
                              f"{_fmt(d_rec)} µs ({'; '.join(base.failures)}), though "
                              f"{_fmt(stable_d)} µs was: the stable delays do not form one range "
@@ -624,8 +643,32 @@ class Tuner:
             rule = rule.replace(f"the smallest stable delay x {margin:g}",
                                 f"stable down to {_fmt(stable_d)} µs, the smallest tried, as is")
         notes: list[str] = []
-        host_steps = [s for s in self._steps if s.host_only and not s.retried]
-        host_ceiling = min((s.rate_hz for s in host_steps), default=None)
+        result.device_edges = {"delay_edge_us": stable_d, "delay_edge_found": delay_edge_found,
+                               "rate_edge_hz": stable_r, "rate_limited_by": limited_by}
+        # the host's own ceiling: the lowest rate at which its loop overran while
+        # the devices held (their verdicts taken over the cycles it met)
+        ran = [s for s in self._steps if not s.retried and s.cycles]
+        host_ceiling = min((s.rate_hz for s in ran if "overruns" in s.failed and self._holds(s)),
+                           default=None)
+        if host_ceiling is not None and r_rec >= host_ceiling:
+            held = [s.rate_hz for s in ran if "overruns" not in s.failed and self._holds(s)
+                    and s.rate_hz < host_ceiling and s.delay_us == d_rec]
+            if not held:
+                worst = min((s for s in ran if "overruns" in s.failed), key=lambda s: s.rate_hz)
+                result.host_limited = True
+                result.reason = (f"the host is the limit: its loop overran at every rate tried "
+                                 f"({self._host_words(worst)} at {_fmt(worst.rate_hz)} Hz); the "
+                                 f"devices' own edges, over the cycles it met: delay "
+                                 f"{_fmt(stable_d)} µs at {_fmt(r0)} Hz, rate {_fmt(stable_r)} Hz "
+                                 f"(above it: {', '.join(limited_by)}); tune on a quieter machine, "
+                                 "or see docs/timing.md (precise waits, priority)")
+                return
+            r_rec = target.down(max(held)) if target.per_device else max(held)
+            host_limited = True
+            notes.append(f"the host limits the rate: its loop overran from {_fmt(host_ceiling)} Hz "
+                         f"on, while the devices held up to {_fmt(stable_r)} Hz over the cycles it "
+                         f"met: recommended {_fmt(r_rec)} Hz, the highest rate it held")
+            rule += f"; rate lowered to {_fmt(r_rec)} Hz, the host's"
         if host_limited and unstable is not None:
             notes.append(f"the host limits the rate: above {_fmt(stable_r)} Hz "
                          f"{self._host_words(unstable)}; the devices held every rate tried up to "
@@ -763,7 +806,7 @@ class Tuner:
             self.observer.step_done(step)
             if step.interrupted:
                 raise _Stopped
-            if step.stable or "budget" in step.failed:  # a refusal is the same every time
+            if self._holds(step) or "budget" in step.failed:  # a refusal is the same every time
                 break
         if phase != "confirm":
             self._cache[key] = step
