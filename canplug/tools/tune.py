@@ -627,7 +627,10 @@ class Tuner:
         stable_r = rate_edge.good
         unstable = rate_edge.bad_step
         limited_by = ["max_rate"] if unstable is None else list(unstable.failed)
-        host_limited = unstable is not None and unstable.host_only and not self.fake_clock
+        # the host set the edge: only its criteria failed above it, or it stalled in
+        # most of that step's cycles (what the devices showed there is its stalls')
+        host_limited = unstable is not None and not self.fake_clock and (
+            unstable.host_only or "host" in unstable.failed)
         timing_bound = any(name in _TIMING for name in limited_by)
         if timing_bound:
             r_rec = target.down(stable_r / margin)
@@ -753,7 +756,9 @@ class Tuner:
         run it once at the recommendation: no send may be refused."""
         from canplug.frame_timing import frame_time_ns
 
-        measured = max(confirm.residence_max_us or 0.0, confirm.send_wait_max_us or 0.0)
+        # the TX path's own figure where it gives one (the simulator's): a timed send
+        # on a busy host also holds the host's preemption, which no timeout is for
+        measured = confirm.residence_max_us or confirm.send_wait_max_us or 0.0
         if confirm.residence_max_us:
             basis = measured
             rec.frame_timeout_rule = (
