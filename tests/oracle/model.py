@@ -1,0 +1,456 @@
+"""The oracle: what each device said, decoded without canplug's codec.
+
+For every device of a configuration the oracle loads the device type's DBC
+with cantools itself, rewrites the scale, offset and limits of every signal
+that has a :class:`~canplug.device_type.SignalRange` (the type's, then the
+device's own from the configuration: raw 0 is the minimum, raw ``2**n - 1``
+the maximum), and computes the wire id of each feedback message from the
+type's declared addressing (``fixed``, ``offset``, ``shift``, ``payload``)
+with its own arithmetic. A frame the simulated devices send is routed by
+that table (a payload-addressed frame by its node-id signal, decoded with
+the candidate device's own DBC), decoded by cantools with that device's
+ranges, matched to the device's streams by their ``match`` signals, judged
+as the device-type schema says a frame is judged (a missing non-optional
+signal, a non-finite value, a value outside its range under policy
+``reject``: the frame refreshes nothing), passed through the type's
+``convert_feedback`` (the plugin's declared conversion), and kept as the
+device's newest state. Fault signals are taken raw (the code the device
+sent) and confirmed after ``confirm`` consecutive frames, as
+:class:`~canplug.device_type.FaultSpec` says.
+
+Nothing here imports canplug's codec, router, device or fault monitor; it
+reads only the declarations (``DeviceTypeSpec``, the configuration) and
+calls the plugin's ``convert_feedback``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any
+
+import cantools
+from cantools.database.conversion import BaseConversion
+
+from canplug import DeviceType
+from canplug.config_schema import DeviceSpec, SystemSpec
+from canplug.device_type import AddressingSpec, FaultSpec, SignalRange
+
+__all__ = ["Frame", "OracleDevice", "Oracle", "Taken", "Judged", "wire_id_of", "node_range",
+           "load_ranged_db", "fault_names"]
+
+_NAN = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One frame a simulated device sent: its stamp, id and payload."""
+
+    stamp: float
+    arbitration_id: int
+    extended: bool
+    remote: bool
+    data: bytes
+
+
+# ---- addressing, from the declaration ---------------------------------------------
+
+def wire_id_of(addressing: AddressingSpec, dbc_id: int, node_id: int) -> int:
+    """The wire id of DBC message ``dbc_id`` at ``node_id``, as the schema
+    defines each scheme (``fixed`` and ``payload``: the declared or DBC id,
+    ``offset``: base or DBC id plus the node, ``shift``: node << k | id)."""
+    if addressing.scheme == "offset":
+        return (dbc_id if addressing.base is None else addressing.base) + node_id
+    if addressing.scheme == "shift":
+        assert addressing.shift is not None
+        return (node_id << addressing.shift) | dbc_id
+    return dbc_id if addressing.wire_id is None else addressing.wire_id
+
+
+def node_range(device_type: DeviceType) -> tuple[int, int]:
+    """The node ids every message of ``device_type`` can be addressed at: a
+    wire id within the id width, a payload node id the node signal can hold."""
+    spec = device_type.spec
+    db = load_ranged_db(str(spec.dbc), ())
+    high = 0x1FFF_FFFF
+    for name in sorted(spec.messages_used()):
+        message = db.get_message_by_name(name)
+        addressing = spec.addressing_of(name)
+        assert addressing is not None, (spec.name, name)
+        limit = 0x1FFF_FFFF if message.is_extended_frame else 0x7FF
+        if addressing.scheme == "offset":
+            base = message.frame_id if addressing.base is None else addressing.base
+            high = min(high, limit - base)
+        elif addressing.scheme == "shift":
+            assert addressing.shift is not None
+            high = min(high, (limit - message.frame_id) >> addressing.shift)
+        elif addressing.scheme == "payload":
+            assert addressing.signal is not None
+            signal = message.get_signal_by_name(addressing.signal)
+            high = min(high, (1 << signal.length) - 1)
+    return 0, high
+
+
+# ---- cantools, with the ranges rewritten --------------------------------------------
+
+RangeKey = tuple[tuple[str, float, float], ...]
+"""Signal ranges as a hashable key: ``(("Message.signal", minimum, maximum), ...)``."""
+
+
+def range_key(*given: Mapping[str, SignalRange]) -> RangeKey:
+    """The ranges of ``given`` (later ones override earlier ones), as a key."""
+    merged: dict[str, SignalRange] = {}
+    for ranges in given:
+        merged.update(ranges)
+    return tuple(sorted((k, r.minimum, r.maximum) for k, r in merged.items()))
+
+
+@cache
+def load_ranged_db(path: str, ranges: RangeKey) -> Any:
+    """The DBC at ``path``, loaded by cantools, each signal of ``ranges``
+    rewritten: scale ``(max - min) / (2**n - 1)``, offset ``min``, limits
+    ``[min, max]``. Cached per (file, ranges): never modified after."""
+    db = cantools.database.load_file(path, database_format="dbc", strict=True)
+    for key, minimum, maximum in ranges:
+        message_name, _, signal_name = key.partition(".")
+        signal = db.get_message_by_name(message_name).get_signal_by_name(signal_name)
+        assert not signal.is_float, key
+        span = (1 << signal.length) - 1
+        signal.conversion = BaseConversion.factory(
+            scale=(maximum - minimum) / span, offset=minimum, choices=signal.choices, is_float=False)
+        signal.minimum = minimum
+        signal.maximum = maximum
+    return db
+
+
+def fault_names(kind: str, value: int, names: Mapping[int, str]) -> list[str]:
+    """What the snapshot should name for a confirmed fault value: a code's
+    name (``fault code N`` without one), or one name per set bit of a bit
+    mask (``bit n`` without one); nothing for 0."""
+    if not value:
+        return []
+    if kind == "code":
+        return [names.get(value, f"fault code {value}")]
+    return [names.get(1 << bit, f"bit {bit}") for bit in range(value.bit_length()) if value >> bit & 1]
+
+
+# ---- one device ---------------------------------------------------------------------
+
+@dataclass(eq=False)
+class OStream:
+    """A feedback stream as the oracle knows it."""
+
+    name: str
+    message: Any  # cantools Message
+    match: dict[str, float]
+    interfaces: dict[str, str] = field(default_factory=dict)  # local -> signal
+    optional: set[str] = field(default_factory=set)
+    stamp_ns: int | None = None
+    rx: int = 0
+    frame: bytes | None = None  # the newest frame taken
+
+
+@dataclass(eq=False)
+class OFault:
+    """A fault signal and its confirmed value, as FaultSpec defines them."""
+
+    name: str
+    spec: FaultSpec
+    message: str
+    names: dict[int, str]
+    value: int = 0
+    events: int = 0
+    last: int | None = None
+    run: int = 0
+    coalesced: OFault | None = None
+    """The same signal seen only through the frames a coalescing drain keeps
+    (the newest per id and node): what the engine sees today (issue 18, item 3)."""
+
+    def observe(self, raw: int) -> None:
+        """One frame's raw value: ``confirm`` consecutive frames of one value
+        make it the confirmed value; each confirmed change to non-zero is an event."""
+        if raw == self.last:
+            self.run += 1
+        else:
+            self.last, self.run = raw, 1
+        if self.run >= self.spec.confirm and raw != self.value:
+            self.value = raw
+            if raw:
+                self.events += 1
+
+    @property
+    def active(self) -> list[str]:
+        """The confirmed value's names."""
+        return fault_names(self.spec.kind, self.value, self.names)
+
+
+@dataclass
+class Judged:
+    """A frame judged: accepted or not (``reason``, and the counter it
+    counts in), its signals (physical, and raw for integers), whether a used
+    signal is outside its range, and each matched stream's (converted) values."""
+
+    accepted: bool = False
+    reason: str | None = None
+    count: str | None = None
+    signals: dict[str, float] = field(default_factory=dict)
+    raw: dict[str, int] = field(default_factory=dict)
+    out_of_range: bool = False
+    values: list[tuple[OStream, dict[str, float]]] = field(default_factory=list)
+
+
+@dataclass
+class Taken:
+    """What the oracle made of one frame for one device."""
+
+    device: OracleDevice
+    message: str
+    frame: Frame
+    now_ns: int
+    accepted: bool
+    reason: str | None = None
+    streams: list[str] = field(default_factory=list)
+    signals: dict[str, float] = field(default_factory=dict)
+
+
+class OracleDevice:
+    """One device of the configuration, decoded by cantools with its own ranges."""
+
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: str) -> None:
+        tspec = device_type.spec
+        self.name = spec.name
+        self.joint = spec.joint_name
+        self.node_id = spec.node_id
+        self.bus = bus
+        self.device_type = device_type
+        self.type_spec = tspec
+        self.db = load_ranged_db(str(tspec.dbc), range_key(tspec.signal_ranges, spec.signal_ranges))
+        policy = tspec.policy.feedback_out_of_range
+        override = getattr(spec.policy, "feedback_out_of_range", None)  # if a config may set it
+        if override is not None:
+            policy = override
+        self.reject_out_of_range = policy == "reject"
+        self.converts = type(device_type).convert_feedback is not DeviceType.convert_feedback
+        # the node id of a payload-routed frame: a plugin's own lookup is the plugin's declaration
+        self.own_node_lookup = type(device_type).node_id_of is not DeviceType.node_id_of
+        self.streams: dict[str, OStream] = {}
+        self.by_message: dict[str, list[OStream]] = {}
+        for name, fb in tspec.feedback.items():
+            message = self.db.get_message_by_name(fb.message)
+            stream = OStream(name, message, dict(fb.match))
+            self.streams[name] = stream
+            self.by_message.setdefault(fb.message, []).append(stream)
+        self.scope: dict[str, str] = {}
+        self.state: dict[str, float] = {}
+        self.source: dict[str, tuple[str, bytes]] = {}  # local -> (message, frame) it came from
+        for local, iface in tspec.state_interfaces.items():
+            self.scope[local] = iface.scope
+            self.state[local] = _NAN
+            if iface.stream is not None:
+                chosen = [self.streams[iface.stream]]
+            else:
+                chosen = [s for s in self.streams.values()
+                          if iface.signal in {sig.name for sig in s.message.signals}]
+            for stream in chosen:
+                stream.interfaces[local] = iface.signal
+                if iface.optional:
+                    stream.optional.add(local)
+        self.faults: list[OFault] = []
+        for name, fspec in tspec.faults.items():
+            if fspec.stream is not None:
+                message = tspec.feedback[fspec.stream].message
+            else:
+                message = next(s.message.name for s in self.streams.values()
+                               if fspec.signal in {sig.name for sig in s.message.signals})
+            signal = self.db.get_message_by_name(message).get_signal_by_name(fspec.signal)
+            names = dict(fspec.names) or {int(k): str(v) for k, v in (signal.choices or {}).items()}
+            fault = OFault(name, fspec, message, names)
+            fault.coalesced = OFault(name, fspec, message, names)
+            self.faults.append(fault)
+        self.rx = 0
+        self.unmatched = 0
+        self.malformed = 0
+        self.out_of_range = 0
+        self.feedback_errors = 0
+
+    # ---- routing ------------------------------------------------------------
+    def routes(self) -> Iterable[tuple[int, bool, str, str | None]]:
+        """(wire id, extended, message, node signal or None) of each feedback message."""
+        for message_name in self.by_message:
+            message = self.db.get_message_by_name(message_name)
+            addressing = self.type_spec.addressing_of(message_name)
+            assert addressing is not None
+            node_signal = addressing.signal if addressing.scheme == "payload" else None
+            yield (wire_id_of(addressing, message.frame_id, self.node_id),
+                   bool(message.is_extended_frame), message_name, node_signal)
+
+    def claims(self, message_name: str, node_signal: str | None, data: bytes) -> bool:
+        """Whether a frame on this device's wire id for ``message_name`` is its own."""
+        if node_signal is None:
+            return True
+        message = self.db.get_message_by_name(message_name)
+        if self.own_node_lookup:  # the plugin says how it packs the node id
+            raise AssertionError(f"{self.type_spec.name} has its own node_id_of: not modelled")
+        try:
+            raw = message.decode(data, decode_choices=False, scaling=True, allow_truncated=True)
+        except Exception:
+            return False
+        value = raw.get(node_signal)
+        return value is not None and int(value) == self.node_id
+
+    # ---- taking a frame ----------------------------------------------------
+    def _used_signals(self, message_name: str) -> set[str]:
+        used: set[str] = set()
+        for stream in self.by_message.get(message_name, ()):
+            used.update(stream.interfaces.values())
+            used.update(stream.match)
+        used.update(f.spec.signal for f in self.faults if f.message == message_name)
+        return used
+
+    def judge(self, message_name: str, data: bytes) -> Judged:
+        """What a frame of this device's ``message_name`` says, judged as the
+        schema says (counters untouched, nothing kept)."""
+        message = self.db.get_message_by_name(message_name)
+        out = Judged()
+        if len(data) > message.length:
+            out.reason, out.count = f"{len(data)} bytes, longer than {message.length}", "malformed"
+            return out
+        try:
+            signals = message.decode(data, decode_choices=False, scaling=True, allow_truncated=True)
+            raw = message.decode(data, decode_choices=False, scaling=False, allow_truncated=True)
+        except Exception as exc:
+            out.reason, out.count = f"cantools: {type(exc).__name__}: {exc}", "malformed"
+            return out
+        out.signals = {k: float(v) for k, v in signals.items()}
+        out.raw = {k: int(v) for k, v in raw.items() if not message.get_signal_by_name(k).is_float}
+        for name in sorted(self._used_signals(message_name)):
+            if name not in signals:
+                continue
+            value = float(signals[name])
+            if not math.isfinite(value):
+                out.reason, out.count = f"{name} is {value}", "malformed"
+                return out
+            sig = message.get_signal_by_name(name)
+            if sig.minimum is not None and sig.maximum is not None \
+                    and not sig.minimum <= value <= sig.maximum:
+                out.out_of_range = True
+        if out.out_of_range and self.reject_out_of_range:
+            out.reason, out.count = "out of range (policy reject)", "malformed"
+            return out
+        matched = [s for s in self.by_message.get(message_name, ())
+                   if all(k in signals and signals[k] == v for k, v in s.match.items())]
+        for stream in matched:
+            picked: dict[str, float] = {}
+            for local, signal in stream.interfaces.items():
+                if signal not in signals:
+                    if local in stream.optional:
+                        continue
+                    out.reason, out.count = f"{len(data)} bytes lack {signal!r}", "malformed"
+                    return out
+                picked[local] = float(signals[signal])
+            if picked and self.converts:
+                try:
+                    converted = dict(self.device_type.convert_feedback(dict(picked)))
+                    bad = [k for k, v in converted.items()
+                           if k not in self.state or not math.isfinite(v)]
+                except Exception as exc:  # the plugin's fault: the frame is dropped
+                    bad = [f"{type(exc).__name__}: {exc}"]
+                if bad:
+                    out.reason, out.count = f"convert_feedback: {bad}", "feedback_errors"
+                    return out
+                picked = converted
+            out.values.append((stream, picked))
+        out.accepted = True
+        return out
+
+    def take(self, message_name: str, frame: Frame, now_ns: int, *, survives: bool = True) -> Taken:
+        """Take one frame of this device's ``message_name``, drained at
+        ``now_ns``. ``survives``: whether a coalescing drain keeps it (the
+        newest of its id and node in the drain), for the coalesced view of
+        the faults."""
+        judged = self.judge(message_name, frame.data)
+        taken = Taken(self, message_name, frame, now_ns, judged.accepted, judged.reason,
+                      [s.name for s, _ in judged.values], judged.signals)
+        if judged.out_of_range:
+            self.out_of_range += 1
+        if not judged.accepted:
+            if judged.count == "feedback_errors":
+                self.feedback_errors += 1
+            else:
+                self.malformed += 1
+            return taken
+        self.rx += 1
+        if not judged.values:
+            self.unmatched += 1
+        for stream, picked in judged.values:
+            for local, value in picked.items():
+                self.state[local] = value
+                self.source[local] = (message_name, frame.data)
+            stream.stamp_ns = now_ns
+            stream.rx += 1
+            stream.frame = frame.data
+        for fault in self.faults:
+            if fault.message != message_name:
+                continue
+            if fault.spec.stream is not None and fault.spec.stream not in taken.streams:
+                continue
+            value = judged.raw.get(fault.spec.signal)
+            if value is not None:
+                fault.observe(value)
+                if survives and fault.coalesced is not None:
+                    fault.coalesced.observe(value)
+        return taken
+
+    def interface_name(self, local: str) -> str:
+        """``<joint>/x`` or ``<device>/x``."""
+        return f"{self.joint if self.scope[local] == 'joint' else self.name}/{local}"
+
+
+class Oracle:
+    """Every device of a configuration, and the routing table of its buses."""
+
+    def __init__(self, spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> None:
+        self.devices = [OracleDevice(d, device_types[d.type], spec.bus_of(d)) for d in spec.devices]
+        self.routes: dict[tuple[str, int, bool], list[tuple[OracleDevice, str, str | None]]] = {}
+        for device in self.devices:
+            for wire, extended, message, node_signal in device.routes():
+                self.routes.setdefault((device.bus, wire, extended), []).append(
+                    (device, message, node_signal))
+        self.unknown = 0
+        self.ambiguous: list[str] = []
+
+    def device(self, name: str) -> OracleDevice:
+        """The oracle device called ``name``."""
+        return next(d for d in self.devices if d.name == name)
+
+    def route(self, bus: str, frame: Frame) -> list[tuple[OracleDevice, str]]:
+        """The devices (and their message) whose frame ``frame`` is."""
+        if frame.remote:
+            return []
+        return [(device, message)
+                for device, message, node_signal in self.routes.get((bus, frame.arbitration_id,
+                                                                     frame.extended), ())
+                if device.claims(message, node_signal, frame.data)]
+
+    def feed(self, bus: str, frames: Sequence[Frame], now_ns: int) -> list[Taken]:
+        """The frames devices sent on ``bus``, all drained at ``now_ns``, in order."""
+        routed: list[tuple[Frame, list[tuple[OracleDevice, str]]]] = []
+        newest: dict[tuple[int, bool, str], int] = {}  # (id, extended, device) -> its last frame
+        for index, frame in enumerate(frames):
+            owners = self.route(bus, frame)
+            if not owners:
+                self.unknown += 1
+            elif len(owners) > 1:
+                self.ambiguous.append(f"0x{frame.arbitration_id:X} {frame.data.hex()} claimed by "
+                                      f"{[d.name for d, _ in owners]}")
+            for device, _ in owners:
+                newest[(frame.arbitration_id, frame.extended, device.name)] = index
+            routed.append((frame, owners))
+        out: list[Taken] = []
+        for index, (frame, owners) in enumerate(routed):
+            for device, message in owners:
+                survives = newest[(frame.arbitration_id, frame.extended, device.name)] == index
+                out.append(device.take(message, frame, now_ns, survives=survives))
+        return out

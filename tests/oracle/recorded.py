@@ -1,0 +1,106 @@
+"""A recorded run against the oracle and the live values.
+
+- **decode**: every frame of the log that a device sent, through canplug's
+  offline decode path (``canplug.decoding``: ``read_log`` and ``WireMap``,
+  what ``canplug decode`` and ``replay`` use), against the oracle's routing
+  and cantools decode of the same bytes with that device's own ranges;
+- **replay**: the log through :class:`canplug.replay.Replay`, and at every
+  step that falls on a live ``read()`` (the same instant), every state
+  interface against the oracle's value and the live engine's.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Mapping
+from pathlib import Path
+
+from canplug import CanSystem, DeviceType
+from canplug.decoding import WireMap, read_log
+from canplug.replay import Replay
+
+from oracle.harness import Run, same
+from oracle.model import Frame, Oracle
+
+__all__ = ["check_decode", "check_replay"]
+
+_START_NS = 1_000_000_000  # the replay's clock at the log's first frame (canplug.replay)
+
+
+def check_decode(run: Run, log: Path, device_types: Mapping[str, DeviceType]) -> tuple[list[str], int]:
+    """Mismatches between canplug's decode of the log's received frames and
+    the oracle's, and how many frames were compared."""
+    problems: list[str] = []
+    system = CanSystem(run.spec, device_types)  # unconfigured: its devices, for the wire map
+    wire = WireMap(system.devices)
+    oracle = Oracle(run.spec, device_types)
+    compared = 0
+    for number, frame in enumerate(read_log(log, run.spec.bus_specs, wire), 1):
+        if frame.sent:
+            continue
+        msg = frame.msg
+        raw = Frame(float(msg.timestamp), msg.arbitration_id, bool(msg.is_extended_id),
+                    bool(msg.is_remote_frame), bytes(msg.data))
+        decoded = wire.decode(frame.bus, msg, False)
+        owners = oracle.route(frame.bus, raw)
+        where = f"log frame {number} (bus {frame.bus}, 0x{raw.arbitration_id:X} {raw.data.hex()})"
+        if not owners:
+            if decoded.status != "unknown":
+                problems.append(f"{where}: decode says {decoded.status} {decoded.device}, "
+                                f"the oracle knows no device of it")
+            continue
+        device, message = owners[0]
+        judged = device.judge(message, raw.data)
+        compared += 1
+        if (decoded.device, decoded.message) != (device.name, message):
+            problems.append(f"{where}: decode says device {decoded.device} message "
+                            f"{decoded.message}, the oracle {device.name} {message}")
+            continue
+        status = "ok" if judged.accepted or judged.count == "feedback_errors" else "malformed"
+        if decoded.status != status:
+            problems.append(f"{where}: decode says {decoded.status} ({decoded.reason}), the oracle "
+                            f"{status} ({judged.reason})")
+            continue
+        for name, value in judged.signals.items():
+            got = decoded.signals.get(name)
+            if not same(got, value):
+                problems.append(f"{where}: {device.name} [{device.type_spec.name}] {message}.{name}: "
+                                f"decode {got!r}, oracle {value!r}")
+        extra = sorted(set(decoded.signals) - set(judged.signals))
+        if extra:
+            problems.append(f"{where}: decode gives signals the frame does not hold: {extra}")
+    return problems, compared
+
+
+def check_replay(run: Run, log: Path, config: Path,
+                 device_types: Mapping[str, DeviceType]) -> tuple[list[str], int]:
+    """Mismatches between the replay's state at each step and the live run's
+    (the oracle's and the engine's) at that instant, and how many steps were
+    compared.
+
+    A received frame is in the log at the time the live ``read()`` drained
+    it, so a replay step at ``t`` has taken exactly the frames of the live
+    reads up to ``t``: its state is the state after the last of them."""
+    problems: list[str] = []
+    times = [t for t, _, _ in run.trace]
+    compared = 0
+    with Replay(log, config, device_types) as replay:
+        # a log's times may be relative to its start (.asc, .blf): the replay's 0 is
+        # the first frame, whose live time the run noted
+        assert run.first_frame_ns is not None
+        for step in replay.steps():
+            at = run.first_frame_ns + (step.t_ns - _START_NS)
+            index = bisect.bisect_right(times, at) - 1
+            if index < 0:
+                continue
+            compared += 1
+            live_ns, engine, expected = run.trace[index]
+            for name, value in expected.items():
+                got = replay.system.get_state(name)
+                if not same(got, value):
+                    problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "
+                                    f"{(live_ns - run.first_frame_ns) / 1e6:g} ms): {name}: replay "
+                                    f"{got!r}, oracle {value!r}, live engine {engine[name]!r}")
+            if problems:
+                break
+    return problems, compared
