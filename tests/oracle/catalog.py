@@ -64,3 +64,24 @@ def device_types() -> Mapping[str, DeviceType]:
 def sim_models() -> Mapping[str, Callable[..., Any]]:
     """The simulator models plugins add (ODrive's)."""
     return dict(canplug_odrive.canplug_sim_models())
+
+
+@cache
+def probe_types() -> Mapping[str, DeviceType]:
+    """The device types under test plus the oracle's probe types (``tests/oracle/probe``)."""
+    from oracle.probe import probe_rmd
+
+    return {**device_types(), "probe_rmd": probe_rmd(),
+            "probe_rmd_scaled_code": _renamed(probe_rmd(scaled_code=True), "probe_rmd_scaled_code")}
+
+
+@cache
+def probe_sim_models() -> Mapping[str, Callable[..., Any]]:
+    """The simulator models, the probe's too."""
+    from oracle.probe import ProbeRmdSim
+
+    return {**sim_models(), "probe_rmd": ProbeRmdSim}
+
+
+def _renamed(device_type: DeviceType, name: str) -> DeviceType:
+    return DeviceType(device_type.spec.model_copy(update={"name": name}))

@@ -179,6 +179,9 @@ class Run:
     accepted: int = 0
     trace: list[tuple[int, dict[str, float], dict[str, float]]] = field(default_factory=list)
     """Per read: its time (ns), the engine's state interfaces, the oracle's."""
+    missed: list[dict[str, dict[str, int]]] = field(default_factory=list)
+    """Per cycle (as :attr:`trace`), after its ``write()``: each device's
+    missed replies, per stream (a replay's step accounts its cycle's commands)."""
     config_text: str = ""
     oracle: Oracle | None = None
     first_frame_ns: int | None = None
@@ -353,6 +356,8 @@ def run_scenario(scenario: Scenario, *, record: Path | None = None,
                 _, index, action = scenario.act
                 system.act(f"d{index}", action)
             system.write()
+            result.missed.append({d.name: {s.name: s.freshness.counters.missed for s in d.streams}
+                                  for d in system.devices})
             sim.pump()
             end = now + period_ns
             while (t := clock.now_ns()) < end:

@@ -403,6 +403,50 @@ class OracleDevice:
                     fault.coalesced.observe(value)
         return taken
 
+    # ---- what the host sends ------------------------------------------------
+    def host_roles(self) -> Iterable[tuple[str, str, str, int, bool, bool]]:
+        """(kind, name, message, wire id, extended, remote) of every frame the
+        host may send this device: commands, actions, query requests (a
+        remote query: a remote frame on its stream's id)."""
+        spec = self.type_spec
+        items: list[tuple[str, str, str, bool]] = []
+        items += [("command", n, c.message, False) for n, c in spec.commands.items()]
+        items += [("action", n, a.message, False) for n, a in spec.actions.items()]
+        for n, fb in spec.feedback.items():
+            if fb.kind == "query":
+                items.append(("query", n, fb.message if fb.remote else str(fb.request), fb.remote))
+        for kind, name, message_name, remote in items:
+            message = self.db.get_message_by_name(message_name)
+            addressing = spec.addressing_of(message_name)
+            assert addressing is not None
+            yield (kind, name, message_name, wire_id_of(addressing, message.frame_id, self.node_id),
+                   bool(message.is_extended_frame), remote)
+
+    def sent_role(self, kind: str, name: str, message_name: str, data: bytes) -> bool:
+        """Whether ``data`` on the role's wire id is that role's frame: an
+        action's raw payload exactly, or every signal the role fixes (an
+        action's, a command's ``signals``, a query's ``payload``, the node id
+        of a payload-routed message) at its value."""
+        spec = self.type_spec
+        if kind == "action":
+            raw = spec.actions[name].raw_bytes()
+            if raw is not None:
+                return data == raw
+            fixed = dict(spec.actions[name].signals)
+        elif kind == "command":
+            fixed = dict(spec.commands[name].signals)
+        else:
+            fixed = dict(spec.feedback[name].payload)
+        addressing = spec.addressing_of(message_name)
+        if addressing is not None and addressing.scheme == "payload" and addressing.signal:
+            fixed[addressing.signal] = float(self.node_id)
+        try:
+            signals = self.db.get_message_by_name(message_name).decode(
+                data, decode_choices=False, scaling=True, allow_truncated=True)
+        except Exception:
+            return False
+        return all(k in signals and signals[k] == v for k, v in fixed.items())
+
     def interface_name(self, local: str) -> str:
         """``<joint>/x`` or ``<device>/x``."""
         return f"{self.joint if self.scope[local] == 'joint' else self.name}/{local}"
@@ -420,6 +464,25 @@ class Oracle:
                     (device, message, node_signal))
         self.unknown = 0
         self.ambiguous: list[str] = []
+
+    def sent(self, bus: str, frame: Frame) -> list[tuple[OracleDevice, str, str]]:
+        """What a frame the host sent on ``bus`` is: (device, role kind, role
+        name), an action's exact payload first, then query requests, then
+        commands (most specific first); empty when it is none of them."""
+        order = {"action": 0, "query": 1, "command": 2}
+        found: list[tuple[int, OracleDevice, str, str]] = []
+        for device in self.devices:
+            if device.bus != bus:
+                continue
+            for kind, name, message, wire, extended, remote in device.host_roles():
+                if (wire, extended) != (frame.arbitration_id, frame.extended):
+                    continue
+                if frame.remote != remote:
+                    continue
+                if remote or device.sent_role(kind, name, message, frame.data):
+                    found.append((order[kind], device, kind, name))
+        found.sort(key=lambda item: item[0])
+        return [(device, kind, name) for rank, device, kind, name in found if rank == found[0][0]]
 
     def device(self, name: str) -> OracleDevice:
         """The oracle device called ``name``."""

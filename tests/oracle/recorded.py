@@ -15,6 +15,8 @@ import bisect
 from collections.abc import Mapping
 from pathlib import Path
 
+import can
+
 from canplug import CanSystem, DeviceType
 from canplug.decoding import WireMap, read_log
 from canplug.replay import Replay
@@ -36,11 +38,12 @@ def check_decode(run: Run, log: Path, device_types: Mapping[str, DeviceType]) ->
     oracle = Oracle(run.spec, device_types)
     compared = 0
     for number, frame in enumerate(read_log(log, run.spec.bus_specs, wire), 1):
-        if frame.sent:
-            continue
         msg = frame.msg
         raw = Frame(float(msg.timestamp), msg.arbitration_id, bool(msg.is_extended_id),
                     bool(msg.is_remote_frame), bytes(msg.data))
+        if frame.sent:
+            problems.extend(_check_sent(wire, oracle, number, frame.bus, msg, raw))
+            continue
         decoded = wire.decode(frame.bus, msg, False)
         owners = oracle.route(frame.bus, raw)
         where = f"log frame {number} (bus {frame.bus}, 0x{raw.arbitration_id:X} {raw.data.hex()})"
@@ -72,11 +75,28 @@ def check_decode(run: Run, log: Path, device_types: Mapping[str, DeviceType]) ->
     return problems, compared
 
 
+def _check_sent(wire: WireMap, oracle: Oracle, number: int, bus: str, msg: can.Message,
+                raw: Frame) -> list[str]:
+    """A frame the host sent, labelled by canplug's decode as the oracle labels it."""
+    decoded = wire.decode(bus, msg, True)
+    roles = oracle.sent(bus, raw)
+    if not roles:
+        return []  # not a frame the oracle can place (it does not model every host frame)
+    got = (decoded.device, None if decoded.role is None else decoded.role.kind,
+           None if decoded.role is None else decoded.role.name)
+    wanted = [(device.name, kind, name) for device, kind, name in roles]
+    if got in wanted:
+        return []
+    return [f"log frame {number} (bus {bus}, sent, 0x{raw.arbitration_id:X} "
+            f"{'remote' if raw.remote else raw.data.hex()}): decode labels it "
+            f"{got[1]} {got[2]} of {got[0]}, the oracle {' or '.join(f'{k} {n} of {d}' for d, k, n in wanted)}"]
+
+
 def check_replay(run: Run, log: Path, config: Path,
                  device_types: Mapping[str, DeviceType]) -> tuple[list[str], int]:
     """Mismatches between the replay's state at each step and the live run's
-    (the oracle's and the engine's) at that instant, and how many steps were
-    compared.
+    (the oracle's and the engine's) at that instant, and its missed replies
+    and the live engine's, and how many steps were compared.
 
     A received frame is in the log at the time the live ``read()`` drained
     it, so a replay step at ``t`` has taken exactly the frames of the live
@@ -101,6 +121,16 @@ def check_replay(run: Run, log: Path, config: Path,
                     problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "
                                     f"{(live_ns - run.first_frame_ns) / 1e6:g} ms): {name}: replay "
                                     f"{got!r}, oracle {value!r}, live engine {engine[name]!r}")
+            # the replies the replay counts missed, from the commands the log says were sent
+            replies = {d.name: {s.name: s.freshness.counters.missed for s in d.streams
+                                if s.kind == "reply"} for d in replay.system.devices}
+            live_replies = {name: {k: v for k, v in streams.items() if k in replies[name]}
+                            for name, streams in run.missed[index].items()} \
+                if index < len(run.missed) else replies
+            if replies != live_replies:
+                problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "
+                                f"{(live_ns - run.first_frame_ns) / 1e6:g} ms): missed replies "
+                                f"{replies}, live {live_replies}")
             if problems:
                 break
     return problems, compared

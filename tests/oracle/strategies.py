@@ -11,6 +11,7 @@ duplicate payload node id): the test ``assume``-s them away.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from functools import cache
 
 from hypothesis import strategies as st
@@ -32,7 +33,7 @@ _CODES = {
     # flags: named bits, an unnamed one (bit 7), the top bit, all of them
     "bitmask": (0, 1, 0x20, 0x4000000, 0x1000001, 0x80, 0x8000_0000, 0xFFFF_FFFF),
 }
-_FAULT_MODELS = ("actuator", "odrive")  # the simulator models that report a fault schedule
+_FAULT_MODELS = ("actuator", "odrive", "probe_rmd")  # simulator models that report a fault schedule
 _WIDTHS = (0.5, 7.0, 25.0, 36.0, 100.0, 130.0, 1000.0)
 
 
@@ -47,12 +48,17 @@ def schemes_of(device_type: DeviceType) -> frozenset[str]:
     return frozenset(out)
 
 
-@cache
-def rangeable_signals(type_name: str) -> tuple[str, ...]:
+def rangeable_signals(type_name: str, device_types: Mapping[str, DeviceType] | None = None,
+                      ) -> tuple[str, ...]:
     """``Message.signal`` keys a configuration may give a signal range: the
     unsigned integer signals of feedback messages that feed a state
     interface (not a node-id, match or fault signal)."""
-    device_type = catalog.device_types()[type_name]
+    types = catalog.device_types() if device_types is None else device_types
+    return _rangeable(types[type_name])
+
+
+@cache
+def _rangeable(device_type: DeviceType) -> tuple[str, ...]:
     spec = device_type.spec
     db = load_ranged_db(str(spec.dbc), ())
     out: list[str] = []
@@ -70,15 +76,16 @@ def rangeable_signals(type_name: str) -> tuple[str, ...]:
 
 
 @st.composite
-def device_draws(draw: st.DrawFn, buses: int, duration_ms: int) -> DeviceDraw:
+def device_draws(draw: st.DrawFn, buses: int, duration_ms: int, types: tuple[str, ...],
+                 device_types: Mapping[str, DeviceType]) -> DeviceDraw:
     """One device: type, node id, bus, and what its simulator does."""
-    name = draw(st.sampled_from(TYPE_NAMES))
-    device_type = catalog.device_types()[name]
+    name = draw(st.sampled_from(types))
+    device_type = device_types[name]
     low, high = node_range(device_type)
     node = draw(st.one_of(st.integers(low, min(high, low + 9)), st.integers(low, high)))
     bus = draw(st.integers(0, buses - 1))
     ranges: tuple[tuple[str, float, float], ...] = ()
-    keys = rangeable_signals(name)
+    keys = rangeable_signals(name, device_types)
     if keys and draw(st.integers(0, 3)) == 3:  # (shrinks to none)
         chosen = draw(st.lists(st.sampled_from(keys), min_size=1, max_size=2, unique=True))
         drawn = []
@@ -101,20 +108,24 @@ def device_draws(draw: st.DrawFn, buses: int, duration_ms: int) -> DeviceDraw:
 
 
 @st.composite
-def scenarios(draw: st.DrawFn, max_devices: int = 6) -> Scenario:
-    """A whole scenario."""
+def scenarios(draw: st.DrawFn, max_devices: int = 6, types: tuple[str, ...] = TYPE_NAMES,
+              device_types: Mapping[str, DeviceType] | None = None,
+              coalesce: bool | None = None) -> Scenario:
+    """A whole scenario, of devices of ``types`` (by default every bundled and
+    tutorial type); ``coalesce`` fixes ``rx.coalesce`` (default: drawn)."""
+    known = catalog.device_types() if device_types is None else device_types
     buses = draw(st.integers(1, 3))
     rate = draw(st.sampled_from(RATES_HZ))
     cycles = draw(st.integers(2, 30))
     duration_ms = round(cycles * 1000 / rate)
-    devices = tuple(draw(st.lists(device_draws(buses, duration_ms), min_size=1,
+    devices = tuple(draw(st.lists(device_draws(buses, duration_ms, types, known), min_size=1,
                                   max_size=max_devices)))
-    coalesce = draw(st.booleans())
+    coalescing = draw(st.booleans()) if coalesce is None else coalesce
     seed = draw(st.integers(0, 2**16))
     act = None
     if draw(st.integers(0, 3)) == 3:
         index = draw(st.integers(0, len(devices) - 1))
-        actions = sorted(catalog.device_types()[devices[index].type].spec.actions)
+        actions = sorted(known[devices[index].type].spec.actions)
         if actions:
             act = (draw(st.integers(0, cycles - 1)), index, draw(st.sampled_from(actions)))
-    return Scenario(devices, buses, rate, cycles, coalesce, seed, act)
+    return Scenario(devices, buses, rate, cycles, coalescing, seed, act)

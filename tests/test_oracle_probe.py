@@ -1,0 +1,166 @@
+"""The oracle on a drive nobody here wrote: the probe ``probe_rmd``
+(``tests/oracle/probe``), an RMD-X-like drive whose command replies and
+query answers share one multiplexed wire id, with a bit-mask fault inside
+one multiplexer branch, and (``probe_rmd_scaled_code``) a scaled fault code
+named by a raw-keyed value table.
+
+Drawn among the bundled and tutorial types, without coalescing, every value
+must match the oracle, and a recording must decode and replay to it. What
+the oracle finds beyond that (issue 18, items 3, 5 and 6) is shown by strict
+xfails: each passes once its item is fixed, and then its mark must go.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+
+from canplug import CanSystem, FakeClock, load_config_text
+from canplug.config import check_budget
+from canplug.errors import ConfigError
+from canplug.queries import QueryScheduler
+
+from oracle import catalog
+from oracle.harness import DeviceDraw, Run, Scenario, run_scenario
+from oracle.probe import DBC
+from oracle.recorded import check_decode, check_replay
+from oracle.strategies import TYPE_NAMES, scenarios
+from test_oracle import _report, _run, _settings
+
+EXAMPLES = max(1, int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "120")) // 4)
+TYPES = ("probe_rmd", *TYPE_NAMES)
+
+
+def _probe(scenario: Scenario, *, stop_at_first: bool = True) -> Run:
+    return run_scenario(scenario, device_types=catalog.probe_types(),
+                        models=catalog.probe_sim_models(), stop_at_first=stop_at_first)
+
+
+def _recorded(scenario: Scenario) -> tuple[Run, list[str], list[str]]:
+    types = catalog.probe_types()
+    with tempfile.TemporaryDirectory(prefix="canplug-oracle-") as tmp:
+        log, config = Path(tmp) / "run.log", Path(tmp) / "config.yaml"
+        run = run_scenario(scenario, record=log, device_types=types,
+                           models=catalog.probe_sim_models(), stop_at_first=False)
+        config.write_text(run.config_text, encoding="utf-8")
+        decoded, _ = check_decode(run, log, types)
+        replayed, _ = check_replay(run, log, config, types)
+    return run, decoded, replayed
+
+
+def test_the_probe_among_every_type_matches_the_oracle_without_coalescing() -> None:
+    types, models = catalog.probe_types(), catalog.probe_sim_models()
+
+    @_settings(EXAMPLES)
+    @given(scenarios(types=TYPES, device_types=types, coalesce=False))
+    def check(scenario: Scenario) -> None:
+        run = _run(scenario, device_types=types, models=models)
+        assert not run.mismatches, _report(run)
+
+    check()
+
+
+FAULTY = Scenario((DeviceDraw("probe_rmd", 1, faults=((0.05, 16), (0.2, 0), (0.25, 0x1002))),),
+                  rate_hz=200.0, cycles=80, coalesce=False)
+"""A fault in the error branch that comes, clears, and comes back as two flags."""
+
+
+def test_a_fault_in_a_multiplexer_branch_comes_and_clears_as_the_branch_says() -> None:
+    run = _probe(FAULTY, stop_at_first=False)
+    assert not run.mismatches, _report(run)
+    oracle = run.oracle
+    assert oracle is not None
+    fault = oracle.device("d0").faults[0]
+    assert (fault.value, fault.events) == (0x1002, 2)  # really raised, cleared and raised again
+
+
+def test_the_probe_recorded_decodes_and_replays_to_its_received_values() -> None:
+    run, decoded, replayed = _recorded(FAULTY)
+    received = [p for p in decoded if ", sent," not in p]
+    assert not run.mismatches and not received, _report(run, received)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18 item 3: with rx.coalesce (the default) a query "
+                   "answer on the reply's wire id coalesces the command reply away: effort, "
+                   "velocity, position and temperature never arrive")
+def test_coalescing_keeps_a_reply_that_shares_its_id_with_a_query_answer() -> None:
+    run = _probe(Scenario((DeviceDraw("probe_rmd", 1),), rate_hz=200.0, cycles=12,
+                                   coalesce=True))
+    assert not run.mismatches, _report(run)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18 item 5: a fault code is taken as the scaled "
+                   "value (2 per raw step) and named from the raw-keyed value table by it: raw 1 "
+                   "'warning' shows as value 2 'brake'")
+def test_a_scaled_fault_code_is_the_raw_code_named_by_its_value_table() -> None:
+    scenario = Scenario((DeviceDraw("probe_rmd_scaled_code", 1),), rate_hz=200.0, cycles=40,
+                        coalesce=False)
+    run = _probe(scenario, stop_at_first=False)
+    assert not run.mismatches, _report(run)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18 item 6: decode labels a frame by its wire id, "
+                   "not by its multiplexer: a status or error read on the command id is shown "
+                   "as 'command torque'")
+def test_decode_labels_a_query_request_on_a_multiplexed_command_id_as_a_query() -> None:
+    run, decoded, _ = _recorded(FAULTY)
+    assert not decoded, "\n".join(decoded[:6])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18 item 6: replay counts those query requests as "
+                   "commands owing a reply: missed replies the live run never had")
+def test_replay_counts_the_missed_replies_the_live_run_counted() -> None:
+    _, _, replayed = _recorded(FAULTY)
+    assert not replayed, "\n".join(replayed[:6])
+
+
+# ---- found on the way: not in issue 18 --------------------------------------------------------
+
+def test_the_probe_dbc_needs_a_branch_for_each_read(tmp_path: Path, channel: str) -> None:
+    """Kept so the next test stays honest: without the pad signals, cantools
+    itself refuses to encode a read (a multiplexer value needs a branch)."""
+    import cantools
+
+    text = DBC.read_text(encoding="utf-8")
+    assert " SG_ status_pad m156 " in text and " SG_ errors_pad m154 " in text
+    bare = tmp_path / "bare.dbc"
+    bare.write_text("\n".join(line for line in text.splitlines() if "_pad m" not in line),
+                    encoding="utf-8")
+    message = cantools.database.load_file(str(bare)).get_message_by_name("RMD_Command")
+    with pytest.raises(cantools.database.EncodeError):
+        message.encode({"cmd": 156})
+
+
+@pytest.mark.xfail(strict=True, reason="not in issue 18 (issue 20's class): check accepts a query "
+                   "whose payload's multiplexer value selects no branch of the request message; "
+                   "canplug run then ends in a traceback, an EncodeError out of "
+                   "QueryScheduler.service")
+def test_check_refuses_a_query_payload_that_no_frame_of_the_request_can_carry(
+        tmp_path: Path, channel: str) -> None:
+    from oracle.probe import probe_rmd
+
+    text = DBC.read_text(encoding="utf-8")
+    bare = tmp_path / "bare.dbc"
+    bare.write_text("\n".join(line for line in text.splitlines() if "_pad m" not in line),
+                    encoding="utf-8")
+    device_type = probe_rmd()
+    device_type = type(device_type)(device_type.spec.model_copy(update={"dbc": bare}))
+    spec = load_config_text(f"bus: {{interface: virtual, channel: {channel}}}\n"
+                            "devices: [{name: m, type: probe_rmd, node_id: 1}]\n")
+    try:
+        system = CanSystem(spec, {"probe_rmd": device_type}, clock=FakeClock(), watchdog_thread=False)
+        check_budget(system)
+    except ConfigError:
+        return  # refused by check: what a user should get
+    queries = QueryScheduler(system)
+    system.configure()
+    try:
+        queries.start()
+        queries.service()  # today: EncodeError, into the control loop
+    finally:
+        system.shutdown()
+    pytest.fail("check accepted it, and the queries went out")  # pragma: no cover
