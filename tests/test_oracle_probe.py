@@ -1,8 +1,9 @@
-"""The oracle on a drive nobody here wrote: the probe ``probe_rmd``
-(``tests/oracle/probe``), an RMD-X-like drive whose command replies and
-query answers share one multiplexed wire id, with a bit-mask fault inside
-one multiplexer branch, and (``probe_rmd_scaled_code``) a scaled fault code
-named by a raw-keyed value table.
+"""The oracle on devices nobody here wrote (``tests/oracle/probe``): the
+probe ``probe_rmd``, an RMD-X-like drive whose command replies and query
+answers share one multiplexed wire id, with a bit-mask fault inside one
+multiplexer branch (and, as ``probe_rmd_scaled_code``, a scaled fault code
+named by a raw-keyed value table); and ``probe_sensor``, a broadcast on a
+fixed 29-bit id, the addressing scheme and id width no bundled type uses.
 
 Drawn among the bundled and tutorial types, without coalescing, every value
 must match the oracle, and a recording must decode and replay to it. What
@@ -28,11 +29,11 @@ from oracle import catalog
 from oracle.harness import DeviceDraw, Run, Scenario, run_scenario
 from oracle.probe import DBC
 from oracle.recorded import check_decode, check_replay
-from oracle.strategies import TYPE_NAMES, scenarios
+from oracle.strategies import TYPE_NAMES, scenarios, schemes_of
 from test_oracle import _report, _run, _settings
 
 EXAMPLES = max(1, int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "120")) // 4)
-TYPES = ("probe_rmd", *TYPE_NAMES)
+TYPES = ("probe_rmd", "probe_sensor", *TYPE_NAMES)
 
 
 def _probe(scenario: Scenario, *, stop_at_first: bool = True) -> Run:
@@ -55,13 +56,19 @@ def _recorded(scenario: Scenario) -> tuple[Run, list[str], list[str]]:
 def test_the_probe_among_every_type_matches_the_oracle_without_coalescing() -> None:
     types, models = catalog.probe_types(), catalog.probe_sim_models()
 
+    seen: list[Scenario] = []
+
     @_settings(EXAMPLES)
     @given(scenarios(types=TYPES, device_types=types, coalesce=False))
     def check(scenario: Scenario) -> None:
         run = _run(scenario, device_types=types, models=models)
+        seen.append(scenario)
         assert not run.mismatches, _report(run)
 
     check()
+    drawn = {d.type for s in seen for d in s.devices}
+    assert {"probe_rmd", "probe_sensor"} <= drawn, drawn
+    assert "fixed" in set().union(*(schemes_of(types[t]) for t in drawn))
 
 
 FAULTY = Scenario((DeviceDraw("probe_rmd", 1, faults=((0.05, 16), (0.2, 0), (0.25, 0x1002))),),

@@ -69,18 +69,18 @@ def sim_models() -> Mapping[str, Callable[..., Any]]:
 @cache
 def probe_types() -> Mapping[str, DeviceType]:
     """The device types under test plus the oracle's probe types (``tests/oracle/probe``)."""
-    from oracle.probe import probe_rmd
+    from oracle.probe import probe_rmd, probe_sensor
 
-    return {**device_types(), "probe_rmd": probe_rmd(),
+    return {**device_types(), "probe_rmd": probe_rmd(), "probe_sensor": probe_sensor(),
             "probe_rmd_scaled_code": _renamed(probe_rmd(scaled_code=True), "probe_rmd_scaled_code")}
 
 
 @cache
 def probe_sim_models() -> Mapping[str, Callable[..., Any]]:
     """The simulator models, the probe's too."""
-    from oracle.probe import ProbeRmdSim
+    from oracle.probe import ProbeRmdSim, ProbeSensorSim
 
-    return {**sim_models(), "probe_rmd": ProbeRmdSim}
+    return {**sim_models(), "probe_rmd": ProbeRmdSim, "probe_sensor": ProbeSensorSim}
 
 
 def _renamed(device_type: DeviceType, name: str) -> DeviceType:

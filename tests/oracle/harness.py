@@ -235,11 +235,62 @@ def _fault_shown(device: Any) -> dict[str, Any]:
             "faults": device["faults"]}
 
 
+def _metrics_of(snap: Any, oracle: Oracle) -> dict[tuple[str, ...], float] | None:
+    """The state and fault values the Prometheus metrics serve of ``snap``
+    (``canplug.metrics.snapshot_metrics``, what ``--metrics-port`` serves),
+    by (family, labels...); ``None`` without prometheus-client."""
+    try:
+        from canplug.metrics import snapshot_metrics
+    except ImportError:  # pragma: no cover - the dev extra has it
+        return None
+    scopes = {d.name: [k for k, v in d.scope.items() if v != "joint"] for d in oracle.devices}
+    out: dict[tuple[str, ...], float] = {}
+    for family in snapshot_metrics(snap, scopes):
+        for sample in family.samples:
+            labels = sample.labels
+            if family.name == "canplug_joint_state":
+                out[("joint", labels["joint"], labels["interface"])] = sample.value
+            elif family.name == "canplug_device_state":
+                out[("device", labels["device"], labels["interface"])] = sample.value
+            elif family.name == "canplug_device_fault_code":
+                out[("fault", labels["device"], labels["signal"])] = sample.value
+            elif family.name == "canplug_device_fault_active":
+                out[("active", labels["device"], labels["signal"], labels["fault"])] = sample.value
+    return out
+
+
+def _expected_metrics(oracle: Oracle, coalesced: bool) -> dict[tuple[str, ...], float]:
+    out: dict[tuple[str, ...], float] = {}
+    for od in oracle.devices:
+        for local, value in od.state.items():
+            if math.isfinite(value):
+                key = ("joint", od.joint, local) if od.scope[local] == "joint" else ("device", od.name, local)
+                out[key] = value
+        for fault in od.faults:
+            chosen = fault.coalesced if coalesced and fault.coalesced is not None else fault
+            out[("fault", od.name, fault.name)] = float(chosen.value)
+            for name in chosen.active:
+                out[("active", od.name, fault.name, name)] = 1.0
+    return out
+
+
 def _compare(system: CanSystem, oracle: Oracle, cycle: int, now_ns: int, coalesce: bool,
              spec: SystemSpec) -> list[str]:
     """Every value the engine reports now, against the oracle."""
     out: list[str] = []
     snap = system.snapshot()
+    served = _metrics_of(snap, oracle)
+    if served is not None:
+        views = [_expected_metrics(oracle, coalesced=False)]
+        if coalesce and not STRICT:
+            views.append(_expected_metrics(oracle, coalesced=True))
+        if not any(set(served) == set(v) and all(same(served[k], v[k]) for k in v) for v in views):
+            wanted = views[0]
+            diff = sorted(k for k in set(served) | set(wanted)
+                          if k not in served or k not in wanted or not same(served[k], wanted[k]))
+            out.append(f"cycle {cycle}: metrics (canplug.metrics.snapshot_metrics): "
+                       + "; ".join(f"{'/'.join(k)}: served {served.get(k)!r}, oracle {wanted.get(k)!r}"
+                                   for k in diff[:6]))
     t_ms = f"{(now_ns - 1_000_000_000) / 1e6:g} ms"
 
     def bad(what: str, got: object, expected: object, device: OracleDevice, local: str | None = None) -> None:
@@ -343,6 +394,7 @@ def run_scenario(scenario: Scenario, *, record: Path | None = None,
                                     f"of the {len(bus.sent)} frames the devices sent "
                                     f"(drained: {host.drained})")
             problems.extend(oracle.ambiguous)
+            oracle.ambiguous.clear()
             problems.extend(_compare(system, oracle, cycle, now, scenario.coalesce, spec))
             result.trace.append((now, {n: system.get_state(n) for n in system.state_interface_names},
                                  {d.interface_name(k): v for d in oracle.devices for k, v in d.state.items()}))

@@ -33,7 +33,7 @@ _CODES = {
     # flags: named bits, an unnamed one (bit 7), the top bit, all of them
     "bitmask": (0, 1, 0x20, 0x4000000, 0x1000001, 0x80, 0x8000_0000, 0xFFFF_FFFF),
 }
-_FAULT_MODELS = ("actuator", "odrive", "probe_rmd")  # simulator models that report a fault schedule
+_FAULT_MODELS = ("actuator", "odrive", "probe_rmd", "probe_sensor")  # simulator models that report a fault schedule
 _WIDTHS = (0.5, 7.0, 25.0, 36.0, 100.0, 130.0, 1000.0)
 
 

@@ -20,9 +20,11 @@ from canplug.bus import route_key
 from canplug.config_schema import SimSpec
 from canplug.sim.scripted import fault_code_at, silent_at
 
-__all__ = ["probe_rmd", "ProbeRmdSim", "TORQUE", "STATUS", "ERRORS"]
+__all__ = ["probe_rmd", "ProbeRmdSim", "probe_sensor", "ProbeSensorSim", "TORQUE", "STATUS",
+           "ERRORS"]
 
 DBC = Path(__file__).resolve().parent / "probe_rmd.dbc"
+SENSOR_DBC = Path(__file__).resolve().parent / "probe_sensor.dbc"
 TORQUE, STATUS, ERRORS = 161, 156, 154  # the command bytes 0xA1, 0x9C, 0x9A
 
 
@@ -122,3 +124,63 @@ class ProbeRmdSim:
         data, _ = route.codec.encode(signals)
         self.frames_sent += 1
         return route.frame(data)
+
+
+def probe_sensor() -> DeviceType:
+    """The probe type ``probe_sensor``: a broadcast on a fixed 29-bit id
+    (addressing ``fixed``), with a bit-mask fault."""
+    return DeviceType(DeviceTypeSpec(
+        name="probe_sensor",
+        description="J1939-style sensor (oracle probe): one broadcast on a fixed extended id",
+        dbc=SENSOR_DBC,
+        addressing=AddressingSpec(scheme="fixed"),
+        feedback={"sensor": FeedbackSpec(message="PROBE_Sensor", kind="broadcast")},
+        state_interfaces={"pressure": _device("pressure", "sensor"),
+                          "flow": _device("flow", "sensor"),
+                          "counter": _device("counter", "sensor")},
+        faults={"status": FaultSpec(signal="status", kind="bitmask")},
+        sim_model="probe_sensor",
+    ))
+
+
+class ProbeSensorSim:
+    """The simulated sensor: its broadcast at the stream's period, values
+    moving with time, ``status`` from the ``fault`` schedule of ``sim:``."""
+
+    def __init__(self, device: Device, sim: SimSpec) -> None:
+        self.name = device.name
+        self.node_id = device.node_id
+        self.origin_ns = 0
+        self._stream = device.streams[0]
+        assert self._stream.period_ns is not None
+        self._period = self._stream.period_ns
+        self._due: int | None = None
+        self._faults = sorted(sim.fault)
+        self._count = 0
+
+    def listen_keys(self) -> list[int]:
+        """It listens to nothing."""
+        return []
+
+    def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
+        """Never called."""
+        return None
+
+    def next_tick_ns(self) -> int | None:
+        """Its next broadcast."""
+        return self.origin_ns if self._due is None else self._due
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        """The broadcast, when due."""
+        due = self.origin_ns if self._due is None else self._due
+        if now_ns < due:
+            return []
+        self._due = max(due + self._period, now_ns)
+        t = (now_ns - self.origin_ns) / 1e9
+        self._count = (self._count + 1) % 16
+        route = self._stream.route
+        data, _ = route.codec.encode({"pressure": 101.3 + 50 * math.sin(3 * t),
+                                      "flow": 12.5 * math.cos(5 * t),
+                                      "status": fault_code_at(self._faults, t),
+                                      "counter": self._count})
+        return [route.frame(data)]
