@@ -41,7 +41,7 @@ from oracle.model import Frame, Oracle, load_ranged_db
 from oracle.recorded import check_decode, check_replay
 from oracle.strategies import TYPE_NAMES, rangeable_signals, scenarios, schemes_of
 
-EXAMPLES = int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "120"))
+EXAMPLES = int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "200"))
 RECORDED_EXAMPLES = max(1, EXAMPLES // 6)
 RANDOM = os.environ.get("CANPLUG_ORACLE_RANDOM") == "1"
 

@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 
 from canplug import CanSystem, FakeClock, load_config_text
 from canplug.config import check_budget
@@ -32,7 +32,7 @@ from oracle.recorded import check_decode, check_replay
 from oracle.strategies import TYPE_NAMES, scenarios, schemes_of
 from test_oracle import _report, _run, _settings
 
-EXAMPLES = max(1, int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "120")) // 4)
+EXAMPLES = max(1, int(os.environ.get("CANPLUG_ORACLE_EXAMPLES", "200")) // 4)
 TYPES = ("probe_rmd", "probe_sensor", *TYPE_NAMES)
 
 
@@ -53,6 +53,15 @@ def _recorded(scenario: Scenario) -> tuple[Run, list[str], list[str]]:
     return run, decoded, replayed
 
 
+PROBES = Scenario(
+    (DeviceDraw("probe_rmd", 1, faults=((0.01, 16), (0.03, 0))), DeviceDraw("probe_sensor", 9),
+     DeviceDraw("cubemars_ak10_9", 2), DeviceDraw("cubemars_ak80_9", 1),
+     DeviceDraw("probe_rmd", 2, bus=1), DeviceDraw("odrive_torque", 3, bus=1),
+     DeviceDraw("probe_sensor", 0, bus=1, faults=((0.02, 0x81),))),
+    buses=2, rate_hz=200.0, cycles=16, coalesce=False, seed=3)
+"""Both probes on two buses, among mixed CubeMars models: tried first, every run."""
+
+
 def test_the_probe_among_every_type_matches_the_oracle_without_coalescing() -> None:
     types, models = catalog.probe_types(), catalog.probe_sim_models()
 
@@ -60,6 +69,7 @@ def test_the_probe_among_every_type_matches_the_oracle_without_coalescing() -> N
 
     @_settings(EXAMPLES)
     @given(scenarios(types=TYPES, device_types=types, coalesce=False))
+    @example(PROBES)
     def check(scenario: Scenario) -> None:
         run = _run(scenario, device_types=types, models=models)
         seen.append(scenario)
