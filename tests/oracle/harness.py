@@ -98,6 +98,8 @@ class DeviceDraw:
     faults: tuple[tuple[float, int], ...] = ()
     short_reply: bool = False
     drop_every: int | None = None
+    silent: tuple[tuple[float, float], ...] = ()
+    on_stale: str | None = None
 
 
 @dataclass(frozen=True)
@@ -128,6 +130,10 @@ class Scenario:
                 sim["short_reply"] = True
             if d.drop_every is not None:
                 sim["drop_every"] = d.drop_every
+            if d.silent:
+                sim["silent"] = [list(w) for w in d.silent]
+            if d.on_stale is not None:
+                entry["policy"] = {"on_stale": d.on_stale}
             if sim:
                 entry["sim"] = sim
             devices.append(entry)

@@ -104,6 +104,14 @@ def check_replay(run: Run, log: Path, config: Path,
     problems: list[str] = []
     times = [t for t, _, _ in run.trace]
     compared = 0
+    # A replay cannot tell the actions a cycle sends (policy disable's, re-enabling, a
+    # fault's), which owe replies, from those that owe none (canplug.replay's docstring):
+    # their devices' missed replies are not compared.
+    unaccountable = {d.name for d in run.spec.devices
+                     if d.policy.on_stale == "disable" or (
+                         d.policy.on_stale is None
+                         and device_types[d.type].spec.policy.on_stale == "disable")
+                     or device_types[d.type].spec.on_fault}
     with Replay(log, config, device_types) as replay:
         # a log's times may be relative to its start (.asc, .blf): the replay's 0 is
         # the first frame, whose live time the run noted
@@ -123,9 +131,11 @@ def check_replay(run: Run, log: Path, config: Path,
                                     f"{got!r}, oracle {value!r}, live engine {engine[name]!r}")
             # the replies the replay counts missed, from the commands the log says were sent
             replies = {d.name: {s.name: s.freshness.counters.missed for s in d.streams
-                                if s.kind == "reply"} for d in replay.system.devices}
+                                if s.kind == "reply"} for d in replay.system.devices
+                       if d.name not in unaccountable}
             live_replies = {name: {k: v for k, v in streams.items() if k in replies[name]}
-                            for name, streams in run.missed[index].items()} \
+                            for name, streams in run.missed[index].items()
+                            if name in replies} \
                 if index < len(run.missed) else replies
             if replies != live_replies:
                 problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "

@@ -104,7 +104,14 @@ def device_draws(draw: st.DrawFn, buses: int, duration_ms: int, types: tuple[str
     if model == "actuator":
         short_reply = draw(st.integers(0, 5)) == 5
         drop_every = draw(st.one_of(st.none(), st.none(), st.sampled_from((2, 3, 7))))
-    return DeviceDraw(name, node, bus, ranges, faults, bool(short_reply), drop_every)
+    silent: tuple[tuple[float, float], ...] = ()
+    if draw(st.integers(0, 4)) == 4:  # a window without frames, as if unplugged (shrinks to none)
+        start = draw(st.integers(0, duration_ms))
+        silent = ((start / 1000, (start + draw(st.integers(1, max(1, duration_ms)))) / 1000),)
+    on_stale = draw(st.sampled_from((None, None, "hold", "zero", "disable"))) \
+        if device_type.spec.commands else None
+    return DeviceDraw(name, node, bus, ranges, faults, bool(short_reply), drop_every, silent,
+                      on_stale)
 
 
 @st.composite
