@@ -48,6 +48,7 @@ from canplug.codegen import (
     mux_value_fits,
 )
 from canplug.device_type_spec import SignalRange
+from canplug.dbc import message_flaw
 from canplug.errors import DbcError, EncodeError, FrameError
 from canplug.frame_timing import CAN_FD_LENGTHS
 from canplug.signal_codec import (FLOAT_FORMATS, FLOAT_MAX, SignalCodec, range_mapping)
@@ -542,6 +543,11 @@ def compile_message(
         raise DbcError(f"expected a message of the DBC, found {name!r}; "
                        f"{closest_names(name, (m.name for m in db.messages))}",
                        file=source or None) from None
+    flaw = message_flaw(message)
+    if flaw is not None:
+        raise DbcError(f"message {name}: expected a layout whose signals each have bits of their "
+                       f"own inside the message, found: {flaw} (the DBC's other messages are "
+                       f"usable)", file=source or None)
     try:
         return MessageCodec(message, ranges or {})
     except DbcError as exc:

@@ -10,6 +10,15 @@ an encoding is given. Only a regular file of bounded size is read
 error naming both: cantools would log a warning and keep only the last.
 Whatever cantools logs while loading is captured, so the one line canplug
 prints is the only output.
+
+A message whose layout is flawed (two signals overlapping, a signal beyond
+the message's length: what cantools' strict mode refuses) does not make the
+whole file unusable, as files people use have such a message here and
+there: the file is loaded as cantools' ``strict=False`` loads it, each
+message is then judged alone (:func:`message_flaw`), the flawed ones are
+named in one warning (logger ``canplug.dbc``) when the file is first loaded,
+and only a device type that uses one is refused
+(:func:`~canplug.codec.compile_message`).
 """
 
 from __future__ import annotations
@@ -23,16 +32,18 @@ from pathlib import Path
 
 import cantools
 import cantools.database
-from cantools.database.can import Database
+from cantools.database.can import Database, Message
 
 from canplug.errors import DbcError
 from canplug.config_files import UnreadableFile, read_regular_file
 
-__all__ = ["load_dbc", "DEFAULT_ENCODINGS"]
+__all__ = ["load_dbc", "message_flaw", "DEFAULT_ENCODINGS"]
 
 DEFAULT_ENCODINGS = ("utf-8-sig", "cp1252")
 """Tried in turn when no encoding is given: UTF-8 (with or without a BOM),
 then cp1252."""
+
+_log = logging.getLogger("canplug.dbc")
 
 _LINE = re.compile(r"line (\d+)")
 _MESSAGE_LINE = re.compile(r"^[ \t]*BO_[ \t]+(\d+)[ \t]+([A-Za-z0-9_]+)", re.MULTILINE)
@@ -60,7 +71,8 @@ def _load_dbc_cached(path: str, encoding: str | None) -> Database:
     text = _decode(raw, path, encoding)
     with _captured_logging("cantools"):
         try:
-            db = cantools.database.load_string(text, database_format="dbc", strict=True)
+            # not strict: a flawed message is judged alone, below, not the whole file
+            db = cantools.database.load_string(text, database_format="dbc", strict=False)
         except Exception as exc:  # cantools raises several unrelated types for bad files
             detail = " ".join(str(exc).split()) or type(exc).__name__
             match = _LINE.search(detail)
@@ -69,7 +81,26 @@ def _load_dbc_cached(path: str, encoding: str | None) -> Database:
     if not isinstance(db, Database):
         raise DbcError("expected a CAN database, found another kind of database", file=path)
     _refuse_duplicates(db, text, path)
+    flawed = [(m.name, flaw) for m in db.messages if (flaw := message_flaw(m)) is not None]
+    if flawed:
+        shown = "; ".join(f"{name}: {flaw}" for name, flaw in flawed[:5])
+        more = f"; ... ({len(flawed)} in all)" if len(flawed) > 5 else ""
+        _log.warning("%s: %d message(s) with a flawed layout, left out (a device type that uses "
+                     "one is refused): %s%s", path, len(flawed), shown, more)
     return db
+
+
+def message_flaw(message: Message) -> str | None:
+    """What is wrong with ``message``'s layout, as cantools' strict mode says
+    it (``The signals a and b are overlapping in message M.``), or ``None``
+    for a message whose every signal has bits of its own inside the message
+    (each multiplexed frame judged alone)."""
+    bits: list[str | None] = [None] * (8 * message.length)
+    try:
+        message._check_signal_tree(bits, message.signal_tree)  # cantools' own strict check
+    except Exception as exc:  # cantools.database.errors.Error, and whatever a layout raises
+        return " ".join(str(exc).split()).rstrip(".") or type(exc).__name__
+    return None
 
 
 def _decode(raw: bytes, path: str, encoding: str | None) -> str:

@@ -88,7 +88,7 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
     (``used``: whether the type uses it). A message that cannot be compiled
     at all (a DBC error) is listed with its error."""
     from canplug.codec import MessageCodec
-    from canplug.dbc import load_dbc
+    from canplug.dbc import load_dbc, message_flaw
     from canplug.errors import DbcError
 
     out: list[dict[str, Any]] = []
@@ -103,6 +103,11 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
         used = spec.messages_used()
         fallbacks: list[dict[str, Any]] = []
         for message in db.messages:
+            flaw = message_flaw(message)
+            if flaw is not None:
+                fallbacks.append({"message": message.name, "used": message.name in used,
+                                  "reason": f"left out: {flaw}"})
+                continue
             try:
                 reason = MessageCodec(message, {}).fallback_reason
                 if reason is not None:
