@@ -293,6 +293,7 @@ class Device:
         simple = len(streams) == 1 and not streams[0].match and streams[0].query is None
         only = streams[0]
         pairs = tuple(only.signals.items())
+        scaled = tuple((local, k, o) for local, (k, o) in only.scales.items())
         freshness = only.freshness
 
         def validate(signals: Mapping[str, float]) -> None:
@@ -352,6 +353,8 @@ class Device:
                     values = {local: signals[signal] for local, signal in pairs}
                 except KeyError:
                     return general(msg, now_ns, signals, skipped)  # a short frame: judged in full
+                for local, k, o in scaled:  # the declared units: signal * scale + offset
+                    values[local] = values[local] * k + o
                 newest = judged(msg, data)
                 if newest is None:
                     return True
@@ -388,7 +391,8 @@ class Device:
                         raise FrameError(
                             f"{self.name}: {codec.name} of {len(data)} bytes lacks signal {signal!r}"
                         )
-                    values[local] = value
+                    scale = stream.scales.get(local)
+                    values[local] = value if scale is None else value * scale[0] + scale[1]
                 taken.append((stream, values))
             newest = judged(msg, data)
             if newest is None:
@@ -606,6 +610,7 @@ class Device:
         try:
             converted = self.device_type.convert_command(local) if local else local
             signals: dict[str, float] = {}
+            scales = command.scales
             for name, value in converted.items():
                 signal = command.interfaces.get(name)
                 if signal is None:
@@ -613,7 +618,9 @@ class Device:
                                      f"{command.name} ({sorted(command.interfaces)})")
                 if not math.isfinite(value):
                     raise ValueError(f"returned {value} for {name!r}, expected a finite number")
-                signals[signal] = value
+                scale = scales.get(name)
+                # the declared units: interface = signal * scale + offset
+                signals[signal] = value if scale is None else (value - scale[1]) / scale[0]
             for signal, (low, high) in command.reject.items():
                 if signal in signals and not low <= signals[signal] <= high:
                     self.rejected += 1

@@ -246,6 +246,8 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
             owner = owners[0]
         comp.signal(owner.route, iface.signal, f"{where}.signal", encode=True)
         owner.interfaces[local] = iface.signal
+        if iface.scaled:
+            owner.scales[local] = (iface.scale, iface.offset)
     for local, mode in spec.out_of_range.items():
         if mode == "reject":
             for command in commands.values():
@@ -255,7 +257,7 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
                     command.reject[rejected] = (codec_signal.minimum, codec_signal.maximum)
     identity = type(comp.device_type).convert_command is DeviceType.convert_command
     for command in commands.values():
-        if identity and not command.reject:
+        if identity and not command.reject and not command.scales:
             locals_, signals = zip(*command.interfaces.items()) if command.interfaces else ((), ())
             command.direct = command.route.codec.encoder(list(signals), command.fixed, keys=list(locals_))
     return list(commands.values())
@@ -396,5 +398,7 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
         for stream in chosen:
             comp.signal(stream.route, iface.signal, f"{where}.signal")
             stream.signals[name] = iface.signal
+            if iface.scaled:
+                stream.scales[name] = (iface.scale, iface.offset)
             if iface.optional:
                 stream.optional = stream.optional | {name}

@@ -80,6 +80,9 @@ class RxStream:
     freshness: Freshness
     counts_for_health: bool = True
     signals: dict[str, str] = field(default_factory=dict)
+    scales: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Local interface -> (scale, offset), for the interfaces that are not
+    their signal's value as it is: ``interface = signal * scale + offset``."""
     optional: frozenset[str] = frozenset()
     match: dict[str, float] = field(default_factory=dict)
     query: str | None = None
@@ -117,6 +120,9 @@ class Command:
     reply: RxStream | None
     rate_hz: float | None = None
     reject: dict[str, tuple[float, float]] = field(default_factory=dict)
+    scales: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Local interface -> (scale, offset) of the scaled interfaces: the
+    signal sent is ``(interface - offset) / scale``."""
     direct: Encoder | None = None
     """The generated encoder reading the command interfaces' values straight
     from the device's command dict (a device type with no ``convert_command``

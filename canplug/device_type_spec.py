@@ -30,12 +30,14 @@ cannot say.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator,
+                      model_validator)
 
 __all__ = [
     "StreamKind",
@@ -258,18 +260,75 @@ class ActionSpec(_Strict):
         return None if self.raw is None else bytes.fromhex(self.raw.replace(" ", ""))
 
 
+_SCALE_BOUND = 1e12
+_TOKEN = re.compile(r"\s*(?:(pi)|(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+(?:[eE][-+]?\d+)?))\s*")
+
+
+def _scale_value(value: Any) -> Any:
+    """A scale or offset as written: a number, or a product and quotient of
+    numbers and ``pi`` (``pi/180``, ``2*pi``, ``0.01*pi/180``), so units are
+    written as what they are rather than as 0.017453292519943295."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    sign = -1.0 if text.startswith("-") else 1.0
+    result, op, pos = sign, "*", 1 if text[:1] in "+-" and text else 0
+    while True:
+        match = _TOKEN.match(text, pos)
+        if match is None or match.end() == pos:
+            raise ValueError(f"expected a number or a product/quotient of numbers and pi "
+                             f"(e.g. pi/180, 2*pi), found {value!r}")
+        number = math.pi if match.group(1) else float(match.group(2))
+        if op == "/" and number == 0:
+            raise ValueError(f"expected no division by 0, found {value!r}")
+        result = result * number if op == "*" else result / number
+        pos = match.end()
+        if pos == len(text):
+            return result
+        op = text[pos]
+        if op not in "*/":
+            raise ValueError(f"expected '*' or '/' at {text[pos:]!r} in {value!r}")
+        pos += 1
+
+
+def _nonzero(value: float) -> float:
+    if value == 0 or not abs(value) >= 1 / _SCALE_BOUND:
+        raise ValueError(f"expected a scale of magnitude {1 / _SCALE_BOUND:g} .. "
+                         f"{_SCALE_BOUND:g}, found {value}")
+    return value
+
+
+Scale = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, le=_SCALE_BOUND),
+                  AfterValidator(_nonzero)]
+"""An interface's scale: a non-zero factor (see :class:`StateInterfaceSpec`)."""
+Offset = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, le=_SCALE_BOUND)]
+"""An interface's offset, in the interface's unit."""
+
+
 class StateInterfaceSpec(_Strict):
     """A state interface backed by one DBC signal of a feedback stream.
 
     ``stream`` names the stream (default: the only stream whose message has
     ``signal``). ``optional``: the signal may be missing from short frames
     (some firmware omits trailing bytes); the previous value is kept then.
+
+    ``scale`` and ``offset`` turn the signal's physical value (the DBC's, in
+    the DBC's unit) into the interface's: ``interface = signal * scale +
+    offset`` (degrees to radians: ``scale: pi/180``; turns: ``2*pi``). The
+    DBC's limits stay the signal's: a frame is judged in signal units.
     """
 
     signal: str
     scope: Scope = "joint"
     optional: bool = False
     stream: str | None = None
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+
+    @property
+    def scaled(self) -> bool:
+        """Whether the interface is not the signal's value as it is."""
+        return self.scale != 1.0 or self.offset != 0.0
 
 
 class CommandInterfaceSpec(_Strict):
@@ -279,12 +338,26 @@ class CommandInterfaceSpec(_Strict):
     has ``signal``). ``default`` is the value used while the controller never
     set the interface; ``None`` makes it required: until it is set, the
     command is not sent.
+
+    ``scale`` and ``offset`` are those of :class:`StateInterfaceSpec`, the
+    same way round: ``interface = signal * scale + offset``, so the signal
+    sent is ``(interface - offset) / scale``. The signal's DBC limits clamp
+    (or, with ``out_of_range: reject``, refuse) that signal value; a
+    ``default``, the ``zero_command`` and a device's ``command_defaults``
+    are interface values.
     """
 
     signal: str
     scope: Scope = "joint"
     default: SignalValue | None = None
     command: str | None = None
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+
+    @property
+    def scaled(self) -> bool:
+        """Whether the signal is not the interface's value as it is."""
+        return self.scale != 1.0 or self.offset != 0.0
 
 
 class FaultSpec(_Strict):

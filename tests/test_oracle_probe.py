@@ -23,7 +23,7 @@ from hypothesis import example, given
 from canplug import CanSystem, FakeClock, load_config_text
 from canplug.config import check_budget
 from canplug.errors import ConfigError
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 
 from oracle import catalog
 from oracle.harness import DeviceDraw, Run, Scenario, run_scenario

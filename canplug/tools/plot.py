@@ -16,8 +16,10 @@ Where the values come from:
   command frames the log says were sent, decoded by the engine's codec
   (:meth:`canplug.tools.wire_map.Decoded.command_values`). A frame holds the
   signals *after* the device type's ``convert_command``, clamped and
-  quantized. When the device type does not override ``convert_command`` (the
-  identity) these are the interface's values as sent; when it does, there is
+  quantized, in the interface's declared unit (its ``scale`` and ``offset``
+  are data, so they are inverted exactly). When the device type does not
+  override ``convert_command`` (the identity) these are the interface's
+  values as sent; when it does, there is
   no inverse to apply honestly, so the signal-level values are plotted and
   the legend says ``signal level``.
 """

@@ -105,14 +105,19 @@ class Decoded:
 
     def command_values(self) -> dict[str, float]:
         """A command frame's values by local command interface (``position``,
-        ``kp``): the signals the command carries for each interface, at signal
-        level, as sent (after the device type's ``convert_command``, clamped
-        to the signal's range and quantized); empty for any other frame."""
+        ``kp``): the signals the command carries for each interface, as sent
+        (after the device type's ``convert_command``, clamped to the signal's
+        range and quantized), in the interface's declared unit (its ``scale``
+        and ``offset`` applied); empty for any other frame."""
         command = None if self.role is None else self.role.command
         if command is None or self.status != "ok":
             return {}
-        return {local: self.signals[signal] for local, signal in command.interfaces.items()
-                if signal in self.signals}
+        out: dict[str, float] = {}
+        for local, signal in command.interfaces.items():
+            if signal in self.signals:
+                scale, offset = command.scales.get(local, (1.0, 0.0))
+                out[local] = self.signals[signal] * scale + offset
+        return out
 
 
 def _finite_problem(signals: dict[str, float], message: str) -> str | None:

@@ -15,7 +15,8 @@ temperatures, the error registers and the version are read by remote (RTR)
 frames as queries; setpoints get no reply; arming and disarming are actions
 on ``Set_Axis_State``. Wire id = node id << 5 | command id (addressing
 ``shift`` 5). Units follow ros2_control: the drive speaks turns (rev, rev/s),
-the interfaces radians (rad, rad/s); torque is N·m on both sides.
+the interfaces radians (rad, rad/s), by the interfaces' declared ``scale``
+(2π, data: no conversion code); torque is N·m on both sides.
 
 Registered through the ``canplug`` entry-point group like any plugin; its
 simulator comes through the ``canplug_sim_models`` hook.
@@ -23,10 +24,8 @@ simulator comes through the ``canplug_sim_models`` hook.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import math
-from collections.abc import Mapping
+from pathlib import Path
 
 from canplug import (
     ActionSpec,
@@ -44,7 +43,7 @@ from canplug import (
 
 _HERE = Path(__file__).resolve().parent  # the DBC files are package data beside this module
 
-__all__ = ["CONTROL_MODES", "AXIS_IDLE", "AXIS_CLOSED_LOOP", "OdriveType", "odrive_device_type",
+__all__ = ["CONTROL_MODES", "AXIS_IDLE", "AXIS_CLOSED_LOOP", "TURN", "odrive_device_type",
            "canplug_device_types", "canplug_sim_models"]
 
 AXIS_IDLE = 1
@@ -54,13 +53,13 @@ AXIS_CLOSED_LOOP = 8
 CONTROL_MODES: dict[str, int] = {"torque": 1, "velocity": 2, "position": 3}
 """``Control_Mode`` of each device type (``Input_Mode`` 1: passthrough)."""
 
-_TURN = 2 * math.pi  # rad per rev
+TURN = 2 * math.pi
+"""rad per rev: the scale of the interfaces the drive counts in turns."""
 _SHIFT = AddressingSpec(scheme="shift", shift=5)
-_JOINT_TURNS = ("position", "velocity")  # interfaces the drive counts in turns
 
 
-def _joint(signal: str, stream: str | None = None) -> StateInterfaceSpec:
-    return StateInterfaceSpec(signal=signal, stream=stream)
+def _joint(signal: str, stream: str | None = None, scale: float = 1.0) -> StateInterfaceSpec:
+    return StateInterfaceSpec(signal=signal, stream=stream, scale=scale)
 
 
 def _device(signal: str, stream: str | None = None) -> StateInterfaceSpec:
@@ -88,8 +87,8 @@ _FEEDBACK = {
 }
 
 _STATE = {
-    "position": _joint("Pos_Estimate"),
-    "velocity": _joint("Vel_Estimate"),
+    "position": _joint("Pos_Estimate", scale=TURN),  # rev -> rad
+    "velocity": _joint("Vel_Estimate", scale=TURN),  # rev/s -> rad/s
     "effort": _joint("Torque_Estimate"),
     "axis_state": _device("Axis_State"),
     "axis_error": _device("Axis_Error"),
@@ -122,12 +121,12 @@ def _actions(mode: str) -> dict[str, ActionSpec]:
 _COMMANDS: dict[str, tuple[CommandSpec, dict[str, CommandInterfaceSpec], dict[str, float]]] = {
     # setpoints are fire and forget: the drive answers none of them
     "position": (CommandSpec(message="Set_Input_Pos"), {
-        "position": CommandInterfaceSpec(signal="Input_Pos"),
-        "velocity": CommandInterfaceSpec(signal="Vel_FF", default=0.0),
+        "position": CommandInterfaceSpec(signal="Input_Pos", scale=TURN),
+        "velocity": CommandInterfaceSpec(signal="Vel_FF", default=0.0, scale=TURN),
         "effort": CommandInterfaceSpec(signal="Torque_FF", default=0.0),
     }, {}),  # no zero command: position 0 is a target, not a safe state; idle is
     "velocity": (CommandSpec(message="Set_Input_Vel"), {
-        "velocity": CommandInterfaceSpec(signal="Input_Vel"),
+        "velocity": CommandInterfaceSpec(signal="Input_Vel", scale=TURN),
         "effort": CommandInterfaceSpec(signal="Input_Torque_FF", default=0.0),
     }, {"velocity": 0.0, "effort": 0.0}),
     "torque": (CommandSpec(message="Set_Input_Torque"), {
@@ -136,22 +135,10 @@ _COMMANDS: dict[str, tuple[CommandSpec, dict[str, CommandInterfaceSpec], dict[st
 }
 
 
-class OdriveType(DeviceType):
-    """An ODrive device type: turns on the wire, radians at the interfaces."""
-
-    def convert_command(self, values: Mapping[str, float]) -> Mapping[str, float]:
-        """rad -> rev, rad/s -> rev/s; N·m unchanged."""
-        return {k: v / _TURN if k in _JOINT_TURNS else v for k, v in values.items()}
-
-    def convert_feedback(self, values: Mapping[str, float]) -> Mapping[str, float]:
-        """rev -> rad, rev/s -> rad/s; the rest unchanged."""
-        return {k: v * _TURN if k in _JOINT_TURNS else v for k, v in values.items()}
-
-
-def odrive_device_type(mode: str) -> OdriveType:
+def odrive_device_type(mode: str) -> DeviceType:
     """The device type ``odrive_<mode>`` (``position``, ``velocity`` or ``torque``)."""
     command, interfaces, zero = _COMMANDS[mode]
-    return OdriveType(DeviceTypeSpec(
+    return DeviceType(DeviceTypeSpec(
         name=f"odrive_{mode}",
         description=f"ODrive (firmware 0.6, CAN Simple), {mode} control",
         dbc=_HERE / "odrive_cansimple.dbc",

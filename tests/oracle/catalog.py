@@ -9,6 +9,7 @@ own plugins or not).
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import sys
 from collections.abc import Callable, Mapping
@@ -62,8 +63,15 @@ def device_types() -> Mapping[str, DeviceType]:
 
 @cache
 def sim_models() -> Mapping[str, Callable[..., Any]]:
-    """The simulator models plugins add (ODrive's)."""
-    return dict(canplug_odrive.canplug_sim_models())
+    """The simulator models plugins add (ODrive's), a model named
+    ``"module:attribute"`` imported as the plugin loader imports it."""
+    models: dict[str, Callable[..., Any]] = {}
+    for name, model in canplug_odrive.canplug_sim_models().items():
+        if isinstance(model, str):
+            module, _, attribute = model.partition(":")
+            model = getattr(importlib.import_module(module), attribute)
+        models[name] = model
+    return models
 
 
 @cache

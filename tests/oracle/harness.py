@@ -34,7 +34,7 @@ from can.interfaces.virtual import VirtualBus
 from canplug import CanSystem, DeviceType, FakeClock, load_config_text
 from canplug.config_schema import SystemSpec
 from canplug.errors import ConfigError
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 from canplug.recording import Recorder
 from canplug.sim import Simulation, build_simulation
 

@@ -12,7 +12,8 @@ the candidate device's own DBC), decoded by cantools with that device's
 ranges, matched to the device's streams by their ``match`` signals, judged
 as the device-type schema says a frame is judged (a missing non-optional
 signal, a non-finite value, a value outside its range under policy
-``reject``: the frame refreshes nothing), passed through the type's
+``reject``: the frame refreshes nothing), put in each interface's declared
+unit (``signal * scale + offset``), passed through the type's
 ``convert_feedback`` (the plugin's declared conversion), and kept as the
 device's newest state. Fault signals are taken raw (the code the device
 sent) and confirmed after ``confirm`` consecutive frames, as
@@ -349,7 +350,9 @@ class OracleDevice:
                         continue
                     out.reason, out.count = f"{len(data)} bytes lack {signal!r}", "malformed"
                     return out
-                picked[local] = float(signals[signal])
+                iface = self.type_spec.state_interfaces[local]
+                # the declared units: cantools' value, then the interface's scale and offset
+                picked[local] = float(signals[signal]) * iface.scale + iface.offset
             if picked and self.converts:
                 try:
                     converted = dict(self.device_type.convert_feedback(dict(picked)))
