@@ -334,12 +334,14 @@ class Device:
                     return None
             return (stamp, data)  # an unstamped frame resets the baseline
 
-        def observe_faults(signals: Mapping[str, float], taken: Sequence[RxStream]) -> None:
+        def observe_faults(signals: Mapping[str, float], taken: Sequence[RxStream],
+                           frames: int) -> None:
             for monitor in monitors:
                 if monitor.streams is not None and not any(s.name in monitor.streams for s in taken):
                     continue
                 value = signals.get(monitor.signal)
-                if value is not None and monitor.observe(int(value)):
+                # the coalesced frames carried the same fault bits (a change is never coalesced)
+                if value is not None and monitor.observe(monitor.raw(value), frames):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
         def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
@@ -367,7 +369,7 @@ class Device:
                     only.coalesced += skipped
                 only.awaiting = False
                 if monitors:
-                    observe_faults(signals, streams)
+                    observe_faults(signals, streams, 1 + skipped)
                 return True
             return general(msg, now_ns, signals, skipped)
 
@@ -410,7 +412,7 @@ class Device:
                 if stream.query is not None and self.query_listener is not None:
                     self.query_listener(self, stream.query, now_ns)
             if monitors:
-                observe_faults(signals, [stream for stream, _ in taken])
+                observe_faults(signals, [stream for stream, _ in taken], 1 + skipped)
             return True
 
         return handle

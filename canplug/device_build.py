@@ -322,7 +322,9 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
         monitors.append(FaultMonitor(name, signal=fault.signal, kind=fault.kind, names=names,
                                      confirm=fault.confirm,
                                      streams=frozenset({fault.stream}) if fault.stream else None,
-                                     device=f"device {comp.device_name}"))
+                                     device=f"device {comp.device_name}",
+                                     scale=codec_signal.scale, offset=codec_signal.offset,
+                                     ok_codes=frozenset(fault.ok_codes)))
     return monitors
 
 

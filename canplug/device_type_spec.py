@@ -296,7 +296,10 @@ class FaultSpec(_Strict):
     (``VAL_``). ``stream`` names the feedback stream carrying it (default:
     the only one whose message has the signal). A value becomes the device's
     fault only after ``confirm`` consecutive frames carry it (and clears the
-    same way), so one corrupt frame raises no fault event.
+    same way), so one corrupt frame raises no fault event. Codes and masks
+    are the signal's raw values (what its value table is keyed by), whatever
+    scale the DBC gives it. ``ok_codes`` (``kind: code``): the codes that are
+    no fault, 0 by default.
     """
 
     signal: str
@@ -304,6 +307,16 @@ class FaultSpec(_Strict):
     names: dict[int, str] = Field(default_factory=dict)
     stream: str | None = None
     confirm: int = Field(default=2, ge=1, le=1000)
+    ok_codes: tuple[int, ...] = (0,)
+    """``kind: code``: the codes that are no fault (a state field's 0 disabled
+    and 1 enabled, say); every other code is one. By default only 0."""
+
+    @model_validator(mode="after")
+    def _ok_codes_of_codes(self) -> FaultSpec:
+        if "ok_codes" in self.model_fields_set and self.kind != "code":
+            raise LocatedValueError("'ok_codes' is only for kind: code (a bit mask's 0 is its "
+                                    "only no-fault value)", ("ok_codes",))
+        return self
 
 
 class SignalRange(_Strict):

@@ -54,10 +54,19 @@ class FaultMonitor:
     """
 
     def __init__(self, name: str, *, signal: str, kind: FaultKind, names: Mapping[int, str],
-                 confirm: int, streams: frozenset[str] | None, device: str = "a device") -> None:
+                 confirm: int, streams: frozenset[str] | None, device: str = "a device",
+                 scale: float = 1.0, offset: float = 0.0,
+                 ok_codes: frozenset[int] = frozenset({0})) -> None:
         if confirm < 1:
             raise ValueError(f"FaultMonitor {name!r}: expected confirm >= 1, got {confirm}")
         self.name = name
+        self.scale = scale
+        self.offset = offset
+        """The signal's linear map: a decoded (physical) value is turned back
+        into the raw code its value table and ``names`` are keyed by."""
+        self.ok_codes = ok_codes if kind == "code" else frozenset({0})
+        """The codes that are no fault (``kind: code``): 0, and those a device
+        type lists (a state field: 0 disabled, 1 enabled)."""
         self.device = device
         self.signal = signal
         self.kind = kind
@@ -72,27 +81,38 @@ class FaultMonitor:
         self._last: int | None = None
         self._run = 0
 
-    def observe(self, raw: int) -> bool:
-        """One frame's value; returns whether it confirmed a new fault (an event)."""
+    def raw(self, value: float) -> int:
+        """The raw code of a decoded (physical) value of the signal."""
+        if self.scale == 1.0 and self.offset == 0.0:
+            return int(value)
+        return round((value - self.offset) / self.scale)
+
+    def observe(self, raw: int, frames: int = 1) -> bool:
+        """The raw value of ``frames`` consecutive frames (more than one when a
+        coalescing drain kept one of several alike); returns whether it
+        confirmed a new fault (an event)."""
         if raw != self._last:
             if self._last is not None:
                 self.changes += 1
             self._last = raw
             self._run = 0
-        self._run += 1
+        self._run += frames
         if self._run < self.confirm or raw == self.value:
             return False
         previous, self.value = self.value, raw
-        if raw:
+        if raw not in self.ok_codes:  # a new fault, or another code or set of flags
             self.events += 1
             _log.warning("%s: fault %s: %s (%s %d, confirmed by %d frames)", self.device, self.name,
                          ", ".join(self.active), self.signal, raw, self.confirm)
             return True
-        _log.info("%s: fault %s cleared (was %s)", self.device, self.name,
-                  ", ".join(fault_names(self.kind, previous, self.names)))
+        if previous not in self.ok_codes:  # not from one no-fault state to another
+            _log.info("%s: fault %s cleared (was %s)", self.device, self.name,
+                      ", ".join(fault_names(self.kind, previous, self.names)))
         return False
 
     @property
     def active(self) -> list[str]:
         """The names of the confirmed value (empty: no fault)."""
+        if self.value in self.ok_codes:
+            return []
         return fault_names(self.kind, self.value, self.names)

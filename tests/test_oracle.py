@@ -16,7 +16,7 @@ the same instants. See ``docs/oracle-draft.md``.
 
 Runs derandomized by default (the same examples every run, as CI needs);
 ``CANPLUG_ORACLE_RANDOM=1`` draws new ones, ``CANPLUG_ORACLE_EXAMPLES=N``
-sets how many, ``CANPLUG_ORACLE_STRICT=1`` tolerates no known issue.
+sets how many.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from canplug import CanSystem, FakeClock, load_config_text
 from canplug.device import Device
 
 from oracle import catalog
-from oracle.harness import KNOWN_ISSUES, DeviceDraw, Refused, Run, Scenario, run_scenario, same
+from oracle.harness import DeviceDraw, Refused, Run, Scenario, run_scenario, same
 from oracle.model import Frame, Oracle, load_ranged_db
 from oracle.recorded import check_decode, check_replay
 from oracle.strategies import TYPE_NAMES, rangeable_signals, scenarios, schemes_of
@@ -219,9 +219,8 @@ def test_the_minimal_case_of_issue_18_runs_clean_on_the_simulator() -> None:
     assert run.accepted >= 38  # every cycle's replies taken (activation replies too)
 
 
-# ---- known issues, shown (strict xfail: the fix makes them pass, and then the entry goes) -------
+# ---- issues the suite found, fixed ------------------------------------------------------------
 
-@pytest.mark.xfail(strict=True, reason=KNOWN_ISSUES["coalesced-fault-frames"])
 def test_coalescing_keeps_the_frames_that_confirm_a_fault(
         crafted: Callable[[str], tuple[CanSystem, can.BusABC]]) -> None:
     # two replies saying over-voltage (3) in one drain: confirm 2 is met by what the device sent
@@ -263,8 +262,8 @@ def test_a_planted_one_lsb_error_in_the_engine_is_caught(monkeypatch: pytest.Mon
     def planted(self: Device, route: object, streams: object) -> Callable[..., bool]:
         inner = handler(self, route, streams)  # type: ignore[arg-type]
 
-        def handle(msg: can.Message, now_ns: int, signals: object = None) -> bool:
-            known = inner(msg, now_ns, signals)
+        def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
+            known = inner(msg, now_ns, skipped)
             if self.device_type.name == "cubemars_ak80_9" and self.state["effort"] == self.state["effort"]:
                 self.state["effort"] += 36 / 4095  # one LSB of the AK80-9's torque
             return known

@@ -23,7 +23,7 @@ from hypothesis import example, given
 from canplug import CanSystem, FakeClock, load_config_text
 from canplug.config import check_budget
 from canplug.errors import ConfigError
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 
 from oracle import catalog
 from oracle.harness import DeviceDraw, Run, Scenario, run_scenario
@@ -101,18 +101,12 @@ def test_the_probe_recorded_decodes_and_replays_to_its_received_values() -> None
     assert not run.mismatches and not received, _report(run, received)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18 item 3: with rx.coalesce (the default) a query "
-                   "answer on the reply's wire id coalesces the command reply away: effort, "
-                   "velocity, position and temperature never arrive")
 def test_coalescing_keeps_a_reply_that_shares_its_id_with_a_query_answer() -> None:
     run = _probe(Scenario((DeviceDraw("probe_rmd", 1),), rate_hz=200.0, cycles=12,
                                    coalesce=True))
     assert not run.mismatches, _report(run)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18 item 5: a fault code is taken as the scaled "
-                   "value (2 per raw step) and named from the raw-keyed value table by it: raw 1 "
-                   "'warning' shows as value 2 'brake'")
 def test_a_scaled_fault_code_is_the_raw_code_named_by_its_value_table() -> None:
     scenario = Scenario((DeviceDraw("probe_rmd_scaled_code", 1),), rate_hz=200.0, cycles=40,
                         coalesce=False)

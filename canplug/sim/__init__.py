@@ -31,6 +31,7 @@ from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError, DbcError
+from canplug.plugins import LazyFactory
 from canplug.sim.actuator import ActuatorPhysics, SimActuator
 from canplug.sim.firmware import Firmware, FirmwareCounters
 from canplug.sim.generic import GenericSim
@@ -82,7 +83,7 @@ def _bus_of(spec: SystemSpec, index: int) -> BusSpec:
 
 
 def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
-                      models: Mapping[str, Callable[..., Any]] | None = None
+                      models: Mapping[str, Callable[..., Any] | str] | None = None
                       ) -> dict[str, list[tuple[SimDevice, SimSpec]]]:
     """Per bus (by name), the simulated side of every device of ``spec``,
     with its ``sim:`` section, built from the configuration and
@@ -93,7 +94,9 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
     an unknown device type, a device its type cannot build, a ``sim_model``
     that no plugin provides, or one that cannot serve the type.
     """
-    known: dict[str, Callable[..., Any]] = {**SIM_MODELS, **(models or {})}
+    known: dict[str, Callable[..., Any]] = {**SIM_MODELS}
+    for name, given in (models or {}).items():  # a hook's own result: a factory, or its "module:name"
+        known[name] = LazyFactory(given, name) if isinstance(given, str) else given
     per_bus: dict[str, list[tuple[SimDevice, SimSpec]]] = {b.name: [] for b in spec.bus_specs}
     for index, dev_spec in enumerate(spec.devices):
         where = f"devices[{index}]"

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 import random
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,9 +31,9 @@ import yaml
 from can.interfaces.virtual import VirtualBus
 
 from canplug import CanSystem, DeviceType, FakeClock, load_config_text
-from canplug.config_schema import SystemSpec
+from canplug.config_model import SystemSpec
 from canplug.errors import ConfigError
-from canplug.queries import QueryScheduler
+from canplug.query_scheduler import QueryScheduler
 from canplug.recording import Recorder
 from canplug.sim import Simulation, build_simulation
 
@@ -48,18 +47,11 @@ REL = 1e-9
 ABS = 1e-12
 """Float rounding, no more: a one-LSB error of any signal is far outside it."""
 
-KNOWN_ISSUES: dict[str, str] = {
-    "coalesced-fault-frames":
-        "issue 18 item 3: with rx.coalesce on, a drain decodes only the newest frame per wire id "
-        "(and node), so a fault signal's confirmation counts only those frames: a fault the device "
-        "reported in two frames of one drain is confirmed a drain late, or never. The fault "
-        "comparison accepts that view too while coalescing; CANPLUG_ORACLE_STRICT=1 refuses it, "
-        "and tests/test_oracle.py::test_coalescing_keeps_the_frames_that_confirm_a_fault "
-        "(strict xfail) shows it.",
-}
+KNOWN_ISSUES: dict[str, str] = {}
 """Engine behaviour the oracle tolerates, each for an open issue (remove the
-entry with the fix: its strict-xfail test then passes and fails the run)."""
-STRICT = os.environ.get("CANPLUG_ORACLE_STRICT") == "1"
+entry with the fix: its strict-xfail test then passes and fails the run).
+None is left: coalescing now counts the frames it keeps one of toward a
+fault's confirmation."""
 
 _channels = itertools.count()
 _STEP_NS = 1_000_000  # the idle time is pumped in steps of at most 1 ms
@@ -222,17 +214,15 @@ def build(scenario: Scenario, device_types: Mapping[str, DeviceType] | None = No
     return spec, text, system, clock
 
 
-def _fault_view(faults: Sequence[OFault], *, coalesced: bool) -> dict[str, Any]:
+def _fault_view(faults: Sequence[OFault]) -> dict[str, Any]:
     """What the snapshot should show of a device's faults (every fault
     signal's confirmed value, names and events; the names joined; the events
-    summed), as the device sent them, or (``coalesced``) as seen through the
-    frames a coalescing drain keeps."""
-    chosen = [f.coalesced if coalesced and f.coalesced is not None else f for f in faults]
-    names = [n for f in chosen for n in f.active]
+    summed), as the device sent them: a coalescing drain must not change it."""
+    names = [n for f in faults for n in f.active]
     return {"fault_signals": {f.name: {"value": f.value, "active": f.active, "events": f.events}
-                              for f in chosen},
+                              for f in faults},
             "fault": ", ".join(names) if names else None,
-            "faults": sum(f.events for f in chosen)}
+            "faults": sum(f.events for f in faults)}
 
 
 def _fault_shown(device: Any) -> dict[str, Any]:
@@ -265,7 +255,7 @@ def _metrics_of(snap: Any, oracle: Oracle) -> dict[tuple[str, ...], float] | Non
     return out
 
 
-def _expected_metrics(oracle: Oracle, coalesced: bool) -> dict[tuple[str, ...], float]:
+def _expected_metrics(oracle: Oracle) -> dict[tuple[str, ...], float]:
     out: dict[tuple[str, ...], float] = {}
     for od in oracle.devices:
         for local, value in od.state.items():
@@ -273,9 +263,8 @@ def _expected_metrics(oracle: Oracle, coalesced: bool) -> dict[tuple[str, ...], 
                 key = ("joint", od.joint, local) if od.scope[local] == "joint" else ("device", od.name, local)
                 out[key] = value
         for fault in od.faults:
-            chosen = fault.coalesced if coalesced and fault.coalesced is not None else fault
-            out[("fault", od.name, fault.name)] = float(chosen.value)
-            for name in chosen.active:
+            out[("fault", od.name, fault.name)] = float(fault.value)
+            for name in fault.active:
                 out[("active", od.name, fault.name, name)] = 1.0
     return out
 
@@ -287,9 +276,7 @@ def _compare(system: CanSystem, oracle: Oracle, cycle: int, now_ns: int, coalesc
     snap = system.snapshot()
     served = _metrics_of(snap, oracle)
     if served is not None:
-        views = [_expected_metrics(oracle, coalesced=False)]
-        if coalesce and not STRICT:
-            views.append(_expected_metrics(oracle, coalesced=True))
+        views = [_expected_metrics(oracle)]
         if not any(set(served) == set(v) and all(same(served[k], v[k]) for k in v) for v in views):
             wanted = views[0]
             diff = sorted(k for k in set(served) | set(wanted)
@@ -330,9 +317,7 @@ def _compare(system: CanSystem, oracle: Oracle, cycle: int, now_ns: int, coalesc
                                ("feedback_errors", od.feedback_errors)):
                 if dsnap[key] != value:
                     bad(key, dsnap[key], value, od)
-        views = [_fault_view(od.faults, coalesced=False)]
-        if coalesce and not STRICT:
-            views.append(_fault_view(od.faults, coalesced=True))  # KNOWN_ISSUES["coalesced-fault-frames"]
+        views = [_fault_view(od.faults)]
         shown = _fault_shown(dsnap)
         if shown not in views:
             bad("faults", shown, views[0], od)

@@ -35,8 +35,8 @@ import cantools
 from cantools.database.conversion import BaseConversion
 
 from canplug import DeviceType
-from canplug.config_schema import DeviceSpec, SystemSpec
-from canplug.device_type import AddressingSpec, FaultSpec, SignalRange
+from canplug.config_model import DeviceSpec, SystemSpec
+from canplug.device_type_spec import AddressingSpec, FaultSpec, SignalRange
 
 __all__ = ["Frame", "OracleDevice", "Oracle", "Taken", "Judged", "wire_id_of", "node_range",
            "load_ranged_db", "fault_names"]
@@ -164,26 +164,28 @@ class OFault:
     events: int = 0
     last: int | None = None
     run: int = 0
-    coalesced: OFault | None = None
-    """The same signal seen only through the frames a coalescing drain keeps
-    (the newest per id and node): what the engine sees today (issue 18, item 3)."""
 
     def observe(self, raw: int) -> None:
         """One frame's raw value: ``confirm`` consecutive frames of one value
-        make it the confirmed value; each confirmed change to non-zero is an event."""
+        make it the confirmed value; each confirmed change to a fault (non-zero,
+        or a code not among the type's ``ok_codes``) is an event."""
         if raw == self.last:
             self.run += 1
         else:
             self.last, self.run = raw, 1
         if self.run >= self.spec.confirm and raw != self.value:
             self.value = raw
-            if raw:
+            if raw not in self._ok:
                 self.events += 1
 
     @property
+    def _ok(self) -> tuple[int, ...]:
+        return self.spec.ok_codes if self.spec.kind == "code" else (0,)
+
+    @property
     def active(self) -> list[str]:
-        """The confirmed value's names."""
-        return fault_names(self.spec.kind, self.value, self.names)
+        """The confirmed value's names (none for a no-fault code)."""
+        return [] if self.value in self._ok else fault_names(self.spec.kind, self.value, self.names)
 
 
 @dataclass
@@ -266,9 +268,7 @@ class OracleDevice:
                                if fspec.signal in {sig.name for sig in s.message.signals})
             signal = self.db.get_message_by_name(message).get_signal_by_name(fspec.signal)
             names = dict(fspec.names) or {int(k): str(v) for k, v in (signal.choices or {}).items()}
-            fault = OFault(name, fspec, message, names)
-            fault.coalesced = OFault(name, fspec, message, names)
-            self.faults.append(fault)
+            self.faults.append(OFault(name, fspec, message, names))
         self.rx = 0
         self.unmatched = 0
         self.malformed = 0
@@ -365,11 +365,8 @@ class OracleDevice:
         out.accepted = True
         return out
 
-    def take(self, message_name: str, frame: Frame, now_ns: int, *, survives: bool = True) -> Taken:
-        """Take one frame of this device's ``message_name``, drained at
-        ``now_ns``. ``survives``: whether a coalescing drain keeps it (the
-        newest of its id and node in the drain), for the coalesced view of
-        the faults."""
+    def take(self, message_name: str, frame: Frame, now_ns: int) -> Taken:
+        """Take one frame of this device's ``message_name``, drained at ``now_ns``."""
         judged = self.judge(message_name, frame.data)
         taken = Taken(self, message_name, frame, now_ns, judged.accepted, judged.reason,
                       [s.name for s, _ in judged.values], judged.signals)
@@ -399,8 +396,6 @@ class OracleDevice:
             value = judged.raw.get(fault.spec.signal)
             if value is not None:
                 fault.observe(value)
-                if survives and fault.coalesced is not None:
-                    fault.coalesced.observe(value)
         return taken
 
     # ---- what the host sends ------------------------------------------------
@@ -500,20 +495,13 @@ class Oracle:
     def feed(self, bus: str, frames: Sequence[Frame], now_ns: int) -> list[Taken]:
         """The frames devices sent on ``bus``, all drained at ``now_ns``, in order."""
         routed: list[tuple[Frame, list[tuple[OracleDevice, str]]]] = []
-        newest: dict[tuple[int, bool, str], int] = {}  # (id, extended, device) -> its last frame
-        for index, frame in enumerate(frames):
+        for frame in frames:
             owners = self.route(bus, frame)
             if not owners:
                 self.unknown += 1
             elif len(owners) > 1:
                 self.ambiguous.append(f"0x{frame.arbitration_id:X} {frame.data.hex()} claimed by "
                                       f"{[d.name for d, _ in owners]}")
-            for device, _ in owners:
-                newest[(frame.arbitration_id, frame.extended, device.name)] = index
             routed.append((frame, owners))
-        out: list[Taken] = []
-        for index, (frame, owners) in enumerate(routed):
-            for device, message in owners:
-                survives = newest[(frame.arbitration_id, frame.extended, device.name)] == index
-                out.append(device.take(message, frame, now_ns, survives=survives))
-        return out
+        return [device.take(message, frame, now_ns) for frame, owners in routed
+                for device, message in owners]

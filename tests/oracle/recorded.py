@@ -18,8 +18,8 @@ from pathlib import Path
 import can
 
 from canplug import CanSystem, DeviceType
-from canplug.decoding import WireMap, read_log
-from canplug.replay import Replay
+from canplug.tools.wire_map import WireMap, read_log
+from canplug.tools.replay import Replay
 
 from oracle.harness import Run, same
 from oracle.model import Frame, Oracle
