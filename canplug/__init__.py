@@ -59,6 +59,7 @@ if typing.TYPE_CHECKING:  # the table of public names
     from canplug.errors import CanplugError as CanplugError
     from canplug.errors import ConfigError as ConfigError
     from canplug.errors import DbcError as DbcError
+    from canplug.errors import DeviceTypeError as DeviceTypeError
     from canplug.errors import EncodeError as EncodeError
     from canplug.errors import FrameError as FrameError
     from canplug.errors import LifecycleError as LifecycleError

@@ -369,6 +369,40 @@ class MessageCodec:
         the root of its signal tree): their values say which frame it is."""
         return tuple(mux for mux, _ in self._tree.muxes)
 
+    def carries(self, name: str, match: Mapping[str, float]) -> bool:
+        """Whether every frame whose signals equal ``match`` holds signal
+        ``name`` (a signal of one multiplexer branch is held only by the
+        frames whose ``match`` selects that branch)."""
+        node = self._tree
+        while name not in node.signals:
+            chosen = None
+            for mux, branches in node.muxes:
+                if mux in match:
+                    child = branches.get(int(match[mux])) if math.isfinite(match[mux]) else None
+                    if child is not None and name in _subtree_signals(child):
+                        chosen = child
+            if chosen is None:
+                return False
+            node = chosen
+        return True
+
+    def selectors(self, name: str) -> list[dict[str, int]]:
+        """The multiplexer values that select the frames holding signal
+        ``name``: one mapping per branch (``[{}]`` for a signal of every
+        frame), what a stream's ``match`` says to take only those frames."""
+        out: list[dict[str, int]] = []
+
+        def walk(node: MuxNode, path: dict[str, int]) -> None:
+            if name in node.signals:
+                out.append(path)
+                return
+            for mux, branches in node.muxes:
+                for value, child in branches.items():
+                    walk(child, {**path, mux: value})
+
+        walk(self._tree, {})
+        return out
+
     def raw_keys(self, names: Sequence[str]) -> Callable[[bytes | bytearray], Hashable]:
         """:meth:`raw_key` of several signals at once: a function of a frame's
         bytes equal for two frames exactly when each signal's raw bits are
@@ -397,6 +431,15 @@ class MessageCodec:
 def _number_text(value: float) -> str:
     """A decoded value as an error shows it: ``5``, not ``5.0``."""
     return str(int(value)) if isinstance(value, float) and value.is_integer() else repr(value)
+
+
+def _subtree_signals(node: MuxNode) -> set[str]:
+    """Every signal of ``node`` and of the branches under it."""
+    out = set(node.signals)
+    for _, branches in node.muxes:
+        for child in branches.values():
+            out |= _subtree_signals(child)
+    return out
 
 
 def _mux_tree(message: Message) -> MuxNode:

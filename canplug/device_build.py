@@ -22,7 +22,7 @@ from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import (ActionSpec, DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
-from canplug.errors import ConfigError, DbcError, DeviceTypeError
+from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
 
@@ -200,6 +200,8 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
             if request is not None:
                 for signal in fb.payload:
                     comp.signal(request, signal, f"{where}.payload.{signal}", encode=True)
+                _check_sendable(request, dict(fb.payload), comp.node_id, f"{where}.payload",
+                                f"query {name!r}")
             if fb.rate_hz is None:
                 stale, lost = _NEVER_NS, _NEVER_NS
             else:
@@ -255,10 +257,27 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
                     command.reject[rejected] = (codec_signal.minimum, codec_signal.maximum)
     identity = type(comp.device_type).convert_command is DeviceType.convert_command
     for command in commands.values():
+        _check_sendable(command.route, command.fixed, spec.node_id,
+                        f"commands.{command.name}.signals", f"command {command.name!r}")
         if identity and not command.reject:
             locals_, signals = zip(*command.interfaces.items()) if command.interfaces else ((), ())
             command.direct = command.route.codec.encoder(list(signals), command.fixed, keys=list(locals_))
     return list(commands.values())
+
+
+def _check_sendable(route: Route, fixed: Mapping[str, float], node_id: int, where: str,
+                    what: str) -> None:
+    """A frame of ``route`` with these fixed signal values can be sent: of a
+    multiplexed message, the values select a frame (a multiplexer value off
+    the message's branches would fail every time the frame is built, in the
+    control loop)."""
+    values = dict(fixed)
+    if route.node_signal is not None:
+        values[route.node_signal] = float(node_id)
+    try:
+        route.codec.encode(values)
+    except EncodeError as exc:
+        raise DeviceTypeError(f"{what} cannot be sent: {exc}", key_path=where) from None
 
 
 def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
@@ -395,8 +414,30 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
                 # the message of the first stream is the one users expect to be named
                 raise DeviceTypeError(_unknown_signal(iface.signal, streams[0].route.codec,
                                                       comp.source), key_path=f"{where}.signal")
+            # of a multiplexed message, the streams whose frames all hold the signal
+            holding = [s for s in chosen if s.route.codec.carries(iface.signal, s.match)]
+            if holding or iface.optional:
+                chosen = holding or chosen
         for stream in chosen:
             comp.signal(stream.route, iface.signal, f"{where}.signal")
+            if not iface.optional and not stream.route.codec.carries(iface.signal, stream.match):
+                raise DeviceTypeError(_branch_only(iface.signal, stream, streams, iface.stream),
+                                      key_path=f"{where}.stream" if iface.stream else where)
             stream.signals[name] = iface.signal
             if iface.optional:
                 stream.optional = stream.optional | {name}
+
+
+def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: str | None) -> str:
+    """Why ``stream`` cannot feed ``signal`` (some of its frames lack it), and
+    the way out: the streams whose frames all hold it, or the ``match`` that
+    would take only those frames."""
+    codec = stream.route.codec
+    holders = sorted(s.name for s in streams if s.route.codec is codec and codec.carries(signal, s.match))
+    branches = " or ".join(", ".join(f"{k}={v}" for k, v in sel.items()) for sel in codec.selectors(signal))
+    way = (f"expected 'stream' to name one of {holders}" if holders else
+           f"expected a stream of {codec.name} whose 'match' takes only those frames ({branches})")
+    chosen = "named" if named else "the one whose message has it"
+    return (f"signal {signal!r} is only in the frames of {codec.name} where {branches}, and "
+            f"stream {stream.name!r} ({chosen}) takes others too: each of them would be "
+            f"malformed; {way}, or 'optional: true' to keep the last value")

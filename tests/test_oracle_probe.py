@@ -7,8 +7,8 @@ fixed 29-bit id, the addressing scheme and id width no bundled type uses.
 
 Drawn among the bundled and tutorial types, without coalescing, every value
 must match the oracle, and a recording must decode and replay to it. What
-the oracle finds beyond that (issue 18, items 3, 5 and 6) is shown by strict
-xfails: each passes once its item is fixed, and then its mark must go.
+the oracle found beyond that (issue 18, items 3, 5 and 6, and a query whose
+payload selects no frame of its request) has a test of its own here.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ from hypothesis import example, given
 from canplug import CanSystem, FakeClock, load_config_text
 from canplug.config import check_budget
 from canplug.errors import ConfigError
-from canplug.query_scheduler import QueryScheduler
 
 from oracle import catalog
 from oracle.harness import DeviceDraw, Run, Scenario, run_scenario
@@ -114,16 +113,11 @@ def test_a_scaled_fault_code_is_the_raw_code_named_by_its_value_table() -> None:
     assert not run.mismatches, _report(run)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18 item 6: decode labels a frame by its wire id, "
-                   "not by its multiplexer: a status or error read on the command id is shown "
-                   "as 'command torque'")
 def test_decode_labels_a_query_request_on_a_multiplexed_command_id_as_a_query() -> None:
     run, decoded, _ = _recorded(FAULTY)
     assert not decoded, "\n".join(decoded[:6])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18 item 6: replay counts those query requests as "
-                   "commands owing a reply: missed replies the live run never had")
 def test_replay_counts_the_missed_replies_the_live_run_counted() -> None:
     _, _, replayed = _recorded(FAULTY)
     assert not replayed, "\n".join(replayed[:6])
@@ -146,10 +140,6 @@ def test_the_probe_dbc_needs_a_branch_for_each_read(tmp_path: Path, channel: str
         message.encode({"cmd": 156})
 
 
-@pytest.mark.xfail(strict=True, reason="not in issue 18 (issue 20's class): check accepts a query "
-                   "whose payload's multiplexer value selects no branch of the request message; "
-                   "canplug run then ends in a traceback, an EncodeError out of "
-                   "QueryScheduler.service")
 def test_check_refuses_a_query_payload_that_no_frame_of_the_request_can_carry(
         tmp_path: Path, channel: str) -> None:
     from oracle.probe import probe_rmd
@@ -162,16 +152,8 @@ def test_check_refuses_a_query_payload_that_no_frame_of_the_request_can_carry(
     device_type = type(device_type)(device_type.spec.model_copy(update={"dbc": bare}))
     spec = load_config_text(f"bus: {{interface: virtual, channel: {channel}}}\n"
                             "devices: [{name: m, type: probe_rmd, node_id: 1}]\n")
-    try:
+    with pytest.raises(ConfigError, match=r"feedback\.\w+\.payload: query '\w+' cannot be sent: "
+                                          r".*multiplexer is 156.0, which selects no frame") as caught:
         system = CanSystem(spec, {"probe_rmd": device_type}, clock=FakeClock(), watchdog_thread=False)
         check_budget(system)
-    except ConfigError:
-        return  # refused by check: what a user should get
-    queries = QueryScheduler(system)
-    system.configure()
-    try:
-        queries.start()
-        queries.service()  # today: EncodeError, into the control loop
-    finally:
-        system.shutdown()
-    pytest.fail("check accepted it, and the queries went out")  # pragma: no cover
+    assert caught.value.key_path == "devices[0].type"

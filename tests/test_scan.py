@@ -99,6 +99,25 @@ def test_a_broadcast_heard_counts(rig: Simulation, channel: str, clock: FakeCloc
     assert result.found[0].firmware is None
 
 
+def test_a_scan_invents_no_node_from_another_nodes_frames(rig: Simulation, channel: str,
+                                                          clock: FakeClock, registry: Registry) -> None:
+    """Issue: with an IMU at node 2, a scan of 0-31 reported node 18 too,
+    built from node 2's acceleration frame (0x320 + 2 is node 18's angular
+    rate id, 0x310 + 18). Node 2, found first, owns those ids; a node probed
+    before the one whose frames it hears sees frames that do not decode as
+    its own (node 2's 6-byte rate on node 18's 8-byte orientation id)."""
+    imu = registry.device_types["canplug_imu"]
+    result = scan_bus(imu, _bus(channel), parse_nodes("0-31"), timeout_s=0.05, clock=clock,
+                      idle=rig.pump)
+    assert [n.node_id for n in result.found] == [2]
+    # probed without node 2 (so nothing owns its ids): node 18's window hears node 2's
+    # frames, which do not all decode as node 18's, and it is doubtful, not found
+    alone = scan_bus(imu, _bus(channel), [18], timeout_s=0.05, clock=clock, idle=rig.pump)
+    assert alone.found == []
+    assert [n for n, _ in alone.doubtful] == [18]
+    assert "did not decode as its own" in alone.doubtful[0][1]
+
+
 def test_a_type_with_nothing_to_probe_is_refused(registry: Registry, channel: str,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     mit = registry.device_types["cubemars_ak80_9"]

@@ -311,3 +311,69 @@ def test_a_range_restating_a_dbc_written_with_few_digits_keeps_the_dbcs_numbers(
     other = compile_message(load_dbc(path), "Cmd", {"p": SignalRange(minimum=-4.0, maximum=4.0)})
     assert other.encode({"p": 4.0})[0] == b"\xff\xff"
     assert other.signals["p"].scale == 8.0 / 65535
+
+
+# ---- an interface on one multiplexer branch ------------------------------------------
+
+def _rmd_variant(tmp_path: Path, text: str) -> DeviceType:
+    (tmp_path / "rmd.dbc").write_text(_RMD_DBC)
+    (tmp_path / "variant.yaml").write_text(text)
+    return load_device_type_file(tmp_path / "variant.yaml")
+
+
+def test_an_interface_of_one_branch_goes_to_the_stream_that_takes_only_that_branch(
+        tmp_path: Path) -> None:
+    """Issue: ``voltage`` (only in frames with cmd=154) declared without
+    ``stream:`` was fed by every stream of the message, and each frame of the
+    other branch was counted malformed. Now the stream whose ``match`` takes
+    only the branch feeds it."""
+    device_type = _rmd_variant(tmp_path, _RMD_TYPE.replace(
+        "  voltage: {signal: voltage, scope: device, stream: status}",
+        "  voltage: {signal: voltage, scope: device}"))
+    from canplug import DeviceSpec
+    from canplug.device_build import build_device
+
+    device = build_device(DeviceSpec(name="m", type="rmd_like", node_id=1), device_type)
+    assert device.stream_named("status").signals == {"voltage": "voltage"}
+    assert device.stream_named("reply").signals == {"effort": "iq", "velocity": "speed"}
+
+
+@pytest.mark.parametrize(("edit", "where", "message"), [
+    # a stream on the whole multiplexed message, no match: its other frames lack the signal
+    (("  reply: {message: Reply, kind: reply, match: {cmd: 161}}\n"
+      "  status: {message: Reply, kind: query, request: Request, payload: {cmd: 154},\n"
+      "           match: {cmd: 154}, rate_hz: 10}",
+      "  reply: {message: Reply, kind: reply}"),
+     "state_interfaces.effort",
+     r"signal 'iq' is only in the frames of Reply where cmd=161, and stream 'reply' \(the one "
+     r"whose message has it\) takes others too: .*expected a stream of Reply whose 'match' "
+     r"takes only those frames \(cmd=161\)"),
+    # the stream named takes another branch
+    (("  effort: {signal: iq, stream: reply}", "  effort: {signal: iq, stream: status}"),
+     "state_interfaces.effort.stream",
+     r"signal 'iq' is only in the frames of Reply where cmd=161, and stream 'status' \(named\) "
+     r"takes others too: .*expected 'stream' to name one of \['reply'\]"),
+])
+def test_check_refuses_an_interface_fed_by_frames_that_lack_its_signal(
+        tmp_path: Path, edit: tuple[str, str], where: str, message: str) -> None:
+    from canplug import DeviceTypeError
+
+    text = _RMD_TYPE.replace(*edit)
+    assert text != _RMD_TYPE
+    if where == "state_interfaces.effort":  # the one stream left on Reply, the interfaces unnamed
+        text = (text.replace(", stream: reply}", "}").replace(", stream: status}", "}")
+                .replace("faults:\n  error: {signal: error, stream: status, confirm: 1}\n", "")
+                .replace("  voltage: {signal: voltage, scope: device}\n", ""))
+    with pytest.raises(DeviceTypeError, match=message) as caught:
+        _rmd_variant(tmp_path, text)
+    assert caught.value.key_path == where
+    assert caught.value.line is not None  # located in the YAML file
+
+
+def test_an_optional_interface_may_come_from_one_branch(tmp_path: Path) -> None:
+    _rmd_variant(tmp_path, _RMD_TYPE.replace(
+        "  reply: {message: Reply, kind: reply, match: {cmd: 161}}",
+        "  reply: {message: Reply, kind: reply}").replace(
+        "  effort: {signal: iq, stream: reply}", "  effort: {signal: iq, stream: reply, optional: true}"
+    ).replace("  velocity: {signal: speed, stream: reply}",
+              "  velocity: {signal: speed, stream: reply, optional: true}"))

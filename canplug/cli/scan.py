@@ -102,6 +102,9 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
 
     result = scan_bus(device_type, bus, args.nodes, timeout_s=args.timeout_ms / 1e3,
                       on_found=found)
+    for node, why in result.doubtful:
+        warn(f"node {node}: heard, but not taken for a {device_type.name}: {why} (frames of "
+             f"another node whose ids its address space shares)")
     for query in result.skipped_queries:
         warn(f"query {query!r} of {device_type.name} was not sent: its request is also a "
              f"command or action frame of the type")

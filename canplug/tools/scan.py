@@ -28,8 +28,11 @@ that shares a frame with a write): it is named in
 
 Nodes are probed one after the other, so the answers of one cannot be taken
 for another's even when their address spaces overlap (``offset`` addressing
-over a range wider than the ids' spacing); a node absent costs its full
-timeout.
+over a range wider than the ids' spacing): a node is *found* only when no
+frame in its window was malformed for it, and a frame on a wire id of a
+node found before (its address space) is no evidence for a later one. A node
+heard but not taken is named in :attr:`ScanResult.doubtful`, with why. A node
+absent costs its full timeout.
 """
 
 from __future__ import annotations
@@ -97,12 +100,17 @@ class ScanResult:
     send_failures: int = 0
     skipped_queries: list[str] = field(default_factory=list)
     last_error: str | None = None
+    doubtful: list[tuple[int, str]] = field(default_factory=list)
+    """Node ids heard but not taken, each with why (frames that did not
+    decode as that node's: another node's frames on ids its address space
+    shares)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         return {"type": self.device_type, "nodes_probed": len(self.nodes),
                 "found": [n.as_dict() for n in self.found], "frames_sent": self.frames_sent,
-                "send_failures": self.send_failures, "skipped_queries": self.skipped_queries}
+                "send_failures": self.send_failures, "skipped_queries": self.skipped_queries,
+                "doubtful": [{"node_id": n, "why": why} for n, why in self.doubtful]}
 
 
 _RANGE = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
@@ -273,11 +281,13 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
             keys.setdefault(route.key, route)
     for key, route in keys.items():
         bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
+    taken: set[int] = set()  # the wire ids of the nodes found so far: no evidence for another
     for device in devices:
         frames, skipped = probe_frames(device)
         if device is devices[0]:
             result.skipped_queries = skipped
-        dispatch.handlers = _node_handlers(device)
+        dispatch.handlers = {key: handler for key, handler in _node_handlers(device).items()
+                             if key not in taken or keys[key].shared}
         malformed_before = bus.counters.malformed + bus.counters.dispatch_errors
         for frame in frames:
             if bus.send(frame, _SEND_TIMEOUT_S):
@@ -298,7 +308,12 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
             clock.sleep_until(min(deadline, now + _POLL_NS))
         dispatch.handlers = {}
         heard = [s for s in device.streams if s.rx > 0]
-        if not heard:
+        malformed = device.malformed + device.feedback_errors
+        if not heard and not malformed:
+            continue
+        if malformed:  # another node's frames on ids of this one's: not this node talking
+            result.doubtful.append((device.node_id, f"{malformed} frame(s) on its ids did not "
+                                                    f"decode as its own"))
             continue
         report = NodeReport(
             node_id=device.node_id,
@@ -308,6 +323,7 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
             firmware=firmware_version(device),
             malformed=bus.counters.malformed + bus.counters.dispatch_errors - malformed_before)
         result.found.append(report)
+        taken.update(key for key in device.claimed_ids if key not in keys or not keys[key].shared)
         if on_found is not None:
             on_found(report)
     return result

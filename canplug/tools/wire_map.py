@@ -25,7 +25,7 @@ from __future__ import annotations
 import contextlib
 import gzip
 import math
-from collections.abc import Generator, Sequence
+from collections.abc import Generator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
@@ -39,6 +39,7 @@ from canplug.errors import ConfigError, FrameError
 from canplug.recording import log_format
 
 if TYPE_CHECKING:
+    from canplug.codec import MessageCodec
     from canplug.config_model import BusSpec
 
 __all__ = ["Role", "Decoded", "WireMap", "LogFrame", "read_log", "bus_resolver"]
@@ -200,7 +201,7 @@ class WireMap:
         problem = _finite_problem(signals, codec.name)
         if problem is not None:
             return Decoded("malformed", roles[0], signals, problem)
-        role = roles[0]
+        role = _sent_role(roles, signals, codec) or roles[0]
         if role.kind == "stream":
             matching = [r for r in roles if r.stream is not None
                         and all(signals.get(k) == v for k, v in r.stream.match.items())]
@@ -245,6 +246,39 @@ class WireMap:
         except FrameError as exc:
             return Decoded("malformed", role, reason=str(exc))
         return Decoded("ok", role, signals)
+
+
+def _sent_role(roles: Sequence[Role], signals: Mapping[str, float],
+               codec: MessageCodec) -> Role | None:
+    """Of the commands and query requests on one wire id (a drive that
+    multiplexes every request on a command byte, as MyActuator RMD-X does on
+    0x140 + id), the one whose fixed signals (a command's ``signals``, a
+    query's ``payload``: the multiplexer value among them) the frame carries,
+    the most specific first; ``None`` when none of them has any, or none fits
+    and the id has but one kind of frame."""
+    candidates: list[tuple[int, Role]] = []
+    for role in roles:
+        if role.command is not None:
+            fixed: Mapping[str, float] = role.command.fixed
+        elif role.query is not None and not role.remote:
+            fixed = role.query.spec.payload
+        else:
+            continue
+        if all(_carries(codec, signals, name, value) for name, value in fixed.items()):
+            candidates.append((len(fixed), role))
+    if not candidates:
+        return None
+    return max(candidates, key=lambda c: c[0])[1]
+
+
+def _carries(codec: MessageCodec, signals: Mapping[str, float], name: str, value: float) -> bool:
+    """Whether a decoded frame holds ``value`` for signal ``name``, to within
+    half a step of the signal's scale (what sending ``value`` puts on the wire)."""
+    got = signals.get(name)
+    sig = codec.signals.get(name)
+    if got is None or sig is None:
+        return False
+    return abs(got - value) <= abs(sig.scale) / 2
 
 
 class LogFrame(NamedTuple):
