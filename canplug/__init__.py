@@ -55,7 +55,9 @@ if typing.TYPE_CHECKING:  # the table of public names
     from canplug.device_type_spec import FeedbackSpec as FeedbackSpec
     from canplug.device_type_spec import PolicySpec as PolicySpec
     from canplug.device_type_spec import SignalRange as SignalRange
+    from canplug.device_type_spec import SimStatusSpec as SimStatusSpec
     from canplug.device_type_spec import StateInterfaceSpec as StateInterfaceSpec
+    from canplug.device_type_spec import TypeSimSpec as TypeSimSpec
     from canplug.errors import CanplugError as CanplugError
     from canplug.errors import ConfigError as ConfigError
     from canplug.errors import DbcError as DbcError

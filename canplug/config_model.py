@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 import can
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from canplug.device_type_spec import LocatedValueError, OnStale, SignalRange
+from canplug.device_type_spec import AddressingSpec, LocatedValueError, OnStale, SignalRange
 
 __all__ = [
     "LocatedValueError",
@@ -519,6 +519,10 @@ class DeviceSpec(_Strict):
     command_defaults: dict[str, _Magnitude] = Field(default_factory=dict)
     out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
+    """DBC message -> this device's own addressing of it, over the device
+    type's: a setting of the device itself, such as the master id a Damiao
+    motor answers on (``{DM_Feedback: {scheme: fixed, wire_id: 0x11}}``)."""
     sim: SimSpec = SimSpec()
 
     @field_validator("name")

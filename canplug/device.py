@@ -35,8 +35,8 @@ from canplug.freshness import FreshnessCounters, Health
 
 if TYPE_CHECKING:
     from canplug.config_model import DeviceSpec
-    from canplug.device_type_spec import (CommandInterfaceSpec, LifecycleEvent, PolicySpec,
-                                          StateInterfaceSpec)
+    from canplug.device_type_spec import (AddressingSpec, CommandInterfaceSpec, LifecycleEvent,
+                                          PolicySpec, StateInterfaceSpec)
     from canplug.fault_monitor import FaultMonitor
     from canplug.freshness import Freshness
     from canplug.signal_codec import SignalCodec
@@ -84,6 +84,7 @@ class Device:
         faults: list[FaultMonitor],
         claimed: dict[int, str],
         bus: str,
+        addressing: Mapping[str, AddressingSpec] | None = None,
     ) -> None:
         self.name = spec.name
         self.node_id = spec.node_id
@@ -99,6 +100,7 @@ class Device:
         self.claimed_ids = claimed
         """Route key -> DBC message, for every message of the type at this node
         (used or not): the device's address space on its bus."""
+        self._addressing: Mapping[str, AddressingSpec] = dict(addressing or {})
         type_spec = device_type.spec
         self.on_stale = policy.on_stale
         self.health_state = Health.LOST
@@ -148,6 +150,13 @@ class Device:
         self._frames: dict[int, can.Message] = {}  # the reused frame of each command, by id(command)
         self._reject_feedback = policy.feedback_out_of_range == "reject"
 
+    def addressing_of(self, message: str) -> AddressingSpec | None:
+        """How DBC message ``message`` is addressed for this device: the
+        device's own addressing (its configuration's ``message_addressing``),
+        else its type's."""
+        own = self._addressing.get(message)
+        return own if own is not None else self.device_type.spec.addressing_of(message)
+
     # ---- summaries -----------------------------------------------------
     @property
     def health_streams(self) -> list[RxStream]:
@@ -164,8 +173,10 @@ class Device:
 
     @property
     def reply_stream(self) -> RxStream | None:
-        """The first reply stream, if the device has one."""
-        return next((s for s in self.streams if s.kind == "reply"), None)
+        """The reply stream of the first command that owes one, else the first
+        reply stream, if the device has one (an action's echo is no main stream)."""
+        owed = next((c.reply for c in self.command_messages if c.reply is not None), None)
+        return owed or next((s for s in self.streams if s.kind == "reply"), None)
 
     @property
     def freshness(self) -> Freshness:

@@ -20,7 +20,7 @@ from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
-from canplug.device_type_spec import (ActionSpec, DeviceTypeSpec, PolicySpec,
+from canplug.device_type_spec import (ActionSpec, AddressingSpec, DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
 from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
 from canplug.fault_monitor import FaultMonitor
@@ -66,7 +66,20 @@ class _Compiler:
                     raise error(f"expected a signal of {message} (one of {signals}), "
                                 f"found {signal!r}", key_path=path)
                 self.ranges.setdefault(message, {})[signal] = rng
+        self.addressing: dict[str, AddressingSpec] = {}
+        """The device's own addressing of a message, over the type's."""
+        for message, own in spec.message_addressing.items():
+            if message not in used:
+                raise ConfigError(f"message_addressing: expected a message the device type "
+                                  f"uses ({sorted(used)}), found {message!r}",
+                                  key_path=f"message_addressing.{message}")
+            self.addressing[message] = own
         self.routes: dict[str, Route] = {}
+
+    def addressing_of(self, message: str) -> AddressingSpec | None:
+        """The addressing of ``message`` for this device: its own, else the type's."""
+        own = self.addressing.get(message)
+        return own if own is not None else self.type_spec.addressing_of(message)
 
     def _message(self, name: str) -> Any:
         try:
@@ -88,7 +101,7 @@ class _Compiler:
                     f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
                     f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
                     f"{self.bus.name!r} with fd: false", key_path="type")
-            addressing = self.type_spec.addressing_of(name)
+            addressing = self.addressing_of(name)
             if addressing is None:
                 raise DeviceTypeError(f"message {name} has no addressing; expected 'addressing' "
                                       f"(every message) or 'message_addressing.{name}'",
@@ -98,15 +111,34 @@ class _Compiler:
             except ConfigError as exc:
                 raise exc.located(key_path="node_id") from None
             node_signal = addressing.signal if is_shared(addressing) else None
+            own = name in self.addressing
             if node_signal is not None and node_signal not in codec.signals:
-                key = (f"message_addressing.{name}" if name in self.type_spec.message_addressing
+                key = (f"message_addressing.{name}" if own or name in self.type_spec.message_addressing
                        else "addressing")
-                raise DeviceTypeError(f"addressing signal {node_signal!r} is not a signal of "
-                                      f"{codec.name} in {self.source}", key_path=f"{key}.signal")
+                error = ConfigError if own else DeviceTypeError
+                raise error(f"addressing signal {node_signal!r} is not a signal of "
+                            f"{codec.name} in {self.source}", key_path=f"{key}.signal")
+            if node_signal is not None:
+                self._node_fits(codec, node_signal)
             self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
                                       node_signal=node_signal, fd=codec.is_fd,
                                       bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
         return self.routes[name]
+
+    def _node_fits(self, codec: MessageCodec, node_signal: str) -> None:
+        """A payload-routed message names its device by a signal's value: the
+        node id must be one the signal can carry, else its frames would name
+        another node (or none) and the device would stay lost, silently. Judged
+        for an integer signal of scale 1, offset 0 (a node id as it is)."""
+        sig = codec.signals[node_signal]
+        if sig.is_float or sig.scale != 1 or sig.offset != 0:
+            return
+        low, high = max(sig.raw_low, sig.minimum), min(sig.raw_high, sig.maximum)
+        if not low <= self.node_id <= high:
+            raise ConfigError(
+                f"expected a node id {low:g} to {high:g}, found {self.node_id}: {codec.name} "
+                f"names its device by {node_signal!r}, which holds no more (or give the device "
+                f"its own addressing of {codec.name} with message_addressing)", key_path="node_id")
 
     def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
         """Check that ``signal`` is a signal of ``route``'s message (and that it
@@ -124,7 +156,7 @@ class _Compiler:
         under the type's addressing (messages it cannot address are left out)."""
         out: dict[int, str] = {}
         for message in self.db.messages:
-            addressing = self.type_spec.addressing_of(message.name)
+            addressing = self.addressing_of(message.name)
             if addressing is None:
                 continue
             try:
@@ -172,7 +204,13 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
         for signal in fb.match:
             comp.signal(route, signal, f"{where}.match.{signal}")
         health = type_spec.stream_counts_for_health(name)
-        if fb.kind == "reply":
+        if fb.kind == "reply" and type_spec.owed_by_actions_only(name):
+            # an action's answer: owed only when the action goes out, never late for being quiet
+            freshness = Freshness(stale_timeout_ns=_NEVER_NS, lost_timeout_ns=_NEVER_NS,
+                                  max_missed=policy.max_missed, recover_after=1,
+                                  name=f"device {comp.device_name}, stream {name}", owed_only=True)
+            streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
+        elif fb.kind == "reply":
             stale = round(fb.stale_timeout_ms * 1e6) if fb.stale_timeout_ms is not None else stale_ns
             freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, stale),
                                   max_missed=policy.max_missed, recover_after=policy.recover_after,
@@ -380,7 +418,8 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
                               key_path=f"{key}.{name}")
     return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
                   queries=queries, command_messages=command_messages, actions=actions,
-                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name)
+                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name,
+                  addressing=comp.addressing)
 
 
 def check_device_type(device_type: DeviceType) -> None:

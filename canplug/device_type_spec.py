@@ -52,6 +52,8 @@ __all__ = [
     "CommandInterfaceSpec",
     "FaultSpec",
     "SignalRange",
+    "SimStatusSpec",
+    "TypeSimSpec",
     "OnStale",
     "FeedbackOutOfRange",
     "PolicySpec",
@@ -413,6 +415,84 @@ class SignalRange(_Strict):
         return self
 
 
+class SimStatusSpec(_Strict):
+    """A signal of the device's feedback that reports its lifecycle: the
+    value it carries while enabled and while disabled (Damiao's state
+    nibble: 1 and 0). A fault of the simulator's ``fault`` schedule on the
+    same signal reports its code instead."""
+
+    signal: str
+    enabled: SignalValue
+    disabled: SignalValue
+
+
+class TypeSimSpec(_Strict):
+    """What the generic simulator cannot derive from a device type's roles:
+    its control law. Each key names one of the type's command interfaces.
+
+    - ``kp`` and ``kd`` (both): the MIT law, ``torque = kp (position -
+      p) + kd (velocity - v) + effort`` on a rigid joint (``position``,
+      ``velocity`` and ``effort`` the targets and feed-forward torque, each
+      optional);
+    - else ``position``: a position target the drive's own loop reaches
+      through a first-order lag (the device's ``sim.lag_ms``);
+    - else ``velocity``: a velocity target reached the same way, the
+      position its integral;
+    - else ``effort``: a torque driving the joint (inertia, damping).
+
+    Without a ``sim:`` section these come from the interfaces' names
+    (ros2_control's ``position``, ``velocity``, ``effort``, and ``kp`` /
+    ``kd``); with one, exactly what it says. The model reports its joint on
+    the state interfaces ``position``, ``velocity``, ``effort`` and
+    ``temperature`` (in their declared units).
+
+    ``status``: a signal that reports the lifecycle (see
+    :class:`SimStatusSpec`). ``fault``: the fault (a key of ``faults``)
+    the device's ``sim.fault`` schedule sets (default: the first).
+    ``zero``: actions that make the current position the zero. ``values``:
+    constant values of state interfaces the model cannot know (a supply
+    voltage, a firmware version), in their units.
+
+    Enabling and disabling are the type's lifecycle roles, never action
+    names: the ``on_activate`` and ``on_recover`` actions enable the joint,
+    the ``on_deactivate`` and ``on_watchdog`` ones disable it; a type with
+    no enabling action is enabled by its commands (a drive whose control
+    commands start its loop)."""
+
+    position: str | None = None
+    velocity: str | None = None
+    effort: str | None = None
+    kp: str | None = None
+    kd: str | None = None
+    status: SimStatusSpec | None = None
+    fault: str | None = None
+    zero: tuple[str, ...] = ()
+    values: dict[str, SignalValue] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _gains_in_pairs(self) -> TypeSimSpec:
+        if (self.kp is None) != (self.kd is None):
+            raise LocatedValueError("the MIT law takes both gains: 'kp' and 'kd', or neither",
+                                    ("kd" if self.kd is None else "kp",))
+        return self
+
+    @property
+    def law(self) -> Literal["mit", "position", "velocity", "effort"] | None:
+        """The control law the keys give (``None``: no joint to simulate)."""
+        if self.kp is not None:
+            return "mit"
+        if self.position is not None:
+            return "position"
+        if self.velocity is not None:
+            return "velocity"
+        return "effort" if self.effort is not None else None
+
+    def targets(self) -> dict[str, str]:
+        """The law's role -> command interface, for the keys given."""
+        return {role: name for role in ("position", "velocity", "effort", "kp", "kd")
+                if (name := getattr(self, role)) is not None}
+
+
 OnStale = Literal["hold", "zero", "disable", "error"]
 """What a device does while its feedback is not ``ok``: ``hold`` keeps sending
 the controller's command; ``zero`` sends the device type's zero command
@@ -510,6 +590,9 @@ class DeviceTypeSpec(_Strict):
     zero_command: dict[str, SignalValue] = Field(default_factory=dict)
     faults: dict[str, FaultSpec] = Field(default_factory=dict)
     sim_model: str | None = None
+    sim: TypeSimSpec | None = None
+    """What the generic simulator cannot derive (the control law, a status
+    signal, ...): see :class:`TypeSimSpec`."""
     every_frame: bool = False
     """Whether the device must see every frame it sends, even the older ones a
     drain finds behind a newer frame of the same id (events, counters kept by
@@ -582,7 +665,42 @@ class DeviceTypeSpec(_Strict):
         if unknown:
             raise LocatedValueError(f"expected command interfaces ({sorted(self.command_interfaces)}), "
                                     f"got {unknown}", ("zero_command", unknown[0]))
+        if self.sim is not None:
+            self._check_sim(self.sim)
         return self
+
+    def _check_sim(self, sim: TypeSimSpec) -> None:
+        """Every name of the ``sim:`` section is one of the type's."""
+        for role, name in sim.targets().items():
+            if name not in self.command_interfaces:
+                raise LocatedValueError(f"expected a command interface of the type "
+                                        f"({sorted(self.command_interfaces)}), got {name!r}",
+                                        ("sim", role))
+        if sim.fault is not None and sim.fault not in self.faults:
+            raise LocatedValueError(f"expected a fault of the type ({sorted(self.faults)}), got "
+                                    f"{sim.fault!r}", ("sim", "fault"))
+        for index, action in enumerate(sim.zero):
+            if action not in self.actions:
+                raise LocatedValueError(f"expected an action of the type ({sorted(self.actions)}), "
+                                        f"got {action!r}", ("sim", "zero", index))
+        for name in sim.values:
+            if name not in self.state_interfaces:
+                raise LocatedValueError(f"expected a state interface of the type "
+                                        f"({sorted(self.state_interfaces)}), got {name!r}",
+                                        ("sim", "values", name))
+
+    def sim_hints(self) -> TypeSimSpec:
+        """The ``sim:`` section, or without one what the interfaces' names
+        say (``position``, ``velocity``, ``effort``, ``kp`` and ``kd``)."""
+        if self.sim is not None:
+            return self.sim
+        def named(role: str) -> str | None:
+            return role if role in self.command_interfaces else None
+
+        gains = named("kp") is not None and named("kd") is not None
+        return TypeSimSpec(position=named("position"), velocity=named("velocity"),
+                           effort=named("effort"), kp="kp" if gains else None,
+                           kd="kd" if gains else None)
 
     @property
     def recover_actions(self) -> tuple[str, ...]:
@@ -609,13 +727,26 @@ class DeviceTypeSpec(_Strict):
         return names
 
     def stream_counts_for_health(self, name: str) -> bool:
-        """Whether stream ``name``'s freshness counts in the device's health."""
+        """Whether stream ``name``'s freshness counts in the device's health:
+        by default broadcasts and the replies to commands do; the answers to
+        actions alone (an echo) and queries do not, unless the device has
+        nothing else."""
         stream = self.feedback[name]
         if stream.health is not None:
             return stream.health
+        if self.owed_by_actions_only(name):
+            return False
         if stream.kind != "query":
             return True
         return all(s.kind == "query" for s in self.feedback.values())
+
+    def owed_by_actions_only(self, name: str) -> bool:
+        """Whether reply stream ``name`` answers actions and no command: it is
+        owed something only when an action goes out (an echo, set-zero's new
+        offset), so it is judged by those answers alone, never for being quiet."""
+        stream = self.feedback[name]
+        return (stream.kind == "reply" and not any(c.reply == name for c in self.commands.values())
+                and any(a.reply == name for a in self.actions.values()))
 
     @property
     def summary(self) -> str:

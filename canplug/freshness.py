@@ -16,6 +16,11 @@ timeout, or the replies missed in a row), back to ``ok`` an INFO (how long
 it was not), the first ``ok`` a DEBUG; a stream that has received nothing
 for its lost timeout since it was first judged, one WARNING. Nothing is
 logged while the state holds: the cost per cycle stays one comparison.
+
+A stream that is only owed answers now and then (``owed_only``: the reply
+to an action, never to the control loop's commands) is judged by those
+answers alone: ``ok`` from the start and while quiet, ``stale`` after
+``max_missed`` answers in a row did not come, never ``lost``.
 """
 
 from __future__ import annotations
@@ -57,7 +62,8 @@ class Freshness:
     in the log (``device m1, stream reply``)."""
 
     def __init__(self, *, stale_timeout_ns: int, lost_timeout_ns: int, max_missed: int | None,
-                 recover_after: int, name: str = "a feedback stream") -> None:
+                 recover_after: int, name: str = "a feedback stream",
+                 owed_only: bool = False) -> None:
         if recover_after < 1:
             raise ValueError(f"Freshness: expected recover_after >= 1, got {recover_after}")
         self.stale_timeout_ns = stale_timeout_ns
@@ -65,13 +71,16 @@ class Freshness:
         self.max_missed = max_missed
         self.recover_after = recover_after
         self.name = name
-        self.state = Health.LOST
+        self.owed_only = owed_only
+        """A stream judged only by what it was owed (an action's answer): ok
+        while nothing is missing, never stale or lost for being quiet."""
+        self.state = Health.OK if owed_only else Health.LOST
         self.stamp_ns: int | None = None
         self.consecutive_missed = 0
         self.counters = FreshnessCounters()
         self._good_run = 0
         self._missed_peak = 0
-        self._ever_ok = False
+        self._ever_ok = owed_only
         self._left_ok_ns: int | None = None  # when it last stopped being ok
         self._silent_since_ns: int | None = None  # first judged with nothing received
         self._silence_logged = False
@@ -108,7 +117,12 @@ class Freshness:
         self._missed_peak = 0
         if age is None or age > self.stale_timeout_ns:
             self._good_run = 0  # a run of good frames must be a fresh one
-        if age is None or age > self.lost_timeout_ns:
+        if self.owed_only:
+            if self.max_missed is not None and missed >= self.max_missed:
+                target = Health.STALE
+            else:
+                target = Health.OK
+        elif age is None or age > self.lost_timeout_ns:
             target = Health.LOST
             if age is None and not self._silence_logged:
                 self._note_silence(now_ns)
@@ -148,11 +162,10 @@ class Freshness:
             self.counters.stale_events += 1
             self.state = Health.STALE
             self._left_ok_ns = now_ns
-            assert age is not None
             _log.warning("%s: stale: %s", self.name,
                          f"no frame for {_ms(age)} ms (stale timeout {_ms(self.stale_timeout_ns)} ms)"
-                         if age > self.stale_timeout_ns else f"{missed} replies missed in a row "
-                         f"(max_missed {self.max_missed})")
+                         if age is not None and age > self.stale_timeout_ns else
+                         f"{missed} replies missed in a row (max_missed {self.max_missed})")
         return self.state
 
     def _note_silence(self, now_ns: int) -> None:

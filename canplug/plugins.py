@@ -11,6 +11,16 @@ from ``sys.exit()`` at import, ``KeyboardInterrupt``, ...) is a broken plugin,
 not the end of the command; what a plugin prints while it loads is kept off
 standard output (which may carry JSON) and reported as warnings. A real
 Ctrl-C while plugins load still interrupts.
+
+**A YAML-only plugin** is an entry point naming a package that has no Python
+module of its own (a directory without ``__init__.py``, which Python imports
+as a namespace package, running nothing): its device types are the
+``*.yaml`` files at the top of that directory, each beside its DBC, read
+with :func:`~canplug.config.load_device_type_file` (every error located by
+file, line and key path). Nothing of the plugin is imported: the package
+is found (``importlib.util.find_spec``), not loaded. One file that does not
+load costs that device type alone (a failure of its own, naming the file);
+the package's other files still load.
 """
 
 from __future__ import annotations
@@ -26,14 +36,18 @@ from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, TypeVar
 
+import importlib.util
+from pathlib import Path
+
 import pluggy
 
 from canplug import hookspecs
+from canplug.config import load_device_type_file
 from canplug.device_type import DeviceType
-from canplug.errors import PluginError
+from canplug.errors import CanplugError, PluginError
 
 __all__ = ["ENTRY_POINT_GROUP", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
-           "load_plugins"]
+           "load_plugins", "data_package"]
 
 ENTRY_POINT_GROUP = "canplug"
 
@@ -77,12 +91,15 @@ class LazyFactory:
 
 @dataclass(frozen=True)
 class PluginInfo:
-    """A plugin that loaded, with the device types and simulator models it provides."""
+    """A plugin that loaded, with the device types and simulator models it
+    provides; ``files``: a YAML-only plugin's device-type files (empty for a
+    Python plugin)."""
 
     plugin: str
     distribution: str
     device_types: tuple[str, ...]
     sim_models: tuple[str, ...] = ()
+    files: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -177,6 +194,10 @@ def load_plugins(
         candidates: list[tuple[str, str, object | None, str | None]] = []
         eps = discovered if discovered is not None else entry_points(group=ENTRY_POINT_GROUP)
         for ep in sorted(eps, key=lambda e: e.name):
+            folders, error = _isolated(ep.name, registry, lambda: data_package(ep.value))
+            if error is None and folders:
+                _load_yaml_plugin(registry, ep.name, _distribution(ep), folders)
+                continue
             obj, error = _isolated(ep.name, registry, ep.load)
             if error is not None:
                 error = f"import of {ep.value!r} failed: {error}"
@@ -190,6 +211,54 @@ def load_plugins(
     if strict and registry.failures:
         raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
+
+
+def data_package(reference: str) -> list[Path] | None:
+    """The directories of the package an entry point's ``reference`` names,
+    if it is a package with no Python module of its own (no ``__init__.py``:
+    a namespace package, whose import runs nothing), else ``None`` (a module,
+    a package with code, an ``module:attribute`` reference). Nothing is
+    imported but the parents of a dotted name."""
+    if ":" in reference or not reference.strip():
+        return None
+    try:
+        spec = importlib.util.find_spec(reference.strip())
+    except (ImportError, ValueError):
+        return None
+    if spec is None or spec.origin not in (None, "namespace") or spec.submodule_search_locations is None:
+        return None
+    # an editable install's namespace path also holds its finder's hook: only directories count
+    return [Path(p) for p in spec.submodule_search_locations if Path(p).is_dir()]
+
+
+def _load_yaml_plugin(registry: Registry, name: str, dist: str, folders: Sequence[Path]) -> None:
+    """Register a YAML-only plugin: every ``*.yaml`` device type of its
+    package's directories; one that fails is a failure of its own."""
+    files = sorted({p.resolve() for folder in folders for p in folder.glob("*.yaml") if p.is_file()})
+    if not files:
+        registry.failures.append(PluginFailure(name, dist, (
+            f"package directory {', '.join(map(str, folders))} has neither __init__.py nor a "
+            "device-type *.yaml file; expected one or the other")))
+        return
+    found: list[DeviceType] = []
+    for path in files:
+        try:
+            device_type = load_device_type_file(path)
+        except CanplugError as exc:  # one located line: file, line, key path
+            registry.failures.append(PluginFailure(name, dist, f"device-type file {exc}"))
+            continue
+        owner = next((p.plugin for p in registry.plugins if device_type.name in p.device_types),
+                     None)
+        if owner is not None or any(t.name == device_type.name for t in found):
+            registry.failures.append(PluginFailure(name, dist, (
+                f"device type {device_type.name!r} of {path} is already provided by plugin "
+                f"{owner or name!r}")))
+            continue
+        found.append(device_type)
+    for device_type in found:
+        registry.device_types[device_type.name] = device_type
+    registry.plugins.append(PluginInfo(name, dist, tuple(t.name for t in found),
+                                       files=tuple(str(p) for p in files)))
 
 
 def _one_line(exc: BaseException) -> str:
@@ -226,7 +295,9 @@ def _collect(manager: pluggy.PluginManager, registry: Registry, name: str, dist:
     hooks = ("canplug_device_types", "canplug_sim_models")
     if not any(i.plugin_name == name for hook in hooks
                for i in getattr(manager.hook, hook).get_hookimpls()):
-        return "implements no canplug hook (expected canplug_device_types or canplug_sim_models)"
+        return ("implements no canplug hook (expected canplug_device_types or canplug_sim_models; "
+                "a YAML-only plugin is a package without __init__.py, its *.yaml files its device "
+                "types)")
     type_results, error = _hook_results(manager, registry, "canplug_device_types", name)
     if error is not None:
         return error

@@ -30,7 +30,7 @@ class _WireUse:
 
 def _share_key(device: Device, message: str) -> tuple[str, str, str] | None:
     """What devices sharing one payload-routed wire id have in common."""
-    addressing = device.device_type.spec.addressing_of(message)
+    addressing = device.addressing_of(message)
     if addressing is None or addressing.scheme != "payload" or addressing.signal is None:
         return None
     return (str(device.device_type.spec.dbc), message, addressing.signal)

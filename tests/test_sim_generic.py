@@ -1,6 +1,6 @@
 """The generic simulator model: a device type with no simulator of its own
-is simulated from its declaration (broadcasts, queries, replies, state
-interfaces following the same-named command interfaces through a lag)."""
+is simulated from its declaration (broadcasts, queries, replies, a joint
+whose position follows its position target through a lag)."""
 
 from __future__ import annotations
 
@@ -142,7 +142,7 @@ def test_signals_it_cannot_derive_stay_neutral(rig: tuple[CanSystem, Simulation]
                                                clock: FakeClock) -> None:
     system, sim = rig
     _run(system, sim, clock, 0.05, 0.3)
-    assert system.get_state("s1/temperature") == 0.0  # 0 is in [-40, 215]
+    assert system.get_state("s1/temperature") == 25.0  # the joint's: ambient, no torque
     assert system.get_state("s1/supply") == 10.0  # the bound of [10, 60] nearest 0
     assert system.get_state("s1/firmware") == 0.0
     assert system.device("s1").fault is None

@@ -10,8 +10,11 @@ torque squared and relaxes to ambient.
 Contract with the device type: command interfaces named ``position``,
 ``velocity``, ``kp``, ``kd``, ``effort``; state interfaces among
 ``position``, ``velocity``, ``effort``, ``temperature``, ``error_code``;
-actions ``enter_motor_mode``, ``exit_motor_mode``, ``set_zero`` on the
-command message's wire id.
+actions on the command message's wire id, whatever their names, playing
+the type's lifecycle roles: the ``on_activate`` and ``on_recover`` actions
+enable the joint, the ``on_deactivate`` and ``on_watchdog`` ones disable
+it, and those the type's ``sim.zero`` lists set the zero. Commands and
+replies are read and written in the interfaces' declared units.
 
 Faults on a schedule (``sim:`` of a device, times in seconds since the
 simulator started): ``silent`` windows in which the device neither applies nor
@@ -104,13 +107,20 @@ class SimActuator:
         self._feedback = feedback
         self._command_signals = {n: s.signal for n, s in device.command_specs.items()}
         self._state_signals = {n: s.signal for n, s in device.state_specs.items()}
-        # actions on the command's wire id, by payload (enter motor mode, ...)
+        # actions on the command's wire id, by payload, and the lifecycle role each plays
         self._specials = {a.payload: a.name for a in device.actions.values()
                           if a.route.wire_id == command.wire_id}
+        type_spec = device.device_type.spec
+        self._enabling = set(type_spec.on_activate) | set(type_spec.recover_actions)
+        self._disabling = (set(type_spec.on_deactivate) | set(type_spec.on_watchdog)) - self._enabling
+        self._zeroing = set(type_spec.sim_hints().zero)
+        self._command_scales = {n: (s.scale, s.offset) for n, s in device.command_specs.items()}
         torque_signal = command.codec.signals[self._command_signals["effort"]]
+        torque_scale, torque_offset = self._command_scales["effort"]
         self.physics = ActuatorPhysics(
             inertia=sim.inertia, damping=sim.damping,
-            torque_limit=max(abs(torque_signal.minimum), abs(torque_signal.maximum)),
+            torque_limit=max(abs(torque_signal.minimum * torque_scale + torque_offset),
+                             abs(torque_signal.maximum * torque_scale + torque_offset)),
             ambient_c=sim.ambient_temperature_c, position=sim.initial_position,
             temperature_c=sim.ambient_temperature_c,
         )
@@ -118,6 +128,9 @@ class SimActuator:
         # the reply's encoder, generated once: the quantities this device has,
         # in _QUANTITIES order, and its node id fixed (payload addressing)
         self._reply_picks = [i for i, n in enumerate(_QUANTITIES) if n in self._state_signals]
+        scales = {n: (s.scale, s.offset) for n, s in device.state_specs.items()}
+        self._reply_scales = [scales[_QUANTITIES[i]] for i in self._reply_picks]
+        self._scaled_reply = any(k != (1.0, 0.0) for k in self._reply_scales)
         node = feedback.node_signal
         self._encode_reply = feedback.codec.encoder(
             [self._state_signals[_QUANTITIES[i]] for i in self._reply_picks],
@@ -170,18 +183,21 @@ class SimActuator:
         self._last_ns = now_ns
         data = bytes(msg.data)
         special = self._specials.get(data)
-        if special == "enter_motor_mode":
-            self.enabled = True
-        elif special == "exit_motor_mode":
-            self.enabled = False
-            self.command = None
-        elif special == "set_zero":
-            self.zero_offset = self.physics.position
-        elif special is None:
+        if special is not None:
+            if special in self._enabling:
+                self.enabled = True
+            elif special in self._disabling:
+                self.enabled = False
+                self.command = None
+            if special in self._zeroing:
+                self.zero_offset = self.physics.position
+        else:
             if len(data) != self._command.codec.length:
                 return None  # firmware ignores frames of the wrong length
             signals = self._command.codec.decode(data)
-            self.command = {n: signals[s] for n, s in self._command_signals.items()}
+            scales = self._command_scales
+            self.command = {n: signals[s] * scales[n][0] + scales[n][1]
+                            for n, s in self._command_signals.items()}
             self.command["position"] += self.zero_offset
             self.commands_received += 1
         self._replies += 1
@@ -195,7 +211,10 @@ class SimActuator:
         p = self.physics
         quantities = (p.position - self.zero_offset, p.velocity, p.torque,
                       round(p.temperature_c), float(fault_code))
-        data, _ = self._encode_reply(*[quantities[i] for i in self._reply_picks])
+        values = [quantities[i] for i in self._reply_picks]
+        if self._scaled_reply:  # the interfaces' units back to the signals'
+            values = [(v - o) / k for v, (k, o) in zip(values, self._reply_scales, strict=True)]
+        data, _ = self._encode_reply(*values)
         if self.short_reply:
             data = data[:6]
         self.replies_sent += 1

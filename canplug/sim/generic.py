@@ -1,25 +1,40 @@
 """The generic simulator model: any device type, from its declaration alone.
 
 A device type that names no simulator (``sim_model`` unset) is simulated by
-:class:`GenericSim`, derived from its per-message roles:
+:class:`GenericSim`, driven by its per-message roles, never by the names of
+its actions:
 
-- every ``broadcast`` stream with a period is sent on that period;
-- every ``query`` is answered: a remote frame on the stream's id, or a
-  request frame whose payload signals equal the query's ``payload``;
-- a command (or action) that names a ``reply`` stream is answered on it;
-  commands without one are taken silently;
-- a state interface with the name of a command interface follows that
-  command's value through a first-order lag of time constant ``lag_ms``
-  (the device's ``sim:``), at the signal level (the plugin's conversions
-  apply on the host as for a real device);
-- every other signal stays at a neutral value: 0, or the bound of the
-  signal's range nearest to 0; a stream's ``match`` signals and the node-id
-  signal of payload addressing carry their values; the device type's first
-  fault signal carries the ``fault`` schedule of ``sim:``.
+- every frame the host sends is told apart by its role
+  (:mod:`canplug.sim.frame_roles`): an action by its payload, a query
+  request by its ``payload`` signals, a command by its fixed ``signals``, so
+  a status request multiplexed on a command's id is answered as the query it
+  is (on its own stream, with the stream's ``match`` values: the multiplexer
+  of a multiplexed reply);
+- a command or action that names a ``reply`` stream is answered on it,
+  every ``query`` on its stream (a remote frame on the stream's id, or a
+  request whose payload signals equal the query's ``payload``), every
+  ``broadcast`` with a period is sent on that period;
+- the joint follows the control law of the type's ``sim:`` section (or its
+  interfaces' names): see :class:`~canplug.sim.joint.SimJoint`; it is
+  enabled by the type's ``on_activate`` / ``on_recover`` actions (by its
+  commands when it has none) and disabled by its ``on_deactivate`` /
+  ``on_watchdog`` actions; its position, velocity, effort and temperature
+  feed the state interfaces of those names;
+- a state interface with the name of a command interface the law does not
+  use follows that command through a first-order lag (``sim.lag_ms``);
+- everything is in the interfaces' units: commands are read through their
+  declared ``scale`` and ``offset``, states written through theirs;
+- every other signal stays neutral (0, or the bound of its range nearest
+  0), a ``sim.values`` constant where the type gives one; a stream's
+  ``match`` signals and the node-id signal of payload addressing carry their
+  values; the ``sim.status`` signal says enabled or disabled; the fault the
+  type's ``sim.fault`` names (default: its first) carries the device's
+  ``sim.fault`` schedule, code or bit mask, in every frame that has it.
 
 ``silent`` windows and ``drop_every`` of ``sim:`` apply as for the other
-models. So ``simulate: true`` works for a new plugin's wiring tests the day
-the plugin is written.
+models. A device the model cannot serve (frames of two roles it cannot
+tell apart, a stream it would never send that the device's health counts
+on) is refused when it is built, which ``canplug check`` does.
 """
 
 from __future__ import annotations
@@ -28,14 +43,19 @@ import math
 
 import can
 
-from canplug.bus import route_key
 from canplug.config_model import SimSpec
-from canplug.device_parts import Command, Query, Route, RxStream
 from canplug.device import Device
+from canplug.device_parts import Action, Command, Query, RxStream
 from canplug.errors import ConfigError
+from canplug.sim.actuator import ActuatorPhysics
+from canplug.sim.frame_roles import FrameRoles
+from canplug.sim.joint import SimJoint
 from canplug.sim.scripted import fault_code_at, silent_at
 
 __all__ = ["GenericSim"]
+
+_JOINT_STATES = ("position", "velocity", "effort", "temperature")
+_NO_TORQUE_LIMIT = 1e6  # N m: no effort interface, nothing to clamp to
 
 
 class _Lagged:
@@ -70,37 +90,49 @@ class _Lagged:
 
 
 class GenericSim:
-    """A simulated device derived from its device type's declaration (see the
-    module docstring). Raises :class:`ConfigError` if a stream's frame cannot
-    be built (a message cantools cannot encode from neutral values)."""
+    """A simulated device derived from its device type's declaration (see
+    the module docstring). Raises :class:`ConfigError` naming why, for a
+    device it cannot serve."""
 
     def __init__(self, device: Device, sim: SimSpec) -> None:
         self.name = device.name
         self.node_id = device.node_id
         self.origin_ns = 0
+        type_spec = device.device_type.spec
+        hints = type_spec.sim_hints()
+        self._roles = FrameRoles(device)
+        problems = self._roles.problems() + self._unsent(device)
+        if problems:
+            raise ConfigError(f"device {device.name!r}: the generic simulator cannot serve device "
+                              f"type {type_spec.name!r}: {'; '.join(problems)}")
         self._silent = sorted(sim.silent)
         self._drop_every = sim.drop_every
         self._faults = sorted(sim.fault)
+        self._states = dict(device.state_specs)
+        self._command_specs = dict(device.command_specs)
         tau_ns = round(sim.lag_ms * 1e6)
-        commanded = set(device.command_specs)
-        self._states = {local: _Lagged(tau_ns) for local in device.state_specs if local in commanded}
-        fault_specs = list(device.device_type.spec.faults.values())
-        self._fault_signal = fault_specs[0].signal if fault_specs else None
+        targets = hints.targets()
+        self._target_of = {name: role for role, name in targets.items()}  # interface -> law role
+        physics = ActuatorPhysics(inertia=sim.inertia, damping=sim.damping,
+                                  torque_limit=self._torque_limit(device, targets.get("effort")),
+                                  ambient_c=sim.ambient_temperature_c,
+                                  position=sim.initial_position,
+                                  temperature_c=sim.ambient_temperature_c)
+        self.joint = SimJoint.of(hints, physics, tau_ns)
+        joint_states = set(_JOINT_STATES) if self.joint is not None else set()
+        self._joint_states = {n for n in self._states if n in joint_states}
+        self._lagged = {n: _Lagged(tau_ns) for n in self._states
+                        if n in self._command_specs and n not in self._joint_states}
+        self._values = dict(hints.values)
+        self._enabling = set(type_spec.on_activate) | set(type_spec.recover_actions)
+        self._disabling = set(type_spec.on_deactivate) | set(type_spec.on_watchdog)
+        self._zeroing = set(hints.zero)
+        self._status = hints.status
+        fault_names = list(type_spec.faults)
+        fault = hints.fault if hints.fault is not None else (fault_names[0] if fault_names else None)
+        self._fault_signal = None if fault is None else type_spec.faults[fault].signal
         self._broadcasts = [s for s in device.streams if s.kind == "broadcast" and s.period_ns]
         self._due: list[int | None] = [None] * len(self._broadcasts)
-        self._commands: dict[int, list[Command]] = {}
-        for command in device.command_messages:
-            self._commands.setdefault(command.route.key, []).append(command)
-        self._actions: dict[int, dict[bytes, RxStream | None]] = {}
-        for action in device.actions.values():
-            self._actions.setdefault(action.route.key, {})[action.payload] = action.reply
-        self._remote: dict[int, list[Query]] = {}
-        self._requests: dict[int, list[Query]] = {}
-        for query in device.queries:
-            if query.request is None:
-                self._remote.setdefault(query.stream.route.key, []).append(query)
-            else:
-                self._requests.setdefault(query.request.key, []).append(query)
         self.commands_received = 0
         self.replies_sent = 0
         self.replies_dropped = 0
@@ -114,22 +146,65 @@ class GenericSim:
                 raise ConfigError(f"device {device.name!r}: the generic simulator cannot build "
                                   f"{stream.route.codec.name} for stream {stream.name!r}: "
                                   f"{type(exc).__name__}: {exc}") from None
+        if self._status is not None and not any(self._status.signal in s.route.codec.signals
+                                                for s in device.streams):
+            raise ConfigError(f"device {device.name!r}: sim.status.signal "
+                              f"{self._status.signal!r} is in no feedback stream's message")
         self.frames_sent = 0
-        self._states = {local: _Lagged(tau_ns) for local in self._states}  # untouched by the trial
+        self._lagged = {n: _Lagged(tau_ns) for n in self._lagged}  # untouched by the trial
+        self.joint = SimJoint.of(hints, physics, tau_ns)
+
+    @staticmethod
+    def _unsent(device: Device) -> list[str]:
+        """Streams the model would never send while the device's health
+        counts on them (the device would stay lost)."""
+        owed = {c.reply.name for c in device.command_messages if c.reply is not None}
+        owed |= {a.reply.name for a in device.actions.values() if a.reply is not None}
+        out = []
+        for stream in device.streams:
+            if not stream.counts_for_health:
+                continue
+            if stream.kind == "reply" and stream.name not in owed:
+                out.append(f"stream {stream.name!r} is a reply no command or action names, so it "
+                           f"would never be sent (and the device never ok)")
+            elif stream.kind == "broadcast" and not stream.period_ns:
+                out.append(f"broadcast {stream.name!r} has no period (period_ms, or the DBC's "
+                           f"GenMsgCycleTime), so it would never be sent")
+        return out
+
+    @staticmethod
+    def _torque_limit(device: Device, effort: str | None) -> float:
+        """The effort interface's range, in its unit: what the MIT law clamps to."""
+        if effort is None:
+            return _NO_TORQUE_LIMIT
+        for command in device.command_messages:
+            signal = command.interfaces.get(effort)
+            if signal is not None:
+                sig = command.route.codec.signals[signal]
+                scale, offset = command.scales.get(effort, (1.0, 0.0))
+                ends = [abs(sig.minimum * scale + offset), abs(sig.maximum * scale + offset)]
+                limit = max(e for e in ends if math.isfinite(e))
+                return limit if limit > 0 else _NO_TORQUE_LIMIT
+        return _NO_TORQUE_LIMIT
 
     # ---- the network's interface -------------------------------------------
     def listen_keys(self) -> list[int]:
-        """Command, action and query-request ids, and the ids of remote queries."""
-        return list({*self._commands, *self._actions, *self._remote, *self._requests})
+        """Every wire id a command, action or query request (or a remote
+        query) comes on."""
+        return sorted(self._roles.keys())
 
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
         return silent_at(self._silent, t_s)
 
     def state(self, local: str, now_ns: int) -> float:
-        """The simulated value of state interface ``local`` at ``now_ns``
-        (signal level; 0 for one that follows no command)."""
-        lagged = self._states.get(local)
+        """The simulated value of state interface ``local`` at ``now_ns``, in
+        its unit (0 for one the model has nothing for)."""
+        if local in self._values:
+            return self._values[local]
+        if local in self._joint_states and self.joint is not None:
+            return self.joint.reading(now_ns)[local]
+        lagged = self._lagged.get(local)
         return 0.0 if lagged is None else lagged.at(now_ns)
 
     def next_tick_ns(self) -> int | None:
@@ -162,41 +237,55 @@ class GenericSim:
             if not msg.is_error_frame:
                 self.frames_ignored += 1
             return None
-        key = route_key(msg.arbitration_id, msg.is_extended_id)
-        if msg.is_remote_frame:
-            queries = self._remote.get(key)
-            return self._answer(queries[0].stream, now_ns) if queries else None
-        data = bytes(msg.data)
-        actions = self._actions.get(key)
-        if actions is not None and data in actions:
-            reply = actions[data]
-            return None if reply is None else self._answer(reply, now_ns)
-        for command in self._commands.get(key, ()):
-            if len(data) < command.route.codec.length:
-                continue  # firmware ignores frames of the wrong length
-            values = command.route.codec.decode(data)
-            if not self._mine(command.route, values):
+        found = self._roles.classify(msg)
+        if found is None:
+            return None
+        role, values = found
+        part = role.part
+        if isinstance(part, Action):
+            self._act(part.name, now_ns)
+            reply = part.reply
+        elif isinstance(part, Command):
+            self._command(part, values, now_ns)
+            reply = part.reply
+        else:
+            assert isinstance(part, Query)
+            reply = part.stream
+        return None if reply is None else self._answer(reply, now_ns)
+
+    # ---- what the frames do ----------------------------------------------------
+    def _act(self, name: str, now_ns: int) -> None:
+        joint = self.joint
+        if joint is None:
+            return
+        if name in self._disabling and name not in self._enabling:
+            joint.enable(False, now_ns)
+        elif name in self._enabling:
+            joint.enable(True, now_ns)
+        if name in self._zeroing:
+            joint.set_zero(now_ns)
+
+    def _command(self, command: Command, values: dict[str, float], now_ns: int) -> None:
+        self.commands_received += 1
+        targets: dict[str, float] = {}
+        for local, signal in command.interfaces.items():
+            if signal not in values:
                 continue
-            self.commands_received += 1
-            for local, signal in command.interfaces.items():
-                lagged = self._states.get(local)
-                if lagged is not None and signal in values:
-                    lagged.aim(values[signal], now_ns)
-            return None if command.reply is None else self._answer(command.reply, now_ns)
-        for query in self._requests.get(key, ()):
-            assert query.request is not None
-            values = query.request.codec.decode(data)
-            if self._mine(query.request, values) and all(
-                    values.get(k) == v for k, v in query.spec.payload.items()):
-                return self._answer(query.stream, now_ns)
-        return None
+            scale, offset = command.scales.get(local, (1.0, 0.0))
+            value = values[signal] * scale + offset  # the interface's unit
+            role = self._target_of.get(local)
+            if role is not None:
+                targets[role] = value
+            lagged = self._lagged.get(local)
+            if lagged is not None:
+                lagged.aim(value, now_ns)
+        joint = self.joint
+        if joint is not None:
+            if not self._enabling and not joint.enabled:
+                joint.enable(True, now_ns)  # no enabling action: its commands start its loop
+            joint.command(targets, now_ns)
 
     # ---- frames --------------------------------------------------------------
-    def _mine(self, route: Route, values: dict[str, float]) -> bool:
-        """Whether a frame on a shared (payload-addressed) id is for this node."""
-        signal = route.node_signal
-        return signal is None or values.get(signal) == float(self.node_id)
-
     def _answer(self, stream: RxStream, now_ns: int) -> can.Message | None:
         self._answers += 1
         if self._drop_every is not None and self._answers % self._drop_every == 0:
@@ -215,9 +304,17 @@ class GenericSim:
         signals = {name: 0.0 for name, sig in codec.signals.items() if sig.encodable}
         for local, signal in stream.signals.items():
             if signal in signals:
-                signals[signal] = self.state(local, now_ns)
+                value = self.state(local, now_ns)
+                scale, offset = stream.scales.get(local, (1.0, 0.0))
+                signals[signal] = (value - offset) / scale  # the signal's unit
+        status = self._status
+        if status is not None and status.signal in signals:
+            enabled = self.joint is not None and self.joint.enabled
+            signals[status.signal] = status.enabled if enabled else status.disabled
         if self._fault_signal is not None and self._fault_signal in signals:
-            signals[self._fault_signal] = float(self.fault_code((now_ns - self.origin_ns) / 1e9))
+            code = self.fault_code((now_ns - self.origin_ns) / 1e9)
+            if code or not (status is not None and status.signal == self._fault_signal):
+                signals[self._fault_signal] = float(code)
         signals.update(stream.match)
         if route.node_signal is not None:
             signals[route.node_signal] = float(self.node_id)

@@ -21,6 +21,7 @@ from canplug import (
     PolicySpec,
     SignalRange,
     StateInterfaceSpec,
+    TypeSimSpec,
     hookimpl,
 )
 
@@ -110,6 +111,10 @@ def mit_device_type(model: str) -> DeviceType:
         zero_command={"position": 0.0, "velocity": 0.0, "kp": 0.0, "kd": 0.0, "effort": 0.0},
         faults={"error": FaultSpec(signal="error_code", names=FAULT_CODES)},
         sim_model="actuator",
+        # the MIT law, and the action that sets the zero (enabling and disabling are the
+        # lifecycle roles above)
+        sim=TypeSimSpec(position="position", velocity="velocity", effort="effort", kp="kp",
+                        kd="kd", zero=("set_zero",)),
     )
     return DeviceType(spec)
 

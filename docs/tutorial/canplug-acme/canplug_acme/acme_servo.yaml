@@ -28,3 +28,6 @@ on_watchdog: [exit_motor_mode]
 zero_command: {position: 0, velocity: 0, kp: 0, kd: 0, effort: 0}
 policy: {stale_timeout_ms: 20, lost_timeout_ms: 500}
 sim_model: actuator
+sim:                                    # what the simulator cannot derive from the roles:
+  {position: position, velocity: velocity, effort: effort, kp: kp, kd: kd,   # the MIT law
+   zero: [set_zero]}                    # and which action sets the zero
