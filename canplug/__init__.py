@@ -36,6 +36,7 @@ if typing.TYPE_CHECKING:  # the table of public names
     from canplug.config import load_config as load_config
     from canplug.config import load_config_text as load_config_text
     from canplug.config import load_device_type_file as load_device_type_file
+    from canplug.config import load_device_types_file as load_device_types_file
     from canplug.config import validate_system as validate_system
     from canplug.config_model import DeviceSpec as DeviceSpec
     from canplug.config_model import SimSpec as SimSpec

@@ -351,15 +351,22 @@ def _validate_yaml(model: type[_M], text: str, file: str, *, empty: str,
     if not isinstance(data, dict):
         raise ConfigError(f"expected a mapping at the top level, found {type(data).__name__}",
                           file=file, line=1)
+    return _validated(model, data, tree, file, context=context), tree
+
+
+def _validated(model: type[_M], data: Any, tree: yaml.Node, file: str, *, prefix: Loc = (),
+               context: Mapping[str, Any] | None = None) -> _M:
+    """``data`` (the part of the composed ``tree`` at ``prefix``) as ``model``;
+    one ConfigError located in ``tree`` on failure."""
     try:
-        return model.model_validate(data, context=context), tree
+        return model.model_validate(data, context=context)
     except ValidationError as exc:
         errors = exc.errors()
         first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         message, loc = _describe(first, model)
         if len(errors) > 1:
             message += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
-        path, line = _locate(tree, loc, missing=first["type"] == "missing")
+        path, line = _locate(tree, prefix + loc, missing=first["type"] == "missing")
         raise ConfigError(message, file=file, line=line, key_path=format_key_path(path)) from None
 
 
@@ -486,24 +493,63 @@ def _hashable(value: Any) -> bool:
 def load_device_type_file(path: str | Path) -> DeviceType:
     """A device type written as YAML (the fields of
     :class:`~canplug.device_type.DeviceTypeSpec`), with no Python: its ``dbc`` is
-    relative to the YAML file. Errors name the file, line and key path."""
+    relative to the YAML file. Errors name the file, line and key path. A
+    file of several device types is :func:`load_device_types_file`'s."""
+    types = load_device_types_file(path)
+    if len(types) != 1:
+        raise ConfigError(f"expected one device type, found {len(types)} (a list): load it with "
+                          f"load_device_types_file", file=str(path), line=1)
+    return types[0]
+
+
+def load_device_types_file(path: str | Path) -> list[DeviceType]:
+    """The device types of a YAML file: one (a mapping, as
+    :func:`load_device_type_file` reads it) or several (a list of them, which
+    may share parts through YAML anchors and merge keys: models that differ
+    only in their signal ranges). Errors name the file, line and key path
+    (``[1].signal_ranges...`` for the second)."""
     file = Path(path)
-    return _device_type_from_text(_decode(_read(file, "a device-type file"), str(file)), file)
+    return _device_types_from_text(_decode(_read(file, "a device-type file"), str(file)), file)
 
 
-def _device_type_from_text(text: str, file: Path) -> DeviceType:
-    spec, tree = _validate_yaml(DeviceTypeSpec, text, str(file),
-                                empty="expected a device type mapping, found an empty file")
+def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
+    tree, data = _parse_yaml(text, str(file))
+    if tree is None or data is None:
+        raise ConfigError("expected a device type mapping, found an empty file", file=str(file))
+    if isinstance(data, dict):
+        return [_device_type_of(data, tree, file, ())]
+    if not isinstance(data, list) or not data:
+        found = "an empty list" if isinstance(data, list) else type(data).__name__
+        raise ConfigError(f"expected a device type (a mapping) or a list of them, found {found}",
+                          file=str(file), line=1)
+    types: list[DeviceType] = []
+    for index, item in enumerate(data):
+        if not isinstance(item, dict):
+            path, line = _locate(tree, (index,), missing=False)
+            raise ConfigError(f"expected a device type (a mapping), found {type(item).__name__}",
+                              file=str(file), line=line, key_path=format_key_path(path))
+        device_type = _device_type_of(item, tree, file, (index,))
+        if any(t.name == device_type.name for t in types):
+            path, line = _locate(tree, (index, "name"), missing=False)
+            raise ConfigError(f"device type {device_type.name!r} twice in one file; expected "
+                              f"a name per device type", file=str(file), line=line,
+                              key_path=format_key_path(path))
+        types.append(device_type)
+    return types
+
+
+def _device_type_of(data: Any, tree: yaml.Node, file: Path, prefix: Loc) -> DeviceType:
+    spec = _validated(DeviceTypeSpec, data, tree, str(file), prefix=prefix)
     dbc = spec.dbc if spec.dbc.is_absolute() else (file.parent / spec.dbc).resolve()
     device_type = DeviceType(spec.model_copy(update={"dbc": dbc}))
     try:
         check_device_type(device_type)  # against its DBC: the mistake is in this file
     except DeviceTypeError as exc:
-        loc = _parse_key_path(exc.key_path) if exc.key_path else ()
+        loc = prefix + (_parse_key_path(exc.key_path) if exc.key_path else ())
         raise DeviceTypeError(exc.message + ("" if exc.file is None else f" (in {exc.file})"),
                               file=str(file),
                               line=_locator(tree)(loc) if loc else None,
-                              key_path=exc.key_path) from None
+                              key_path=format_key_path(loc) if loc else None) from None
     return device_type
 
 
@@ -609,12 +655,12 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
             reason = "expected a device-type file, found nothing at this path" if exc.missing \
                 else exc.reason
             raise ConfigError(f"{type_file}: {reason}", **where) from None
-        device_type = _device_type_from_text(_decode(raw, str(type_file)), type_file)
-        if device_type.name in types:
-            raise ConfigError(
-                f"device type {device_type.name!r} of {type_file} is already provided "
-                "(by a plugin or an earlier file); expected a new name", **where)
-        types[device_type.name] = device_type
+        for device_type in _device_types_from_text(_decode(raw, str(type_file)), type_file):
+            if device_type.name in types:
+                raise ConfigError(
+                    f"device type {device_type.name!r} of {type_file} is already provided "
+                    "(by a plugin or an earlier file); expected a new name", **where)
+            types[device_type.name] = device_type
     system = _validate_system(spec, types, file, locate, clock, bus_factory)
     for check in checks:
         try:

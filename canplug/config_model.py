@@ -20,7 +20,8 @@ from typing import Annotated, Any, Literal
 import can
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from canplug.device_type_spec import AddressingSpec, LocatedValueError, OnStale, SignalRange
+from canplug.device_type_spec import (AddressingSpec, InterfaceScale, LocatedValueError, OnStale,
+                                      SignalRange)
 
 __all__ = [
     "LocatedValueError",
@@ -519,6 +520,11 @@ class DeviceSpec(_Strict):
     command_defaults: dict[str, _Magnitude] = Field(default_factory=dict)
     out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    interface_scales: dict[str, InterfaceScale] = Field(default_factory=dict)
+    """Interface name -> this device's own ``scale`` and ``offset`` of it (its
+    state and its command interface of that name alike), over the device
+    type's: a constant of the device, such as the torque constant that makes a
+    current an effort (``{effort: {scale: 2.6}}``, N·m per A)."""
     message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
     """DBC message -> this device's own addressing of it, over the device
     type's: a setting of the device itself, such as the master id a Damiao

@@ -20,7 +20,8 @@ from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
-from canplug.device_type_spec import (ActionSpec, AddressingSpec, DeviceTypeSpec, PolicySpec,
+from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfaceSpec,
+                                      DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
 from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
 from canplug.fault_monitor import FaultMonitor
@@ -44,6 +45,7 @@ class _Compiler:
         self.db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
+        self.spec = spec
         self.device_name = spec.name  # names its streams and faults in the log
         self.ranges: dict[str, dict[str, SignalRange]] = {}
         used = type_spec.messages_used()
@@ -118,12 +120,18 @@ class _Compiler:
                 error = ConfigError if own else DeviceTypeError
                 raise error(f"addressing signal {node_signal!r} is not a signal of "
                             f"{codec.name} in {self.source}", key_path=f"{key}.signal")
-            if node_signal is not None:
-                self._node_fits(codec, node_signal)
             self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
                                       node_signal=node_signal, fd=codec.is_fd,
                                       bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
         return self.routes[name]
+
+    def check_node_signals(self) -> None:
+        """Every payload-routed message can name this device (see
+        :meth:`_node_fits`): judged once every route is compiled, after the
+        wire ids' own checks."""
+        for route in self.routes.values():
+            if route.node_signal is not None:
+                self._node_fits(route.codec, route.node_signal)
 
     def _node_fits(self, codec: MessageCodec, node_signal: str) -> None:
         """A payload-routed message names its device by a signal's value: the
@@ -286,8 +294,9 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
             owner = owners[0]
         comp.signal(owner.route, iface.signal, f"{where}.signal", encode=True)
         owner.interfaces[local] = iface.signal
-        if iface.scaled:
-            owner.scales[local] = (iface.scale, iface.offset)
+        scale = _scale_of(local, iface, spec)
+        if scale != (1.0, 0.0):
+            owner.scales[local] = scale
     for local, mode in spec.out_of_range.items():
         if mode == "reject":
             for command in commands.values():
@@ -409,6 +418,13 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     command_messages = _commands(comp, spec, streams)
     actions = _actions(comp, device_type, spec.node_id, streams)
     faults = _faults(comp, streams)
+    comp.check_node_signals()
+    unknown_scales = sorted(set(spec.interface_scales) - set(type_spec.state_interfaces)
+                            - set(type_spec.command_interfaces))
+    if unknown_scales:
+        known = sorted(set(type_spec.state_interfaces) | set(type_spec.command_interfaces))
+        raise ConfigError(f"expected an interface of {type_spec.name} ({known}), found "
+                          f"{unknown_scales[0]!r}", key_path=f"interface_scales.{unknown_scales[0]}")
     for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
         unknown = set(given) - set(type_spec.command_interfaces)
         if unknown:
@@ -435,6 +451,13 @@ def check_device_type(device_type: DeviceType) -> None:
         raise
     except ConfigError:
         pass  # a matter of the configuration (node id 0, say), not of the type
+
+
+def _scale_of(local: str, iface: StateInterfaceSpec | CommandInterfaceSpec,
+              spec: DeviceSpec) -> tuple[float, float]:
+    """An interface's (scale, offset): the device's own, else its type's."""
+    own = spec.interface_scales.get(local)
+    return (own.scale, own.offset) if own is not None else (iface.scale, iface.offset)
 
 
 def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: list[RxStream],
@@ -465,8 +488,9 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
                 raise DeviceTypeError(_branch_only(iface.signal, stream, streams, iface.stream),
                                       key_path=f"{where}.stream" if iface.stream else where)
             stream.signals[name] = iface.signal
-            if iface.scaled:
-                stream.scales[name] = (iface.scale, iface.offset)
+            scale = _scale_of(name, iface, comp.spec)
+            if scale != (1.0, 0.0):
+                stream.scales[name] = scale
             if iface.optional:
                 stream.optional = stream.optional | {name}
 

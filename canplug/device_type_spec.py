@@ -52,6 +52,7 @@ __all__ = [
     "CommandInterfaceSpec",
     "FaultSpec",
     "SignalRange",
+    "InterfaceScale",
     "SimStatusSpec",
     "TypeSimSpec",
     "OnStale",
@@ -305,6 +306,15 @@ Scale = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, 
 """An interface's scale: a non-zero factor (see :class:`StateInterfaceSpec`)."""
 Offset = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, le=_SCALE_BOUND)]
 """An interface's offset, in the interface's unit."""
+
+
+class InterfaceScale(_Strict):
+    """An interface's ``scale`` and ``offset`` (``interface = signal * scale +
+    offset``), as a device's configuration gives them over its type's: a
+    constant of the device itself, such as a motor's torque constant."""
+
+    scale: Scale = 1.0
+    offset: Offset = 0.0
 
 
 class StateInterfaceSpec(_Strict):

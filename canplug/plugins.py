@@ -15,8 +15,9 @@ Ctrl-C while plugins load still interrupts.
 **A YAML-only plugin** is an entry point naming a package that has no Python
 module of its own (a directory without ``__init__.py``, which Python imports
 as a namespace package, running nothing): its device types are the
-``*.yaml`` files at the top of that directory, each beside its DBC, read
-with :func:`~canplug.config.load_device_type_file` (every error located by
+``*.yaml`` files at the top of that directory (each one device type or a
+list of them), beside their DBCs, read with
+:func:`~canplug.config.load_device_types_file` (every error located by
 file, line and key path). Nothing of the plugin is imported: the package
 is found (``importlib.util.find_spec``), not loaded. One file that does not
 load costs that device type alone (a failure of its own, naming the file);
@@ -42,7 +43,7 @@ from pathlib import Path
 import pluggy
 
 from canplug import hookspecs
-from canplug.config import load_device_type_file
+from canplug.config import load_device_types_file
 from canplug.device_type import DeviceType
 from canplug.errors import CanplugError, PluginError
 
@@ -243,18 +244,19 @@ def _load_yaml_plugin(registry: Registry, name: str, dist: str, folders: Sequenc
     found: list[DeviceType] = []
     for path in files:
         try:
-            device_type = load_device_type_file(path)
+            loaded = load_device_types_file(path)
         except CanplugError as exc:  # one located line: file, line, key path
             registry.failures.append(PluginFailure(name, dist, f"device-type file {exc}"))
             continue
-        owner = next((p.plugin for p in registry.plugins if device_type.name in p.device_types),
-                     None)
-        if owner is not None or any(t.name == device_type.name for t in found):
-            registry.failures.append(PluginFailure(name, dist, (
-                f"device type {device_type.name!r} of {path} is already provided by plugin "
-                f"{owner or name!r}")))
-            continue
-        found.append(device_type)
+        for device_type in loaded:
+            owner = next((p.plugin for p in registry.plugins if device_type.name in p.device_types),
+                         None)
+            if owner is not None or any(t.name == device_type.name for t in found):
+                registry.failures.append(PluginFailure(name, dist, (
+                    f"device type {device_type.name!r} of {path} is already provided by plugin "
+                    f"{owner or name!r}")))
+                continue
+            found.append(device_type)
     for device_type in found:
         registry.device_types[device_type.name] = device_type
     registry.plugins.append(PluginInfo(name, dist, tuple(t.name for t in found),

@@ -326,7 +326,8 @@ def test_plugin_without_hooks() -> None:
     registry = load_plugins(discovered=[], extra=[("empty", types.ModuleType("empty"))])
     failure = only_failure(registry)
     assert failure.error == ("implements no canplug hook (expected canplug_device_types or "
-                             "canplug_sim_models)")
+                             "canplug_sim_models; a YAML-only plugin is a package without "
+                             "__init__.py, its *.yaml files its device types)")
 
 
 def test_plugin_with_a_hook_signature_the_spec_does_not_have() -> None:

@@ -114,7 +114,8 @@ class SimActuator:
         self._enabling = set(type_spec.on_activate) | set(type_spec.recover_actions)
         self._disabling = (set(type_spec.on_deactivate) | set(type_spec.on_watchdog)) - self._enabling
         self._zeroing = set(type_spec.sim_hints().zero)
-        self._command_scales = {n: (s.scale, s.offset) for n, s in device.command_specs.items()}
+        first = device.command_messages[0]  # the command on the command route, as compiled
+        self._command_scales = {n: first.scales.get(n, (1.0, 0.0)) for n in device.command_specs}
         torque_signal = command.codec.signals[self._command_signals["effort"]]
         torque_scale, torque_offset = self._command_scales["effort"]
         self.physics = ActuatorPhysics(
@@ -128,7 +129,9 @@ class SimActuator:
         # the reply's encoder, generated once: the quantities this device has,
         # in _QUANTITIES order, and its node id fixed (payload addressing)
         self._reply_picks = [i for i, n in enumerate(_QUANTITIES) if n in self._state_signals]
-        scales = {n: (s.scale, s.offset) for n, s in device.state_specs.items()}
+        reply = device.reply_stream
+        scales = {n: (reply.scales.get(n, (1.0, 0.0)) if reply is not None else (1.0, 0.0))
+                  for n in device.state_specs}
         self._reply_scales = [scales[_QUANTITIES[i]] for i in self._reply_picks]
         self._scaled_reply = any(k != (1.0, 0.0) for k in self._reply_scales)
         node = feedback.node_signal
