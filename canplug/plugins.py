@@ -192,12 +192,14 @@ def load_plugins(
     manager.add_hookspecs(hookspecs)
     registry = Registry()
     with _real_interrupts():
+        # (name, distribution, the plugin object or a YAML-only package's folders, error)
         candidates: list[tuple[str, str, object | None, str | None]] = []
         eps = discovered if discovered is not None else entry_points(group=ENTRY_POINT_GROUP)
         for ep in sorted(eps, key=lambda e: e.name):
-            folders, error = _isolated(ep.name, registry, lambda: data_package(ep.value))
+            reference = ep.value
+            folders, error = _isolated(ep.name, registry, lambda: data_package(reference))
             if error is None and folders:
-                _load_yaml_plugin(registry, ep.name, _distribution(ep), folders)
+                candidates.append((ep.name, _distribution(ep), _YamlPackage(folders), None))
                 continue
             obj, error = _isolated(ep.name, registry, ep.load)
             if error is not None:
@@ -205,6 +207,9 @@ def load_plugins(
             candidates.append((ep.name, _distribution(ep), obj, error))
         candidates.extend((name, "registered directly", obj, None) for name, obj in extra)
         for name, dist, obj, error in candidates:
+            if isinstance(obj, _YamlPackage):
+                _load_yaml_plugin(registry, name, dist, obj.folders)
+                continue
             if error is None:
                 error = _register(manager, registry, name, dist, obj)
             if error is not None:
@@ -212,6 +217,13 @@ def load_plugins(
     if strict and registry.failures:
         raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
+
+
+@dataclass(frozen=True)
+class _YamlPackage:
+    """An entry point's package with no Python module: where its files are."""
+
+    folders: list[Path]
 
 
 def data_package(reference: str) -> list[Path] | None:

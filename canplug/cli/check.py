@@ -66,6 +66,12 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     if verbose:
         summary["codecs"] = codecs
     warn_budget(budgets)
+    from canplug.demo_controller import DemoController
+
+    advice = DemoController(system, spec.controller).advice()
+    for line in advice:
+        warn(line)
+    summary["warnings"] = advice
     if as_json:
         print(json.dumps(summary))
     else:
