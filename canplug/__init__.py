@@ -25,6 +25,8 @@ from pathlib import Path as _Path
 __version__ = "0.1.0"
 
 if typing.TYPE_CHECKING:  # the table of public names
+    from canplug.app import App as App
+    from canplug.app import build_app as build_app
     from canplug.bus import BusCounters as BusCounters
     from canplug.bus import CanBus as CanBus
     from canplug.bus import route_key as route_key

@@ -176,6 +176,10 @@ class CanSystem:
         self.watchdog = CommandWatchdog(None if timeout is None else round(timeout * 1e6))
         self._watchdog_thread = watchdog_thread
         self._saved_switch_interval: float | None = None
+        self.simulation: object | None = None
+        """What simulates the devices, when something does (set by
+        :func:`canplug.sim.simulate_system`, which :func:`canplug.build_app`
+        uses): without it, a configuration's ``simulate: true`` is only noted."""
 
     def _bind_interfaces(self) -> None:
         """Name every interface; two of one name (a device-scope ``p/position``
@@ -225,6 +229,10 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
+        if self.spec.simulate and self.simulation is None:
+            _log.warning("simulate: true, but nothing simulates the devices of this CanSystem: "
+                         "it talks to the configured buses as they are; canplug.build_app() "
+                         "assembles the simulated devices too (or canplug.sim.simulate_system)")
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)

@@ -169,8 +169,11 @@ def simulate_system(system: HostSystem, clock: Clock | None = None,
     """Build a :class:`Simulation` for ``system``'s configuration, from its
     device types (see :func:`build_simulation`), in this process, on each
     bus's virtual channel. Open it before the host sends."""
-    return build_simulation(system.spec, _types_of(system),
-                            clock=clock if clock is not None else system.clock, models=models)
+    simulation = build_simulation(system.spec, _types_of(system),
+                                  clock=clock if clock is not None else system.clock, models=models)
+    if hasattr(system, "simulation"):
+        system.simulation = simulation  # the system's configure() then knows it is simulated
+    return simulation
 
 
 def check_transport(spec: SystemSpec) -> None:
