@@ -436,6 +436,10 @@ class SimStatusSpec(_Strict):
     disabled: SignalValue
 
 
+JointQuantity = Literal["position", "velocity", "effort", "temperature"]
+"""What a simulated joint reports."""
+
+
 class TypeSimSpec(_Strict):
     """What the generic simulator cannot derive from a device type's roles:
     its control law. Each key names one of the type's command interfaces.
@@ -461,7 +465,9 @@ class TypeSimSpec(_Strict):
     the device's ``sim.fault`` schedule sets (default: the first).
     ``zero``: actions that make the current position the zero. ``values``:
     constant values of state interfaces the model cannot know (a supply
-    voltage, a firmware version), in their units.
+    voltage, a firmware version), in their units. ``states``: other state
+    interfaces that report one of the joint's quantities (a finer position
+    read by query: ``{fine_position: position}``).
 
     Enabling and disabling are the type's lifecycle roles, never action
     names: the ``on_activate`` and ``on_recover`` actions enable the joint,
@@ -478,6 +484,7 @@ class TypeSimSpec(_Strict):
     fault: str | None = None
     zero: tuple[str, ...] = ()
     values: dict[str, SignalValue] = Field(default_factory=dict)
+    states: dict[str, JointQuantity] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _gains_in_pairs(self) -> TypeSimSpec:
@@ -693,11 +700,11 @@ class DeviceTypeSpec(_Strict):
             if action not in self.actions:
                 raise LocatedValueError(f"expected an action of the type ({sorted(self.actions)}), "
                                         f"got {action!r}", ("sim", "zero", index))
-        for name in sim.values:
+        for name in (*sim.values, *sim.states):
             if name not in self.state_interfaces:
                 raise LocatedValueError(f"expected a state interface of the type "
                                         f"({sorted(self.state_interfaces)}), got {name!r}",
-                                        ("sim", "values", name))
+                                        ("sim", "values" if name in sim.values else "states", name))
 
     def sim_hints(self) -> TypeSimSpec:
         """The ``sim:`` section, or without one what the interfaces' names

@@ -180,3 +180,83 @@ def test_a_sim_model_no_plugin_provides_is_refused(tmp_path: Path, channel: str,
                                           "provides") as info:
         check_config(config, registry)
     assert info.value.key_path == "devices[0].type"
+
+
+# ---- what the model cannot serve, refused with why (issue 21, item 1) ---------------
+
+
+def _check(tmp_path: Path, channel: str, registry: Registry, type_text: str) -> None:
+    config = _write(tmp_path, channel)
+    (tmp_path / "servo.yaml").write_text(type_text, encoding="utf-8")
+    from canplug.app import check_config
+
+    check_config(config, registry)
+
+
+def test_a_reply_nothing_names_is_refused(tmp_path: Path, channel: str,
+                                          registry: Registry) -> None:
+    text = TYPE.replace("  cmd: {message: Cmd, reply: fb}", "  cmd: {message: Cmd}")
+    with pytest.raises(ConfigError) as err:
+        _check(tmp_path, channel, registry, text)
+    assert err.value.key_path == "devices[0].type"
+    assert ("cannot serve device type 'plain_servo': stream 'fb' is a reply no command or action "
+            "names") in err.value.message
+
+
+def test_a_broadcast_without_a_period_is_refused(tmp_path: Path, channel: str,
+                                                 registry: Registry) -> None:
+    text = TYPE.replace("  status: {message: Status, kind: broadcast}",
+                        "  status: {message: Version, kind: broadcast}").replace(
+        "  version: {message: Version, kind: query, remote: true, rate_hz: 10, timeout_ms: 20}\n",
+        "").replace("  supply: {signal: supply, scope: device}\n", "")
+    with pytest.raises(ConfigError, match="broadcast 'status' has no period"):
+        _check(tmp_path, channel, registry, text)
+
+
+def test_a_sim_section_names_only_what_the_type_has(tmp_path: Path, channel: str,
+                                                    registry: Registry) -> None:
+    with pytest.raises(ConfigError) as err:
+        _check(tmp_path, channel, registry, TYPE + "sim: {position: positoin}\n")
+    assert err.value.key_path == "sim.position" and err.value.line == 21
+    assert "expected a command interface of the type (['position', 'velocity'])" in err.value.message
+    with pytest.raises(ConfigError, match="both gains"):
+        _check(tmp_path, channel, registry, TYPE + "sim: {kp: position}\n")
+
+
+def test_the_actuator_model_follows_lifecycle_roles_not_action_names(
+        channel: str, clock: FakeClock, registry: Registry) -> None:
+    """Under other action names (arm / disarm) the joint moves all the same:
+    enabling is the on_activate role."""
+    from canplug import DeviceType, load_config_text
+
+    base = registry.device_types["cubemars_ak80_9"].spec
+    actions = {"arm": base.actions["enter_motor_mode"], "disarm": base.actions["exit_motor_mode"],
+               "zero": base.actions["set_zero"]}
+    renamed = DeviceType(base.model_copy(update={
+        "name": "renamed_ak", "actions": actions, "on_activate": ("arm",),
+        "on_deactivate": ("disarm",), "on_watchdog": ("disarm",),
+        "sim": base.sim.model_copy(update={"zero": ("zero",)}) if base.sim else None}))
+    spec = load_config_text(f"bus: {{interface: virtual, channel: {channel}}}\n"
+                            "devices:\n  - {name: m1, type: renamed_ak, node_id: 1, joint: j1}\n"
+                            "simulate: true\n")
+    system = CanSystem(spec, {"renamed_ak": renamed}, clock=clock)
+    with simulate_system(system) as sim:
+        system.configure()
+        system.activate()
+        try:
+            for _ in range(500):
+                clock.advance(0.001)
+                sim.pump()
+                system.read()
+                system.set_command("j1/kp", 20.0)
+                system.set_command("j1/kd", 1.0)
+                system.set_command("j1/position", 0.5)
+                system.write()
+            assert system.get_state("j1/position") == pytest.approx(0.5, abs=0.02)
+            system.act("m1", "zero")
+            clock.advance(0.001)
+            sim.pump()
+            system.read()
+            assert system.get_state("j1/position") == pytest.approx(0.0, abs=0.01)
+        finally:
+            system.shutdown()

@@ -119,8 +119,11 @@ class GenericSim:
                                   position=sim.initial_position,
                                   temperature_c=sim.ambient_temperature_c)
         self.joint = SimJoint.of(hints, physics, tau_ns)
-        joint_states = set(_JOINT_STATES) if self.joint is not None else set()
-        self._joint_states = {n for n in self._states if n in joint_states}
+        # state interface -> the joint quantity it reports: by name, and the sim: section's
+        self._joint_states: dict[str, str] = {}
+        if self.joint is not None:
+            self._joint_states = {n: n for n in self._states if n in _JOINT_STATES}
+            self._joint_states.update(hints.states)
         self._lagged = {n: _Lagged(tau_ns) for n in self._states
                         if n in self._command_specs and n not in self._joint_states}
         self._values = dict(hints.values)
@@ -202,8 +205,9 @@ class GenericSim:
         its unit (0 for one the model has nothing for)."""
         if local in self._values:
             return self._values[local]
-        if local in self._joint_states and self.joint is not None:
-            return self.joint.reading(now_ns)[local]
+        quantity = self._joint_states.get(local)
+        if quantity is not None and self.joint is not None:
+            return self.joint.reading(now_ns)[quantity]
         lagged = self._lagged.get(local)
         return 0.0 if lagged is None else lagged.at(now_ns)
 

@@ -65,7 +65,8 @@
   faults:
     error: {signal: error_state, kind: bitmask, stream: status1}   # names from the DBC
   policy: {stale_timeout_ms: 20, lost_timeout_ms: 500, max_missed: 3}
-  sim: {position: position, values: {voltage: 48, firmware_date: 20220206}}
+  sim: {position: position, values: {voltage: 48, firmware_date: 20220206},
+        states: {fine_position: position}}
 
 - <<: *position
   name: rmdx_velocity
@@ -78,7 +79,8 @@
   command_interfaces:
     velocity: {signal: speed_target, scale: pi/180}      # rad/s -> 0.01 deg/s
   zero_command: {velocity: 0}
-  sim: {velocity: velocity, values: {voltage: 48, firmware_date: 20220206}}
+  sim: {velocity: velocity, values: {voltage: 48, firmware_date: 20220206},
+        states: {fine_position: position}}
 
 - <<: *position
   name: rmdx_torque
@@ -91,4 +93,5 @@
   command_interfaces:
     effort: {signal: torque_current}                     # A (x the torque constant: N·m)
   zero_command: {effort: 0}
-  sim: {effort: effort, values: {voltage: 48, firmware_date: 20220206}}
+  sim: {effort: effort, values: {voltage: 48, firmware_date: 20220206},
+        states: {fine_position: position}}
