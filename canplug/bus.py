@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import asdict, dataclass
 from typing import Final, Protocol
 
@@ -177,6 +177,12 @@ _BYTES_PAYLOAD_BACKENDS: Final = frozenset({
     "UdpMulticastBus",  # msgpack packs bytes
     "KvaserBus",        # ArrayConstructor(*msg.data)
 })
+
+
+def _kept_stamp(entry: tuple[RxHandler, can.Message, Hashable, int]) -> float:
+    """A coalescing drain's kept frame's timestamp (0 when it has none: first)."""
+    stamp = entry[1].timestamp
+    return stamp if isinstance(stamp, int | float) and stamp == stamp else 0.0
 
 
 class CanBus:
@@ -411,7 +417,12 @@ class CanBus:
             if pending:
                 now = clock.now_ns()
                 dispatch = self._dispatch
-                for handler, msg, _, skipped in pending.values():
+                kept: Iterable[tuple[RxHandler, can.Message, Hashable, int]] = pending.values()
+                if len(pending) > 1:
+                    # oldest first: a kind's kept frame (its newest) may be newer than another
+                    # kind's, and a route takes a frame older than its last one as out of order
+                    kept = sorted(kept, key=_kept_stamp)
+                for handler, msg, _, skipped in kept:
                     dispatch(handler, msg, now, skipped)
         return count
 

@@ -176,10 +176,6 @@ class CanSystem:
         self.watchdog = CommandWatchdog(None if timeout is None else round(timeout * 1e6))
         self._watchdog_thread = watchdog_thread
         self._saved_switch_interval: float | None = None
-        self.simulation: object | None = None
-        """What simulates the devices, when something does (set by
-        :func:`canplug.sim.simulate_system`, which :func:`canplug.build_app`
-        uses): without it, a configuration's ``simulate: true`` is only noted."""
 
     def _bind_interfaces(self) -> None:
         """Name every interface; two of one name (a device-scope ``p/position``
@@ -229,10 +225,8 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
-        if self.spec.simulate and self.simulation is None:
-            _log.warning("simulate: true, but nothing simulates the devices of this CanSystem: "
-                         "it talks to the configured buses as they are; canplug.build_app() "
-                         "assembles the simulated devices too (or canplug.sim.simulate_system)")
+        if self.spec.simulate:
+            self._note_unsimulated()
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
@@ -264,6 +258,21 @@ class CanSystem:
             device.reuse_frames = not self._scheduled_tx and self.buses[device.bus].reads_frames_only
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
+
+    def _note_unsimulated(self) -> None:
+        """``simulate: true``, but nothing listens on a virtual bus it is about
+        to open (a simulation opens its side first): a bare ``CanSystem``
+        simulates nothing itself, which a user of it should hear once."""
+        import can.interfaces.virtual as virtual
+
+        with virtual.channels_lock:
+            empty = [b.name for b in self.spec.bus_specs
+                     if b.interface == "virtual" and not virtual.channels.get(b.channel)]
+        if empty:
+            _log.warning("simulate: true, but nothing simulates the devices on bus %s: a "
+                         "CanSystem talks to its buses as they are; canplug.build_app() assembles "
+                         "the simulated devices too (or canplug.sim.simulate_system before "
+                         "configure())", ", ".join(empty))
 
     def _opener(self, bus_spec: BusSpec) -> Callable[[], can.BusABC]:
         """How to open (and later reopen) a bus, with its fault injection if any."""

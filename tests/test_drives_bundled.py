@@ -327,3 +327,29 @@ def test_damiao_a_shared_master_id_holds_node_ids_up_to_15(registry: Registry) -
     own = text.replace("node_id: 17}", "node_id: 17, message_addressing: "
                                        "{DM_Feedback: {scheme: fixed, wire_id: 0x21}}}")
     CanSystem(load_config_text(own), registry.device_types)  # its own master id: fine
+
+
+def test_rmdx_a_slow_loop_coalescing_keeps_every_kind_of_answer(
+        channel: str, clock: FakeClock, registry: Registry) -> None:
+    """At 5 Hz a drain finds two status-1 answers and one of each other kind
+    on 0x241: coalescing keeps the newest of each kind and hands them over
+    oldest first, so none is taken for an out-of-order frame and dropped (the
+    multi-turn angle answer was, found by the oracle suite)."""
+    text = rmd_yaml(channel).replace("loop: {rate_hz: 500}", "loop: {rate_hz: 5}")
+    with rig(text, registry, clock) as r:
+        for _ in range(5):  # a 200 ms cycle, the queries serviced in its idle time
+            r.system.read()
+            for name, value in RMD_COMMANDS.items():
+                r.system.set_command(name, value)
+            r.system.write()
+            for _ in range(200):
+                clock.advance(0.001)
+                r.queries.service()
+                r.sim.pump()
+        r.system.read()
+        base = r.system.device("base")
+        assert r.system.buses["can0"].counters.coalesced > 0
+        for stream in ("status1", "status2", "fine_angle", "reply"):
+            assert base.stream_named(stream).rx >= 4, stream
+        assert base.out_of_order == 0
+        assert r.system.get_state("base/fine_position") == pytest.approx(1.0, abs=1e-3)

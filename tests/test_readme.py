@@ -68,5 +68,6 @@ def test_a_bare_system_says_nothing_simulates_it(caplog: pytest.LogCaptureFixtur
     with caplog.at_level(logging.WARNING, logger="canplug.system"):
         system.configure()
     system.shutdown()
-    assert any("nothing simulates the devices" in r.getMessage() and "build_app" in r.getMessage()
+    assert any("nothing simulates the devices on bus arm" in r.getMessage()
+               and "build_app" in r.getMessage()
                for r in caplog.records), caplog.records

@@ -169,11 +169,8 @@ def simulate_system(system: HostSystem, clock: Clock | None = None,
     """Build a :class:`Simulation` for ``system``'s configuration, from its
     device types (see :func:`build_simulation`), in this process, on each
     bus's virtual channel. Open it before the host sends."""
-    simulation = build_simulation(system.spec, _types_of(system),
-                                  clock=clock if clock is not None else system.clock, models=models)
-    if hasattr(system, "simulation"):
-        system.simulation = simulation  # the system's configure() then knows it is simulated
-    return simulation
+    return build_simulation(system.spec, _types_of(system),
+                            clock=clock if clock is not None else system.clock, models=models)
 
 
 def check_transport(spec: SystemSpec) -> None:

@@ -21,7 +21,7 @@ import canplug_boards
 import canplug_cubemars
 import canplug_odrive
 
-from canplug import DeviceType
+from canplug import DeviceType, load_device_types_file
 
 REPO = Path(__file__).resolve().parents[2]
 TUTORIAL_PLUGIN = REPO / "docs" / "tutorial" / "canplug-acme" / "canplug_acme"
@@ -29,7 +29,10 @@ _TUTORIAL_MODULE = "_oracle_tutorial_canplug_acme"
 
 BUNDLED = ("cubemars_ak80_9", "cubemars_ak60_6", "cubemars_ak10_9", "cubemars_ak70_10",
            "odrive_position", "odrive_velocity", "odrive_torque", "canplug_imu",
-           "canplug_power_board")
+           "canplug_power_board", "rmdx_position", "rmdx_velocity", "rmdx_torque",
+           "damiao_dm_j4310", "damiao_dm_j4340", "damiao_dm_j8009")
+YAML_PLUGINS = ("canplug_myactuator", "canplug_damiao")
+"""The bundled plugins that are YAML files alone (read from their folders)."""
 TUTORIAL = ("acme_servo", "acme_servo_geared")
 
 
@@ -55,6 +58,9 @@ def device_types() -> Mapping[str, DeviceType]:
     found: list[DeviceType] = []
     for plugin in (canplug_cubemars, canplug_odrive, canplug_boards, _tutorial_module()):
         found.extend(plugin.canplug_device_types())
+    for folder in YAML_PLUGINS:
+        for path in sorted((REPO / "plugins" / folder).glob("*.yaml")):
+            found.extend(load_device_types_file(path))
     types = {t.name: t for t in found}
     assert set(types) == set(BUNDLED) | set(TUTORIAL), sorted(types)
     return types

@@ -43,9 +43,11 @@ from oracle.model import Frame, OFault, Oracle, OracleDevice
 __all__ = ["DeviceDraw", "Scenario", "RecordingBus", "Run", "Refused", "run_scenario", "same",
            "REL", "ABS"]
 
-REL = 1e-9
+REL = 1e-12
 ABS = 1e-12
-"""Float rounding, no more: a one-LSB error of any signal is far outside it."""
+"""Float rounding, no more: a one-LSB error of any signal is far outside it
+(RMD-X's multi-turn angle, int32 x 0.01 deg, is 21474836.47 at its end: one
+step there is 4.7e-10 of it)."""
 
 KNOWN_ISSUES: dict[str, str] = {}
 """Engine behaviour the oracle tolerates, each for an open issue (remove the

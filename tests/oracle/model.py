@@ -94,6 +94,20 @@ def node_range(device_type: DeviceType) -> tuple[int, int]:
     return 0, high
 
 
+def _carries(stream: OStream, signal_name: str) -> bool:
+    """Whether every frame of ``stream`` holds the signal, as cantools lays the
+    message out: a signal of no multiplexer branch always; one of a branch
+    when the stream's ``match`` selects that branch (nested branches each)."""
+    message = stream.message
+    signal = message.get_signal_by_name(signal_name)
+    while signal.multiplexer_signal is not None:
+        selected = stream.match.get(signal.multiplexer_signal)
+        if selected is None or int(selected) not in (signal.multiplexer_ids or ()):
+            return False
+        signal = message.get_signal_by_name(signal.multiplexer_signal)
+    return True
+
+
 # ---- cantools, with the ranges rewritten --------------------------------------------
 
 RangeKey = tuple[tuple[str, float, float], ...]
@@ -256,6 +270,10 @@ class OracleDevice:
             else:
                 chosen = [s for s in self.streams.values()
                           if iface.signal in {sig.name for sig in s.message.signals}]
+                # of a multiplexed message, the streams whose every frame carries it (the
+                # schema's rule): those whose match selects a branch that has the signal
+                carrying = [s for s in chosen if _carries(s, iface.signal)]
+                chosen = carrying or chosen
             for stream in chosen:
                 stream.interfaces[local] = iface.signal
                 if iface.optional:
