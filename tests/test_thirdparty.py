@@ -22,6 +22,7 @@ from conftest import assert_healthy_run
 
 TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial"
 ACME = TUTORIAL / "canplug-acme"
+ACME_YAML = TUTORIAL / "canplug-acme-yaml"
 
 
 @pytest.fixture
@@ -101,6 +102,45 @@ def test_geared_servo_converts_joint_and_motor_units(acme_site: Path, tmp_path: 
     finally:
         app.stop()
     sys.modules.pop("canplug_acme", None)
+
+
+@pytest.fixture
+def acme_yaml_site(tmp_path: Path) -> Path:
+    """The YAML-only canplug-acme-yaml distribution as an installer leaves it:
+    a package directory with no __init__.py, and the entry point naming it."""
+    site = tmp_path / "yaml-site"
+    shutil.copytree(ACME_YAML / "canplug_acme_yaml", site / "canplug_acme_yaml")
+    assert not list((site / "canplug_acme_yaml").glob("*.py"))
+    info = site / "canplug_acme_yaml-1.0.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: canplug-acme-yaml\nVersion: 1.0.0\n", encoding="utf-8")
+    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\nacme_yaml = canplug_acme_yaml\n",
+                                           encoding="utf-8")
+    return site
+
+
+def test_a_yaml_only_distribution_is_a_plugin(acme_yaml_site: Path, tmp_path: Path) -> None:
+    """Step 5 of the tutorial: the same YAML and DBC, installed, no Python."""
+    result = _canplug(["plugins", "--json"], acme_yaml_site, tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = {row["plugin"]: row for row in json.loads(result.stdout)}
+    assert rows["acme_yaml"] == {"plugin": "acme_yaml", "distribution": "canplug-acme-yaml 1.0.0",
+                                 "device_types": ["acme_servo"]}
+    config = tmp_path / "robot.yaml"
+    text = (TUTORIAL / "robot_yaml_only.yaml").read_text(encoding="utf-8")
+    text = "\n".join(line for line in text.splitlines() if not line.startswith("device_types"))
+    config.write_text(text.replace("tutorial-yaml", f"yp-{tmp_path.name}") + "\n", encoding="utf-8")
+    result = _canplug(["run", str(config), "--duration", "1", "--json", "--status-interval", "0.1"],
+                      acme_yaml_site, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert_healthy_run(result.stdout, "left")
+
+
+def test_the_tutorials_two_copies_of_the_yaml_type_agree() -> None:
+    for name in ("acme_servo.yaml", "acme_servo.dbc"):
+        assert (ACME_YAML / "canplug_acme_yaml" / name).read_bytes() == \
+            (ACME / "canplug_acme" / name).read_bytes(), name
 
 
 def test_pure_yaml_device_type_runs(registry: Registry, tmp_path: Path) -> None:
