@@ -480,8 +480,10 @@ class SimSpec(_Strict):
     """Depth of the device's CAN TX queue (on a simulated wire): a reply or
     broadcast finding it full is dropped and counted."""
     lag_ms: Annotated[float, Field(ge=0), _within(None, 3_600_000.0, "ms", high_note="1 h")] = 20.0
-    """Generic model: time constant of the first-order lag by which a state
-    interface follows the same-named command interface (0: at once)."""
+    """Generic model: time constant of its position and velocity laws (the
+    drive's own loop as a first-order lag to its target), and of the lag by
+    which a state interface follows the same-named command interface (0: at
+    once)."""
 
     @property
     def firmware_limited(self) -> bool:
