@@ -260,3 +260,62 @@ def test_the_actuator_model_follows_lifecycle_roles_not_action_names(
             assert system.get_state("j1/position") == pytest.approx(0.0, abs=0.01)
         finally:
             system.shutdown()
+
+
+PAGED_DBC = '''VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: Host Sensor
+
+BO_ 640 Pages: 4 Sensor
+ SG_ counter : 0|8@1+ (1,0) [0|255] "" Host
+ SG_ page M : 8|8@1+ (1,0) [0|255] "" Host
+ SG_ temperature m0 : 16|16@1- (0.1,0) [-3276.8|3276.7] "degC" Host
+ SG_ flags m1 : 16|16@1+ (1,0) [0|65535] "" Host
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 640 10;
+VAL_ 640 flags 1 "overheat" 4 "sensor_open" ;
+'''
+
+PAGED_TYPE = '''name: paged_sensor
+dbc: paged.dbc
+addressing: {scheme: offset}
+feedback:
+  pages: {message: Pages, kind: broadcast}
+state_interfaces:
+  counter: {signal: counter, scope: device}
+faults:
+  flags: {signal: flags, kind: bitmask}
+'''
+
+
+def test_a_fault_in_one_multiplexer_branch_sets_its_selector(
+        tmp_path: Path, channel: str, clock: FakeClock, registry: Registry) -> None:
+    """sim.fault on a fault signal of one branch of a broadcast whose stream
+    leaves the multiplexer open: the frames it sends are that branch's."""
+    (tmp_path / "paged.dbc").write_text(PAGED_DBC, encoding="utf-8")
+    (tmp_path / "paged.yaml").write_text(PAGED_TYPE, encoding="utf-8")
+    config = tmp_path / "config.yaml"
+    config.write_text("device_types: [paged.yaml]\n"
+                      f"bus: {{interface: virtual, channel: {channel}}}\n"
+                      "devices:\n  - {name: p1, type: paged_sensor, node_id: 1,"
+                      " sim: {fault: [[0.05, 5]]}}\n"
+                      "simulate: true\n", encoding="utf-8")
+    system = load_system(config, registry.device_types, clock=clock).system
+    with simulate_system(system) as sim:
+        system.configure()
+        system.activate()
+        try:
+            for _ in range(100):
+                clock.advance(0.001)
+                sim.pump()
+                system.read()
+            assert system.device("p1").fault == "overheat, sensor_open"
+            assert system.device("p1").health_state.value == "ok"
+        finally:
+            system.shutdown()

@@ -29,7 +29,9 @@ its actions:
   ``match`` signals and the node-id signal of payload addressing carry their
   values; the ``sim.status`` signal says enabled or disabled; the fault the
   type's ``sim.fault`` names (default: its first) carries the device's
-  ``sim.fault`` schedule, code or bit mask, in every frame that has it.
+  ``sim.fault`` schedule, code or bit mask, in every frame that has it (a
+  stream whose ``match`` leaves a multiplexer open sends the branch that
+  carries the fault: its selector is set too).
 
 ``silent`` windows and ``drop_every`` of ``sim:`` apply as for the other
 models. A device the model cannot serve (frames of two roles it cannot
@@ -134,6 +136,8 @@ class GenericSim:
         fault_names = list(type_spec.faults)
         fault = hints.fault if hints.fault is not None else (fault_names[0] if fault_names else None)
         self._fault_signal = None if fault is None else type_spec.faults[fault].signal
+        self._fault_selectors = {id(s): sel for s in device.streams
+                                 if (sel := self._fault_selector(s)) is not None}
         self._broadcasts = [s for s in device.streams if s.kind == "broadcast" and s.period_ns]
         self._due: list[int | None] = [None] * len(self._broadcasts)
         self.commands_received = 0
@@ -156,6 +160,24 @@ class GenericSim:
         self.frames_sent = 0
         self._lagged = {n: _Lagged(tau_ns) for n in self._lagged}  # untouched by the trial
         self.joint = SimJoint.of(hints, physics, tau_ns)
+
+    def _fault_selector(self, stream: RxStream) -> dict[str, int] | None:
+        """The multiplexer values that put the fault's signal in ``stream``'s
+        frames, when its ``match`` leaves them open and the signal is in one
+        branch only (a status page among a broadcast's pages): ``None`` when
+        the frames carry it anyway, or no branch keeps the stream's own
+        signals."""
+        signal = self._fault_signal
+        codec = stream.route.codec
+        if signal is None or signal not in codec.signals or codec.carries(signal, stream.match):
+            return None
+        for selector in codec.selectors(signal):
+            if any(k in stream.match and stream.match[k] != v for k, v in selector.items()):
+                continue
+            chosen = {**selector, **stream.match}
+            if all(codec.carries(sig, chosen) for sig in stream.signals.values()):
+                return selector
+        return None
 
     @staticmethod
     def _unsent(device: Device) -> list[str]:
@@ -319,6 +341,9 @@ class GenericSim:
             code = self.fault_code((now_ns - self.origin_ns) / 1e9)
             if code or not (status is not None and status.signal == self._fault_signal):
                 signals[self._fault_signal] = float(code)
+        selector = self._fault_selectors.get(id(stream))
+        if selector is not None:
+            signals.update(selector)  # the branch that carries the fault
         signals.update(stream.match)
         if route.node_signal is not None:
             signals[route.node_signal] = float(self.node_id)
