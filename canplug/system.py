@@ -303,6 +303,7 @@ class CanSystem:
         # then deactivates, so no device is left enabled by a half-done activation
         self.lifecycle = LifecycleState.ACTIVE
         self.watchdog.note_write(self.clock.now_ns())
+        self.watchdog.release()  # an activation ends a hold (trip_watchdog)
         result = self._send_lifecycle("activate")
         if self._watchdog_thread:
             self.watchdog.start(self.check_watchdog)
@@ -561,6 +562,7 @@ class CanSystem:
             if self.lifecycle is not LifecycleState.ACTIVE:
                 return ReturnType.OK  # deactivated while we waited for the lock
             self.watchdog.note_write(self.clock.now_ns())
+            held = self.watchdog.held  # trip_watchdog(): nothing is commanded until released
             if self._scheduled_tx:
                 # What the last plan left unsent is superseded now, before this
                 # cycle's frames are built, so that a device whose command never
@@ -580,7 +582,7 @@ class CanSystem:
                 failed = failed or device.cycle_failed
                 return out
 
-            for bus_name, bus_frames, bus_owners in self.scheduler.build(
+            for bus_name, bus_frames, bus_owners in () if held else self.scheduler.build(
                     cycle, build, lambda name: self.buses[name].lock):
                 if bus_frames:
                     frames[bus_name] = bus_frames
@@ -630,14 +632,48 @@ class CanSystem:
         with self._tx_lock:
             if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.expire(self.clock.now_ns()):
                 return False
-            frames: dict[str, list[can.Message]] = {}
-            for device in self.devices:
-                with self.buses[device.bus].lock:
-                    frames.setdefault(device.bus, []).extend(device.safe_frames())
-            for executor in self.executors.values():
-                executor.cancel()
-            self._execute(frames)
+            self._send_safe_frames()
             return True
+
+    def trip_watchdog(self, reason: str) -> bool:
+        """Apply the command watchdog now, whatever ``tx.command_timeout_ms``
+        (a command publisher went away): every device's zero command and
+        ``on_watchdog`` actions, once, from the caller's thread (any thread),
+        counted as a timeout's trip is; ``reason`` says why in the log. It
+        then holds: ``write()`` commands nothing until :meth:`release_watchdog`
+        (or the next :meth:`activate`), after which the next ``write()``
+        re-enables the devices (``on_recover``) before commanding them.
+        Returns whether frames went out now (``False`` when not active, or
+        when the watchdog had fired already: it holds from now on all the same)."""
+        if self.lifecycle is not LifecycleState.ACTIVE:
+            return False
+        with self._tx_lock:
+            if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.trip(reason):
+                return False
+            self._send_safe_frames()
+            return True
+
+    def release_watchdog(self) -> None:
+        """End the hold of :meth:`trip_watchdog`: the next ``write()``
+        re-enables the devices (``on_recover``), then commands them."""
+        with self._tx_lock:
+            self.watchdog.release()
+
+    @property
+    def watchdog_held(self) -> bool:
+        """Whether :meth:`trip_watchdog` holds the devices (nothing commanded)."""
+        return self.watchdog.held
+
+    def _send_safe_frames(self) -> None:
+        """Every device's watchdog frames, the plans left unsent cancelled
+        (the caller holds the TX lock)."""
+        frames: dict[str, list[can.Message]] = {}
+        for device in self.devices:
+            with self.buses[device.bus].lock:
+                frames.setdefault(device.bus, []).extend(device.safe_frames())
+        for executor in self.executors.values():
+            executor.cancel()
+        self._execute(frames)
 
     def act(self, device: str, action: str) -> ExecuteResult:
         """Send ``device``'s action ``action`` now (zero the encoder, clear

@@ -7,6 +7,12 @@ actions. The next ``write()`` re-enables the devices (their ``on_recover``
 actions) before commanding them again. It is checked from a background
 thread (which sleeps, releasing the GIL) or by calling
 :meth:`CanSystem.check_watchdog <canplug.system.CanSystem.check_watchdog>`.
+
+It can also be applied on purpose, whatever the timeout (the command
+publisher of a ROS 2 bridge went away): :meth:`CanSystem.trip_watchdog
+<canplug.system.CanSystem.trip_watchdog>` fires it at once and holds it, so
+``write()`` commands nothing until :meth:`CanSystem.release_watchdog
+<canplug.system.CanSystem.release_watchdog>`.
 """
 
 from __future__ import annotations
@@ -34,6 +40,9 @@ class CommandWatchdog:
         self.tripped = False
         """Fired, and the devices not yet re-enabled."""
         self.trips = 0
+        self.held = False
+        """Applied on purpose (:meth:`trip`): ``write()`` commands nothing
+        until :meth:`release`."""
         self._thread: PeriodicThread | None = None
         self._stopped: PeriodicThread | None = None  # kept after stop(), for the snapshot
         self._failures_seen = 0
@@ -58,8 +67,30 @@ class CommandWatchdog:
                      (now_ns - self.last_write_ns) / 1e6, self.timeout_ns / 1e6, self.trips)
         return True
 
+    def trip(self, reason: str) -> bool:
+        """Fire now, whatever the timeout, and hold (see :attr:`held`);
+        ``reason`` says why in the log. Returns whether it fired now (``False``
+        when it had fired already: it holds from now on all the same)."""
+        self.held = True
+        if self.tripped:
+            return False
+        self.tripped = True
+        self.trips += 1
+        _log.warning("command watchdog applied: %s: zero commands and on_watchdog actions go out "
+                     "(trip %d); nothing is commanded until it is released", reason, self.trips)
+        return True
+
+    def release(self) -> None:
+        """End a hold: the next ``write()`` re-enables the devices and commands them."""
+        if self.held:
+            _log.info("command watchdog released: the next write() re-enables the devices")
+        self.held = False
+
     def rearm(self) -> bool:
-        """Whether the devices must be re-enabled now (it had fired); clears it."""
+        """Whether the devices must be re-enabled now (it had fired, and is
+        not held); clears it."""
+        if self.held:
+            return False
         tripped, self.tripped = self.tripped, False
         if tripped:
             _log.info("command watchdog: write() runs again; the devices are re-enabled "
