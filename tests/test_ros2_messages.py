@@ -1,0 +1,146 @@
+"""Golden bytes: every message canplug puts on DDS serializes, byte for byte,
+as rosbags' CDR serializer serializes the same message from the official
+ROS 2 Jazzy definitions (control_msgs registered from its .msg text): XCDR1,
+little-endian, with the 4-byte encapsulation header. And back: rosbags'
+bytes deserialize into the same values here."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+pytest.importorskip("cyclonedds", reason="the ros2 extra (cyclonedds) is not installed")
+typesys = pytest.importorskip("rosbags.typesys", reason="rosbags (the independent CDR serializer) "
+                                                        "is not installed")
+np = pytest.importorskip("numpy", reason="rosbags' arrays need numpy")
+
+from canplug.ros2 import messages as m  # noqa: E402
+from canplug.ros2.msgdefs import MESSAGE_DEFINITIONS, dds_type_name  # noqa: E402
+
+NAN = float("nan")
+
+
+@pytest.fixture(scope="module")
+def store() -> Any:
+    """rosbags' Jazzy typestore with control_msgs registered from its .msg text."""
+    store = typesys.get_typestore(typesys.Stores.ROS2_JAZZY)
+    extra: dict[str, Any] = {}
+    for name in ("control_msgs/msg/InterfaceValue", "control_msgs/msg/DynamicJointState"):
+        extra.update(typesys.get_types_from_msg(MESSAGE_DEFINITIONS[name], name))
+    store.register(extra)
+    return store
+
+
+def _theirs(store: Any, ours: Any) -> Any:
+    """The same message built from rosbags' classes."""
+    name = m.ROS_TYPE[type(ours)]
+    cls = store.types[name]
+    values = []
+    for field, (_, desc) in zip(vars(ours), store.fielddefs[name][1]):
+        value = getattr(ours, field)
+        values.append(_convert(store, value, desc))
+    return cls(*values)
+
+
+def _convert(store: Any, value: Any, desc: Any) -> Any:
+    kind, inner = desc
+    if kind.name == "NAME":
+        return _theirs(store, value)
+    if kind.name in ("SEQUENCE", "ARRAY"):
+        sub = inner[0]
+        if isinstance(value, bytes):
+            return np.frombuffer(value, dtype=np.uint8).copy()
+        if sub[0].name == "BASE" and sub[1][0] != "string":
+            dtype = {"float64": np.float64, "char": np.uint8, "uint8": np.uint8}[sub[1][0]]
+            return np.array(value, dtype=dtype)
+        return [_convert(store, v, sub) for v in value]
+    return value
+
+
+def _stamp() -> m.Header:
+    return m.Header(m.Time(1_726_000_000, 123_456_789), "base_link")
+
+
+SAMPLES: dict[str, Any] = {
+    "Time": m.Time(-3, 999_999_999),
+    "Header": _stamp(),
+    "JointState": m.JointState(_stamp(), ["j1", "shoulder_pitch", "j"], [0.25, -1.5, NAN],
+                               [1.0, 2.0, 3.0], []),
+    "JointState_empty": m.JointState(),
+    "InterfaceValue": m.InterfaceValue(["position", "temperature"], [0.5, 31.25]),
+    "DynamicJointState": m.DynamicJointState(
+        _stamp(), ["j1", "m1", "m2"],
+        [m.InterfaceValue(["position", "velocity", "effort"], [0.1, -0.2, NAN]),
+         m.InterfaceValue(["temperature", "error_code"], [25.0, 0.0]),
+         m.InterfaceValue([], [])]),
+    "KeyValue": m.KeyValue("feedback_age_ms", "0.7"),
+    "DiagnosticStatus": m.DiagnosticStatus(m.LEVEL_STALE, "canplug: m1", "lost: no feedback yet",
+                                           "cubemars_ak80_9 node 1 on bus arm",
+                                           [m.KeyValue("rx", "0"), m.KeyValue("bus", "arm")]),
+    "DiagnosticArray": m.DiagnosticArray(_stamp(), [
+        m.DiagnosticStatus(m.LEVEL_OK, "a", "ok", "x", []),
+        m.DiagnosticStatus(m.LEVEL_ERROR, "bb", "fault: over-current", "y", [m.KeyValue("k", "v")])]),
+    "Gid": m.Gid.of(bytes(range(240, 256))),
+    "NodeEntitiesInfo": m.NodeEntitiesInfo("/arm", "canplug", [m.Gid.of(bytes(range(16)))],
+                                           [m.Gid.of(bytes([255] * 16)), m.Gid.of(bytes(16))]),
+    "ParticipantEntitiesInfo": m.ParticipantEntitiesInfo(
+        m.Gid.of(bytes(range(100, 116))),
+        [m.NodeEntitiesInfo("/", "canplug", [], [m.Gid.of(bytes(range(16)))])]),
+}
+
+
+def test_every_message_class_is_sampled() -> None:
+    assert {type(s) for s in SAMPLES.values()} == set(m.ROS_TYPE)
+
+
+def test_type_names_are_ros2s() -> None:
+    for cls, name in m.ROS_TYPE.items():
+        assert cls.__idl_typename__ == dds_type_name(name) == {  # type: ignore[attr-defined]
+            "JointState": "sensor_msgs::msg::dds_::JointState_",
+            "Time": "builtin_interfaces::msg::dds_::Time_",
+            "Header": "std_msgs::msg::dds_::Header_",
+            "DynamicJointState": "control_msgs::msg::dds_::DynamicJointState_",
+            "InterfaceValue": "control_msgs::msg::dds_::InterfaceValue_",
+            "DiagnosticArray": "diagnostic_msgs::msg::dds_::DiagnosticArray_",
+            "DiagnosticStatus": "diagnostic_msgs::msg::dds_::DiagnosticStatus_",
+            "KeyValue": "diagnostic_msgs::msg::dds_::KeyValue_",
+            "ParticipantEntitiesInfo": "rmw_dds_common::msg::dds_::ParticipantEntitiesInfo_",
+            "NodeEntitiesInfo": "rmw_dds_common::msg::dds_::NodeEntitiesInfo_",
+            "Gid": "rmw_dds_common::msg::dds_::Gid_",
+        }[cls.__name__]
+
+
+@pytest.mark.parametrize("key", sorted(SAMPLES))
+def test_golden_bytes_against_rosbags(store: Any, key: str) -> None:
+    ours = SAMPLES[key]
+    name = m.ROS_TYPE[type(ours)]
+    expected = bytes(store.serialize_cdr(_theirs(store, ours), name))
+    assert expected[:4] == b"\x00\x01\x00\x00"  # CDR little-endian, XCDR1 (final types)
+    assert ours.serialize() == expected
+
+
+@pytest.mark.parametrize("key", sorted(SAMPLES))
+def test_rosbags_bytes_deserialize_here(store: Any, key: str) -> None:
+    ours = SAMPLES[key]
+    name = m.ROS_TYPE[type(ours)]
+    back = type(ours).deserialize(bytes(store.serialize_cdr(_theirs(store, ours), name)))
+    assert _same(back, ours)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or a == b
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if hasattr(a, "__dataclass_fields__"):
+        return type(a) is type(b) and all(_same(getattr(a, f), getattr(b, f)) for f in vars(b))
+    return bool(a == b)
+
+
+def test_time_of_ns() -> None:
+    assert m.time_of_ns(1_500_000_000_250_000_000) == m.Time(1_500_000_000, 250_000_000)
+    assert m.time_of_ns(-5) == m.Time(0, 0)
+    with pytest.raises(ValueError, match="16-byte GUID"):
+        m.Gid.of(b"short")
