@@ -145,7 +145,9 @@ def test_plan_of_four_mit_joints(system: CanSystem) -> None:
         "j1/position", "j1/velocity", "j1/effort"]
     assert sorted(j1.commands) == ["effort", "position", "velocity"]
     assert j1.gains == {"kp": 20.0, "kd": 1.0}
-    assert math.isnan(j1.initial["position"]) and j1.initial["velocity"] == 0.0
+    assert sorted(j1.gain_handles) == ["kd", "kp"]
+    # idle: the AK's zero command, gains included (limp, but it answers)
+    assert j1.idle == {"position": 0.0, "velocity": 0.0, "effort": 0.0, "kp": 0.0, "kd": 0.0}
     assert [(g.name, g.interfaces) for g in plan.dynamic[:2]] == [
         ("j1", ("position", "velocity", "effort")), ("m1", ("temperature", "error_code"))]
     assert sorted(plan.commanded) == ["j1", "j2", "j3", "j4"]

@@ -13,23 +13,25 @@ from canplug import CanSystem, CommandHandle, ConfigError, Device, StateHandle
 from canplug.ros2.config import CARRIED, Ros2Config
 from canplug.ros2.names import resolve_topic
 
-__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan"]
+__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values"]
 
 
 @dataclass(eq=False)
 class JointPlan:
     """One joint: its device, the handles of its position, velocity and
     effort state interfaces (``None`` for one it lacks, published as NaN),
-    the handles of the command interfaces a JointState carries, their values
-    before any ROS command (restored when the watchdog applies), and the
-    gains set once at the start."""
+    the handles of the command interfaces a JointState carries
+    (``commands``) and of those it cannot (``gain_handles``, set from
+    ``gains``), and ``idle``: what the joint is given before its first ROS
+    command and after the watchdog applied (see :func:`idle_values`)."""
 
     name: str
     device: Device
     states: tuple[StateHandle | None, StateHandle | None, StateHandle | None]
     commands: dict[str, CommandHandle] = field(default_factory=dict)
-    initial: dict[str, float] = field(default_factory=dict)
+    gain_handles: dict[str, CommandHandle] = field(default_factory=dict)
     gains: dict[str, float] = field(default_factory=dict)
+    idle: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,10 +95,8 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
         own = [local for local, spec in device.command_specs.items()
                if spec.scope == "joint" and f"{joint}/{local}" in commands]
         for local in own:
-            if local in CARRIED:
-                handle = system.command_handle(f"{joint}/{local}")
-                plan.commands[local] = handle
-                plan.initial[local] = handle.value
+            handle = system.command_handle(f"{joint}/{local}")
+            (plan.commands if local in CARRIED else plan.gain_handles)[local] = handle
         configured = config.gains.get(joint, {})
         needed = [local for local in own if local not in CARRIED]
         unknown = sorted(set(configured) - set(needed))
@@ -111,6 +111,7 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
                               f"JointState cannot carry): expected ros2.gains.{joint}: {{{example}}}",
                               key_path=f"ros2.gains.{joint}")
         plan.gains = {local: float(configured[local]) for local in needed if local in configured}
+        plan.idle = idle_values(device, {**plan.commands, **plan.gain_handles}, plan.gains)
         joints.append(plan)
     known = {j.name for j in joints}
     for joint in config.gains:
@@ -121,6 +122,20 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
                       topics["joint_commands_topic"], topics["dynamic_joint_states_topic"],
                       topics["diagnostics_topic"], joints, list(system.devices),
                       _dynamic_groups(system))
+
+
+def idle_values(device: Device, handles: dict[str, CommandHandle],
+                gains: dict[str, float]) -> dict[str, float]:
+    """What a joint is given while no ROS command drives it (before the
+    first, and after the watchdog applied): its device type's zero command
+    where it has one (an AK actuator: every interface 0, gains included, so
+    it is limp and answers; an ODrive in velocity mode: velocity 0), else the
+    configured gain, else the interface's value before any command (a
+    position without a default is unset, and its command is then not sent:
+    the device does what it does by itself, an ODrive keeps broadcasting)."""
+    zero = device.zero_command
+    return {local: zero[local] if local in zero else gains.get(local, handle.value)
+            for local, handle in handles.items()}
 
 
 def _dynamic_groups(system: CanSystem) -> list[DynamicGroup]:
