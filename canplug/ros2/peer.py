@@ -11,7 +11,8 @@ wall clock, and subscribes ``/robot_joint_states`` with ``SensorDataQoS``
 replaced (the QoS-mismatch cases).
 
 ``python -m canplug.ros2.peer --domain N --drive j1=0.5,j2=-0.3`` runs it as
-a process of its own: it waits for states, commands the targets as the
+a process of its own: it waits for states, diagnostics and dynamic joint
+states (``--no-wait-all``: states only), commands the targets as the
 interface does (each control period, while a joint's state is not at its
 command), and when every joint is within ``--tolerance`` prints what it saw
 as one JSON line and exits, closing its participant (the command publisher
@@ -183,6 +184,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=60.0, help="s (default 60)")
     parser.add_argument("--threshold", type=float, default=1e-5,
                         help="trigger_joint_command_threshold (default 1e-5)")
+    parser.add_argument("--no-wait-all", dest="wait_all", action="store_false",
+                        help="drive once states come, without waiting for diagnostics and "
+                             "dynamic joint states")
     args = parser.parse_args(argv)
     peer = TopicBasedPeer(args.domain)
     report: dict[str, Any] = {"targets": args.drive}
@@ -190,6 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = list(args.drive)
         got_states = peer.wait(lambda: all(n in peer.positions() for n in names), args.timeout)
         report["states_seen"] = got_states
+        if args.wait_all:
+            report["all_seen"] = peer.wait(
+                lambda: peer.diagnostics_received > 0 and peer.dynamic_received > 0, args.timeout)
         report["first_positions"] = peer.positions()
         reached = False
         published = 0
