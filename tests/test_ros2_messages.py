@@ -144,3 +144,31 @@ def test_time_of_ns() -> None:
     assert m.time_of_ns(-5) == m.Time(0, 0)
     with pytest.raises(ValueError, match="16-byte GUID"):
         m.Gid.of(b"short")
+
+
+# ---- the fast encoders of the per-cycle messages (canplug.ros2.cdr) ------------------------
+
+@pytest.mark.parametrize("names", [[], ["j1"], ["j1", "shoulder_pitch", "j"], ["gelenk_ü", "ab"]])
+def test_joint_state_encoder_is_the_same_bytes(store: Any, names: list[str]) -> None:
+    from canplug.ros2.cdr import JointStateEncoder
+
+    n = len(names)
+    position, velocity, effort = [0.5 * i - 1 for i in range(n)], [NAN] * n, [1e-9 * i for i in range(n)]
+    fast = JointStateEncoder(names).encode(1_726_000_000, 999, position, velocity, effort)
+    message = m.JointState(m.Header(m.Time(1_726_000_000, 999), ""), names, position, velocity, effort)
+    assert fast == message.serialize()
+    assert fast == bytes(store.serialize_cdr(_theirs(store, message), "sensor_msgs/msg/JointState"))
+
+
+def test_dynamic_joint_state_encoder_is_the_same_bytes(store: Any) -> None:
+    from canplug.ros2.cdr import DynamicJointStateEncoder
+
+    groups = [("j1", ["position", "velocity", "effort"]), ("m1", ["temperature", "error_code"]),
+              ("board", []), ("imu", ["ax"])]
+    values = [[0.1, -0.2, NAN], [25.0, 3.0], [], [9.81]]
+    fast = DynamicJointStateEncoder(groups).encode(5, 6, values)
+    message = m.DynamicJointState(m.Header(m.Time(5, 6), ""), [g for g, _ in groups],
+                                  [m.InterfaceValue(list(i), v) for (_, i), v in zip(groups, values)])
+    assert fast == message.serialize()
+    assert fast == bytes(store.serialize_cdr(_theirs(store, message),
+                                             "control_msgs/msg/DynamicJointState"))

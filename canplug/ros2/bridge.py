@@ -16,8 +16,10 @@ never waits on DDS:
   configuration, set once at :meth:`~Ros2Bridge.start`;
 - **states**: ``update()`` copies each joint's position, velocity and effort
   (NaN for an interface a joint lacks) and hands them to the publisher
-  thread (``publish="thread"``, the default: a newer cycle's states replace
-  ones not yet written, counted) or writes them itself (``"inline"``). The
+  thread (``publish="thread"``: a newer cycle's states replace ones not yet
+  written, counted) or writes them itself (``"inline"``). The messages
+  sent every cycle are packed by :mod:`canplug.ros2.cdr` (a few µs), not
+  by the binding's serializer. The
   JointState is stamped with the wall-clock time of the newest feedback it
   holds; a joint that never had feedback is left out;
 - ``/dynamic_joint_states`` (every state interface of every joint and
@@ -47,23 +49,18 @@ from typing import Any, Literal, TypedDict
 
 from canplug import CanSystem, CommandHandle
 from canplug.ros2.config import Ros2Config
+from canplug.ros2.cdr import DynamicJointStateEncoder, JointStateEncoder
 from canplug.ros2.dds import (
     Participant,
     command_reader_qos,
     domain_id,
     listener,
     offered_qos,
+    serialized,
 )
 from canplug.ros2.errors import Ros2Error
 from canplug.ros2.diagnostics import bridge_status, diagnostic_array
-from canplug.ros2.messages import (
-    DiagnosticArray,
-    DynamicJointState,
-    Header,
-    InterfaceValue,
-    JointState,
-    time_of_ns,
-)
+from canplug.ros2.messages import DiagnosticArray, DynamicJointState, JointState
 from canplug.ros2.plan import BridgePlan, JointPlan, build_plan
 from canplug.snapshot import SystemSnapshot
 
@@ -111,13 +108,21 @@ class BridgeStats(TypedDict):
 class _StateJob:
     __slots__ = ("stamp_ns", "names", "position", "velocity", "effort")
 
-    def __init__(self, stamp_ns: int, names: list[str], position: list[float],
+    def __init__(self, stamp_ns: int, names: tuple[str, ...], position: list[float],
                  velocity: list[float], effort: list[float]) -> None:
         self.stamp_ns = stamp_ns
         self.names = names
         self.position = position
         self.velocity = velocity
         self.effort = effort
+
+
+def _stamp(unix_ns: int) -> tuple[int, int]:
+    """A ``builtin_interfaces/Time``'s (sec, nanosec) of Unix nanoseconds (before 1970: 0)."""
+    if unix_ns <= 0:
+        return 0, 0
+    sec, nanosec = divmod(unix_ns, 1_000_000_000)
+    return min(sec, 2**31 - 1), nanosec
 
 
 class Ros2Bridge:
@@ -181,6 +186,10 @@ class Ros2Bridge:
         self._next_dynamic_ns = 0
         self._next_diag_ns = 0
         self._health: list[tuple[object, bool, bool]] = []
+        # the messages sent every cycle, laid out once (canplug.ros2.cdr): by the joints in them
+        self._state_encoders: dict[tuple[str, ...], JointStateEncoder] = {}
+        self._dynamic_encoder = DynamicJointStateEncoder(
+            [(group.name, group.interfaces) for group in plan.dynamic])
         self._counts: dict[str, int] = {
             "command_messages": 0, "commands_staged": 0, "unknown_joints": 0, "refused": 0,
             "malformed": 0, "unsupported": 0, "command_publishers": 0, "state_subscribers": 0,
@@ -333,7 +342,8 @@ class Ros2Bridge:
             effort.append(_NAN if e is None else e.value)
         if newest is None:
             return
-        self._hand_on("states", _StateJob(newest + offset_ns, names, position, velocity, effort))
+        self._hand_on("states", _StateJob(newest + offset_ns, tuple(names), position, velocity,
+                                          effort))
 
     def _health_changed(self) -> bool:
         """Whether a device's health, fault or bus health changed since the
@@ -387,16 +397,19 @@ class Ros2Bridge:
         (the loop must not stop for DDS)."""
         try:
             if kind == "states":
-                self._states_writer.write(JointState(Header(time_of_ns(job.stamp_ns), ""), job.names,
-                                                     job.position, job.velocity, job.effort))
+                encoder = self._state_encoders.get(job.names)
+                if encoder is None:
+                    encoder = self._state_encoders[job.names] = JointStateEncoder(job.names)
+                sec, nanosec = _stamp(job.stamp_ns)
+                data = encoder.encode(sec, nanosec, job.position, job.velocity, job.effort)
+                self._states_writer.write(serialized(JointState, data))
                 self._counts["states_published"] += 1
             elif kind == "dynamic":
                 stamp_ns, values = job
                 if self._dynamic_writer is not None:
-                    groups = self.plan.dynamic
-                    self._dynamic_writer.write(DynamicJointState(
-                        Header(time_of_ns(stamp_ns), ""), [g.name for g in groups],
-                        [InterfaceValue(list(g.interfaces), v) for g, v in zip(groups, values)]))
+                    sec, nanosec = _stamp(stamp_ns)
+                    data = self._dynamic_encoder.encode(sec, nanosec, values)
+                    self._dynamic_writer.write(serialized(DynamicJointState, data))
                     self._counts["dynamic_published"] += 1
             else:
                 stamp_ns, snapshot, counters, held = job

@@ -51,7 +51,7 @@ from canplug.ros2.names import dds_topic
 
 __all__ = ["Ros2Error", "DISCOVERY_TOPIC", "ENCLAVE_USER_DATA", "domain_id", "discovery_range",
            "domain_config", "loopback_config", "type_hash_user_data", "offered_qos", "command_reader_qos",
-           "sensor_data_qos", "joint_command_qos", "default_qos", "discovery_qos", "listener", "Participant"]
+           "sensor_data_qos", "joint_command_qos", "default_qos", "discovery_qos", "listener", "serialized", "Participant"]
 
 _log = logging.getLogger(__name__)
 
@@ -233,6 +233,27 @@ def listener(*, on_data_available: Callable[[Any], None] | None = None,
         ("on_publication_matched", on_publication_matched)) if callback is not None}
     made: Listener = cast(Any, Listener)(**callbacks)  # the binding's constructor is untyped
     return made
+
+
+_SERIALIZED: dict[type[Any], type[Any]] = {}
+
+
+def serialized(message: type[_T], data: bytes) -> _T:
+    """A sample of ``message`` that is already ``data`` (its whole CDR
+    serialization, as :mod:`canplug.ros2.cdr` makes it): a ``DataWriter`` of
+    ``message`` takes it as one of its samples and writes those bytes (the
+    binding's ``write()`` asks the sample to serialize itself)."""
+    cls = _SERIALIZED.get(message)
+    if cls is None:
+        def serialize(self: Any, buffer: Any = None, endianness: Any = None,
+                      use_version_2: bool | None = None) -> bytes:
+            return bytes(self._canplug_cdr)
+
+        cls = type(f"Serialized{message.__name__}", (message,), {"serialize": serialize})
+        _SERIALIZED[message] = cls
+    sample: _T = object.__new__(cls)
+    object.__setattr__(sample, "_canplug_cdr", data)
+    return sample
 
 
 def _guid(entity: Any) -> bytes:

@@ -1,0 +1,143 @@
+"""Fast CDR encoders of the messages canplug sends every cycle.
+
+Cyclone's Python binding serializes an IDL struct field by field in Python
+(100 µs for a 4-joint JointState on this machine under load); the control
+loop cannot spend that every cycle. What changes from cycle to cycle in a
+JointState or a DynamicJointState is only the stamp and the doubles: the
+names, and so every offset, stay. :class:`Layout` lays a message out once
+as constant bytes and runs of doubles, and packs a cycle's values with one
+``struct`` call (a few µs).
+
+The bytes are the whole serialized sample: the 4-byte encapsulation header
+(CDR little-endian), then XCDR1 with its alignment (a ``uint32`` on 4, a
+``double`` on 8, counted from after the header), exactly as
+:meth:`IdlStruct.serialize` and rosbags give them (tested), so a rosbag2
+writer can store them as they are. No DDS here: the standard library only.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+
+__all__ = ["ENCAPSULATION", "Layout", "JointStateEncoder", "DynamicJointStateEncoder"]
+
+ENCAPSULATION = b"\x00\x01\x00\x00"
+"""CDR little-endian (the representation identifier), options 0."""
+
+
+class Layout:
+    """A message laid out as constant bytes and runs of doubles, after a
+    leading ``builtin_interfaces/Time`` (the header's stamp, at offset 0).
+
+    Build it with :meth:`string`, :meth:`strings`, :meth:`u32` and
+    :meth:`doubles` in field order, then :meth:`pack` each sample's stamp
+    and runs (one sequence of floats per :meth:`doubles`, of that length)."""
+
+    def __init__(self) -> None:
+        self._format = ["<4siI"]  # the encapsulation, then the stamp's sec and nanosec
+        self._consts: list[bytes] = []  # the constant bytes before each run, and the last
+        self._pending = bytearray()
+        self._offset = 8  # XCDR offsets count from after the encapsulation header
+        self.runs: list[int] = []
+        """The length of each run of doubles."""
+        self._struct: struct.Struct | None = None
+
+    def _raw(self, data: bytes) -> None:
+        self._pending += data
+        self._offset += len(data)
+
+    def _align(self, size: int) -> None:
+        self._raw(b"\0" * (-self._offset % size))
+
+    def u32(self, value: int) -> None:
+        """A ``uint32`` (a sequence's length, ...)."""
+        self._align(4)
+        self._raw(struct.pack("<I", value))
+
+    def string(self, text: str) -> None:
+        """A ``string``: its length with the terminating NUL, the UTF-8 bytes, NUL."""
+        data = text.encode("utf-8")
+        self.u32(len(data) + 1)
+        self._raw(data + b"\0")
+
+    def strings(self, texts: Sequence[str]) -> None:
+        """A ``string[]``."""
+        self.u32(len(texts))
+        for text in texts:
+            self.string(text)
+
+    def doubles(self, count: int) -> None:
+        """A ``float64[]`` of ``count`` values, given at :meth:`pack`."""
+        self.u32(count)
+        if count:
+            self._align(8)
+            self._flush()
+            self._format.append(f"{count}d")
+            self._offset += 8 * count
+        self.runs.append(count)
+
+    def _flush(self) -> None:
+        self._format.append(f"{len(self._pending)}s")
+        self._consts.append(bytes(self._pending))
+        self._pending = bytearray()
+
+    def finish(self) -> None:
+        """No more fields (:meth:`pack` finishes on its own when needed)."""
+        if self._struct is None:
+            self._flush()
+            self._struct = struct.Struct("".join(self._format))
+            self._nonempty = [i for i, n in enumerate(self.runs) if n]
+
+    def pack(self, sec: int, nanosec: int, runs: Sequence[Sequence[float]]) -> bytes:
+        """The whole sample for this stamp and these runs of doubles."""
+        if self._struct is None:
+            self.finish()
+        assert self._struct is not None
+        consts = self._consts
+        args: list[object] = [ENCAPSULATION, sec, nanosec, consts[0]]
+        for index, run in enumerate(self._nonempty, 1):
+            args.extend(runs[run])
+            args.append(consts[index])
+        return self._struct.pack(*args)
+
+
+class JointStateEncoder:
+    """``sensor_msgs/JointState`` for a fixed list of names: each of
+    position, velocity and effort as long as ``names``."""
+
+    def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
+        self.names = tuple(names)
+        layout = Layout()
+        layout.string(frame_id)
+        layout.strings(self.names)
+        for _ in range(3):
+            layout.doubles(len(self.names))
+        layout.finish()
+        self._layout = layout
+
+    def encode(self, sec: int, nanosec: int, position: Sequence[float], velocity: Sequence[float],
+               effort: Sequence[float]) -> bytes:
+        """One JointState's bytes."""
+        return self._layout.pack(sec, nanosec, (position, velocity, effort))
+
+
+class DynamicJointStateEncoder:
+    """``control_msgs/DynamicJointState`` for fixed groups: each a name and
+    its interface names, the values given per sample."""
+
+    def __init__(self, groups: Sequence[tuple[str, Sequence[str]]], frame_id: str = "") -> None:
+        self.groups = tuple((name, tuple(interfaces)) for name, interfaces in groups)
+        layout = Layout()
+        layout.string(frame_id)
+        layout.strings([name for name, _ in self.groups])
+        layout.u32(len(self.groups))
+        for _, interfaces in self.groups:
+            layout.strings(interfaces)
+            layout.doubles(len(interfaces))
+        layout.finish()
+        self._layout = layout
+
+    def encode(self, sec: int, nanosec: int, values: Sequence[Sequence[float]]) -> bytes:
+        """One DynamicJointState's bytes: ``values`` per group, in order."""
+        return self._layout.pack(sec, nanosec, values)
