@@ -120,7 +120,7 @@ def make_rig(channel: str, clock: FakeClock, registry: Registry) -> Iterator[Cal
     """Build a rig (closed at the end): ``make_rig(publish=..., **ros2_config)``."""
     rigs: list[Rig] = []
 
-    def make(publish: str = "thread", text: str | None = None, pump: bool = True,
+    def make(publish: str = "inline", text: str | None = None, pump: bool = True,
              **fields: Any) -> Rig:
         fields.setdefault("domain_id", DOMAIN)
         fields.setdefault("gains", GAINS)
@@ -138,7 +138,7 @@ def make_rig(channel: str, clock: FakeClock, registry: Registry) -> Iterator[Cal
 
 @pytest.fixture
 def rig(make_rig: Callable[..., Rig]) -> Rig:
-    """The arm with the default ros2 section (thread publishing)."""
+    """The arm with the default ros2 section (inline publishing)."""
     return make_rig()
 
 

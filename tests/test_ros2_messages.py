@@ -172,3 +172,61 @@ def test_dynamic_joint_state_encoder_is_the_same_bytes(store: Any) -> None:
     assert fast == message.serialize()
     assert fast == bytes(store.serialize_cdr(_theirs(store, message),
                                              "control_msgs/msg/DynamicJointState"))
+
+
+def test_diagnostic_array_encoder_is_the_same_bytes(store: Any) -> None:
+    from canplug.ros2.diagnostics import diagnostic_array_cdr
+
+    for key in ("DiagnosticArray",):
+        array = SAMPLES[key]
+        assert diagnostic_array_cdr(array) == array.serialize()
+    odd = m.DiagnosticArray(m.Header(m.Time(7, 8), "frame"), [
+        m.DiagnosticStatus(m.LEVEL_WARN, "canplug: m1", "stale: newest feedback 21.3 ms old",
+                           "cubemars_ak80_9 node 1 on bus arm", [m.KeyValue("x", "yz")] * 3),
+        m.DiagnosticStatus(m.LEVEL_OK, "b", "", "", []),
+        m.DiagnosticStatus(m.LEVEL_STALE, "température", "ü", "c", [m.KeyValue("", "")])])
+    fast = diagnostic_array_cdr(odd)
+    assert fast == odd.serialize()
+    assert fast == bytes(store.serialize_cdr(_theirs(store, odd), "diagnostic_msgs/msg/DiagnosticArray"))
+
+
+# ---- reading commands (canplug.ros2.cdr.decode_joint_state) ----------------------------------
+
+def test_joint_states_decode_as_rosbags_wrote_them(store: Any) -> None:
+    from canplug.ros2.cdr import decode_joint_state
+
+    for key in ("JointState", "JointState_empty"):
+        message = SAMPLES[key]
+        data = bytes(store.serialize_cdr(_theirs(store, message), "sensor_msgs/msg/JointState"))
+        sec, nanosec, frame_id, names, position, velocity, effort = decode_joint_state(data)
+        assert (sec, nanosec, frame_id) == (message.header.stamp.sec, message.header.stamp.nanosec,
+                                            message.header.frame_id)
+        assert names == message.name and velocity == message.velocity and effort == message.effort
+        assert _same(position, message.position)
+    # big-endian too (another machine's byte order)
+    message = SAMPLES["JointState"]
+    data = bytes(store.serialize_cdr(_theirs(store, message), "sensor_msgs/msg/JointState",
+                                     little_endian=False))
+    assert data[:2] == b"\x00\x00"
+    assert decode_joint_state(data)[3:5][0] == message.name
+    # and the reader's type gives a JointState
+    back = m.JointStateReading.deserialize(message.serialize())
+    assert isinstance(back, m.JointState) and _same(back, message)
+
+
+@pytest.mark.parametrize(("data", "why"), [
+    (b"", "encapsulation header"),
+    (b"\x00\x07\x00\x00" + bytes(40), "encapsulation header"),
+    (b"\x00\x01\x00\x00\x01\x00", "header.stamp"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x05\x00\x00\x00ab", "header.frame_id"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00x", "NUL-terminated"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00\x00\x00\x00\x00\xff\xff\xff\x7f",
+     "do not fit"),
+])
+def test_bytes_that_are_not_a_joint_state(data: bytes, why: str) -> None:
+    from canplug.ros2.cdr import decode_joint_state
+
+    with pytest.raises(ValueError, match=why):
+        decode_joint_state(data)
+    sample = m.JointStateReading.deserialize(data)
+    assert isinstance(sample, m.MalformedSample) and why in sample.error

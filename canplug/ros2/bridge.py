@@ -6,20 +6,28 @@ The control loop calls :meth:`Ros2Bridge.update` once per cycle, between
 ``ControlLoop(system, rate, bridge)`` runs it). Its cost is O(joints) and it
 never waits on DDS:
 
-- **commands** arrive on Cyclone's receive thread, which checks them (a
-  name canplug does not know is counted and warned about once, a value that
-  is not finite is refused and counted, an array not as long as ``name`` is
-  dropped) and merges the newest value of each interface into one slot under
-  a lock; ``update()`` swaps the slot out and stages the values on the
-  command interfaces (``set_command``'s path: the clamp policies apply at
-  encoding as for any command). Gains (``kp``, ``kd``, ...) come from the
+- **commands** wait in Cyclone's reader cache (its own threads put them
+  there, no Python involved) until ``update()`` takes them (1 µs when there
+  are none), reads them with :func:`~canplug.ros2.cdr.decode_joint_state`,
+  checks them (a name canplug does not know is counted and warned about
+  once, a value that is not finite is refused and counted, an array not as
+  long as ``name`` is dropped) and stages the newest value of each
+  interface on the command interfaces (``set_command``'s path: the clamp
+  policies apply at encoding as for any command). A Python callback would
+  have waited for the interpreter lock while the loop works
+  (``docs/ros2.md``). Gains (``kp``, ``kd``, ...) come from the
   configuration, set once at :meth:`~Ros2Bridge.start`;
 - **states**: ``update()`` copies each joint's position, velocity and effort
-  (NaN for an interface a joint lacks) and hands them to the publisher
-  thread (``publish="thread"``: a newer cycle's states replace ones not yet
-  written, counted) or writes them itself (``"inline"``). The messages
-  sent every cycle are packed by :mod:`canplug.ros2.cdr` (a few µs), not
-  by the binding's serializer. The
+  (NaN for an interface a joint lacks) and writes them itself
+  (``publish="inline"``, the default: the writer is reliable with a depth of
+  1 and no blocking time, so a write never waits for a subscriber) or hands
+  them to a publisher thread (``"thread"``: a newer cycle's states replace
+  ones not yet written, counted). Every message is packed by
+  :mod:`canplug.ros2.cdr` (4 joints: 2 µs), not by the binding's
+  serializer; inline is the default because the thread, sharing the
+  interpreter lock with a loop that is busy when awake, got to write a
+  fraction of the cycles and held the lock when the loop wanted it
+  (``benchmarks/ros2.py``, ``docs/ros2.md``). The
   JointState is stamped with the wall-clock time of the newest feedback it
   holds; a joint that never had feedback is left out;
 - ``/dynamic_joint_states`` (every state interface of every joint and
@@ -59,8 +67,14 @@ from canplug.ros2.dds import (
     serialized,
 )
 from canplug.ros2.errors import Ros2Error
-from canplug.ros2.diagnostics import bridge_status, diagnostic_array
-from canplug.ros2.messages import DiagnosticArray, DynamicJointState, JointState
+from canplug.ros2.diagnostics import bridge_status, diagnostic_array, diagnostic_array_cdr
+from canplug.ros2.messages import (
+    DiagnosticArray,
+    DynamicJointState,
+    JointState,
+    JointStateReading,
+    MalformedSample,
+)
 from canplug.ros2.plan import BridgePlan, JointPlan, build_plan
 from canplug.snapshot import SystemSnapshot
 
@@ -139,7 +153,7 @@ class Ros2Bridge:
     """
 
     def __init__(self, system: CanSystem, config: Ros2Config | None = None, *,
-                 publish: PublishMode = "thread", environ: Mapping[str, str] | None = None,
+                 publish: PublishMode = "inline", environ: Mapping[str, str] | None = None,
                  dds_config: str | None = None) -> None:
         if publish not in ("thread", "inline"):
             raise ValueError(f"Ros2Bridge: expected publish 'thread' or 'inline', found {publish!r}")
@@ -160,10 +174,7 @@ class Ros2Bridge:
         self._devices = plan.devices
         clock = system.clock
         self._clock = clock
-        # the command slot, written by the DDS thread, taken by update(); under _lock
-        self._lock = threading.Lock()
-        self._pending: dict[CommandHandle, float] | None = None
-        self._pending_generation = 0
+        self._lock = threading.Lock()  # the trip state (any thread) and the publisher's slots
         self._generation = 0  # bumped by each trip: commands from before it release nothing
         self._seen_generation = 0
         self._tripped: str | None = None  # why the bridge holds the watchdog, if it does
@@ -221,10 +232,11 @@ class Ros2Bridge:
                                     if self._dynamic_period_ns is not None else None)
             self._diag_writer = participant.writer(plan.diagnostics_topic, DiagnosticArray,
                                                    offered_qos(DiagnosticArray))
+            # taken by update() (an empty take costs 1 µs; a callback would wait for the
+            # interpreter lock the loop holds while it works)
             self._reader = participant.reader(
-                plan.joint_commands_topic, JointState, command_reader_qos(JointState),
-                listener(on_data_available=self._on_commands,
-                         on_subscription_matched=self._on_command_matched,
+                plan.joint_commands_topic, JointStateReading, command_reader_qos(JointState),
+                listener(on_subscription_matched=self._on_command_matched,
                          on_error=self._callback_failed))
             participant.announce(plan.node, plan.namespace)
         except BaseException:
@@ -270,8 +282,7 @@ class Ros2Bridge:
         if self._generation != self._seen_generation:
             self._seen_generation = self._generation
             self._idle()
-        if self._pending is not None:
-            self._stage_commands()
+        self._take_commands(now)
         if (self._timeout_ns is not None and self._last_command_ns is not None
                 and self._tripped is None and now - self._last_command_ns > self._timeout_ns):
             self._trip(f"no command on {self.plan.joint_commands_topic} for "
@@ -299,10 +310,14 @@ class Ros2Bridge:
                 handle.value = value
         self._driven.clear()
 
-    def _stage_commands(self) -> None:
-        with self._lock:
-            batch, self._pending = self._pending, None
-            generation = self._pending_generation
+    def _take_commands(self, now: int) -> None:
+        """Stage what arrived on the command topic since the last cycle: per
+        interface the newest value; checked (see :meth:`_checked`)."""
+        generation = self._generation  # before the take: a trip after it releases nothing
+        samples = self._reader.take(N=64)
+        if not samples:
+            return
+        batch = self._checked(samples)
         if not batch:
             return
         driven = self._driven
@@ -314,6 +329,7 @@ class Ros2Bridge:
                     joint.gain_handles[local].value = gain
             handle.value = value
         self._counts["commands_staged"] += len(batch)
+        self._last_command_ns = now
         with self._lock:
             release = self._tripped is not None and generation == self._generation
             if release:
@@ -322,6 +338,60 @@ class Ros2Bridge:
             self.system.release_watchdog()
             _log.info("ros2: commands again on %s: the watchdog is released",
                       self.plan.joint_commands_topic)
+
+    def _checked(self, samples: list[Any]) -> dict[CommandHandle, float]:
+        """The command values of ``samples``, per interface the newest: a name
+        no device drives is counted and warned about once, a value that is
+        not finite refused, an array not as long as ``name`` dropped, a sample
+        that is not a JointState counted as malformed."""
+        batch: dict[CommandHandle, float] = {}
+        counts = self._counts
+        for sample in samples:
+            if isinstance(sample, MalformedSample):
+                counts["malformed"] += 1
+                self._warn_once("malformed", "sample", f"a command sample is not a JointState: "
+                                f"{sample.error} (counted)")
+                continue
+            if not isinstance(sample, JointState):
+                continue  # a publisher's unregistration, not data
+            counts["command_messages"] += 1
+            names = sample.name
+            arrays: list[tuple[str, list[float]]] = []
+            for local, values in zip(_CARRIED, (sample.position, sample.velocity, sample.effort)):
+                if not values:
+                    continue
+                if len(values) != len(names):
+                    counts["malformed"] += 1
+                    self._warn_once("malformed", local,
+                                    f"a command's {local} holds {len(values)} values for "
+                                    f"{len(names)} names: dropped (counted)")
+                    continue
+                arrays.append((local, values))
+            for index, name in enumerate(names):
+                joint = self._commanded.get(name)
+                if joint is None:
+                    counts["unknown_joints"] += 1
+                    self._warn_once("unknown", name, f"a command names joint {name!r}, which no "
+                                    f"device drives here: ignored (counted; known: "
+                                    f"{sorted(self._commanded)})")
+                    continue
+                for local, values in arrays:
+                    handle = joint.commands.get(local)
+                    if handle is None:
+                        counts["unsupported"] += 1
+                        self._warn_once("unsupported", f"{name}/{local}",
+                                        f"joint {name!r} has no {local} command interface: "
+                                        f"its {local} commands are ignored (counted)")
+                        continue
+                    value = values[index]
+                    if not math.isfinite(value):
+                        counts["refused"] += 1
+                        self._warn_once("refused", f"{name}/{local}",
+                                        f"joint {name!r}: {local} command {value!r} refused "
+                                        f"(not finite; counted, warned once)")
+                        continue
+                    batch[handle] = float(value)
+        return batch
 
     def _publish_states(self, offset_ns: int) -> None:
         names: list[str] = []
@@ -393,7 +463,7 @@ class Ros2Bridge:
                 self._write("diagnostics", diag)
 
     def _write(self, kind: str, job: Any) -> None:
-        """Build one message and write it; an error is counted, never raised
+        """Pack one message and write it; an error is counted, never raised
         (the loop must not stop for DDS)."""
         try:
             if kind == "states":
@@ -413,9 +483,9 @@ class Ros2Bridge:
                     self._counts["dynamic_published"] += 1
             else:
                 stamp_ns, snapshot, counters, held = job
-                self._diag_writer.write(diagnostic_array(
-                    snapshot, node=self.plan.node, stamp_ns=stamp_ns,
-                    bridge=bridge_status(self.plan.node, counters, held)))
+                array = diagnostic_array(snapshot, node=self.plan.node, stamp_ns=stamp_ns,
+                                         bridge=bridge_status(self.plan.node, counters, held))
+                self._diag_writer.write(serialized(DiagnosticArray, diagnostic_array_cdr(array)))
                 self._counts["diagnostics_published"] += 1
         except Exception as exc:
             self._counts["publish_errors"] += 1
@@ -429,61 +499,6 @@ class Ros2Bridge:
         self._last_error = f"{name}: {type(exc).__name__}: {exc}"
         self._warn_once("callback", name, f"DDS {name} failed: {type(exc).__name__}: {exc} "
                         f"(warned once)")
-
-    def _on_commands(self, reader: Any) -> None:
-        samples = reader.take(N=64)
-        now = self._clock.now_ns()
-        batch: dict[CommandHandle, float] = {}
-        counts = self._counts
-        for sample in samples:
-            if not isinstance(sample, JointState):
-                continue  # a publisher's unregistration, not data
-            counts["command_messages"] += 1
-            names = sample.name
-            arrays: list[tuple[str, list[float]]] = []
-            for local, values in zip(_CARRIED, (sample.position, sample.velocity, sample.effort)):
-                if not values:
-                    continue
-                if len(values) != len(names):
-                    counts["malformed"] += 1
-                    self._warn_once("malformed", local,
-                                    f"a command's {local} holds {len(values)} values for "
-                                    f"{len(names)} names: dropped (counted)")
-                    continue
-                arrays.append((local, values))
-            for index, name in enumerate(names):
-                joint = self._commanded.get(name)
-                if joint is None:
-                    counts["unknown_joints"] += 1
-                    self._warn_once("unknown", name, f"a command names joint {name!r}, which no "
-                                    f"device drives here: ignored (counted; known: "
-                                    f"{sorted(self._commanded)})")
-                    continue
-                for local, values in arrays:
-                    handle = joint.commands.get(local)
-                    if handle is None:
-                        counts["unsupported"] += 1
-                        self._warn_once("unsupported", f"{name}/{local}",
-                                        f"joint {name!r} has no {local} command interface: "
-                                        f"its {local} commands are ignored (counted)")
-                        continue
-                    value = values[index]
-                    if not math.isfinite(value):
-                        counts["refused"] += 1
-                        self._warn_once("refused", f"{name}/{local}",
-                                        f"joint {name!r}: {local} command {value!r} refused "
-                                        f"(not finite; counted, warned once)")
-                        continue
-                    batch[handle] = float(value)
-        if not batch:
-            return
-        with self._lock:
-            if self._pending is None:
-                self._pending = batch
-            else:
-                self._pending.update(batch)
-            self._pending_generation = self._generation
-            self._last_command_ns = now
 
     def _on_command_matched(self, reader: Any, status: Any) -> None:
         count = int(status.current_count)
@@ -499,9 +514,12 @@ class Ros2Bridge:
         """Apply the watchdog now and hold it (any thread)."""
         with self._lock:
             self._generation += 1
-            self._pending = None  # commands from before the trip release nothing
             self._tripped = reason
             self._last_command_ns = None  # the timeout re-arms with the next command
+        try:  # what came before the trip is dropped: it must not release the hold
+            self._reader.take(N=1024)
+        except Exception as exc:
+            self._last_error = f"drop commands: {type(exc).__name__}: {exc}"
         self._counts["watchdog_trips"] += 1
         try:
             self.system.trip_watchdog(f"ros2: {reason}")

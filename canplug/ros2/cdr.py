@@ -8,6 +8,9 @@ names, and so every offset, stay. :class:`Layout` lays a message out once
 as constant bytes and runs of doubles, and packs a cycle's values with one
 ``struct`` call (a few µs).
 
+:func:`decode_joint_state` reads a JointState the other way (the commands),
+both byte orders, every length checked against the sample's size.
+
 The bytes are the whole serialized sample: the 4-byte encapsulation header
 (CDR little-endian), then XCDR1 with its alignment (a ``uint32`` on 4, a
 ``double`` on 8, counted from after the header), exactly as
@@ -20,7 +23,11 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 
-__all__ = ["ENCAPSULATION", "Layout", "JointStateEncoder", "DynamicJointStateEncoder"]
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+
+__all__ = ["ENCAPSULATION", "Layout", "JointStateEncoder", "DynamicJointStateEncoder",
+           "Status", "encode_diagnostic_array", "DecodedJointState", "decode_joint_state"]
 
 ENCAPSULATION = b"\x00\x01\x00\x00"
 """CDR little-endian (the representation identifier), options 0."""
@@ -141,3 +148,99 @@ class DynamicJointStateEncoder:
     def encode(self, sec: int, nanosec: int, values: Sequence[Sequence[float]]) -> bytes:
         """One DynamicJointState's bytes: ``values`` per group, in order."""
         return self._layout.pack(sec, nanosec, values)
+
+
+Status = tuple[int, str, str, str, Sequence[tuple[str, str]]]
+"""A ``diagnostic_msgs/DiagnosticStatus``: level, name, message, hardware
+id, and its key-value pairs."""
+
+
+def encode_diagnostic_array(sec: int, nanosec: int, frame_id: str,
+                            statuses: Sequence[Status]) -> bytes:
+    """One ``diagnostic_msgs/DiagnosticArray``'s bytes (strings throughout:
+    laid out anew each time, in one pass; ~25 times the binding's speed)."""
+    buf = bytearray(ENCAPSULATION)
+    u32 = _U32.pack
+
+    def string(text: str) -> None:
+        data = text.encode("utf-8")
+        buf.extend(b"\0" * (-(len(buf) - 4) % 4))
+        buf.extend(u32(len(data) + 1))
+        buf.extend(data)
+        buf.append(0)
+
+    def count(value: int) -> None:
+        buf.extend(b"\0" * (-(len(buf) - 4) % 4))
+        buf.extend(u32(value))
+
+    buf.extend(_STAMP.pack(sec, nanosec))
+    string(frame_id)
+    count(len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        buf.append(level)  # an octet: a struct aligns as its first member, here on 1
+        string(name)
+        string(message)
+        string(hardware_id)
+        count(len(values))
+        for key, value in values:
+            string(key)
+            string(value)
+    return bytes(buf)
+
+
+DecodedJointState = tuple[int, int, str, list[str], list[float], list[float], list[float]]
+"""A JointState as (sec, nanosec, frame_id, name, position, velocity, effort)."""
+
+
+def decode_joint_state(data: bytes) -> DecodedJointState:
+    """A serialized ``sensor_msgs/JointState`` (encapsulation header first,
+    CDR little- or big-endian). :class:`ValueError` saying what is wrong for
+    bytes that are not one."""
+    size = len(data)
+    if size < 4 or data[0] != 0 or data[1] not in (0, 1):
+        raise ValueError(f"expected a CDR encapsulation header, found {data[:4].hex() or 'nothing'}")
+    order = "<" if data[1] == 1 else ">"
+    u32 = struct.Struct(order + "I").unpack_from
+    offset = 4
+
+    def aligned(size_of: int) -> int:
+        return offset + (-(offset - 4) % size_of)
+
+    def count(what: str, width: int) -> int:
+        nonlocal offset
+        offset = aligned(4)
+        if offset + 4 > size:
+            raise ValueError(f"{what}: the sample ends at byte {size}")
+        (value,) = u32(data, offset)
+        offset += 4
+        if value * width > size - offset:
+            raise ValueError(f"{what}: {value} items do not fit in the {size - offset} bytes left")
+        return int(value)
+
+    def string(what: str) -> str:
+        nonlocal offset
+        length = count(what, 1)
+        if length == 0 or data[offset + length - 1] != 0:
+            raise ValueError(f"{what}: expected a NUL-terminated string")
+        text = data[offset:offset + length - 1].decode("utf-8")
+        offset += length
+        return text
+
+    if size < 12:
+        raise ValueError(f"header.stamp: the sample ends at byte {size}")
+    sec, nanosec = struct.unpack_from(order + "iI", data, 4)
+    offset = 12
+    frame_id = string("header.frame_id")
+    names = [string(f"name[{i}]") for i in range(count("name", 4))]
+    arrays: list[list[float]] = []
+    for field in ("position", "velocity", "effort"):
+        items = count(field, 8)
+        if items:
+            offset = aligned(8)
+            if offset + 8 * items > size:
+                raise ValueError(f"{field}: {items} doubles do not fit in the sample")
+            arrays.append(list(struct.unpack_from(f"{order}{items}d", data, offset)))
+            offset += 8 * items
+        else:
+            arrays.append([])
+    return sec, nanosec, frame_id, names, arrays[0], arrays[1], arrays[2]

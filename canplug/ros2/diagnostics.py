@@ -24,6 +24,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from canplug.ros2.cdr import encode_diagnostic_array
 from canplug.ros2.messages import (
     LEVEL_ERROR,
     LEVEL_OK,
@@ -37,7 +38,8 @@ from canplug.ros2.messages import (
 )
 from canplug.snapshot import DeviceSnapshot, SystemSnapshot
 
-__all__ = ["device_level", "device_status", "bridge_status", "diagnostic_array"]
+__all__ = ["device_level", "device_status", "bridge_status", "diagnostic_array",
+           "diagnostic_array_cdr"]
 
 _KEYS = ("health", "rx", "tx", "missed", "faults", "fault", "feedback_age_ms", "bus", "type",
          "node_id", "joint", "transport_healthy", "stale_events", "lost_events", "recoveries",
@@ -120,3 +122,13 @@ def diagnostic_array(snapshot: SystemSnapshot, *, node: str, stamp_ns: int,
     if bridge is not None:
         status.append(bridge)
     return DiagnosticArray(Header(time_of_ns(stamp_ns), ""), status)
+
+
+def diagnostic_array_cdr(array: DiagnosticArray) -> bytes:
+    """``array`` serialized (:func:`~canplug.ros2.cdr.encode_diagnostic_array`:
+    the bytes ``array.serialize()`` gives, at a fraction of its cost)."""
+    stamp = array.header.stamp
+    return encode_diagnostic_array(
+        stamp.sec, stamp.nanosec, array.header.frame_id,
+        [(s.level, s.name, s.message, s.hardware_id, [(kv.key, kv.value) for kv in s.values])
+         for s in array.status])

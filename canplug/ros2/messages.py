@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 from cyclonedds.idl import IdlStruct
 from cyclonedds.idl.types import array, bounded_str, byte, float64, int32, sequence, uint8, uint32
 
+from canplug.ros2.cdr import decode_joint_state
 from canplug.ros2.msgdefs import dds_type_name
 
 # The binding's container types, as the type checker sees their values (it
@@ -39,7 +40,7 @@ else:
 
 __all__ = ["Time", "Header", "JointState", "InterfaceValue", "DynamicJointState", "KeyValue",
            "DiagnosticStatus", "DiagnosticArray", "Gid", "NodeEntitiesInfo",
-           "ParticipantEntitiesInfo", "ROS_TYPE", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR",
+           "ParticipantEntitiesInfo", "JointStateReading", "MalformedSample", "ROS_TYPE", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR",
            "LEVEL_STALE", "time_of_ns"]
 
 LEVEL_OK = 0
@@ -78,6 +79,43 @@ class JointState(IdlStruct, typename=dds_type_name("sensor_msgs/msg/JointState")
     position: _Floats = field(default_factory=list)
     velocity: _Floats = field(default_factory=list)
     effort: _Floats = field(default_factory=list)
+
+
+class MalformedSample:
+    """What a :class:`JointStateReading` reader gives for bytes that are not
+    a JointState: ``error`` says why."""
+
+    def __init__(self, error: str) -> None:
+        self.error = error
+
+
+@dataclass
+class JointStateReading(IdlStruct, typename=dds_type_name("sensor_msgs/msg/JointState")):
+    """The same DDS type as :class:`JointState` (same name, same fields, so
+    the same type object), for a reader: its samples are read by
+    :func:`canplug.ros2.cdr.decode_joint_state` (a few µs; the binding's
+    reader takes ten times that) and come out as :class:`JointState` (or
+    :class:`MalformedSample`, so that one bad sample never costs the others
+    of a take; Cyclone itself refuses bytes that do not fit the type, so it
+    is defence in depth)."""
+
+    header: Header = field(default_factory=Header)
+    name: _Strings = field(default_factory=list)
+    position: _Floats = field(default_factory=list)
+    velocity: _Floats = field(default_factory=list)
+    effort: _Floats = field(default_factory=list)
+
+    @classmethod
+    def deserialize(cls, data: bytes, has_header: bool = True,
+                    use_version_2: bool | None = None) -> "JointStateReading":
+        """``data`` as a :class:`JointState` (typed as this class for the
+        binding; a :class:`MalformedSample` when it is not one)."""
+        try:
+            sec, nanosec, frame_id, names, position, velocity, effort = decode_joint_state(data)
+        except (ValueError, UnicodeDecodeError) as exc:
+            return MalformedSample(str(exc))  # type: ignore[return-value]
+        return JointState(Header(Time(sec, nanosec), frame_id), names, position, velocity,  # type: ignore[return-value]
+                          effort)
 
 
 @dataclass
