@@ -2,12 +2,15 @@
 
 1. **the loop with the bridge off and on**: ``examples/arm4.yaml`` and
    ``examples/quadruped.yaml`` at their 1 kHz, the demo controller driving,
-   for ``--seconds`` each, with the bridge off, on with its publisher thread
-   (``publish="thread"``) and on writing from the loop (``"inline"``), a
-   subscriber in another process taking the joint states, diagnostics and
-   dynamic joint states (the topic-based interface's QoS): the rate, the
-   overruns, the period's p99 and max, the cycles the states were
-   superseded before the thread wrote them, and what the subscriber got;
+   for ``--seconds`` each, with the bridge off, on writing from the loop
+   (``publish="inline"``, the default) and on with its publisher thread
+   (``"thread"``), a subscriber in another process taking the joint states,
+   diagnostics and dynamic joint states (the topic-based interface's QoS):
+   the rate, the overruns, the period's p99 and max, the bridge's own time
+   per cycle (``update()``, p50 and p99), the cycles whose states a newer
+   cycle's replaced before the thread wrote them. ``--repeat`` runs each
+   case that many times, interleaved, and keeps the run with the fewest
+   overruns (a shared machine's stalls fall on one run or another);
 2. **latency**, on arm4 with the bridge as the only controller and a second
    participant (another process) streaming position commands for ``j1`` at
    ``--command-hz`` while taking the states:
@@ -135,6 +138,7 @@ def run_loop(config: str, mode: str, seconds: float, domain: int, registry: Any,
     bridge: Ros2Bridge | None = None
     peer: subprocess.Popen[bytes] | None = None
     out = workdir / f"loop-{config}-{mode}.json"
+    costs: list[int] = []
     try:
         if mode != "off":
             bridge = Ros2Bridge(app.system, Ros2Config(domain_id=domain, gains=_gains(app)),
@@ -145,16 +149,13 @@ def run_loop(config: str, mode: str, seconds: float, domain: int, registry: Any,
 
             def both(t: float, period: float, _bridge: Ros2Bridge = bridge) -> None:
                 demo(t, period)
+                start = time.perf_counter_ns()
                 _bridge.update(t, period)
+                costs.append(time.perf_counter_ns() - start)
 
             app.loop.controller = both
             peer = _spawn_peer(domain, seconds + 30.0, out, listen=True)
-            for _ in range(200):  # matched, and the subscriber's first sample seen
-                app.system.read()
-                bridge.update()
-                if bridge.stats["state_subscribers"] >= 1:
-                    break
-                time.sleep(0.05)
+            _wait(lambda: bridge is not None and bridge.stats["state_subscribers"] >= 1, 20.0)
         cpu0 = os.times()
         app.loop.run(duration_s=seconds)
         cpu1 = os.times()
@@ -169,7 +170,10 @@ def run_loop(config: str, mode: str, seconds: float, domain: int, registry: Any,
             "devices_ok_share": round(_ok_share(app), 2)}
         if bridge is not None:
             bstats = bridge.stats
-            row.update(states_published=bstats["states_published"],
+            costs.sort()
+            row.update(update_p50_us=round(percentile(costs, 0.5) / 1e3, 1) if costs else None,
+                       update_p99_us=round(percentile(costs, 0.99) / 1e3, 1) if costs else None,
+                       states_published=bstats["states_published"],
                        states_superseded=bstats["states_superseded"],
                        publish_errors=bstats["publish_errors"])
         return row
@@ -279,8 +283,9 @@ def main() -> int:
     parser.add_argument("--latency-seconds", type=float, default=10.0,
                         help="per latency run (default 10)")
     parser.add_argument("--configs", default="arm4,quadruped")
-    parser.add_argument("--modes", default="off,thread,inline")
-    parser.add_argument("--latency-modes", default="thread,inline")
+    parser.add_argument("--modes", default="off,inline,thread")
+    parser.add_argument("--repeat", type=int, default=2, help="runs per case, best kept (default 2)")
+    parser.add_argument("--latency-modes", default="inline,thread")
     parser.add_argument("--command-hz", type=float, default=100.0)
     parser.add_argument("--domain", type=int, default=None, help="default: random")
     # the second participant's own arguments (this script runs itself as it)
@@ -299,24 +304,34 @@ def main() -> int:
     summary: dict[str, Any] = {"benchmark": "ros2", "domain": domain, "loop": [], "latency": []}
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
-        print(f"{'config':10} {'bridge':7} {'rate Hz':>8} {'overruns':>9} {'p99 us':>8} "
-              f"{'max us':>8} {'CPU %':>6} {'superseded':>10} {'ok':>4}")
-        for config in args.configs.split(","):
-            for mode in args.modes.split(","):
-                row = run_loop(config, mode, args.seconds, domain, registry, workdir)
-                summary["loop"].append(row)
-                print(f"{config:10} {mode:7} {row['rate_hz']:8.1f} "
-                      f"{row['overruns']:5d} ({row['overrun_percent']:.2f} %) "
-                      f"{row['period_p99_us']:8.0f} {row['period_max_us']:8.0f} "
-                      f"{row['cpu_percent']:6.1f} {row.get('states_superseded', '-')!s:>10} "
-                      f"{row['devices_ok_share']:4.2f}", flush=True)
+        print(f"{'config':10} {'bridge':7} {'rate Hz':>8} {'overruns':>15} {'p99 us':>7} "
+              f"{'max us':>7} {'CPU %':>6} {'update us p50/p99':>18} {'superseded':>10} {'ok':>4}")
+        cases = [(c, m) for c in args.configs.split(",") for m in args.modes.split(",")]
+        runs: dict[tuple[str, str], list[dict[str, Any]]] = {case: [] for case in cases}
+        for _ in range(max(1, args.repeat)):
+            for config, mode in cases:  # interleaved: a stall falls on one case's run, not all
+                runs[(config, mode)].append(run_loop(config, mode, args.seconds, domain, registry,
+                                                     workdir))
+        for case in cases:
+            row = min(runs[case], key=lambda r: r["overruns"])
+            row["runs_overruns"] = [r["overruns"] for r in runs[case]]
+            summary["loop"].append(row)
+            update = (f"{row['update_p50_us']}/{row['update_p99_us']}" if "update_p50_us" in row
+                      else "-")
+            print(f"{row['config']:10} {row['mode']:7} {row['rate_hz']:8.1f} "
+                  f"{row['overruns']:6d} ({row['overrun_percent']:5.2f} %) "
+                  f"{row['period_p99_us']:7.0f} {row['period_max_us']:7.0f} "
+                  f"{row['cpu_percent']:6.1f} {update:>18} {row.get('states_superseded', '-')!s:>10} "
+                  f"{row['devices_ok_share']:4.2f}", flush=True)
         for mode in args.latency_modes.split(","):
             if not mode:
                 continue
             result = run_latency(mode, args.latency_seconds, args.command_hz, domain, registry,
                                  workdir)
             summary["latency"].append(result)
-            print(f"latency, bridge {mode}: command -> CAN frame p50 "
+            print(f"latency, bridge {mode} ({result['commands_superseded']} of "
+                  f"{result['commands_written']} commands superseded before a frame): "
+                  f"command -> CAN frame p50 "
                   f"{result['command_to_frame']['p50_ms']} ms p99 "
                   f"{result['command_to_frame']['p99_ms']} ms (n {result['command_to_frame']['n']}); "
                   f"feedback frame -> subscriber p50 "

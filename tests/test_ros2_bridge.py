@@ -183,23 +183,27 @@ def test_states_reach_a_sensor_data_subscriber(make_rig: Callable[..., Rig],
     assert rig.bridge.stats["state_subscribers"] == 1
 
 
-def test_states_are_the_state_interfaces_and_every_cycle(make_rig: Callable[..., Rig]) -> None:
+def test_states_every_cycle_while_someone_listens(make_rig: Callable[..., Rig],
+                                                  make_peer: Callable[..., TopicBasedPeer]) -> None:
     rig = make_rig(publish="inline")
     rig.cycle(5)
-    assert rig.bridge.stats["states_published"] == 5  # one per cycle
-    peer = TopicBasedPeer(DOMAIN, environ=ENV)
-    try:
-        rig.system.set_command("j2/position", 0.4)  # as another controller would
-        assert rig.until(lambda: abs(peer.positions().get("j2", 0.0)) > 0.05)
-        positions = peer.positions()
-        # what the subscriber got is what the state interface said then
-        assert positions["j2"] == pytest.approx(rig.system.get_state("j2/position"), abs=0.05)
-    finally:
-        peer.close()
+    assert rig.bridge.stats["states_published"] == 0  # nobody listens: nothing written
+    peer = make_peer()
+    assert rig.until(lambda: rig.bridge.stats["state_subscribers"] == 1)
+    published = rig.bridge.stats["states_published"]
+    rig.cycle(5)
+    assert rig.bridge.stats["states_published"] == published + 5  # one per cycle
+    rig.system.set_command("j2/position", 0.4)  # as another controller would
+    assert rig.until(lambda: abs(peer.positions().get("j2", 0.0)) > 0.05)
+    # what the subscriber got is what the state interface said then
+    assert peer.positions()["j2"] == pytest.approx(rig.system.get_state("j2/position"), abs=0.05)
 
 
-def test_a_joint_without_feedback_is_left_out(make_rig: Callable[..., Rig]) -> None:
+def test_a_joint_without_feedback_is_left_out(make_rig: Callable[..., Rig],
+                                              make_peer: Callable[..., TopicBasedPeer]) -> None:
     rig = make_rig(publish="inline", pump=False)  # the simulator never answers
+    make_peer()
+    assert rig.until(lambda: rig.bridge.stats["state_subscribers"] == 1, pump=False)
     rig.cycle(20, pump=False)
     assert rig.bridge.stats["states_published"] == 0
 

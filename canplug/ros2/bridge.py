@@ -170,7 +170,10 @@ class Ros2Bridge:
         self._joint_of: dict[CommandHandle, JointPlan] = {
             handle: joint for joint in plan.joints for handle in joint.commands.values()}
         self._driven: set[str] = set()  # joints a ROS command drives (gains on), since idle
-        self._published = [j for j in plan.joints if any(s is not None for s in j.states)]
+        # per published joint, looked up once: its name, its device's main feedback
+        # stream's freshness (its stamp is the feedback's arrival), its three state handles
+        self._published = [(j.name, j.device.freshness, *j.states) for j in plan.joints
+                           if any(s is not None for s in j.states)]
         self._devices = plan.devices
         clock = system.clock
         self._clock = clock
@@ -197,6 +200,7 @@ class Ros2Bridge:
         self._next_dynamic_ns = 0
         self._next_diag_ns = 0
         self._health: list[tuple[object, bool, bool]] = []
+        self._watched: list[tuple[Any, Any]] = []
         # the messages sent every cycle, laid out once (canplug.ros2.cdr): by the joints in them
         self._state_encoders: dict[tuple[str, ...], JointStateEncoder] = {}
         self._dynamic_encoder = DynamicJointStateEncoder(
@@ -394,23 +398,25 @@ class Ros2Bridge:
         return batch
 
     def _publish_states(self, offset_ns: int) -> None:
+        if not self._counts["state_subscribers"] and self.publish_mode == "inline":
+            return  # nobody listens: a write would only feed the transient-local history
         names: list[str] = []
         position: list[float] = []
         velocity: list[float] = []
         effort: list[float] = []
-        newest: int | None = None
-        for joint in self._published:
-            stamp = joint.device.stamp_ns
+        newest = -1
+        nan = _NAN
+        for name, freshness, p, v, e in self._published:
+            stamp = freshness.stamp_ns
             if stamp is None:
                 continue  # no feedback yet: the subscriber keeps its own initial value
-            if newest is None or stamp > newest:
+            if stamp > newest:
                 newest = stamp
-            names.append(joint.name)
-            p, v, e = joint.states
-            position.append(_NAN if p is None else p.value)
-            velocity.append(_NAN if v is None else v.value)
-            effort.append(_NAN if e is None else e.value)
-        if newest is None:
+            names.append(name)
+            position.append(nan if p is None else p.value)
+            velocity.append(nan if v is None else v.value)
+            effort.append(nan if e is None else e.value)
+        if newest < 0:
             return
         self._hand_on("states", _StateJob(newest + offset_ns, tuple(names), position, velocity,
                                           effort))
@@ -418,15 +424,16 @@ class Ros2Bridge:
     def _health_changed(self) -> bool:
         """Whether a device's health, fault or bus health changed since the
         last cycle (O(devices))."""
-        buses = self.system.buses
-        changed = len(self._health) != len(self._devices)
-        if changed:
-            self._health = [(None, False, False)] * len(self._devices)
-        for index, device in enumerate(self._devices):
-            bus = buses.get(device.bus)
-            key = (device.health_state, device.fault_code != 0, bus is not None and bus.healthy)
-            if key != self._health[index]:
-                self._health[index] = key
+        if not self._health:
+            buses = self.system.buses
+            self._watched = [(d, buses[d.bus]) for d in self._devices if d.bus in buses]
+            self._health = [(None, False, False)] * len(self._watched)
+        changed = False
+        health = self._health
+        for index, (device, bus) in enumerate(self._watched):
+            key = (device.health_state, device.fault_code != 0, bus.healthy)
+            if key != health[index]:
+                health[index] = key
                 changed = True
         return changed
 
