@@ -32,10 +32,16 @@ TARGETS = {"j1": 0.5, "j2": -0.3, "j3": 0.2, "j4": -0.1}
 EXIT = bytes.fromhex("FFFFFFFFFFFFFFFD")
 
 
+@pytest.mark.parametrize("scope", ["loopback", "localhost"])
 def test_a_separate_participant_drives_the_joints_then_leaves(
-        channel: str, registry: Registry, listener_bus: can.BusABC) -> None:
+        channel: str, registry: Registry, listener_bus: can.BusABC, scope: str) -> None:
+    """``loopback``: our CYCLONEDDS_URI (loopback only, multicast off);
+    ``localhost``: ROS 2's own ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+    and no Cyclone configuration, as rmw_cyclonedds_cpp turns it into one
+    (multicast off, peers on localhost: the traffic stays on this machine)."""
     domain = random.SystemRandom().randint(1, 232)
-    env = {"CYCLONEDDS_URI": loopback_config()}
+    env = ({"CYCLONEDDS_URI": loopback_config()} if scope == "loopback"
+           else {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "CYCLONEDDS_URI": ""})
     system = CanSystem(load_config_text(arm_yaml(channel, rate_hz=250)), registry.device_types)
     sim = simulate_system(system, models=registry.sim_models)
     config = Ros2Config(domain_id=domain, dynamic_joint_states_hz=25,
