@@ -145,7 +145,7 @@ class Ros2Bridge:
     Build it (the ``ros2:`` section is checked against the system: a
     :class:`~canplug.ConfigError` for what does not fit, no DDS opened), then
     :meth:`start` it once the system is configured (DDS opened: a
-    :class:`~canplug.ros2.dds.Ros2Error` if it cannot be), call
+    :class:`~canplug.ros2.Ros2Error` if it cannot be), call
     :meth:`update` once per control cycle, and :meth:`close` it when the
     loop has stopped. ``environ`` stands in for ``os.environ`` (``ROS_*``,
     ``CYCLONEDDS_URI``); ``dds_config`` replaces the Cyclone configuration
@@ -214,10 +214,11 @@ class Ros2Bridge:
 
     # ---- lifecycle -------------------------------------------------------
     def start(self) -> None:
-        """Open DDS (the domain, the node ``canplug``'s endpoints, its
-        ``ros_discovery_info``), set the configured gains, start the
-        publisher thread. :class:`~canplug.ros2.dds.Ros2Error` if DDS cannot
-        be opened."""
+        """Put every joint to idle (its device type's zero command, see
+        :func:`~canplug.ros2.plan.idle_values`), open DDS (the domain, the
+        node's endpoints, its ``ros_discovery_info``) and, with
+        ``publish="thread"``, start the publisher thread.
+        :class:`~canplug.ros2.Ros2Error` (one line) if DDS cannot be opened."""
         if self._started:
             raise Ros2Error("Ros2Bridge.start: started already")
         plan = self.plan

@@ -43,6 +43,7 @@ from canplug.ros2.messages import (
     DynamicJointState,
     Header,
     JointState,
+    JointStateReading,
     time_of_ns,
 )
 
@@ -85,8 +86,10 @@ class TopicBasedPeer:
                 joint_commands_topic, JointState,
                 command_qos if command_qos is not None else joint_command_qos(JointState),
                 listener(on_publication_matched=self._command_matched))
+            # read with canplug's decoder: a subscriber as cheap as a C++ one, so that
+            # on a small machine its CPU does not weigh on canplug's in a benchmark
             self._states = self.participant.reader(
-                joint_states_topic, JointState,
+                joint_states_topic, JointStateReading,
                 state_qos if state_qos is not None else sensor_data_qos(JointState),
                 listener(on_data_available=self._take_states,
                          on_subscription_matched=self._state_matched))
