@@ -181,3 +181,19 @@ def test_a_topic_that_does_not_resolve(system: CanSystem) -> None:
     long_ns = "/" + "n" * 200
     with pytest.raises(ConfigError, match=r"^ros2.joint_states_topic: expected a topic name of at most"):
         build_plan(system, Ros2Config(namespace=long_ns, joint_states_topic="x" * 60, gains=GAINS))
+
+
+def test_without_the_extra_one_line_names_it() -> None:
+    """No cyclonedds: the model still works; the bridge says how to install it."""
+    import subprocess
+    import sys
+
+    script = ("import sys; sys.modules['cyclonedds'] = None\n"
+              "import canplug.ros2 as ros2\n"
+              "ros2.Ros2Config(domain_id=3)\n"
+              "try:\n    ros2.Ros2Bridge\nexcept ros2.Ros2Error as exc:\n    print(exc)\n")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == ('ROS 2 needs Cyclone DDS, which is not installed: pip install '
+                                     '"canplug[ros2]" (from a checkout: pip install ".[ros2]")')

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 
 from canplug import CanplugError
 
@@ -20,6 +20,8 @@ class Ros2Error(CanplugError, RuntimeError):
 
 def require_dds() -> None:
     """:class:`Ros2Error` (:data:`MISSING_DDS`) unless Cyclone DDS's Python
-    binding is installed. Opens nothing."""
-    if importlib.util.find_spec("cyclonedds") is None:
-        raise Ros2Error(MISSING_DDS)
+    binding imports (the import loads its library; it opens nothing)."""
+    try:
+        importlib.import_module("cyclonedds")
+    except ImportError:
+        raise Ros2Error(MISSING_DDS) from None
