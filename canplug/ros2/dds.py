@@ -37,7 +37,6 @@ from typing import Any, TypeVar, cast
 
 from cyclonedds.core import DDSException, Listener, Policy, Qos
 from cyclonedds.domain import Domain, DomainParticipant
-from cyclonedds.idl import IdlStruct
 from cyclonedds.pub import DataWriter
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
@@ -45,7 +44,7 @@ from cyclonedds.util import duration
 
 from canplug.ros2.config import MAX_DOMAIN_ID
 from canplug.ros2.errors import Ros2Error
-from canplug.ros2.messages import ROS_TYPE, Gid, NodeEntitiesInfo, ParticipantEntitiesInfo
+from canplug.ros2.messages import ROS_TYPE, Gid, Message, NodeEntitiesInfo, ParticipantEntitiesInfo
 from canplug.ros2.msgdefs import type_hash
 from canplug.ros2.names import dds_topic
 
@@ -62,7 +61,7 @@ ENCLAVE_USER_DATA = b"enclave=/;"
 _RANGES = ("OFF", "LOCALHOST", "SUBNET", "SYSTEM_DEFAULT")
 _MAX_AUTO_PARTICIPANT_INDEX = 32  # rmw_cyclonedds_cpp's choice for LOCALHOST
 
-_T = TypeVar("_T", bound=IdlStruct)
+_T = TypeVar("_T", bound=Message)
 
 
 def domain_id(configured: int | None, environ: Mapping[str, str] | None = None) -> int:
@@ -152,7 +151,7 @@ def loopback_config(max_participants: int = _MAX_AUTO_PARTICIPANT_INDEX) -> str:
             "<Peers><Peer address=\"127.0.0.1\"/></Peers></Discovery></Domain></CycloneDDS>")
 
 
-def type_hash_user_data(message: type[IdlStruct]) -> bytes:
+def type_hash_user_data(message: type[Message]) -> bytes:
     """``typehash=RIHS01_<hex>;``: an endpoint's user data for ``message``."""
     return f"typehash={type_hash(ROS_TYPE[message])};".encode()
 
@@ -161,7 +160,7 @@ def _xcdr1() -> Policy.DataRepresentation:
     return Policy.DataRepresentation(use_cdrv0_representation=True)
 
 
-def offered_qos(message: type[IdlStruct]) -> Qos:
+def offered_qos(message: type[Message]) -> Qos:
     """What canplug publishes with: reliable (a write never blocks: depth 1
     keeps only the newest sample), transient local, keep last 1."""
     return Qos(Policy.Reliability.Reliable(max_blocking_time=duration(seconds=0)),
@@ -169,7 +168,7 @@ def offered_qos(message: type[IdlStruct]) -> Qos:
                Policy.Userdata(type_hash_user_data(message)))
 
 
-def command_reader_qos(message: type[IdlStruct], depth: int = 16) -> Qos:
+def command_reader_qos(message: type[Message], depth: int = 16) -> Qos:
     """canplug's command subscription: reliable, volatile, keep last
     ``depth`` (several publishers' messages between two cycles all count)."""
     return Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
@@ -177,14 +176,14 @@ def command_reader_qos(message: type[IdlStruct], depth: int = 16) -> Qos:
                Policy.Userdata(type_hash_user_data(message)))
 
 
-def sensor_data_qos(message: type[IdlStruct]) -> Qos:
+def sensor_data_qos(message: type[Message]) -> Qos:
     """ROS 2's ``SensorDataQoS``: best effort, volatile, keep last 5 (the
     topic-based interface's state subscription)."""
     return Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile,
                Policy.History.KeepLast(5), _xcdr1(), Policy.Userdata(type_hash_user_data(message)))
 
 
-def joint_command_qos(message: type[IdlStruct]) -> Qos:
+def joint_command_qos(message: type[Message]) -> Qos:
     """``rclcpp::QoS(1)``: reliable, volatile, keep last 1 (the topic-based
     interface's command publisher)."""
     return Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
@@ -192,7 +191,7 @@ def joint_command_qos(message: type[IdlStruct]) -> Qos:
                Policy.Userdata(type_hash_user_data(message)))
 
 
-def default_qos(message: type[IdlStruct], depth: int = 10) -> Qos:
+def default_qos(message: type[Message], depth: int = 10) -> Qos:
     """ROS 2's default QoS: reliable, volatile, keep last 10 (what a plain
     ``ros2 topic echo`` subscribes with)."""
     return Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
@@ -296,32 +295,32 @@ class Participant:
         """ROS topic -> GUID of each ROS reader (for ``ros_discovery_info``)."""
         self.writers: dict[str, bytes] = {}
         """ROS topic -> GUID of each ROS writer."""
-        self._graph: DataWriter[ParticipantEntitiesInfo] | None = None
+        self._graph: DataWriter[Any] | None = None
         self._closed = False
 
-    def _topic(self, name: str, message: type[_T]) -> Topic[_T]:
+    def _topic(self, name: str, message: type[Message]) -> Topic[Any]:
         topic = self._topics.get(name)
         if topic is None:
             try:
-                topic = Topic(self.participant, name, message)
+                topic = Topic(self.participant, name, cast(Any, message))
             except DDSException as exc:
                 raise Ros2Error(f"DDS: cannot create topic {name}: {_reason(exc)}") from None
             self._topics[name] = topic
         return topic
 
-    def writer(self, topic: str, message: type[_T], qos: Qos,
-               listener: Listener | None = None) -> DataWriter[_T]:
+    def writer(self, topic: str, message: type[Message], qos: Qos,
+               listener: Listener | None = None) -> DataWriter[Any]:
         """A writer of ``message`` on ROS 2 topic ``topic`` (fully qualified)."""
-        writer: DataWriter[_T] = DataWriter(self.participant, self._topic(dds_topic(topic), message),
+        writer: DataWriter[Any] = DataWriter(self.participant, self._topic(dds_topic(topic), message),
                                             qos, listener=listener)
         self._entities.append(writer)
         self.writers[topic] = _guid(writer)
         return writer
 
-    def reader(self, topic: str, message: type[_T], qos: Qos,
-               listener: Listener | None = None) -> DataReader[_T]:
+    def reader(self, topic: str, message: type[Message], qos: Qos,
+               listener: Listener | None = None) -> DataReader[Any]:
         """A reader of ``message`` on ROS 2 topic ``topic`` (fully qualified)."""
-        reader: DataReader[_T] = DataReader(self.participant, self._topic(dds_topic(topic), message),
+        reader: DataReader[Any] = DataReader(self.participant, self._topic(dds_topic(topic), message),
                                             qos, listener=listener)
         self._entities.append(reader)
         self.readers[topic] = _guid(reader)

@@ -17,13 +17,31 @@ The bytes on the wire are the same.
 # No ``from __future__ import annotations``: the binding reads these annotations
 # as objects (``_Gid16``), and cannot resolve them as strings.
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from cyclonedds.idl import IdlStruct
 from cyclonedds.idl.types import array, bounded_str, byte, float64, int32, sequence, uint8, uint32
 
 from canplug.ros2.cdr import decode_joint_state
 from canplug.ros2.msgdefs import dds_type_name
+
+if TYPE_CHECKING:
+    class Message:
+        """What the type checker sees of the binding's ``IdlStruct``: the same
+        with or without the binding installed (it cannot read the binding's
+        typing of a struct's fields, nor subclass it when it is absent)."""
+
+        __idl_typename__: str
+
+        def __init_subclass__(cls, typename: str = "", **options: Any) -> None: ...
+
+        def serialize(self, buffer: Any = None, endianness: Any = None,
+                      use_version_2: bool | None = None) -> bytes: ...
+
+        @classmethod
+        def deserialize(cls, data: bytes, has_header: bool = True,
+                        use_version_2: bool | None = None) -> Any: ...
+else:
+    from cyclonedds.idl import IdlStruct as Message
 
 # The binding's container types, as the type checker sees their values (it
 # cannot read ``_Floats`` as a type) and as the binding reads them.
@@ -38,7 +56,7 @@ else:
     _Gid16 = array[uint8, 16]
     _Name256 = bounded_str[256]
 
-__all__ = ["Time", "Header", "JointState", "InterfaceValue", "DynamicJointState", "KeyValue",
+__all__ = ["Message", "Time", "Header", "JointState", "InterfaceValue", "DynamicJointState", "KeyValue",
            "DiagnosticStatus", "DiagnosticArray", "Gid", "NodeEntitiesInfo",
            "ParticipantEntitiesInfo", "JointStateReading", "MalformedSample", "ROS_TYPE", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR",
            "LEVEL_STALE", "time_of_ns"]
@@ -54,7 +72,7 @@ LEVEL_STALE = 3
 
 
 @dataclass
-class Time(IdlStruct, typename=dds_type_name("builtin_interfaces/msg/Time")):
+class Time(Message, typename=dds_type_name("builtin_interfaces/msg/Time")):
     """``builtin_interfaces/msg/Time``: seconds and nanoseconds (< 1e9)."""
 
     sec: int32 = 0
@@ -62,7 +80,7 @@ class Time(IdlStruct, typename=dds_type_name("builtin_interfaces/msg/Time")):
 
 
 @dataclass
-class Header(IdlStruct, typename=dds_type_name("std_msgs/msg/Header")):
+class Header(Message, typename=dds_type_name("std_msgs/msg/Header")):
     """``std_msgs/msg/Header``."""
 
     stamp: Time = field(default_factory=Time)
@@ -70,7 +88,7 @@ class Header(IdlStruct, typename=dds_type_name("std_msgs/msg/Header")):
 
 
 @dataclass
-class JointState(IdlStruct, typename=dds_type_name("sensor_msgs/msg/JointState")):
+class JointState(Message, typename=dds_type_name("sensor_msgs/msg/JointState")):
     """``sensor_msgs/msg/JointState``: per joint name, position, velocity and
     effort (each list empty, or as long as ``name``)."""
 
@@ -90,7 +108,7 @@ class MalformedSample:
 
 
 @dataclass
-class JointStateReading(IdlStruct, typename=dds_type_name("sensor_msgs/msg/JointState")):
+class JointStateReading(Message, typename=dds_type_name("sensor_msgs/msg/JointState")):
     """The same DDS type as :class:`JointState` (same name, same fields, so
     the same type object), for a reader: its samples are read by
     :func:`canplug.ros2.cdr.decode_joint_state` (a few µs; the binding's
@@ -107,19 +125,18 @@ class JointStateReading(IdlStruct, typename=dds_type_name("sensor_msgs/msg/Joint
 
     @classmethod
     def deserialize(cls, data: bytes, has_header: bool = True,
-                    use_version_2: bool | None = None) -> "JointStateReading":
+                    use_version_2: bool | None = None) -> Any:
         """``data`` as a :class:`JointState` (typed as this class for the
         binding; a :class:`MalformedSample` when it is not one)."""
         try:
             sec, nanosec, frame_id, names, position, velocity, effort = decode_joint_state(data)
         except (ValueError, UnicodeDecodeError) as exc:
-            return MalformedSample(str(exc))  # type: ignore[return-value]
-        return JointState(Header(Time(sec, nanosec), frame_id), names, position, velocity,  # type: ignore[return-value]
-                          effort)
+            return MalformedSample(str(exc))
+        return JointState(Header(Time(sec, nanosec), frame_id), names, position, velocity, effort)
 
 
 @dataclass
-class InterfaceValue(IdlStruct, typename=dds_type_name("control_msgs/msg/InterfaceValue")):
+class InterfaceValue(Message, typename=dds_type_name("control_msgs/msg/InterfaceValue")):
     """``control_msgs/msg/InterfaceValue``: interface names and their values."""
 
     interface_names: _Strings = field(default_factory=list)
@@ -133,7 +150,7 @@ else:
 
 
 @dataclass
-class DynamicJointState(IdlStruct, typename=dds_type_name("control_msgs/msg/DynamicJointState")):
+class DynamicJointState(Message, typename=dds_type_name("control_msgs/msg/DynamicJointState")):
     """``control_msgs/msg/DynamicJointState``: per joint (or device) name,
     its interfaces' values."""
 
@@ -143,7 +160,7 @@ class DynamicJointState(IdlStruct, typename=dds_type_name("control_msgs/msg/Dyna
 
 
 @dataclass
-class KeyValue(IdlStruct, typename=dds_type_name("diagnostic_msgs/msg/KeyValue")):
+class KeyValue(Message, typename=dds_type_name("diagnostic_msgs/msg/KeyValue")):
     """``diagnostic_msgs/msg/KeyValue``."""
 
     key: str = ""
@@ -157,7 +174,7 @@ else:
 
 
 @dataclass
-class DiagnosticStatus(IdlStruct, typename=dds_type_name("diagnostic_msgs/msg/DiagnosticStatus")):
+class DiagnosticStatus(Message, typename=dds_type_name("diagnostic_msgs/msg/DiagnosticStatus")):
     """``diagnostic_msgs/msg/DiagnosticStatus``; ``level`` is a byte
     (:data:`LEVEL_OK` ... :data:`LEVEL_STALE`)."""
 
@@ -175,7 +192,7 @@ else:
 
 
 @dataclass
-class DiagnosticArray(IdlStruct, typename=dds_type_name("diagnostic_msgs/msg/DiagnosticArray")):
+class DiagnosticArray(Message, typename=dds_type_name("diagnostic_msgs/msg/DiagnosticArray")):
     """``diagnostic_msgs/msg/DiagnosticArray``."""
 
     header: Header = field(default_factory=Header)
@@ -187,7 +204,7 @@ def _zero_gid() -> bytes:
 
 
 @dataclass
-class Gid(IdlStruct, typename=dds_type_name("rmw_dds_common/msg/Gid")):
+class Gid(Message, typename=dds_type_name("rmw_dds_common/msg/Gid")):
     """``rmw_dds_common/msg/Gid``: a DDS entity's 16-byte GUID (see the
     module's note on ``char``)."""
 
@@ -208,7 +225,7 @@ else:
 
 
 @dataclass
-class NodeEntitiesInfo(IdlStruct, typename=dds_type_name("rmw_dds_common/msg/NodeEntitiesInfo")):
+class NodeEntitiesInfo(Message, typename=dds_type_name("rmw_dds_common/msg/NodeEntitiesInfo")):
     """``rmw_dds_common/msg/NodeEntitiesInfo``: a node and its readers' and
     writers' GUIDs."""
 
@@ -225,7 +242,7 @@ else:
 
 
 @dataclass
-class ParticipantEntitiesInfo(IdlStruct,
+class ParticipantEntitiesInfo(Message,
                               typename=dds_type_name("rmw_dds_common/msg/ParticipantEntitiesInfo")):
     """``rmw_dds_common/msg/ParticipantEntitiesInfo``: what ``ros_discovery_info``
     carries: a participant's GUID and its nodes."""
@@ -234,7 +251,7 @@ class ParticipantEntitiesInfo(IdlStruct,
     node_entities_info_seq: _SeqNodeEntitiesInfo = field(default_factory=list)
 
 
-ROS_TYPE: dict[type[IdlStruct], str] = {
+ROS_TYPE: dict[type[Message], str] = {
     Time: "builtin_interfaces/msg/Time",
     Header: "std_msgs/msg/Header",
     JointState: "sensor_msgs/msg/JointState",
