@@ -116,6 +116,7 @@ class BridgeStats(TypedDict):
     watchdog_trips: int
     """Times the bridge applied the watchdog (publisher gone, command timeout)."""
     publish_errors: int
+    """Writes (and takes) that failed: counted, never raised into the loop."""
     last_error: str | None
 
 
@@ -319,7 +320,13 @@ class Ros2Bridge:
         """Stage what arrived on the command topic since the last cycle: per
         interface the newest value; checked (see :meth:`_checked`)."""
         generation = self._generation  # before the take: a trip after it releases nothing
-        samples = self._reader.take(N=64)
+        try:
+            samples = self._reader.take(N=64)
+        except Exception as exc:  # DDS must not stop the loop: counted, warned once
+            self._counts["publish_errors"] += 1
+            self._last_error = f"take commands: {type(exc).__name__}: {exc}"
+            self._warn_once("take", "commands", f"taking commands failed: {exc} (counted)")
+            return
         if not samples:
             return
         batch = self._checked(samples)

@@ -56,7 +56,7 @@ else:
     _Gid16 = array[uint8, 16]
     _Name256 = bounded_str[256]
 
-__all__ = ["Message", "Time", "Header", "JointState", "InterfaceValue", "DynamicJointState", "KeyValue",
+__all__ = ["Time", "Header", "JointState", "InterfaceValue", "DynamicJointState", "KeyValue",
            "DiagnosticStatus", "DiagnosticArray", "Gid", "NodeEntitiesInfo",
            "ParticipantEntitiesInfo", "JointStateReading", "MalformedSample", "ROS_TYPE", "LEVEL_OK", "LEVEL_WARN", "LEVEL_ERROR",
            "LEVEL_STALE", "time_of_ns"]
