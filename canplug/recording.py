@@ -50,8 +50,8 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Final, NamedTuple
 
@@ -61,10 +61,17 @@ from canplug.errors import ConfigError
 
 if TYPE_CHECKING:
     from canplug.bus import CanBus
+    from canplug.system import CanSystem
 
-__all__ = ["RECORD_FORMATS", "LogFormat", "Recorder", "RecorderStats", "log_format"]
+__all__ = ["FRAME_KINDS", "RECORD_FORMATS", "LogFormat", "Recorder", "RecorderStats",
+           "expected_frame_kinds", "log_format"]
 
 _LOG = logging.getLogger("canplug.recording")
+
+
+FRAME_KINDS: Final = ("remote", "error", "fd")
+"""Frames beyond classic data frames, by kind: remote (RTR) frames, error
+frames, CAN FD frames."""
 
 
 class LogFormat(NamedTuple):
@@ -79,14 +86,18 @@ class LogFormat(NamedTuple):
     channel: str | None
     direction: bool
     needs: str | None = None
+    holds: frozenset[str] = frozenset(FRAME_KINDS)
+    """The frame kinds besides classic data frames it can hold (of
+    :data:`FRAME_KINDS`); python-can's writer drops the others, with a
+    warning per frame."""
 
 
 RECORD_FORMATS: Final[dict[str, LogFormat]] = {
     ".asc": LogFormat("index", True),
     ".blf": LogFormat("index", True),
     ".log": LogFormat("name", True),
-    ".csv": LogFormat(None, False),
-    ".trc": LogFormat("index1", True),
+    ".csv": LogFormat(None, False, holds=frozenset({"remote", "error"})),  # no FD flag in its columns
+    ".trc": LogFormat("index1", True, holds=frozenset()),  # python-can's TRC writer: data frames only
     ".mf4": LogFormat("index", True, needs="asammdf"),
 }
 """The formats ``--record`` writes, by extension (the text ones, ``.asc``,
@@ -151,6 +162,10 @@ class RecorderStats:
     restamped: int = 0
     writer_cpu_s: float = 0.0
     """CPU time the writer thread has used: what recording costs besides the taps."""
+    not_held: dict[str, int] = field(default_factory=dict)
+    """Frames of a kind the format cannot hold (an error frame in a
+    ``.trc``), by kind: counted, not handed to python-can's writer, which
+    would drop each with a warning."""
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready."""
@@ -175,6 +190,44 @@ collections, of several ms each, frequent: overruns of the loop."""
 _Entry = bytes
 
 
+def expected_frame_kinds(system: CanSystem) -> dict[str, str]:
+    """The kinds of frame (beyond classic data frames) a run of ``system``
+    will have, each with why: the remote frames of its remote queries, the
+    CAN FD frames of its FD messages."""
+    out: dict[str, str] = {}
+    remote = [f"{d.name}.{q.name}" for d in system.devices for q in d.queries if q.request is None]
+    if remote:
+        out["remote"] = f"remote queries {', '.join(remote[:3])}" + (" ..." if len(remote) > 3 else "")
+    fd = sorted({d.name for d in system.devices for r in d.routes() if r.fd})
+    if fd:
+        out["fd"] = f"CAN FD messages of {', '.join(fd[:3])}" + (" ..." if len(fd) > 3 else "")
+    return out
+
+
+def _kind(msg: can.Message) -> str | None:
+    """A frame's kind of :data:`FRAME_KINDS`, ``None`` for a classic data frame."""
+    if msg.is_error_frame:
+        return "error"
+    if msg.is_remote_frame:
+        return "remote"
+    return "fd" if msg.is_fd else None
+
+
+def _check_kinds(path: Path, fmt: LogFormat, expect: Mapping[str, str]) -> None:
+    """Refuse a format that cannot hold a kind of frame the run will have
+    (``expect``: kind -> why, such as the remote frames of a query), naming
+    the formats that can; an unexpected one (an error frame) is counted."""
+    missing = {kind: why for kind, why in expect.items() if kind not in fmt.holds}
+    if not missing:
+        return
+    suffix, _ = log_format(path)
+    able = [ext for ext, f in RECORD_FORMATS.items() if set(missing) <= f.holds]
+    kinds = "; ".join(f"{kind} frames ({why})" for kind, why in missing.items())
+    raise ConfigError(f"{path}: the {suffix} format cannot hold {kinds}: python-can's writer "
+                      f"would drop every one; expected a format that holds them: "
+                      f"{', '.join(able)}")
+
+
 class Recorder:
     """Writes every frame of the buses it is attached to into ``path``.
 
@@ -195,9 +248,11 @@ class Recorder:
 
     def __init__(self, path: str | Path, bus_names: Iterable[str], *,
                  stamp: Callable[[], float] | None = None, flush_interval_s: float = 0.05,
-                 chunk: int = 16, pause_s: float = 20e-6) -> None:
+                 chunk: int = 16, pause_s: float = 20e-6,
+                 expect: Mapping[str, str] | None = None) -> None:
         self.path = Path(path)
         self.format = _check_record_path(self.path)
+        _check_kinds(self.path, self.format, expect or {})
         self.bus_names = list(bus_names)
         if not self.bus_names:
             raise ValueError("Recorder: expected at least one bus name")
@@ -215,6 +270,7 @@ class Recorder:
         self._peak = 0
         self._not_written = 0
         self._restamped = 0
+        self._not_held: dict[str, int] = {}
         self._error: str | None = None
         self._cpu = 0.0
         self._buses: list[CanBus] = []
@@ -318,9 +374,16 @@ class Recorder:
                 self._not_written += count
                 continue
             done = 0
+            holds = self.format.holds
             try:
                 for entry in batch:
-                    writer.on_message_received(self._message(entry))
+                    msg = self._message(entry)
+                    kind = _kind(msg)
+                    if kind is not None and kind not in holds:
+                        self._not_held[kind] = self._not_held.get(kind, 0) + 1
+                        self._queued -= 1  # not the file's: the summary counts what it holds
+                        continue
+                    writer.on_message_received(msg)
                     done += 1
             except Exception as exc:  # disk full, a writer's bug: stop writing, say so
                 self._error = f"writing {self.path} failed: {type(exc).__name__}: {exc}"
@@ -348,7 +411,7 @@ class Recorder:
         return RecorderStats(queued=self._queued + backlog, written=self._written, backlog=backlog,
                              peak_backlog=max(self._peak, backlog), not_written=self._not_written,
                              error=self._error, restamped=self._restamped,
-                             writer_cpu_s=self._cpu)
+                             writer_cpu_s=self._cpu, not_held=dict(self._not_held))
 
     def close(self) -> RecorderStats:
         """Untap the buses, write what is queued, flush and close the file;
@@ -371,6 +434,10 @@ class Recorder:
         _LOG.info("recorded %d frames to %s (peak backlog %d, writer CPU %.3f s, %d received "
                   "frames restamped: their own stamps were on another clock)", stats.written,
                   self.path, stats.peak_backlog, stats.writer_cpu_s, stats.restamped)
+        if stats.not_held:
+            _LOG.warning("%s holds no %s: %s not written", self.path,
+                         " or ".join(f"{k} frames" for k in stats.not_held),
+                         ", ".join(f"{n} {k} frame(s)" for k, n in stats.not_held.items()))
         return stats
 
     def __enter__(self) -> Recorder:

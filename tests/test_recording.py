@@ -417,3 +417,67 @@ def test_mf4_records_and_reads_back(tmp_path: Path, channel: str,
     assert main(["decode", str(log), str(_config(tmp_path, channel))]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len([line for line in lines if " tx " in line or " rx " in line]) == len(frames)
+
+
+# ---- frame kinds a format cannot hold ------------------------------------------------
+
+def test_a_format_that_cannot_hold_the_runs_remote_frames_is_refused_at_start(
+        tmp_path: Path, channel: str) -> None:
+    """Issue: ``.trc`` dropped every remote frame (python-can's writer warns
+    per frame) and the summary counted them as recorded. The ODrive's queries
+    are remote frames: ``.trc`` is refused before anything is enabled, naming
+    the formats that hold them."""
+    config = tmp_path / "odrive.yaml"
+    config.write_text((EXAMPLES / "odrive2.yaml").read_text(encoding="utf-8")
+                      .replace("canplug-odrive2", channel), encoding="utf-8")
+    result = subprocess.run([sys.executable, "-m", "canplug", "run", str(config), "--duration", "0.2",
+                             "--record", str(tmp_path / "run.trc")], capture_output=True, text=True,
+                            timeout=120, check=False)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    assert "the .trc format cannot hold remote frames (remote queries axis0." in lines[0]
+    assert "expected a format that holds them: .asc, .blf, .log, .csv, .mf4" in lines[0]
+    assert not (tmp_path / "run.trc").exists()
+
+
+def test_a_frame_the_format_cannot_hold_is_counted_not_written(tmp_path: Path) -> None:
+    """An error frame (a bus event, not foreseeable) into a ``.trc``: not
+    handed to python-can's writer (no warning per frame), counted in
+    ``not_held``; ``written`` is what the file holds."""
+    log = tmp_path / "run.trc"
+    recorder = Recorder(log, ["can0"])
+    tap = recorder.tap_for("can0")
+    tap(can.Message(arbitration_id=0x10, data=b"\x01\x02", is_extended_id=False), False)
+    tap(can.Message(arbitration_id=0x0, is_error_frame=True), False)
+    tap(can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=8, is_extended_id=False), True)
+    stats = recorder.close()
+    assert (stats.written, stats.queued, stats.not_held) == (1, 1, {"error": 1, "remote": 1})
+    assert [m.arbitration_id for m in _read(log)] == [0x10]
+
+
+@pytest.mark.parametrize("suffix", sorted(RECORD_FORMATS))
+def test_every_format_says_what_it_holds(tmp_path: Path, suffix: str) -> None:
+    """What RECORD_FORMATS says a format holds, the file holds: a remote
+    frame, an error frame and a CAN FD frame written and read back with
+    python-can's own reader (the kinds it does not hold are not written)."""
+    fmt = RECORD_FORMATS[suffix]
+    if fmt.needs is not None:
+        pytest.importorskip(fmt.needs)
+    log = tmp_path / f"kinds{suffix}"
+    recorder = Recorder(log, ["can0"])
+    tap = recorder.tap_for("can0")
+    frames = {
+        "remote": can.Message(arbitration_id=0x21, is_remote_frame=True, dlc=8, is_extended_id=False),
+        "error": can.Message(arbitration_id=0x0, is_error_frame=True),
+        "fd": can.Message(arbitration_id=0x22, data=bytes(range(12)), is_fd=True, is_extended_id=False),
+    }
+    for msg in frames.values():
+        tap(msg, False)
+    stats = recorder.close()
+    read = _read(log)
+    kinds = {"remote" if m.is_remote_frame else "error" if m.is_error_frame else
+             "fd" if m.is_fd or len(m.data) > 8 else "data" for m in read}
+    assert kinds == set(fmt.holds), (suffix, kinds)
+    assert stats.written == len(read) == len(fmt.holds)
+    assert set(stats.not_held) == set(frames) - set(fmt.holds)

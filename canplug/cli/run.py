@@ -135,10 +135,11 @@ def _recorder(path: Path, app: App) -> Recorder:
     """The recording of ``--record`` (see :mod:`canplug.recording`), its file
     created; a name no writer takes is one line naming ``--record``."""
     from canplug.errors import ConfigError
-    from canplug.recording import Recorder
+    from canplug.recording import Recorder, expected_frame_kinds
 
     try:
-        return Recorder(path, [bus.name for bus in app.spec.bus_specs])
+        return Recorder(path, [bus.name for bus in app.spec.bus_specs],
+                        expect=expected_frame_kinds(app.system))
     except ConfigError as exc:
         raise ConfigError(f"--record {exc.message}") from None
 
