@@ -12,7 +12,7 @@ device counters and every fault signal are compared with the oracle
 routing by the type's declared addressing, the plugin's ``convert_feedback``)
 at float rounding (rel 1e-9, abs 1e-12). A recorded run is also decoded by
 canplug's offline path and replayed, against the oracle and the live run at
-the same instants. See ``docs/oracle-draft.md``.
+the same instants. See ``docs/reliability.md, "Every value against an oracle"``.
 
 Runs derandomized by default (the same examples every run, as CI needs);
 ``CANPLUG_ORACLE_RANDOM=1`` draws new ones, ``CANPLUG_ORACLE_EXAMPLES=N``

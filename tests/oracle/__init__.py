@@ -1,5 +1,5 @@
 """The oracle: an independent decoder every value the engine reports is
-tested against (see ``tests/test_oracle.py`` and ``docs/oracle-draft.md``).
+tested against (see ``tests/test_oracle.py`` and ``docs/reliability.md, "Every value against an oracle"``).
 
 - :mod:`oracle.catalog`: the device types under test, built from the bundled
   plugins' modules and the tutorial's files, whatever plugins are installed;

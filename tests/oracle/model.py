@@ -111,18 +111,29 @@ def range_key(*given: Mapping[str, SignalRange]) -> RangeKey:
 def load_ranged_db(path: str, ranges: RangeKey) -> Any:
     """The DBC at ``path``, loaded by cantools, each signal of ``ranges``
     rewritten: scale ``(max - min) / (2**n - 1)``, offset ``min``, limits
-    ``[min, max]``. Cached per (file, ranges): never modified after."""
+    ``[min, max]`` (the documented rule, ``SignalRange``), unless the range
+    restates the DBC (the same limits, the DBC's scale and offset the range's
+    rounded to the digits written): then the DBC's own numbers stand.
+    Cached per (file, ranges): never modified after."""
     db = cantools.database.load_file(path, database_format="dbc", strict=True)
     for key, minimum, maximum in ranges:
         message_name, _, signal_name = key.partition(".")
         signal = db.get_message_by_name(message_name).get_signal_by_name(signal_name)
         assert not signal.is_float, key
         span = (1 << signal.length) - 1
-        signal.conversion = BaseConversion.factory(
-            scale=(maximum - minimum) / span, offset=minimum, choices=signal.choices, is_float=False)
+        scale, offset = (maximum - minimum) / span, minimum
+        if not (signal.minimum == minimum and signal.maximum == maximum
+                and _written(scale, signal.scale) and _written(offset, signal.offset)):
+            signal.conversion = BaseConversion.factory(
+                scale=scale, offset=offset, choices=signal.choices, is_float=False)
         signal.minimum = minimum
         signal.maximum = maximum
     return db
+
+
+def _written(exact: float, written: float) -> bool:
+    """``written`` is ``exact`` rounded to some 4 to 17 significant digits."""
+    return written == exact or any(float(f"{exact:.{d}g}") == written for d in range(4, 18))
 
 
 def fault_names(kind: str, value: int, names: Mapping[int, str]) -> list[str]:
