@@ -148,6 +148,7 @@ BO_ 576 Reply: 8 Motor
  SG_ voltage m154 : 32|16@1+ (0.1,0) [0|6553.5] "V" Host
  SG_ error m154 : 56|8@1+ (1,0) [0|255] "" Host
 
+VAL_ 320 cmd 161 "torque" 154 "read_status_1" ;
 VAL_ 576 error 0 "none" 2 "over-voltage" 4 "under-voltage" ;
 """
 
