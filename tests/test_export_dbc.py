@@ -386,7 +386,8 @@ def test_a_payload_routed_message_multiplexed_itself_is_refused(
         "name: paged_board\ndbc: board.dbc\n"
         "addressing: {scheme: payload, signal: node}\n"
         "feedback:\n  status: {message: Board_Status, kind: broadcast, period_ms: 10}\n"
-        "state_interfaces:\n  volts: {signal: volts, scope: device}\n", encoding="utf-8")
+        "state_interfaces:\n  volts: {signal: volts, scope: device, optional: true}\n",
+        encoding="utf-8")  # optional: volts is in one page only (check refuses it otherwise)
     config = tmp_path / "boards.yaml"
     config.write_text("device_types: [board.yaml]\n"
                       "bus: {name: b, interface: virtual, channel: paged}\n"
