@@ -43,7 +43,6 @@ from pathlib import Path
 import pluggy
 
 from canplug import hookspecs
-from canplug.config import load_device_types_file
 from canplug.device_type import DeviceType
 from canplug.errors import CanplugError, PluginError
 
@@ -247,6 +246,10 @@ def data_package(reference: str) -> list[Path] | None:
 def _load_yaml_plugin(registry: Registry, name: str, dist: str, folders: Sequence[Path]) -> None:
     """Register a YAML-only plugin: every ``*.yaml`` device type of its
     package's directories; one that fails is a failure of its own."""
+    # loaded here, not with the module: the simulator imports this module, and must not load
+    # the host's engine (config builds systems)
+    from canplug.config import load_device_types_file
+
     files = sorted({p.resolve() for folder in folders for p in folder.glob("*.yaml") if p.is_file()})
     if not files:
         registry.failures.append(PluginFailure(name, dist, (

@@ -225,8 +225,8 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
-        if self.spec.simulate:
-            self._note_unsimulated()
+        if self.spec.simulate and self._bus_factory is _open_bus:
+            self._note_unsimulated()  # (a bus factory of the caller's own: the caller's business)
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
