@@ -47,11 +47,12 @@ class Mutant:
 
 
 _DEVICE_TESTS = ("tests/test_values.py", "tests/test_roles.py", "tests/test_policies.py",
-                 "tests/test_mutation_gaps.py", "tests/test_isolation.py", "tests/test_oracle.py")
+                 "tests/test_mutation_gaps.py", "tests/test_isolation.py", "tests/test_oracle.py",
+                 "tests/test_oracle_probe.py")
 _CODEC_TESTS = ("tests/test_codegen.py", "tests/test_codegen_edges.py", "tests/test_dbc.py",
                 "tests/test_mutation_gaps.py", "tests/test_values.py")
 _BUS_TESTS = ("tests/test_bus.py", "tests/test_values.py", "tests/test_policies.py",
-              "tests/test_oracle.py")
+              "tests/test_mutation_gaps.py", "tests/test_oracle.py")
 _HEALTH_TESTS = ("tests/test_health.py", "tests/test_policies.py")
 
 MUTANTS: tuple[Mutant, ...] = (
@@ -142,11 +143,14 @@ MUTANTS: tuple[Mutant, ...] = (
            "check_wire_ids: two devices on one wire id accepted", ("tests/test_config.py", "tests/test_roles.py")),
     Mutant("duplicate-node-missed", "wire_ids.py", "                if first is not None:\n                    raise ConfigError(",
            "                if first is not None and first == device.name:\n                    raise ConfigError(",
-           "check_wire_ids: one payload node id twice accepted", ("tests/test_config.py", "tests/test_values.py")),
+           "check_wire_ids: one payload node id twice accepted",
+           ("tests/test_config.py", "tests/test_values.py", "tests/test_mutation_gaps.py")),
     Mutant("divider-ignored", "tx_scheduler.py",
            "                divider = max(device_divider, divider_of(loop_rate_hz, command.rate_hz))",
            "                divider = device_divider",
-           "TxScheduler: a command's rate_hz ignored", ("tests/test_roles.py", "tests/test_system.py")),
+           "TxScheduler: a command's rate_hz ignored",
+           ("tests/test_roles.py", "tests/test_system.py", "tests/test_pacing.py",
+            "tests/test_mutation_gaps.py")),
     # ---- freshness ---------------------------------------------------------------------------
     Mutant("stale-late", "freshness.py", "        elif age > self.stale_timeout_ns or (",
            "        elif age > 2 * self.stale_timeout_ns or (",
@@ -164,7 +168,9 @@ def _run_tests(python: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[
     """Whether ``tests`` pass against the environment of ``python``, and how long they took."""
     start = time.perf_counter()
     try:
-        result = subprocess.run([str(python), "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+        # the environment's pytest script, not `python -m pytest`: that would put the
+        # checkout first on sys.path, and the tests would import its unmutated canplug
+        result = subprocess.run([str(python.parent / "pytest"), "-x", "-q", "-p", "no:cacheprovider",
                                  *tests], cwd=ROOT, capture_output=True, text=True,
                                 timeout=timeout_s, check=False,
                                 env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"})
@@ -181,7 +187,10 @@ def _environment(where: Path) -> tuple[Path, Path]:
         subprocess.run([sys.executable, "-m", "venv", str(where)], check=True)
         subprocess.run([str(python), "-m", "pip", "install", "--quiet", ".[dev]"], cwd=ROOT,
                        check=True)
-        shutil.rmtree(ROOT / "build", ignore_errors=True)  # setuptools' in-tree build dir
+    else:  # the checkout as it is now, not as it was when the environment was made
+        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--no-deps",
+                        "--force-reinstall", "."], cwd=ROOT, check=True)
+    shutil.rmtree(ROOT / "build", ignore_errors=True)  # setuptools' in-tree build dir
     package = Path(subprocess.run([str(python), "-c", "import canplug, os; "
                                    "print(os.path.dirname(canplug.__file__))"], cwd=tempfile.gettempdir(),
                                   capture_output=True, text=True, check=True).stdout.strip())
@@ -223,6 +232,17 @@ def _score(mutants: tuple[Mutant, ...], python: Path, package: Path, timeout_s: 
         if text.count(m.old) != 1:
             raise SystemExit(f"mutant {m.id}: its original text occurs {text.count(m.old)} times "
                              f"in canplug/{m.file}, expected once: update the mutant")
+    # a canary first: canplug broken at import must fail the tests, or they do not
+    # test the environment's canplug and every mutant would survive
+    init = package / "__init__.py"
+    original = init.read_text(encoding="utf-8")
+    init.write_text(original + "\nraise ImportError('mutation canary')\n", encoding="utf-8")
+    try:
+        alive, _ = _run_tests(python, ("tests/test_public_api.py",), timeout_s)
+    finally:
+        init.write_text(original, encoding="utf-8")
+    if alive:
+        raise SystemExit("the canary survived: the tests do not import the environment's canplug")
     baseline = sorted({t for m in mutants for t in m.tests})
     ok, took = _run_tests(python, tuple(baseline), timeout_s * 2)
     if not ok:
