@@ -115,7 +115,9 @@ def test_the_bundled_yaml_plugins_have_no_python_and_load_from_their_entry_point
         assert list(tree.rglob("*.py")) == [], f"{package} has Python"
         info = next(p for p in registry.plugins if p.plugin == plugin)
         assert list(info.device_types) == types
-        assert all(Path(f).parent == tree.resolve() for f in info.files), info.files
+        # the package's own files, where it is installed (the checkout's tree when editable)
+        assert {Path(f).parent.resolve() for f in info.files} <= {d.resolve() for d in folders}
+        assert sorted(Path(f).name for f in info.files) == sorted(p.name for p in tree.glob("*.yaml"))
 
 
 def test_a_file_of_types_is_refused_where_one_is_expected(package: Path) -> None:
