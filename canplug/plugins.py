@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
+import os
 import re
 import signal
 import threading
@@ -32,10 +33,16 @@ from canplug import hookspecs
 from canplug.device_type import DeviceType
 from canplug.errors import PluginError
 
-__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
+__all__ = ["ENTRY_POINT_GROUP", "PLUGINS_VARIABLE", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
            "load_plugins"]
 
 ENTRY_POINT_GROUP = "canplug"
+
+PLUGINS_VARIABLE = "CANPLUG_PLUGINS"
+"""The environment variable that pins which installed plugins load: their
+entry-point names, separated by commas or spaces (``cubemars,boards``; empty:
+none). Unset, every installed plugin loads. A test suite, a robot's service
+or a CI job sets it so that what else is installed cannot change what runs."""
 
 BUILTIN_SIM_MODELS = frozenset({"actuator", "imu", "power_board"})
 """Simulator models canplug itself provides (:mod:`canplug.sim`)."""
@@ -175,7 +182,13 @@ def load_plugins(
     registry = Registry()
     with _real_interrupts():
         candidates: list[tuple[str, str, object | None, str | None]] = []
-        eps = discovered if discovered is not None else entry_points(group=ENTRY_POINT_GROUP)
+        eps: Iterable[EntryPoint]
+        if discovered is not None:
+            eps = discovered
+        else:
+            eps, missing = _pinned(entry_points(group=ENTRY_POINT_GROUP))
+            candidates.extend((name, "not installed", None, f"named by {PLUGINS_VARIABLE} but no "
+                               f"installed plugin has this entry-point name") for name in missing)
         for ep in sorted(eps, key=lambda e: e.name):
             obj, error = _isolated(ep.name, registry, ep.load)
             if error is not None:
@@ -190,6 +203,18 @@ def load_plugins(
     if strict and registry.failures:
         raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
+
+
+def _pinned(eps: Iterable[EntryPoint]) -> tuple[list[EntryPoint], list[str]]:
+    """``eps`` kept to those :data:`PLUGINS_VARIABLE` names (all when it is
+    unset), and the names it gives that no entry point has."""
+    found = list(eps)
+    value = os.environ.get(PLUGINS_VARIABLE)
+    if value is None:
+        return found, []
+    wanted = [name for name in re.split(r"[\s,]+", value) if name]
+    return ([ep for ep in found if ep.name in wanted],
+            sorted(set(wanted) - {ep.name for ep in found}))
 
 
 def _one_line(exc: BaseException) -> str:

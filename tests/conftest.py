@@ -1,9 +1,15 @@
 """Shared fixtures: unique virtual channels, the plugin registry, a fake clock,
-and a system wired to an inline simulator."""
+and a system wired to an inline simulator.
+
+The suite runs with the bundled plugins only, whatever else is installed (the
+tutorial's ``canplug-acme``, a user's own): :data:`PINNED_PLUGINS` is set in
+``CANPLUG_PLUGINS`` for this process and every ``canplug`` it starts. A test
+about a third-party plugin adds it to the pin itself."""
 
 from __future__ import annotations
 
 import itertools
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +20,10 @@ from canplug import CanSystem, FakeClock, Registry, load_config_text, load_plugi
 from canplug.sim import Simulation, simulate_system
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+PINNED_PLUGINS = "boards,cubemars,odrive"
+"""The entry points of the bundled plugins: the plugin set every test runs with."""
+os.environ["CANPLUG_PLUGINS"] = PINNED_PLUGINS  # before any test loads plugins or starts canplug
 _channels = itertools.count()
 
 

@@ -144,7 +144,12 @@ if _hard == resource.RLIM_INFINITY or _cap < _hard:
 """
 
 _WORKER = _LIMITS + r"""
-import contextlib, io, json, signal, traceback
+import contextlib, io, json, os, signal, traceback
+# The answers go out on a descriptor of their own: whatever a case writes to
+# file descriptor 1 itself (a display process it starts, a library) lands on
+# stderr and cannot break a JSON line.
+answers = os.fdopen(os.dup(1), "w")
+os.dup2(2, 1)
 class CaseTimeout(BaseException):
     pass
 def _expire(signum, frame):
@@ -164,9 +169,9 @@ for argv in json.loads(sys.stdin.readline()):
             status = 1
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
-    sys.stdout.write(json.dumps({"returncode": status, "stdout": out.getvalue(),
-                                 "stderr": err.getvalue()}) + "\n")
-    sys.stdout.flush()
+    answers.write(json.dumps({"returncode": status, "stdout": out.getvalue(),
+                              "stderr": err.getvalue()}) + "\n")
+    answers.flush()
 """
 
 _ISOLATED = _LIMITS + r"""

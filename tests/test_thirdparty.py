@@ -18,7 +18,7 @@ from canplug.config import load_device_type_file, load_system
 from canplug.errors import ConfigError
 from canplug.plugins import ENTRY_POINT_GROUP
 
-from conftest import assert_healthy_run
+from conftest import PINNED_PLUGINS, assert_healthy_run
 
 TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial"
 ACME = TUTORIAL / "canplug-acme"
@@ -40,7 +40,7 @@ def acme_site(tmp_path: Path) -> Path:
 
 
 def _canplug(args: list[str], site: Path, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(site)}
+    env = {**os.environ, "PYTHONPATH": str(site), "CANPLUG_PLUGINS": f"{PINNED_PLUGINS},acme"}
     return subprocess.run([sys.executable, "-m", "canplug", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=60)
 
@@ -78,6 +78,7 @@ def test_without_the_distribution_the_type_is_unknown(tmp_path: Path) -> None:
 def test_geared_servo_converts_joint_and_motor_units(acme_site: Path, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.syspath_prepend(str(acme_site))  # the dist-info is found by entry points
+    monkeypatch.setenv("CANPLUG_PLUGINS", f"{PINNED_PLUGINS},acme")
     registry = load_plugins(strict=True)
     assert "acme_servo_geared" in registry.device_types
     config = tmp_path / "robot.yaml"
