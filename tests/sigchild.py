@@ -20,7 +20,11 @@ line from ``WAIT_FD`` (the parent sends its signal first, then that line):
 - ``enable``: just after the first enable frame (enter motor mode) is sent;
 - ``exit``: just after the first exit frame (exit motor mode) is sent;
 - ``cycle``: after the loop's first controller call, the child only says so
-  (writes ``cycle``) and goes on without waiting.
+  (writes ``cycle``) and goes on without waiting;
+- ``returned``: after ``main`` has returned (the command is over, the process
+  about to exit).
+
+``main`` runs as the console script runs it (``exiting=True``).
 """
 
 from __future__ import annotations
@@ -121,10 +125,12 @@ def main() -> int:
     elif pause == "cycle":
         announce_first_cycle()
     else:
-        assert pause == "none", pause
+        assert pause in ("none", "returned"), pause
 
     try:
-        status = canplug.cli.main(cli_args)
+        status = canplug.cli.main(cli_args, exiting=True)
+        if pause == "returned":
+            hold(pause)
     finally:
         done.set()
         thread.join()

@@ -230,3 +230,106 @@ def test_a_signal_before_the_bus_opens_exits_quietly(child_factory: type[Child],
     assert len(child.stderr) <= 1, child.stderr
     assert child.stdout == []
     assert child.frames() == []  # nothing was enabled, nothing sent
+
+
+SECOND = {signal.SIGINT: signal.SIGTERM, signal.SIGTERM: signal.SIGHUP, signal.SIGHUP: signal.SIGINT}
+
+
+@pytest.mark.parametrize("first", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
+                         ids=["SIGINT", "SIGTERM", "SIGHUP"])
+def test_a_signal_after_the_command_ended_does_not_change_its_status(
+        child_factory: type[Child], first: int) -> None:
+    # the child holds once main() has returned, as the process is about to exit:
+    # a signal then must neither kill it (-15, -2, -1) nor change the status
+    child = child_factory("returned", *RUN)
+    child.running()
+    child.kill(first)
+    child.paused("returned")
+    child.kill(SECOND[first])
+    child.resume()
+    assert_clean_exit(child, child.finish(), EXPECTED_STATUS[first])
+    assert_every_device_left_safe(child.frames())
+
+
+@pytest.mark.parametrize("burst", [(signal.SIGINT, signal.SIGTERM, signal.SIGHUP),
+                                   (signal.SIGTERM, signal.SIGINT, signal.SIGINT, signal.SIGHUP),
+                                   (signal.SIGHUP, signal.SIGTERM, signal.SIGINT)],
+                         ids=["INT+TERM-HUP", "TERM+INT-INT-HUP", "HUP+TERM-INT"])
+def test_signals_after_the_first_one_never_change_the_status(child_factory: type[Child],
+                                                             burst: tuple[int, ...]) -> None:
+    # the first signal stops the loop; the rest come in a burst while the first
+    # exit frame is out, three still to go
+    child = child_factory("exit", *RUN)
+    child.running()
+    child.kill(burst[0])
+    child.paused("exit")
+    for signum in burst[1:]:
+        child.kill(signum)
+    child.resume()
+    assert_clean_exit(child, child.finish(), EXPECTED_STATUS[burst[0]])
+    assert_every_device_left_safe(child.frames())
+
+
+BURSTS = [(signal.SIGINT, signal.SIGTERM), (signal.SIGTERM, signal.SIGINT, signal.SIGHUP),
+          (signal.SIGHUP, signal.SIGHUP, signal.SIGTERM, signal.SIGINT)]
+
+
+@pytest.mark.parametrize("burst", BURSTS, ids=["INT-TERM", "TERM-INT-HUP", "HUP-HUP-TERM-INT"])
+def test_a_burst_of_signals_ends_with_a_signal_status_and_every_exit_frame(
+        child_factory: type[Child], burst: tuple[int, ...]) -> None:
+    # no synchronisation on purpose: the signals land wherever they land (in the
+    # loop, the shutdown, after main() returned); sent within microseconds, they
+    # may all be pending before canplug handles the first, and then the kernel
+    # and the interpreter decide which is received first (docs/reliability.md)
+    child = child_factory("none", *RUN)
+    child.running()
+    for signum in burst:
+        child.kill(signum)
+    status = child.finish()
+    assert status in {EXPECTED_STATUS[s] for s in burst}, (status, "".join(child.stderr))
+    assert_clean_exit(child, status, status)
+    assert_every_device_left_safe(child.frames())
+
+
+@pytest.mark.parametrize("burst", BURSTS[:2], ids=["INT-TERM", "TERM-INT-HUP"])
+def test_the_console_script_ends_a_burst_with_a_signal_status(tmp_path: Path, channel: str,
+                                                              burst: tuple[int, ...]) -> None:
+    config = tmp_path / "arm4.yaml"
+    config.write_text(ARM4.read_text(encoding="utf-8").replace("channel: canplug-arm4",
+                                                               f"channel: {channel}"),
+                      encoding="utf-8")
+    proc = subprocess.Popen([sys.executable, "-m", "canplug", *RUN], cwd=tmp_path, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()  # the loop runs
+        assert json.loads(first)["loop"]["cycles"] > 0
+        for signum in burst:
+            proc.send_signal(signum)
+        out, err = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode in {EXPECTED_STATUS[s] for s in burst}, (proc.returncode, err)
+    assert "Traceback" not in err, err
+
+
+def test_signals_are_received_in_the_order_they_arrived() -> None:
+    """Python runs the handlers of signals pending together in the order of
+    their numbers (SIGINT's before SIGTERM's); the wakeup pipe keeps the order
+    they arrived in."""
+    import ctypes
+
+    from canplug.cli.signals import Signals
+
+    kill = ctypes.CDLL(None, use_errno=True).kill  # libc's: os.kill runs the handlers at once
+    stopped: list[bool] = []
+    with Signals() as signals:
+        signals.defer(lambda: stopped.append(True))
+        pid = os.getpid()
+        # all sent from inside one C call: no Python handler runs in between
+        list(map(kill, [pid, pid, pid], [signal.SIGTERM, signal.SIGINT, signal.SIGTERM]))
+    assert signals.received[:2] == [signal.SIGTERM, signal.SIGINT]
+    assert signals.status == 143
+    assert stopped == [True]  # the first one acted, once

@@ -4,9 +4,10 @@
 Exit status: 0 success; 1 a runtime failure, such as a bus that cannot open;
 2 bad input (configuration, DBC, plugin, command-line value); 128 + the
 signal's number when a signal ends the command: 130 for SIGINT (Ctrl-C), 143
-for SIGTERM, 129 for SIGHUP. A signal to ``canplug run`` stops the loop; the
-exit frame of every device still goes out before the command exits, and
-further signals during that shutdown are noted, not acted on.
+for SIGTERM, 129 for SIGHUP, of the first signal received. A signal to
+``canplug run`` stops the loop; the exit frame of every device still goes out
+before the command exits, and further signals (during that shutdown, or while
+the process exits) are noted, not acted on: the status stays the first's.
 
 Every problem is one line on stderr, ``error: FILE:LINE: KEY.PATH: message``
 or ``warning: ...``, never a traceback; log records of canplug and the
@@ -76,10 +77,16 @@ def _load_registry(strict: bool, signals: Signals) -> Registry:
     return registry
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
     """Entry point of the ``canplug`` command; returns the exit status (128 +
-    the signal's number if a signal came)."""
-    with Signals() as signals:
+    the number of the first signal, if one came).
+
+    ``exiting``: the process exits right after (the console script): from the
+    end of the command on, SIGINT, SIGTERM and SIGHUP are ignored instead of
+    given back to their previous handlers, so that a later signal cannot end
+    the process with another status than the first one's. Without it (a
+    caller's own process) the handlers are restored."""
+    with Signals(ignore_after=exiting) as signals:
         try:
             status = _main(argv, signals)
         except KeyboardInterrupt:  # a signal before any device was enabled: nothing to undo
@@ -123,12 +130,13 @@ def entry_point() -> None:
     For the rest of the process, a log record that finds no handler (a
     library's object collected at interpreter exit, such as python-can's "bus
     was not properly shut down") comes out as one line too, and a signal
-    after :func:`main` restored the default handlers ends quietly."""
+    after the command ended is ignored (:func:`main` with ``exiting``): the
+    status is the first signal's, whatever follows."""
     logging.lastResort = LineHandler(logging.WARNING)
     try:
-        status = main()
-    except KeyboardInterrupt:
-        status = EXIT_SIGNAL_BASE + signal.SIGINT
+        status = main(exiting=True)
+    except KeyboardInterrupt as exc:  # before main() handled signals: Ctrl-C
+        status = EXIT_SIGNAL_BASE + getattr(exc, "signum", signal.SIGINT)
     sys.exit(status)
 
 
