@@ -22,7 +22,7 @@ import can
 
 from canplug.bus_errors import describe, is_fatal, is_transient
 from canplug.clock import Clock
-from canplug.errors import FrameError
+from canplug.errors import FrameError, exception_text
 from canplug.frame_timing import wire_bits
 
 __all__ = ["RxHandler", "Tap", "BusCounters", "BusEvent", "CanBus", "Reopen", "CLOCK_STEP_S",
@@ -616,7 +616,7 @@ class CanBus:
             return
         except Exception as exc:  # a plugin's conversion bug must not stop the loop
             counters.dispatch_errors += 1
-            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exc}"
+            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exception_text(exc)}"
             return
         if known:
             counters.decoded += 1

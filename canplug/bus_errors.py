@@ -9,6 +9,8 @@ import errno
 
 import can
 
+from canplug.errors import exception_text
+
 __all__ = ["describe", "is_fatal", "is_transient"]
 
 
@@ -51,7 +53,7 @@ def describe(exc: BaseException) -> str:
     """An exception as error text: python-can's and the OS's errors by their
     own words, anything else (a driver bug: ``KeyError``, ``TypeError``, ...)
     with its type name first, so the text says what kind of fault it was."""
-    text = " ".join(str(exc).split())  # one line, whatever the driver put in it
+    text = " ".join(exception_text(exc).split())  # one line, whatever the driver put in it
     if isinstance(exc, can.CanError | OSError) and text:
         return text
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -30,7 +30,7 @@ from canplug.bus import CLOCK_STEP_S
 from canplug.device_parts import (Action, Command, FrameHandler, Query, Route, RxStream,
                                   owe_replies)
 from canplug.device_type import DeviceType
-from canplug.errors import EncodeError, FrameError, PluginError
+from canplug.errors import EncodeError, FrameError, PluginError, exception_text
 from canplug.freshness import FreshnessCounters, Health
 
 if TYPE_CHECKING:
@@ -435,7 +435,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.feedback_errors += 1
             self.last_error = (f"convert_feedback of {message} failed: {type(exc).__name__}: "
-                               f"{exc}")
+                               f"{exception_text(exc)}")
             raise PluginError(self.last_error) from None
         return out
 
@@ -623,7 +623,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.command_errors += 1
             self._cycle_error = True
-            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exc}"
+            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exception_text(exc)}"
             return None
         self.clamped += clamped
         return route.frame(data)

@@ -22,7 +22,7 @@ from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import (ActionSpec, DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
-from canplug.errors import ConfigError, DbcError, DeviceTypeError
+from canplug.errors import ConfigError, DbcError, DeviceTypeError, exception_text
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
 
@@ -273,7 +273,7 @@ def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
             payload = bytes(device_type.action_payload(name, node_id, default))
         except Exception as exc:  # the plugin's code, run once here: its error is the type's
             raise DeviceTypeError(f"action_payload({name!r}, {node_id}) raised "
-                                  f"{type(exc).__name__}: {exc}", key_path=where) from None
+                                  f"{type(exc).__name__}: {exception_text(exc)}", key_path=where) from None
         limit = 64 if route.fd else 8
         if len(payload) > limit:
             raise DeviceTypeError(f"expected at most {limit} bytes for {route.codec.name}, "

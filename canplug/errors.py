@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "CanplugError",
     "printable",
+    "exception_text",
     "ConfigError",
     "DbcError",
     "DeviceTypeError",
@@ -24,6 +25,18 @@ __all__ = [
 
 class CanplugError(Exception):
     """Root of every canplug exception."""
+
+
+def exception_text(exc: BaseException) -> str:
+    """``str(exc)``, whatever the exception's own ``__str__`` does: the
+    text of a plugin's or a driver's exception is foreign code, and one whose
+    ``__str__`` raises (``self.errors[0]`` of an empty list) or does not return
+    a string must still make one error line, not a traceback."""
+    try:
+        text = str(exc)
+    except Exception as inner:  # noqa: BLE001 - any of them: the text cannot be had
+        return f"(its text cannot be shown: str() raised {type(inner).__name__})"
+    return text if isinstance(text, str) else repr(text)
 
 
 _ESCAPES = {"\t": "\\t", "\n": "\\n", "\r": "\\r"}

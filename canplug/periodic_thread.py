@@ -16,6 +16,8 @@ import threading
 from collections.abc import Callable
 from typing import Final
 
+from canplug.errors import exception_text
+
 __all__ = ["MAX_INTERVAL_S", "PeriodicThread"]
 
 MAX_INTERVAL_S: Final = 60.0
@@ -28,7 +30,7 @@ scheduler), and a minute's wake-up costs nothing."""
 
 
 def _describe(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
+    text = " ".join(exception_text(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 

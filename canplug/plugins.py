@@ -18,9 +18,11 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
+import logging
 import os
 import re
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -31,12 +33,14 @@ import pluggy
 
 from canplug import hookspecs
 from canplug.device_type import DeviceType
-from canplug.errors import PluginError
+from canplug.errors import PluginError, exception_text
 
 __all__ = ["ENTRY_POINT_GROUP", "PLUGINS_VARIABLE", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
            "load_plugins"]
 
 ENTRY_POINT_GROUP = "canplug"
+
+_log = logging.getLogger("canplug.plugins")
 
 PLUGINS_VARIABLE = "CANPLUG_PLUGINS"
 """The environment variable that pins which installed plugins load: their
@@ -68,11 +72,22 @@ class LazyFactory:
     def resolve(self) -> Callable[..., Any]:
         """The factory itself."""
         module, _, attribute = self.target.partition(":")
+        out = io.StringIO()
         try:
-            factory = getattr(importlib.import_module(module), attribute)
-        except Exception as exc:  # the plugin's code: its fault is named, never a traceback
+            with contextlib.redirect_stdout(out), _no_stdin():
+                factory = getattr(importlib.import_module(module), attribute)
+        except BaseException as exc:  # the plugin's code: its fault is named, never a traceback
+            if isinstance(exc, KeyboardInterrupt) and type(exc) is not KeyboardInterrupt:
+                raise  # raised by a signal handler: a real interrupt
+            # SystemExit or KeyboardInterrupt of its own included: a broken plugin,
+            # not the end of the command
             raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} cannot be "
-                              f"imported: {type(exc).__name__}: {exc}") from None
+                              f"imported: {type(exc).__name__}: "
+                              f"{_one_line(exc) or '(no message)'}") from None
+        finally:
+            for line in out.getvalue().splitlines():  # never onto stdout, which may carry JSON
+                if line.strip():
+                    _log.warning("plugin %r printed: %s", self.plugin, line.strip())
         if not callable(factory):
             raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} is a "
                               f"{type(factory).__name__}, expected a factory")
@@ -148,6 +163,19 @@ def _distribution(ep: EntryPoint) -> str:
     return f"{dist.metadata['Name']} {dist.version}"
 
 
+@contextlib.contextmanager
+def _no_stdin() -> Iterator[None]:
+    """An empty standard input while a plugin's code runs: one that asks for
+    input (``input()``, a vendor SDK's licence prompt) fails at once, with an
+    EOFError, instead of waiting for ever for a line nobody types."""
+    saved = sys.stdin
+    sys.stdin = io.StringIO()
+    try:
+        yield
+    finally:
+        sys.stdin = saved
+
+
 def _isolated(name: str, registry: Registry, call: Callable[[], _T]) -> tuple[_T | None, str | None]:
     """Run a plugin's code: its result, or what it raised as text; what it
     printed becomes warnings."""
@@ -155,7 +183,7 @@ def _isolated(name: str, registry: Registry, call: Callable[[], _T]) -> tuple[_T
     result: _T | None = None
     error: str | None = None
     try:
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(out), _no_stdin():
             result = call()
     except KeyboardInterrupt as exc:
         if type(exc) is not KeyboardInterrupt:
@@ -218,8 +246,9 @@ def _pinned(eps: Iterable[EntryPoint]) -> tuple[list[EntryPoint], list[str]]:
 
 
 def _one_line(exc: BaseException) -> str:
-    """An exception's text on one line (pydantic's span several)."""
-    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+    """An exception's text on one line (pydantic's span several), whatever
+    its ``__str__`` does."""
+    return "; ".join(line.strip() for line in exception_text(exc).splitlines() if line.strip())
 
 
 def _hook_results(manager: pluggy.PluginManager, registry: Registry, hook: str,

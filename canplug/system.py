@@ -32,7 +32,7 @@ from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError
+from canplug.errors import ConfigError, DbcError, LifecycleError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
@@ -305,7 +305,7 @@ class CanSystem:
             if self.lifecycle is LifecycleState.ACTIVE:
                 result = self.deactivate(timeout_s=timeout_s)
         except Exception as exc:  # one fault must not leave the buses open
-            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exception_text(exc)}")
             result = ReturnType.ERROR
         finally:
             self._close_buses()
@@ -324,7 +324,7 @@ class CanSystem:
         try:
             step()
         except Exception as exc:
-            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exception_text(exc)}")
             return False
         return True
 
@@ -341,7 +341,7 @@ class CanSystem:
                 out = device.lifecycle_messages(event)
             except Exception as exc:  # one device's fault costs that device's frames only
                 self.shutdown_errors.append(f"{event} frames of {device.name}: "
-                                            f"{type(exc).__name__}: {exc}")
+                                            f"{type(exc).__name__}: {exception_text(exc)}")
                 continue
             if out:
                 frames.setdefault(device.bus, []).extend(out)
@@ -384,7 +384,7 @@ class CanSystem:
                     # submit() sends only what is due now; its later frames are judged by release_tx()
                     result = executor.submit(plan) if scheduled else executor.execute(plan)
                 except Exception as exc:
-                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exc}")
+                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exception_text(exc)}")
                     ok = False
                     continue
                 self.last_write = result
@@ -398,7 +398,7 @@ class CanSystem:
             results = execute_interleaved([(executor, plan) for _, executor, plan in jobs], self.clock)
         except Exception as exc:
             self.shutdown_errors.append(f"send on buses {[n for n, _, _ in jobs]}: "
-                                        f"{type(exc).__name__}: {exc}")
+                                        f"{type(exc).__name__}: {exception_text(exc)}")
             return ReturnType.ERROR
         for result in results:
             self.last_write = result

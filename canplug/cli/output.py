@@ -10,6 +10,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TextIO
 
+from canplug.errors import exception_text
+
 __all__ = ["EXIT_OK", "EXIT_RUNTIME", "EXIT_BAD_INPUT", "EXIT_SIGNAL_BASE", "LOG_LEVELS", "escape",
            "line", "error", "warn", "LineHandler", "one_line_logging"]
 
@@ -60,7 +62,7 @@ class LineHandler(logging.Handler):
             message = record.getMessage()
             if record.exc_info and record.exc_info[1] is not None:
                 exc = record.exc_info[1]
-                message = f"{message}: {type(exc).__name__}: {exc}"
+                message = f"{message}: {type(exc).__name__}: {exception_text(exc)}"
             line(f"{level}: {record.name}: {message}")
         except Exception:  # a record that cannot be rendered must not end the command
             self.handleError(record)

@@ -26,6 +26,10 @@ __all__ = ["NAME", "configure", "run"]
 
 NAME = "sim"
 
+_WATCH_S = 0.1
+"""How often the simulator threads are looked at: one that ended is reported
+within this, not at the next status line."""
+
 
 def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     """Add the ``sim`` command to ``sub``."""
@@ -76,16 +80,24 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                   flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         failed: str | None = None
+        next_status = time.monotonic() + args.status_interval
         while not stop.is_set():
-            left = None if deadline is None else deadline - time.monotonic()
+            now = time.monotonic()
+            left = None if deadline is None else deadline - now
             if left is not None and left <= 0:
                 break
-            stop.wait(args.status_interval if left is None else min(left, args.status_interval))
-            failed = next((n.thread_error for n in sim.networks if n.thread_error), None)
+            # a simulator thread that ended (its model raised) is noticed within
+            # _WATCH_S, whatever the status interval
+            wait = min(_WATCH_S, max(0.0, next_status - now))
+            stop.wait(wait if left is None else min(left, wait))
+            failed = next((n.thread_error or "its thread ended" for n in sim.networks
+                           if n.thread_error or not n.running), None)
             if failed is not None:
                 break
-            if args.json and not stop.is_set():
-                _json({"ready": True, "buses": sim.stats()})
+            if time.monotonic() >= next_status:
+                next_status += args.status_interval
+                if args.json and not stop.is_set():
+                    _json({"ready": True, "buses": sim.stats()})
     finally:
         sim.close()
     if args.json:

@@ -30,7 +30,7 @@ from canplug.config_model import BusSpec, SimSpec, SystemSpec
 from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError
+from canplug.errors import ConfigError, DbcError, PluginError, exception_text
 from canplug.sim.actuator import ActuatorPhysics, SimActuator
 from canplug.sim.firmware import Firmware, FirmwareCounters
 from canplug.sim.generic import GenericSim
@@ -120,10 +120,14 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
             sim_device = factory(device, dev_spec.sim)
         except ConfigError as exc:
             raise exc.located(key_path=f"{where}.type") from None
-        except Exception as exc:  # a plugin's simulator: its bug is a bad device type
+        except PluginError as exc:  # a simulator model that cannot be imported: it says so
+            raise ConfigError(str(exc), key_path=f"{where}.type") from None
+        except BaseException as exc:  # a plugin's simulator: its bug is a bad device type
+            if isinstance(exc, KeyboardInterrupt) and type(exc) is not KeyboardInterrupt:
+                raise  # raised by a signal handler: a real interrupt, not the model's fault
             raise ConfigError(f"simulate: true, but simulator model {model or 'generic'!r} of "
                               f"device type {device_type.name!r} failed: {type(exc).__name__}: "
-                              f"{exc}", key_path=f"{where}.type") from None
+                              f"{exception_text(exc)}", key_path=f"{where}.type") from None
         per_bus[bus_spec.name].append((sim_device, dev_spec.sim))
     return per_bus
 

@@ -32,6 +32,7 @@ import can.interfaces.virtual as virtual
 from canplug.bus import route_key
 from canplug.clock import Clock
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
+from canplug.errors import exception_text
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]
@@ -270,8 +271,10 @@ class SimNetwork:
                         self.model.host_frame(item[0], item[1])
                     item = self._receive(0.0)
                 self.model.run_until(self._clock.now_ns())
-        except Exception as exc:  # the simulated devices fall silent; say why
-            self.thread_error = f"{type(exc).__name__}: {exc}"
+        except BaseException as exc:  # noqa: BLE001 - the simulated devices fall silent; say why
+            # (a plugin's model raising SystemExit or KeyboardInterrupt in this
+            # thread too: the thread ends, and whoever watches it must be told)
+            self.thread_error = f"{type(exc).__name__}: {exception_text(exc) or '(no message)'}"
 
     def stop(self) -> None:
         """Stop the background thread, if any."""

@@ -35,7 +35,7 @@ import can
 from canplug.bus import route_key
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device import Device
-from canplug.errors import ConfigError, FrameError
+from canplug.errors import ConfigError, FrameError, exception_text
 from canplug.recording import log_format
 
 if TYPE_CHECKING:
@@ -230,7 +230,7 @@ class WireMap:
         try:
             node = shared[0].device.device_type.node_id_of(data, route.codec, signal)
         except Exception as exc:  # the plugin's code: its fault is this frame's
-            return roles, f"{route.codec.name}: node_id_of raised {type(exc).__name__}: {exc}"
+            return roles, f"{route.codec.name}: node_id_of raised {type(exc).__name__}: {exception_text(exc)}"
         if node is None:
             return roles, f"{route.codec.name}: {len(data)} bytes do not hold {signal!r}"
         return [r for r in roles if not r.route.shared or r.device.node_id == node], None
