@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from typing import Any
 
 from canplug.frame_timing import (
@@ -71,13 +72,13 @@ class Flow:
     bitrate: int | None = None
     data_bitrate: int | None = None
 
-    @property
+    @cached_property
     def bits_nominal(self) -> float:
         """Bits per frame without stuffing (nominal bit times)."""
         return frame_bit_times(self.data_bytes, extended=self.extended, fd=self.fd,
                                bitrate=self.bitrate, data_bitrate=self.data_bitrate)
 
-    @property
+    @cached_property
     def bits_worst(self) -> float:
         """Bits per frame with worst-case stuffing (nominal bit times)."""
         return frame_bit_times(self.data_bytes, extended=self.extended, worst_case=True, fd=self.fd,

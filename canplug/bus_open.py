@@ -18,7 +18,7 @@ from canplug.bus_errors import describe
 from canplug.errors import TransportError
 from canplug.own_echoes import ECHOING_INTERFACES, DropOwnEchoes
 
-__all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus"]
+__all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open"]
 
 
 _PYTHON_CAN_LOGGERS: Final = ("can", "seeedbus")
@@ -175,9 +175,15 @@ def open_python_can_bus(
     said = [note for note in dict.fromkeys(said)
             if note and note not in failure and not note.endswith("was not properly shut down")]
     tail = f" (python-can: {'; '.join(said)})" if said else ""
-    raise TransportError(
-        f"cannot open CAN bus interface={interface!r} channel={channel!r}: {failure}{tail}"
-    ) from None
+    raise cannot_open(interface, channel, failure + tail) from None
+
+
+def cannot_open(interface: str, channel: str | int, why: str | BaseException) -> TransportError:
+    """The one error of a bus that does not open, whoever found it (python-can,
+    a bus factory of one's own, an injected ``down`` window covering the
+    start): ``cannot open CAN bus interface='...' channel='...': why``."""
+    text = why if isinstance(why, str) else describe(why)
+    return TransportError(f"cannot open CAN bus interface={interface!r} channel={channel!r}: {text}")
 
 
 class BusArgumentProblem(NamedTuple):

@@ -28,6 +28,8 @@ import difflib
 import math
 import struct
 import sys
+import threading
+import weakref
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -56,6 +58,10 @@ __all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "
            "range_mapping"]
 
 
+_MAX_MADE_ENCODERS = 4096
+"""Most encoders :meth:`MessageCodec.encoder` keeps for reuse (one per set of
+names, fixed values and keys: devices with their node id fixed in the frame
+each have their own)."""
 _MAX_CACHED_ENCODERS = 32  # encode() generates one per set of names; past this, the loop
 _MAX_FRAMES = 256  # a multiplexed message's frames generated; beyond, signal by signal
 
@@ -137,6 +143,7 @@ class MessageCodec:
                                         self._decode_generic)
         self.decode = self.decoder
         self._encoders: dict[tuple[str, ...], Encoder] = {}
+        self._made: dict[Hashable, Encoder] = {}  # encoder()'s, by what it was asked
         # of every signal (of a frame), read by name: made when first used
         self._whole: Callable[[Mapping[str, float]], tuple[bytes, int] | None] | None = None
 
@@ -181,9 +188,20 @@ class MessageCodec:
             raise ValueError(f"{self.name}: expected one key per signal ({len(names)}), got {len(keys)}")
         if not self._fast:
             return self._generic_encoder(names, fixed, keys)
+        # devices of one type share this codec, and their encoders are mostly alike
+        # (the same interfaces, no fixed node id): each is generated once
+        key = (tuple(names), tuple(sorted((fixed or {}).items())),
+               None if keys is None else tuple(keys))
+        made = self._made.get(key)
+        if made is not None:
+            return made
         if self.is_multiplexed:
-            return make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
-        return make_encoder(self.name, self.length, signals, names, fixed, keys)
+            made = make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
+        else:
+            made = make_encoder(self.name, self.length, signals, names, fixed, keys)
+        if len(self._made) < _MAX_MADE_ENCODERS:
+            self._made[key] = made
+        return made
 
     def _generic_encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None,
                          keys: Sequence[str] | None) -> Encoder:
@@ -542,7 +560,25 @@ def compile_message(
         raise DbcError(f"expected a message of the DBC, found {name!r}; "
                        f"{closest_names(name, (m.name for m in db.messages))}",
                        file=source or None) from None
+    key = (name, tuple(sorted((n, r.minimum, r.maximum) for n, r in (ranges or {}).items())))
+    with _COMPILED_LOCK:
+        per_db = _COMPILED.setdefault(db, {})
+        codec = per_db.get(key)
+    if codec is not None:
+        return codec
     try:
-        return MessageCodec(message, ranges or {})
+        codec = MessageCodec(message, ranges or {})
     except DbcError as exc:
         raise exc.located(file=source or None) from None
+    with _COMPILED_LOCK:
+        return per_db.setdefault(key, codec)
+
+
+_COMPILED: weakref.WeakKeyDictionary[Database, dict[Hashable, MessageCodec]] = \
+    weakref.WeakKeyDictionary()
+"""The codecs compiled of each loaded DBC, by message and signal ranges:
+devices of one type (and their simulated side) share them, as they share the
+parsed DBC (:func:`canplug.dbc.load_dbc`). A codec is immutable once made,
+but for caches of what it generates; 10,000 devices of a few types compile a
+few codecs, not 10,000 (``canplug check`` on them took 70 s)."""
+_COMPILED_LOCK = threading.Lock()

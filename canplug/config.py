@@ -13,10 +13,12 @@ duplicate keys are found on that tree by their loaded values (``1`` and
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import re
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -595,6 +597,28 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
     composed tree)."""
+    with _collector_paused():
+        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks)
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection while a configuration is built: building
+    10,000 devices makes millions of objects that all live on, and the
+    collector walked them again and again (a third of ``canplug check``'s
+    time). Nothing built here is garbage in a cycle worth collecting early."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_hz: float | None,
+                 clock: Clock | None, bus_factory: BusFactory | None,
+                 checks: Sequence[SystemCheck]) -> LoadedSystem:
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
     locate = _locator(tree)

@@ -1,5 +1,6 @@
 """Bounded reading of the files a configuration names: only regular files, of
-at most :data:`MAX_FILE_BYTES`.
+at most :data:`MAX_FILE_BYTES`; and a look at the files canplug writes
+(:func:`output_ready`) before it writes them.
 
 A configuration file, a YAML device-type file or a DBC file may be given as
 any path, and a path may name something that never ends (``/dev/zero``,
@@ -13,11 +14,14 @@ and reads at most one byte past the limit.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import stat
+from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["MAX_FILE_BYTES", "UnreadableFile", "read_regular_file"]
+__all__ = ["MAX_FILE_BYTES", "UnreadableFile", "UnwritableFile", "read_regular_file", "output_ready"]
 
 MAX_FILE_BYTES = 64 * 1024 * 1024
 """Largest file read: generous for a configuration (a 20 MB one loads) and for
@@ -98,5 +102,52 @@ def read_regular_file(path: str | Path, *, limit: int = MAX_FILE_BYTES) -> bytes
         return b"".join(chunks)
     except OSError as exc:
         raise UnreadableFile(f"cannot read the file: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+
+
+class UnwritableFile(Exception):
+    """A path :func:`output_ready` refuses to write: ``reason`` is one line."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@contextlib.contextmanager
+def output_ready(path: str | os.PathLike[str]) -> Iterator[None]:
+    """Say now, before anything starts, whether ``path`` can be written
+    without waiting for ever; the writer opens it inside the block.
+
+    Opening a FIFO for writing waits until a process opens it for reading:
+    a FIFO nobody reads (``--record``, ``--log-file``, ``replay --csv``,
+    ``export-dbc`` given one) would block the command for ever, at a moment
+    it cannot say why. So a FIFO is opened here with ``O_NONBLOCK``, which
+    fails at once (``ENXIO``) when nobody reads it: :class:`UnwritableFile`.
+    When a reader is there, this end stays open until the block ends, so a
+    reader that stops at the end of its input (``cat``) does not see one
+    before the writer has opened its own. A directory is refused too;
+    anything else (a regular file, a missing one, ``/dev/null``, a terminal)
+    is the writer's to open."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        yield  # nothing there (or not reachable): the writer creates it, or says why
+        return
+    if stat.S_ISDIR(mode):
+        raise UnwritableFile("expected a file to write, found a directory")
+    if not stat.S_ISFIFO(mode):
+        yield
+        return
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:
+            raise UnwritableFile("a FIFO that no process reads: writing to it would wait for a "
+                                 "reader for ever; expected a regular file, or a FIFO whose "
+                                 "reader is started first") from None
+        raise UnwritableFile(f"cannot write it: {exc.strerror or exc}") from None
+    try:
+        yield
     finally:
         os.close(fd)

@@ -31,6 +31,8 @@ __all__ = [
     "MAX_SCHEDULE_S",
     "MAX_MAGNITUDE",
     "MAX_COUNT",
+    "MAX_DEVICES",
+    "MAX_BUSES",
     "SIM_STEP_S",
     "SIM_MAX_KP",
     "SIM_MAX_KD",
@@ -103,6 +105,14 @@ MAX_MAGNITUDE = 1e9
 value, a signal range, a demo controller's offset or gain)."""
 MAX_COUNT = 1_000_000
 """Largest count (frames per read, missed replies, ...)."""
+MAX_DEVICES = 20_000
+"""Most devices of one configuration: twice the 10,000 ``canplug check``
+takes 3 s of CPU for (docs/performance.md), far past what one loop can serve
+each cycle (a device costs microseconds of a period)."""
+MAX_BUSES = 1_000
+"""Most buses of one configuration: far past the CAN interfaces one machine
+has; each costs a python-can bus, an executor and, with ``rx.mode: thread``,
+a thread."""
 
 # The constraints sit inside the Annotated, before the bound, so that they are
 # checked first (keeping pydantic's words for 0 and negatives) also when the
@@ -519,7 +529,7 @@ class DeviceSpec(_Strict):
     command_defaults: dict[str, _Magnitude] = Field(default_factory=dict)
     out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
-    sim: SimSpec = SimSpec()
+    sim: SimSpec = Field(default_factory=SimSpec)  # a new one is 4x cheaper than a copy (10,000 devices)
 
     @field_validator("name")
     @classmethod
@@ -575,6 +585,17 @@ class SystemSpec(_Strict):
     device_types: list[str] = Field(default_factory=list)
     """YAML device-type files (relative to the configuration file), for device
     types that need no Python."""
+
+    @field_validator("devices", "buses", mode="before")
+    @classmethod
+    def _bounded_count(cls, value: Any, info: Any) -> Any:
+        # counted before each entry is validated: 10^6 entries are refused at once,
+        # not after a minute of validating them
+        bound = MAX_DEVICES if info.field_name == "devices" else MAX_BUSES
+        if isinstance(value, list) and len(value) > bound:
+            raise ValueError(f"expected at most {bound:,} {info.field_name} (canplug check "
+                             f"and run are measured up to 10,000 devices), found {len(value):,}")
+        return value
 
     @property
     def bus_specs(self) -> list[BusSpec]:

@@ -35,21 +35,44 @@ _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fr
 class _Compiler:
     """Compiles one device's messages once each, with their signal ranges."""
 
-    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec,
+                 cache: dict[object, object] | None = None) -> None:
         type_spec = device_type.spec
         self.type_spec = type_spec
         self.device_type = device_type
         self.bus = bus
         self.type_name = type_spec.name
-        self.db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)
+        dbc_key = ("dbc", str(type_spec.dbc), type_spec.dbc_encoding)
+        db = None if cache is None else cache.get(dbc_key)
+        if db is None:
+            db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)  # resolves the path: stat calls
+            if cache is not None:
+                cache[dbc_key] = db
+        self.db: Any = db
+        self.cache = cache
+        self.own_ranges = bool(spec.signal_ranges)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
         self.device_name = spec.name  # names its streams and faults in the log
         self.ranges: dict[str, dict[str, SignalRange]] = {}
-        used = type_spec.messages_used()
         # the device type's ranges are the plugin's business; the config's are the user's,
         # and their errors carry the key path of the config
-        for origin, given in (("type", type_spec.signal_ranges), ("config", spec.signal_ranges)):
+        type_key = ("type ranges", id(device_type))
+        known = None if cache is None else cache.get(type_key)
+        if isinstance(known, dict):  # the type's own: checked with its first device
+            self.ranges = {message: dict(ranges) for message, ranges in known.items()}
+        else:
+            self._take_ranges("type", type_spec.signal_ranges)
+            if cache is not None:
+                cache[type_key] = {message: dict(ranges) for message, ranges in self.ranges.items()}
+        self._take_ranges("config", spec.signal_ranges)
+        self.routes: dict[str, Route] = {}
+
+    def _take_ranges(self, origin: str, given: Mapping[str, SignalRange]) -> None:
+        """Check and keep the signal ranges of the type (``origin`` "type") or
+        of the configuration's entry ("config")."""
+        used = self.type_spec.messages_used() if given else set()
+        if given:
             for key, rng in given.items():
                 path = f"signal_ranges.{key}"
                 error = ConfigError if origin == "config" else DeviceTypeError
@@ -66,7 +89,6 @@ class _Compiler:
                     raise error(f"expected a signal of {message} (one of {signals}), "
                                 f"found {signal!r}", key_path=path)
                 self.ranges.setdefault(message, {})[signal] = rng
-        self.routes: dict[str, Route] = {}
 
     def _message(self, name: str) -> Any:
         try:
@@ -78,11 +100,20 @@ class _Compiler:
     def route(self, name: str, where: str) -> Route:
         """The route of DBC message ``name`` (``where`` says which key names it)."""
         if name not in self.routes:
-            try:
-                codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
-            except DbcError as exc:
-                raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
-                                      key_path=where) from None
+            # devices of one type without signal ranges of their own share its codecs:
+            # looked up by the type, not by the ranges' values (10,000 devices)
+            shared_key = ("codec", id(self.device_type), name) if self.own_ranges is False else None
+            codec = None if shared_key is None or self.cache is None else self.cache.get(shared_key)
+            if codec is None:
+                try:
+                    codec = compile_message(self.db, name, self.ranges.get(name, {}),
+                                            source=self.source)
+                except DbcError as exc:
+                    raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
+                                          key_path=where) from None
+                if shared_key is not None and self.cache is not None:
+                    self.cache[shared_key] = codec
+            assert isinstance(codec, MessageCodec)
             if codec.is_fd and not self.bus.fd:
                 raise ConfigError(
                     f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
@@ -326,7 +357,8 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
     return monitors
 
 
-def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0") -> Device:
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0",
+                 cache: dict[object, object] | None = None) -> Device:
     """Compile a device's codecs, routes, streams, commands, actions and fault
     monitors from its device type and config.
 
@@ -338,10 +370,13 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
     faults) naming what is missing and which key of the device type names it,
     or a CAN FD message on a classic bus (key path ``type``).
+
+    ``cache`` (an empty dict, passed to each device of one system) keeps what
+    devices of one type share while they are built (their loaded DBC).
     """
     type_spec = device_type.spec
     bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
-    comp = _Compiler(spec, device_type, bus_spec)
+    comp = _Compiler(spec, device_type, bus_spec, cache)
     policy = _merged_policy(type_spec, spec)
     streams, queries = _streams(comp, policy)
     _assign_interfaces(type_spec.state_interfaces, streams, comp)

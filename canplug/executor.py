@@ -29,7 +29,7 @@ import can
 from canplug.bus import CanBus
 from canplug.clock import Clock
 
-__all__ = ["WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread", "UnsentListener",
+__all__ = ["bounded_timeout", "WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread", "UnsentListener",
            "execute_interleaved"]
 
 UnsentListener = Callable[[Any, can.Message], None]
@@ -83,6 +83,15 @@ class ExecuteResult:
     def ok(self) -> bool:
         """True when every frame of the plan was accepted by the host TX path."""
         return self.failed == 0 and self.skipped == 0
+
+
+def bounded_timeout(timeout_s: float, deadline_ns: int | None, now_ns: int) -> float:
+    """How long one send may wait for room in the TX path: the frame timeout,
+    but never past the plan's deadline (a 10 s frame timeout with a full
+    queue must not hold a cycle, nor a shutdown, for 10 s a frame)."""
+    if deadline_ns is None:
+        return timeout_s
+    return min(timeout_s, max(0.0, (deadline_ns - now_ns) / 1e9))
 
 
 class FrameExecutor:
@@ -152,7 +161,7 @@ class FrameExecutor:
                     return self._skip_rest(plan, index, sent, failed)
                 with self._lock:
                     self._last_send_ns = ready
-                if send(frame, timeout_s):
+                if send(frame, bounded_timeout(timeout_s, deadline, ready)):
                     sent += 1
                 else:
                     failed += 1
@@ -171,9 +180,13 @@ class FrameExecutor:
         sent = failed = 0
         try:
             for index, frame in enumerate(plan.frames):
-                if deadline is not None and clock.now_ns() > deadline:
-                    return self._skip_rest(plan, index, sent, failed)
-                if send(frame, timeout_s):
+                wait_s = timeout_s
+                if deadline is not None:
+                    now = clock.now_ns()
+                    if now > deadline:
+                        return self._skip_rest(plan, index, sent, failed)
+                    wait_s = bounded_timeout(timeout_s, deadline, now)
+                if send(frame, wait_s):
                     sent += 1
                 else:
                     failed += 1
@@ -293,7 +306,7 @@ class FrameExecutor:
                     # late or not, the next frame keeps its distance from this one
                     due[self._next] = max(due[self._next], now + plan.inter_frame_delay_ns)
                 self._last_send_ns = now
-                if self.bus.send(frame, timeout_s):
+                if self.bus.send(frame, bounded_timeout(timeout_s, deadline, now)):
                     sent += 1
                 else:
                     failed += 1
@@ -373,7 +386,8 @@ def execute_interleaved(jobs: Sequence[tuple[FrameExecutor, WritePlan]], clock: 
                     continue
                 job.ready = now
                 job.executor._last_send_ns = now
-                if job.executor.bus.send(plan.frames[job.index], plan.frame_timeout_ns / 1e9):
+                if job.executor.bus.send(plan.frames[job.index],
+                                         bounded_timeout(plan.frame_timeout_ns / 1e9, deadline, now)):
                     job.sent += 1
                 else:
                     job.failed += 1
@@ -411,10 +425,14 @@ def _interleave_unpaced(jobs: Sequence[tuple[FrameExecutor, WritePlan]], clock: 
             for lane, (executor, plan, send, frames, timeout_s, deadline) in enumerate(lanes):
                 if index >= len(frames) or results[lane] is not None:
                     continue
-                if deadline is not None and now_ns() > deadline:
-                    results[lane] = executor._skip_rest(plan, index, sent[lane], failed[lane])
-                    continue
-                if send(frames[index], timeout_s):
+                wait_s = timeout_s
+                if deadline is not None:
+                    now = now_ns()
+                    if now > deadline:
+                        results[lane] = executor._skip_rest(plan, index, sent[lane], failed[lane])
+                        continue
+                    wait_s = bounded_timeout(timeout_s, deadline, now)
+                if send(frames[index], wait_s):
                     sent[lane] += 1
                 else:
                     failed[lane] += 1

@@ -25,14 +25,14 @@ from typing import TYPE_CHECKING
 import can
 
 from canplug.bus import CanBus
-from canplug.bus_open import check_bus_arguments, open_python_can_bus
+from canplug.bus_open import cannot_open, check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError, exception_text
+from canplug.errors import ConfigError, DbcError, LifecycleError, TransportError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
@@ -78,6 +78,12 @@ _SHUTDOWN_BUDGET_NS = 1_000_000_000
 """How long deactivation may spend sending exit frames, in all: a bus that
 takes every frame's timeout must not hold the others' frames, nor the exit."""
 
+_ACTIVATION_BUDGET_NS = 1_000_000_000
+"""How long activation may spend sending enable frames, in all: whatever
+``tx.frame_timeout_ms`` is, a TX path that stays full cannot hold the start
+(frames that would start later are skipped, counted, and ``activate()``
+returns ``ERROR``)."""
+
 
 def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
     """The real clock with ``timing``'s spin threshold settings: those of the
@@ -116,6 +122,8 @@ class CanSystem:
         self.lifecycle = LifecycleState.UNCONFIGURED
         self._check_bus_arguments()
         self.devices: list[Device] = []
+        buses_by_name = {b.name: b for b in spec.bus_specs}
+        build_cache: dict[object, object] = {}  # what devices of one type share while built
         for index, dev_spec in enumerate(spec.devices):
             device_type = device_types.get(dev_spec.type)
             if device_type is None:
@@ -125,8 +133,9 @@ class CanSystem:
                     key_path=f"devices[{index}].type",
                 )
             try:
-                bus_spec = next(b for b in spec.bus_specs if b.name == spec.bus_of(dev_spec))
-                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec))
+                bus_spec = buses_by_name[spec.bus_of(dev_spec)]
+                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec,
+                                                 cache=build_cache))
             except DbcError as exc:
                 raise DbcError(f"device type {dev_spec.type!r}: {exc}",
                                key_path=f"devices[{index}].type") from None
@@ -142,8 +151,11 @@ class CanSystem:
         self._commands: dict[str, tuple[Device, str]] = {}
         # per bus: its devices, each with its state bindings (full name, local), read
         # under the bus's lock
+        on_bus: dict[str, list[Device]] = {b.name: [] for b in spec.bus_specs}
+        for device in self.devices:
+            on_bus[device.bus].append(device)
         self._per_bus: list[tuple[str, list[Device], list[tuple[Device, list[tuple[str, str]]]]]] = [
-            (b.name, [d for d in self.devices if d.bus == b.name], []) for b in spec.bus_specs]
+            (b.name, on_bus[b.name], []) for b in spec.bus_specs]
         self._bind_interfaces()
         self._polled: list[CanBus] = []
         self._behind: dict[str, int] = {}
@@ -181,8 +193,9 @@ class CanSystem:
         """Name every interface; two of one name (a device-scope ``p/position``
         and joint ``p``'s position) would each hide the other."""
         owners: dict[str, tuple[int, str]] = {}
+        bindings_of = {name: bindings for name, _, bindings in self._per_bus}
         for index, device in enumerate(self.devices):
-            per_bus = next(b for b in self._per_bus if b[0] == device.bus)[2]
+            per_bus = bindings_of[device.bus]
             bindings: list[tuple[str, str]] = []
             per_bus.append((device, bindings))
             for kind, specs in (("state", device.state_specs), ("command", device.command_specs)):
@@ -229,7 +242,14 @@ class CanSystem:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
                 first, longest = bus_spec.reopen_backoff_s
-                bus = CanBus(opener(), name=bus_spec.name, clock=self.clock, reopen=opener,
+                try:
+                    opened = opener()
+                except TransportError:
+                    raise
+                except Exception as exc:  # a factory of one's own, an injected down window:
+                    # the same one line as python-can's own failure to open
+                    raise cannot_open(bus_spec.interface, bus_spec.channel, exc) from None
+                bus = CanBus(opened, name=bus_spec.name, clock=self.clock, reopen=opener,
                              backoff_initial_s=first, backoff_max_s=longest,
                              bitrate=bus_spec.bitrate, data_bitrate=bus_spec.data_bitrate,
                              coalesce=self.spec.rx.coalesce)
@@ -349,7 +369,8 @@ class CanSystem:
 
     def _send_lifecycle(self, event: LifecycleEvent) -> ReturnType:
         with self._tx_lock:
-            return self._execute(self._lifecycle_frames(event))
+            deadline = self.clock.now_ns() + _ACTIVATION_BUDGET_NS
+            return self._execute(self._lifecycle_frames(event), deadline_ns=deadline)
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None,
               owners: Sequence[Device | None] | None = None) -> WritePlan:

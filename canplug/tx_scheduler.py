@@ -63,6 +63,9 @@ class TxScheduler:
                 phase = seen.get(divider, 0)
                 seen[divider] = phase + 1
                 self._entries.append((device, command, divider, phase % divider))
+        # by identity: a look-up per device and command (the bus budget asks for
+        # each), not a scan of every entry (10,000 devices: 10^8 steps)
+        self._dividers = {(id(dev), id(cmd)): d for dev, cmd, d, _ in self._entries}
         self._budgets = dict(frame_budgets)
         self._period = math.lcm(*(d for _, _, d, _ in self._entries)) if self._entries else 1
         self._cache: dict[int, dict[str, list[DueDevice]]] = {}
@@ -73,7 +76,7 @@ class TxScheduler:
 
     def divider(self, device: Device, command: Command) -> int:
         """The divider of ``device``'s ``command``."""
-        return next(d for dev, cmd, d, _ in self._entries if dev is device and cmd is command)
+        return self._dividers[(id(device), id(command))]
 
     def due(self, cycle: int) -> dict[str, list[DueDevice]]:
         """Per bus, the devices with commands due in ``cycle`` (those that waited first)."""

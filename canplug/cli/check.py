@@ -47,26 +47,26 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         error(str(exc))
         return EXIT_BAD_INPUT
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
-    summary = {
-        "valid": True,
-        "file": str(path),
-        "loop_rate_hz": spec.loop.rate_hz,
-        "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
-                   "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
-                  for b in spec.bus_specs],
-        "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
-                "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
-        "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
-                     "joint": d.joint} for d in system.devices],
-        "simulate": spec.simulate,
-        "budget": [b.as_dict() for b in budgets],
-    }
     verbose: bool = getattr(args, "verbose", False)
     codecs = codec_report(system.devices) if verbose else []
-    if verbose:
-        summary["codecs"] = codecs
     warn_budget(budgets)
-    if as_json:
+    if as_json:  # built only when asked: 10,000 devices' entries are not free
+        summary: dict[str, Any] = {
+            "valid": True,
+            "file": str(path),
+            "loop_rate_hz": spec.loop.rate_hz,
+            "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
+                       "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
+                      for b in spec.bus_specs],
+            "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
+                    "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
+            "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
+                         "joint": d.joint} for d in system.devices],
+            "simulate": spec.simulate,
+            "budget": [b.as_dict() for b in budgets],
+        }
+        if verbose:
+            summary["codecs"] = codecs
         print(json.dumps(summary))
     else:
         buses = ", ".join(

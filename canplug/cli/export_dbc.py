@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, error, escape, warn
+from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, error, escape, output_file, warn
 from canplug.cli.signals import Signals
 from canplug.cli.values import plain
 
@@ -94,7 +94,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         return EXIT_OK
     for bus, path in targets.items():
         try:
-            path.write_text(wires[bus].text(), encoding=DBC_ENCODING, errors="replace")
+            with output_file("OUT", path):  # a FIFO nobody reads: one line, not a hang
+                path.write_text(wires[bus].text(), encoding=DBC_ENCODING, errors="replace")
         except OSError as exc:
             error(f"{path}: cannot write the DBC of bus {bus}: {exc.strerror or exc}")
             return EXIT_BAD_INPUT

@@ -4,6 +4,7 @@ records and Python warnings in the same shape, and the exit statuses."""
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import warnings
 from collections.abc import Iterator
@@ -13,7 +14,7 @@ from typing import TextIO
 from canplug.errors import exception_text
 
 __all__ = ["EXIT_OK", "EXIT_RUNTIME", "EXIT_BAD_INPUT", "EXIT_SIGNAL_BASE", "LOG_LEVELS", "escape",
-           "line", "error", "warn", "LineHandler", "one_line_logging"]
+           "line", "error", "warn", "LineHandler", "one_line_logging", "output_file"]
 
 EXIT_OK = 0
 EXIT_RUNTIME = 1
@@ -75,6 +76,23 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
                   file: TextIO | None = None, line: str | None = None) -> None:
     """A Python warning (``warnings.warn`` in a library) as one line."""
     warn(f"{category.__name__}: {message} ({filename}:{lineno})")
+
+
+@contextmanager
+def output_file(option: str, path: str | os.PathLike[str]) -> Iterator[None]:
+    """A file the command writes (``--record FILE``, ``--csv OUT``, ...),
+    opened by the writer inside the block: a path that would make it wait for
+    ever (a FIFO nobody reads) or that is a directory is one error line now,
+    naming ``option``, before anything runs (see
+    :func:`canplug.config_files.output_ready`)."""
+    from canplug.config_files import UnwritableFile, output_ready
+    from canplug.errors import ConfigError
+
+    try:
+        with output_ready(path):
+            yield
+    except UnwritableFile as exc:
+        raise ConfigError(f"{option} {os.fspath(path)}: {exc.reason}") from None
 
 
 @contextmanager

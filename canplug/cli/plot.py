@@ -8,7 +8,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, error, escape
+from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, error, escape, output_file
 from canplug.cli.signals import Signals
 from canplug.cli.values import plain, rate
 
@@ -59,8 +59,9 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     except ImportError as exc:
         error(str(exc))
         return EXIT_BAD_INPUT
-    collected = plot_log(args.log, args.config, registry.device_types, args.signals, args.out,
-                         rate_hz=args.rate, title=args.title)
+    with output_file("--out", args.out):  # a FIFO nobody reads: one line, not a hang
+        collected = plot_log(args.log, args.config, registry.device_types, args.signals, args.out,
+                             rate_hz=args.rate, title=args.title)
     points = sum(len(s.t) for s in collected.series)
     print(escape(f"wrote {args.out}: {len(collected.series)} series, {points} points, "
                  f"{collected.end_s:.3f} s"))

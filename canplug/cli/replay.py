@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from canplug.cli.output import EXIT_OK, escape
+from canplug.cli.output import EXIT_OK, escape, output_file
 from canplug.cli.signals import Signals
 from canplug.cli.values import interval, plain, rate
 
@@ -90,7 +90,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         try:
             if args.csv is not None:
                 try:
-                    sink = args.csv.open("w", encoding="utf-8", newline="")
+                    with output_file("--csv", args.csv):  # a FIFO nobody reads: one line
+                        sink = args.csv.open("w", encoding="utf-8", newline="")
                 except OSError as exc:
                     raise ConfigError(f"--csv {args.csv}: cannot write it: {exc.strerror or exc}") from None
             _replay(replay, args, _Out(sys.stdout, args.json), sink)

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from canplug.cli.check import warn_budget
-from canplug.cli.output import EXIT_OK, line, warn
+from canplug.cli.output import EXIT_OK, line, output_file, warn
 from canplug.cli.signals import Signals
 from canplug.cli.values import bounded, duration, interval, plain, rate, whole
 
@@ -138,8 +138,11 @@ def _recorder(path: Path, app: App) -> Recorder:
     from canplug.recording import Recorder
 
     try:
-        return Recorder(path, [bus.name for bus in app.spec.bus_specs])
+        with output_file("--record", path):  # a FIFO nobody reads: one line, not a hang
+            return Recorder(path, [bus.name for bus in app.spec.bus_specs])
     except ConfigError as exc:
+        if exc.message.startswith("--record "):
+            raise
         raise ConfigError(f"--record {exc.message}") from None
 
 
@@ -192,7 +195,8 @@ def _log_file(path: Path | None, level: str) -> Iterator[None]:
         return
     root = logging.getLogger()
     file_level = min(logging.INFO, logging.getLevelName(level.upper()))
-    handler = logging.FileHandler(path, encoding="utf-8")
+    with output_file("--log-file", path):  # a FIFO nobody reads: one line, not a hang
+        handler = logging.FileHandler(path, encoding="utf-8")
     handler.setFormatter(_FileFormatter())
     handler.setLevel(file_level)
     saved_root = root.level
@@ -215,8 +219,12 @@ def _log_file(path: Path | None, level: str) -> Iterator[None]:
 
 
 def log_file(text: str) -> Path:
-    """``--log-file``: a file that can be appended to (created if missing)."""
+    """``--log-file``: a file that can be appended to (created if missing);
+    a FIFO is looked at when the command starts (opening it here would wait
+    for its reader)."""
     path = Path(text)
+    if path.is_fifo():
+        return path
     try:
         with open(path, "a", encoding="utf-8"):
             pass

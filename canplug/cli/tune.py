@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, error, escape, warn
+from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, error, escape, output_file, warn
 from canplug.cli.signals import Signals
 from canplug.cli.values import bounded, interval, plain, rate, whole
 
@@ -100,6 +100,13 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Tune the configuration; the table (or JSON) on standard output."""
+    if args.plot is None:
+        return _run(args, registry, signals)
+    with output_file("--plot", args.plot):  # a FIFO nobody reads: said now, not after the tune
+        return _run(args, registry, signals)
+
+
+def _run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     from canplug.tools.tune import Criteria, Tuner, TuneSettings
     from canplug.tools.tune_plot import require_tune_plot
 

@@ -76,10 +76,6 @@ def _types_of(system: HostSystem) -> dict[str, DeviceType]:
     return {d.device_type.name: d.device_type for d in system.devices}
 
 
-def _bus_of(spec: SystemSpec, index: int) -> BusSpec:
-    name = spec.bus_of(spec.devices[index])
-    return next(b for b in spec.bus_specs if b.name == name)
-
 
 def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
                       models: Mapping[str, Callable[..., Any]] | None = None
@@ -95,15 +91,17 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
     """
     known: dict[str, Callable[..., Any]] = {**SIM_MODELS, **(models or {})}
     per_bus: dict[str, list[tuple[SimDevice, SimSpec]]] = {b.name: [] for b in spec.bus_specs}
+    cache: dict[object, object] = {}  # what devices of one type share while built
+    buses = {b.name: b for b in spec.bus_specs}  # by name: not a scan per device
     for index, dev_spec in enumerate(spec.devices):
         where = f"devices[{index}]"
         device_type = device_types.get(dev_spec.type)
         if device_type is None:
             raise ConfigError(f"unknown device type {dev_spec.type!r}; expected one of "
                               f"{sorted(device_types)} (see `canplug plugins`)", key_path=f"{where}.type")
-        bus_spec = _bus_of(spec, index)
+        bus_spec = buses[spec.bus_of(dev_spec)]
         try:
-            device = build_device(dev_spec, device_type, bus=bus_spec)
+            device = build_device(dev_spec, device_type, bus=bus_spec, cache=cache)
         except DbcError as exc:
             raise DbcError(f"device type {dev_spec.type!r}: {exc}", key_path=f"{where}.type") from None
         except ConfigError as exc:

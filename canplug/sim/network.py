@@ -99,6 +99,7 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
         stamp = msg.timestamp if preserve else now()
         payload: bytes | bytearray = msg.data
         data = payload if type(payload) is bytes else bytes(payload)
+        full = 0
         for bus_queue in queues:
             if bus_queue is own and not echo:
                 continue
@@ -109,7 +110,16 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
                           bitrate_switch=msg.bitrate_switch,
                           error_state_indicator=msg.error_state_indicator, check=False)
             out.data = data  # type: ignore[assignment]  # not through the constructor: it makes a bytearray
-            bus_queue.put(out)  # python-can's virtual queues are unbounded: never full
+            try:
+                # never blocks: a receiver opened with a bounded queue (python-can's
+                # rx_queue_size) that is full loses the frame, as a driver's full ring
+                # does; waiting would hang the inline simulator, the host's own thread
+                bus_queue.put_nowait(out)
+            except queue.Full:
+                full += 1
+        if full:
+            raise can.CanOperationError(f"frame 0x{msg.arbitration_id:X} dropped: the receive queue "
+                                        f"of {full} bus(es) on the channel is full")
     return send
 
 
