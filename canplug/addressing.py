@@ -1,15 +1,23 @@
-"""Addressing schemes: how a node id turns a DBC message id into a wire id.
+"""Addressing schemes: how a node id turns a DBC message id into a wire id,
+and which node ids each can carry.
 
 One DBC describes a device type once; addressing lets it serve any number of
-devices at different node ids without copying it.
+devices at different node ids without copying it. Each scheme reports, per
+message, the field that carries the node id (:func:`node_id_field`): a
+node id that field cannot hold is never heard (an 8-bit payload node signal
+and node 256: the replies say 0, another device's), so a configuration is
+refused for it. A new scheme only has to say its own field.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from canplug.errors import ConfigError
 from canplug.device_type_spec import AddressingSpec
 
-__all__ = ["wire_id", "is_shared", "MAX_STANDARD_ID", "MAX_EXTENDED_ID"]
+__all__ = ["wire_id", "is_shared", "MAX_STANDARD_ID", "MAX_EXTENDED_ID", "NodeIdField",
+           "PayloadSignal", "node_id_field"]
 
 MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFF_FFFF
@@ -45,3 +53,98 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
 def is_shared(spec: AddressingSpec) -> bool:
     """Whether all devices of a type receive on one wire id (routed by payload)."""
     return spec.scheme == "payload"
+
+
+@dataclass(frozen=True)
+class NodeIdField:
+    """Which node ids one message's addressing can carry: ``offset + scale *
+    raw`` for each integer ``raw`` in ``low..high`` (for an IEEE float signal,
+    ``integral`` false: any value of that magnitude that is a whole node id).
+    ``where`` says what the field is, for an error: ``the 8-bit payload signal
+    driver_id``, ``the 6 id bits above bit 5``."""
+
+    low: int
+    high: int
+    where: str
+    scale: float = 1.0
+    offset: float = 0.0
+    integral: bool = True
+
+    def carries(self, node_id: int) -> bool:
+        """Whether ``node_id`` is one of the values the field holds exactly."""
+        raw = (node_id - self.offset) / self.scale
+        if self.integral:
+            whole = round(raw)
+            if abs(raw - whole) > 1e-9 * max(1.0, abs(raw)):
+                return False
+            raw = whole
+        return self.low <= raw <= self.high
+
+    @property
+    def values(self) -> str:
+        """The node ids it carries, for people: ``0..255``, ``0..510 in steps of 2``."""
+        first = self.offset + self.scale * self.low
+        last = self.offset + self.scale * self.high
+        first, last = min(first, last), max(first, last)
+        text = f"{first:.10g}..{last:.10g}"
+        if self.integral and abs(self.scale) != 1:
+            text += f" in steps of {abs(self.scale):.10g}"
+        return text
+
+
+@dataclass(frozen=True)
+class PayloadSignal:
+    """The payload signal that carries a node id, as its codec reads it
+    (with the signal ranges that apply)."""
+
+    name: str
+    length: int
+    signed: bool
+    is_float: bool
+    scale: float
+    offset: float
+
+
+def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id: int | None = None,
+                  signal: PayloadSignal | None = None) -> NodeIdField | None:
+    """The field that carries the node id of DBC message ``dbc_id`` under
+    ``spec``, or ``None`` when the scheme carries none (``fixed``: one wire id
+    for one device).
+
+    - ``offset``: the node ids from ``base`` up to the next message of the
+      device type on the wire (``next_id``: the lowest wire id of its other
+      messages above ``base``, at node 0), else up to the id width's limit: a
+      node id past that puts this message on the other's id, where node
+      ``id - base`` of the other message answers;
+    - ``shift``: the id bits above the ``shift`` low bits (11 or 29 in all);
+    - ``payload``: the value range of ``signal``, the DBC signal holding the
+      node id (its width, sign, scale and offset)."""
+    limit = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
+    width = 29 if extended else 11
+    if spec.scheme == "offset":
+        base = dbc_id if spec.base is None else spec.base
+        if next_id is not None and base < next_id <= limit:
+            return NodeIdField(0, next_id - base - 1, f"offset addressing from 0x{base:X}: the "
+                               f"room below the type's next message on the wire (0x{next_id:X})")
+        return NodeIdField(0, max(0, limit - base), f"offset addressing from 0x{base:X}: the room "
+                           f"below the {width}-bit id limit 0x{limit:X}")
+    if spec.scheme == "shift":
+        assert spec.shift is not None  # guaranteed by AddressingSpec
+        bits = max(0, width - spec.shift)
+        return NodeIdField(0, (1 << bits) - 1, f"the {bits} id bits above bit {spec.shift - 1} "
+                           f"of the {width}-bit id")
+    if spec.scheme == "payload" and signal is not None:
+        if signal.is_float:
+            exact = 1 << (24 if signal.length == 32 else 53)  # whole numbers a float holds exactly
+            return NodeIdField(-exact, exact, f"the {signal.length}-bit float payload signal "
+                               f"{signal.name}", signal.scale, signal.offset, integral=False)
+        if signal.signed:
+            low, high = -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+        else:
+            low, high = 0, (1 << signal.length) - 1
+        mapping = "" if (signal.scale, signal.offset) == (1, 0) else \
+            f" (scale {signal.scale:.10g}, offset {signal.offset:.10g})"
+        return NodeIdField(low, high, f"the {signal.length}-bit "
+                           f"{'signed ' if signal.signed else ''}payload signal "
+                           f"{signal.name}{mapping}", signal.scale, signal.offset)
+    return None

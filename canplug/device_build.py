@@ -12,7 +12,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from canplug.addressing import is_shared, wire_id
+from canplug.addressing import PayloadSignal, is_shared, node_id_field, wire_id
 from canplug.bus import route_key
 from canplug.codec import MessageCodec, closest_names, compile_message
 from canplug.config_model import BusSpec, DeviceSpec
@@ -20,7 +20,7 @@ from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
-from canplug.device_type_spec import (ActionSpec, DeviceTypeSpec, PolicySpec,
+from canplug.device_type_spec import (ActionSpec, AddressingSpec, DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
 from canplug.errors import ConfigError, DbcError, DeviceTypeError, exception_text
 from canplug.fault_monitor import FaultMonitor
@@ -134,10 +134,52 @@ class _Compiler:
                        else "addressing")
                 raise DeviceTypeError(f"addressing signal {node_signal!r} is not a signal of "
                                       f"{codec.name} in {self.source}", key_path=f"{key}.signal")
+            self._check_node_field(codec, addressing, node_signal)
             self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
                                       node_signal=node_signal, fd=codec.is_fd,
                                       bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
         return self.routes[name]
+
+    def _check_node_field(self, codec: MessageCodec, addressing: AddressingSpec,
+                          node_signal: str | None) -> None:
+        """Refuse a node id the message's node-id field cannot carry (its
+        addressing scheme says which field): the device would never be heard,
+        or another one would answer in its place."""
+        payload = None
+        if node_signal is not None:
+            sig = codec.signals[node_signal]
+            payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float, sig.scale,
+                                    sig.offset)
+        base = codec.frame_id if addressing.base is None else addressing.base
+        field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
+                              next_id=self._next_id(base, codec.is_extended), signal=payload)
+        if field is not None and not field.carries(self.node_id):
+            raise ConfigError(
+                f"node id {self.node_id} cannot be carried by message {codec.name} of device type "
+                f"{self.type_name!r}: {field.where} holds node ids {field.values}; expected a node "
+                f"id in {field.values} (the device's own node id set to it)", key_path="node_id")
+
+    def _next_id(self, base: int, extended: bool) -> int | None:
+        """The lowest wire id (at node 0) of the type's messages above ``base``."""
+        key = ("layout", id(self.device_type))
+        known = None if self.cache is None else self.cache.get(key)
+        layout: list[tuple[bool, int]] = []
+        if isinstance(known, list):
+            layout = known
+        else:
+            for message in self.db.messages:
+                addressing = self.type_spec.addressing_of(message.name)
+                if addressing is None:
+                    continue
+                ext = bool(message.is_extended_frame)
+                try:
+                    layout.append((ext, wire_id(addressing, message.frame_id, 0, extended=ext)))
+                except ConfigError:
+                    continue  # an id this addressing cannot carry at all: never on the wire
+            if self.cache is not None:
+                self.cache[key] = layout
+        above = [wire for ext, wire in layout if ext == extended and wire > base]
+        return min(above) if above else None
 
     def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
         """Check that ``signal`` is a signal of ``route``'s message (and that it

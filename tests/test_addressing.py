@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from canplug import AddressingSpec, ConfigError
+from canplug import AddressingSpec, CanSystem, ConfigError, Registry, load_config_text
 from canplug.addressing import MAX_EXTENDED_ID, MAX_STANDARD_ID, is_shared, wire_id
 
 
@@ -118,3 +118,60 @@ def test_addressing_spec_rejects(kwargs: dict[str, object], message: str) -> Non
     with pytest.raises(ValidationError) as info:
         AddressingSpec.model_validate(kwargs)
     assert message in str(info.value)
+
+
+# ---- the node-id field each scheme reports (issue 20, item 2) -------------------------------
+
+from canplug.addressing import NodeIdField, PayloadSignal, node_id_field  # noqa: E402
+
+
+def test_each_scheme_reports_the_field_that_carries_the_node_id() -> None:
+    offset = AddressingSpec(scheme="offset")
+    room = node_id_field(offset, 0x100, extended=False, next_id=0x180)
+    assert room is not None and (room.low, room.high) == (0, 0x7F)
+    top = node_id_field(offset, 0x700, extended=False)
+    assert top is not None and top.high == 0xFF  # up to 0x7FF
+    wide = node_id_field(offset, 0x700, extended=True)
+    assert wide is not None and wide.high == 0x1FFF_FFFF - 0x700
+    shift = node_id_field(AddressingSpec(scheme="shift", shift=5), 0x0C, extended=False)
+    assert shift is not None and (shift.low, shift.high) == (0, 63)
+    assert "6 id bits above bit 4" in shift.where
+    assert node_id_field(AddressingSpec(scheme="fixed"), 0x10, extended=False) is None
+    eight = PayloadSignal("driver_id", 8, False, False, 1.0, 0.0)
+    payload = node_id_field(AddressingSpec(scheme="payload", signal="driver_id"), 0, extended=False,
+                            signal=eight)
+    assert payload is not None and payload.carries(255) and not payload.carries(256)
+
+
+def test_a_payload_field_follows_its_signals_sign_scale_and_offset() -> None:
+    spec = AddressingSpec(scheme="payload", signal="n")
+    signed = node_id_field(spec, 0, extended=False, signal=PayloadSignal("n", 4, True, False, 1, 0))
+    assert signed is not None and signed.carries(7) and not signed.carries(8)
+    stepped = node_id_field(spec, 0, extended=False, signal=PayloadSignal("n", 8, False, False, 2, 1))
+    assert stepped is not None and stepped.carries(1) and stepped.carries(511)
+    assert not stepped.carries(2) and not stepped.carries(513)
+    assert stepped.values == "1..511 in steps of 2"
+    floating = node_id_field(spec, 0, extended=False, signal=PayloadSignal("n", 32, False, True, 1, 0))
+    assert floating is not None and floating.carries(1 << 20) and not floating.carries((1 << 24) + 2)
+
+
+def test_a_new_scheme_only_says_its_own_field() -> None:
+    """What issue 22's id bit field will report: its width, nothing else."""
+    field = NodeIdField(0, (1 << 7) - 1, "the 7-bit node field at bit 8 of the 29-bit id")
+    assert field.carries(127) and not field.carries(128) and field.values == "0..127"
+
+
+@pytest.mark.parametrize(("type_name", "node", "carried"), [
+    ("cubemars_ak80_9", 256, "0..255"),   # the reply's 8-bit payload node signal
+    ("canplug_imu", 16, "0..15"),         # offset: 16 ids between its broadcasts
+    ("canplug_power_board", 8, "0..7"),   # offset: its request sits 8 ids below its answer
+])
+def test_a_node_id_a_message_cannot_carry_is_refused(registry: Registry, type_name: str, node: int,
+                                                     carried: str) -> None:
+    text = f"devices:\n  - {{name: d, type: {type_name}, node_id: {node}}}\n"
+    with pytest.raises(ConfigError) as info:
+        CanSystem(load_config_text(text), registry.device_types, watchdog_thread=False)
+    assert info.value.key_path == "devices[0].node_id"
+    assert f"holds node ids {carried}; expected a node id in {carried}" in str(info.value)
+    below = text.replace(f"node_id: {node}", f"node_id: {node - 1}")
+    CanSystem(load_config_text(below), registry.device_types, watchdog_thread=False)  # fits

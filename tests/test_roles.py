@@ -307,7 +307,8 @@ def test_budget_is_within_ten_percent_of_the_measured_load(example: str, seconds
 
 def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> None:
     """Node 1's position setpoints on `offset` land on node 0's
-    Set_Input_Vel id (0x0D) under `shift`: refused, naming both."""
+    Set_Input_Vel id (0x0D) under `shift`: the offset leaves no room for
+    node 1, refused naming the message and the room."""
     base = registry.device_types["odrive_position"]
     spec = base.spec.model_copy(update={
         "name": "odrive_mixed",
@@ -319,8 +320,10 @@ def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> 
     with pytest.raises(ConfigError) as info:
         CanSystem(load_config_text(text), {"odrive_mixed": mixed})
     message = str(info.value)
-    assert "wire id 0xD of device 'axis1' (message Set_Input_Pos)" in message
-    assert "device 'axis0''s message Set_Input_Vel at its node id 0" in message
+    assert message == ("devices[1].node_id: node id 1 cannot be carried by message Set_Input_Pos "
+                       "of device type 'odrive_mixed': offset addressing from 0xC: the room below "
+                       "the type's next message on the wire (0xD) holds node ids 0..0; expected a "
+                       "node id in 0..0 (the device's own node id set to it)")
     assert info.value.key_path == "devices[1].node_id"
 
 

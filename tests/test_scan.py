@@ -154,7 +154,7 @@ def test_cli_scan_against_a_threaded_simulator(
     (["--type", "odrive_position", "--bus", "virtual"], "expected INTERFACE:CHANNEL[@BITRATE]"),
     (["--type", "odrive_position", "--bus", "nope:x"], "expected a python-can interface"),
     (["--type", "odrive_position", "--bus", "virtual:x@0"], "bitrate"),
-    (["--type", "odrive_position", "--bus", "virtual:x", "--nodes", "60-70"],
+    (["--type", "odrive_position", "--bus", "virtual:x", "--nodes", "64-70"],
      "--nodes: node id 64: addressing 'shift'"),
     (["--type", "odrive_position", "--bus", "virtual:x", "--nodes", "7-3"], "low <= high"),
     (["--type", "odrive_position", "--bus", "virtual:x", "--nodes", "a"], "expected node ids"),

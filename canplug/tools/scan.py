@@ -34,6 +34,7 @@ timeout.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from collections.abc import Callable, Sequence
@@ -189,17 +190,30 @@ def probe_frames(device: Device) -> tuple[list[can.Message], list[str]]:
 
 def probe_devices(device_type: DeviceType, nodes: Sequence[int], bus: BusSpec) -> list[Device]:
     """The device of ``device_type`` at each node id, built as a system would
-    build it; :class:`ConfigError` when the type has nothing to probe, or a
-    node id its addressing cannot carry (key path ``--nodes``)."""
+    build it; :class:`ConfigError` when the type has nothing to probe, or no
+    node id asked is one its addressing can carry (key path ``--nodes``).
+    Node ids it cannot carry (past the room its messages' node-id fields
+    leave: the default 0-63 on a type with room for 8) are left out, said in
+    one warning."""
     devices: list[Device] = []
+    uncarried: list[tuple[int, str]] = []
     for node in nodes:
         spec = DeviceSpec(name=f"node{node}", type=device_type.name, node_id=node)
         try:
             devices.append(build_device(spec, device_type, bus=bus))
         except ConfigError as exc:
             if exc.key_path == "node_id":
-                raise ConfigError(f"--nodes: node id {node}: {exc.message}") from None
+                uncarried.append((node, exc.message))
+                continue
             raise
+    if uncarried and not devices:
+        node, message = uncarried[0]
+        raise ConfigError(f"--nodes: node id {node}: {message}")
+    if uncarried:
+        logging.getLogger("canplug.scan").warning(
+            "%d node id(s) not probed (%s): node id %d: %s", len(uncarried),
+            ", ".join(str(n) for n, _ in uncarried[:8]) + (", ..." if len(uncarried) > 8 else ""),
+            *uncarried[0])
     if devices:
         first = devices[0]
         frames, _ = probe_frames(first)
