@@ -5,7 +5,7 @@ in-process."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
@@ -43,6 +43,9 @@ class App:
     budgets: list[BusBudget]
     queries: QueryScheduler
     realtime: RealtimeSettings
+    warnings: list[str] = field(default_factory=list)
+    """The whole-configuration checks' warnings (located lines), as ``check``
+    prints them."""
     _stopped: bool = False
 
     def start(self) -> list[str]:
@@ -199,7 +202,7 @@ def build_app(
     controller = DemoController(system, spec.controller)
     loop = ControlLoop(system, rate, controller)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
-              RealtimeSettings(spec.timing))
+              RealtimeSettings(spec.timing), list(loaded.warnings))
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     if sim is not None and not sim_threaded and sim.timed:

@@ -5,11 +5,16 @@ records captured while it opens (one line each, never a traceback)."""
 
 from __future__ import annotations
 
+import collections.abc
 import contextlib
+import enum
 import inspect
 import logging
+import math
 import threading
-from collections.abc import Iterator, Mapping
+import types
+import typing
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Final, NamedTuple
 
 import can
@@ -18,7 +23,8 @@ from canplug.bus_errors import describe
 from canplug.errors import TransportError
 from canplug.own_echoes import ECHOING_INTERFACES, DropOwnEchoes
 
-__all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open"]
+__all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open",
+           "filters_pass", "KNOWN_OPTION_TYPES"]
 
 
 _PYTHON_CAN_LOGGERS: Final = ("can", "seeedbus")
@@ -230,6 +236,114 @@ def _check_can_filters(filters: object) -> BusArgumentProblem | None:
     return None
 
 
+KNOWN_OPTION_TYPES: Final[Mapping[str, Any]] = {
+    "receive_own_messages": bool, "local_loopback": bool, "preserve_timestamps": bool,
+    "ignore_rx_error_frames": bool, "rtscts": bool, "monitor": bool, "log_errors": bool,
+    "can_termination": bool, "tcp_tune": bool,
+    "rx_queue_size": int, "tty_baudrate": int, "ttyBaudrate": int, "baudrate": int, "port": int,
+    "hop_limit": int, "device_id": int | None, "serial": int | None,
+    "sleep_after_open": float, "poll_interval": float, "timeout": float,
+    "host": str, "app_name": str | None,
+}
+"""Types of the python-can options canplug knows (python-can's common keyword
+arguments and its backends' documented ones), for a backend whose signature
+does not say (it takes ``**kwargs``, or gives no annotation)."""
+
+
+def _type_text(annotation: Any) -> str | None:
+    """An annotation in words (``an integer``, ``true or false or null``), or
+    ``None`` for one this check cannot judge."""
+    if annotation is bool:
+        return "true or false"
+    if annotation is int:
+        return "an integer"
+    if annotation is float:
+        return "a number"
+    if annotation is str:
+        return "a string"
+    if annotation is type(None):
+        return "null"
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        parts = [_type_text(arg) for arg in typing.get_args(annotation)]
+        return None if any(p is None for p in parts) else " or ".join(p for p in parts if p)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(annotation))
+    if origin in (list, tuple, Sequence, collections.abc.Sequence):
+        return "a list"
+    if origin in (dict, Mapping, collections.abc.Mapping) or annotation in (dict, Mapping):
+        return "a mapping"
+    if isinstance(annotation, type) and not issubclass(annotation, enum.Enum):
+        return f"a python-can {annotation.__qualname__} object (which YAML cannot give)"
+    return None
+
+
+def _matches(value: Any, annotation: Any) -> bool:
+    """Whether ``value`` is of the annotation :func:`_type_text` describes."""
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is float:
+        return (isinstance(value, int | float) and not isinstance(value, bool)
+                and math.isfinite(value))
+    if annotation is str:
+        return isinstance(value, str)
+    if annotation is type(None):
+        return value is None
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, arg) for arg in typing.get_args(annotation))
+    if origin is typing.Literal:
+        return value in typing.get_args(annotation)
+    if origin in (list, tuple, Sequence, collections.abc.Sequence):
+        return isinstance(value, list | tuple)
+    if origin in (dict, Mapping, collections.abc.Mapping) or annotation in (dict, Mapping):
+        return isinstance(value, Mapping)
+    return isinstance(annotation, type) and isinstance(value, annotation)
+
+
+def _check_option_types(backend: str, params: Mapping[str, inspect.Parameter],
+                        given: Mapping[str, Any]) -> BusArgumentProblem | None:
+    """Each option of a type the backend's signature (or
+    :data:`KNOWN_OPTION_TYPES`) says, of that type: python-can passes it on
+    unchecked, and a wrong one ends in a traceback deep inside it
+    (``rx_queue_size: big``: ``'>' not supported between 'str' and 'int'``)."""
+    for name, value in given.items():
+        if name == "can_filters":
+            continue  # its own check, in full
+        param = params.get(name)
+        annotation = param.annotation if param is not None else inspect.Parameter.empty
+        if annotation is inspect.Parameter.empty or annotation is Any:
+            annotation = KNOWN_OPTION_TYPES.get(name, inspect.Parameter.empty)
+        if annotation is inspect.Parameter.empty:
+            continue
+        if param is not None and param.default is None and value is None:
+            continue  # None is the backend's own default
+        text = _type_text(annotation)
+        if text is None or _matches(value, annotation):
+            continue
+        key = name if name in ("bitrate", "fd", "data_bitrate") else f"options.{name}"
+        return BusArgumentProblem(key, f"expected {text}, as {backend} takes {name}, found "
+                                       f"{type(value).__name__} {value!r}")
+    return None
+
+
+def filters_pass(filters: Sequence[Mapping[str, Any]] | None, arbitration_id: int,
+                 extended: bool) -> bool:
+    """Whether python-can's ``can_filters`` let a frame of this id through,
+    as its ``BusABC._matches_filters`` judges it (no filters, or an empty
+    list: every frame; an entry with ``extended`` matches only that id kind)."""
+    if not filters:
+        return True
+    for entry in filters:
+        if "extended" in entry and bool(entry["extended"]) != extended:
+            continue
+        if (entry["can_id"] ^ arbitration_id) & entry["can_mask"] == 0:
+            return True
+    return False
+
+
 def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
                         options: Mapping[str, Any], fd: bool = False,
                         data_bitrate: int | None = None) -> BusArgumentProblem | None:
@@ -275,6 +389,7 @@ def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
                and p.name not in given
                and p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)]
     backend = f"interface {interface!r} (python-can {cls.__name__})"
+    typed = _check_option_types(backend, signature.parameters, given)
     if channel_param is None and not any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
         return BusArgumentProblem("channel", f"{backend} takes no channel, found {channel!r}")
     if missing:
@@ -288,4 +403,4 @@ def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
         accepted = ", ".join(p.name for p in params[1:] if p.kind is not inspect.Parameter.VAR_POSITIONAL)
         return BusArgumentProblem(key, f"{backend} does not take {unexpected[0]!r}; expected one of: "
                                   f"{accepted or 'nothing but the channel'}")
-    return None
+    return typed

@@ -19,7 +19,7 @@ import re
 import types
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ from pydantic import BaseModel, ValidationError
 from pydantic_core import ErrorDetails
 
 from canplug.budget import BusBudget, analyse
+from canplug.feasibility import check_system
 from canplug.clock import Clock
 from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
@@ -576,11 +577,14 @@ def _check_budget(system: CanSystem, file: str | None, locate: _Locate,
 
 @dataclass(frozen=True)
 class LoadedSystem:
-    """A validated configuration: its spec, the (unconfigured) system, the bus budgets."""
+    """A validated configuration: its spec, the (unconfigured) system, the bus
+    budgets, and the warnings of the whole-configuration checks (one located
+    line each: what holds only in part, keys that have no effect)."""
 
     spec: SystemSpec
     system: CanSystem
     budgets: list[BusBudget]
+    warnings: list[str] = field(default_factory=list)
 
 
 SystemCheck = Callable[[CanSystem], object]
@@ -623,6 +627,7 @@ def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_
     spec, tree = _load_config_tree(read_config_text(path), file)
     locate = _locator(tree)
     types = dict(device_types)
+    loaded_types: dict[int, list[str]] = {}
     for index, name in enumerate(spec.device_types):
         type_file = Path(name) if Path(name).is_absolute() else Path(path).parent / name
         where: dict[str, Any] = {"file": file, "line": locate(("device_types", index)),
@@ -639,6 +644,7 @@ def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_
                 f"device type {device_type.name!r} of {type_file} is already provided "
                 "(by a plugin or an earlier file); expected a new name", **where)
         types[device_type.name] = device_type
+        loaded_types.setdefault(index, []).append(device_type.name)
     system = _validate_system(spec, types, file, locate, clock, bus_factory)
     for check in checks:
         try:
@@ -649,7 +655,22 @@ def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_
             line = locate(_parse_key_path(exc.key_path)) if exc.key_path else None
             raise exc.located(file=file, line=line) from None
     budgets = _check_budget(system, file, locate, rate_hz)
-    return LoadedSystem(spec, system, budgets)
+    warnings: list[str] = []
+    for finding in check_system(system, rate_hz=rate_hz):
+        loc = _parse_key_path(finding.key_path)
+        error = ConfigError(finding.message, file=file, line=locate(loc), key_path=finding.key_path)
+        if finding.refused:
+            raise error
+        warnings.append(str(error))
+    used = {d.type for d in spec.devices}
+    for index, name in enumerate(spec.device_types):
+        unused = [t for t in loaded_types.get(index, ()) if t not in used]
+        if unused and len(unused) == len(loaded_types.get(index, ())):
+            warnings.append(str(ConfigError(
+                f"device type {unused[0]!r} of this file is used by no device: the entry has no "
+                f"effect", file=file, line=locate(("device_types", index)),
+                key_path=f"device_types[{index}]")))
+    return LoadedSystem(spec, system, budgets, warnings)
 
 
 def _parse_key_path(path: str) -> Loc:

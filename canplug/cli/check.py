@@ -50,6 +50,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     verbose: bool = getattr(args, "verbose", False)
     codecs = codec_report(system.devices) if verbose else []
     warn_budget(budgets)
+    for warning in loaded.warnings:  # holds only in part, or has no effect: one line each
+        warn(warning)
     if as_json:  # built only when asked: 10,000 devices' entries are not free
         summary: dict[str, Any] = {
             "valid": True,
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                          "joint": d.joint} for d in system.devices],
             "simulate": spec.simulate,
             "budget": [b.as_dict() for b in budgets],
+            "warnings": [*(w for b in budgets for w in b.warnings), *loaded.warnings],
         }
         if verbose:
             summary["codecs"] = codecs

@@ -88,6 +88,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.record is not None:
                 recorder = _recorder(args.record, app)
             warn_budget(app.budgets)
+            for warning in app.warnings:  # as check prints them
+                warn(warning)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
             app.open()  # the buses open; nothing is enabled yet, a signal still ends at once
