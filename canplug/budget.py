@@ -248,15 +248,16 @@ def _judge(budget: BusBudget) -> None:
             f"{buses} buses, or fewer frames per cycle"
         )
         return
+    # One warning per bus: one cycle's wire time (worst case) is the worst-case
+    # load times the period, so "longer than the period" is the same fact as a
+    # worst-case load above 100 %, said once, with both figures.
     if worst > 100.0:
-        budget.warnings.append(f"{head}: may not fit with worst-case bit stuffing")
+        budget.warnings.append(
+            f"{head}: may not fit with worst-case bit stuffing (one cycle's frames take up to "
+            f"{budget.cycle_wire_time_us:,.0f} µs on the wire, in a {budget.period_us:,.0f} µs "
+            f"period)")
     elif nominal > budget.warn_load_percent:
         budget.warnings.append(
             f"{head}: above the {budget.warn_load_percent:g} % warning threshold; little room "
             "for retransmissions and diagnostics"
-        )
-    if budget.cycle_wire_time_us > budget.period_us:
-        budget.warnings.append(
-            f"bus {budget.bus}: one cycle's frames take {budget.cycle_wire_time_us:.0f} µs on the "
-            f"wire (worst case), longer than the {budget.period_us:.0f} µs period"
         )

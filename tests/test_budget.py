@@ -62,7 +62,8 @@ def test_four_actuators_at_1khz_warn(registry: Registry, channel: str) -> None:
     assert round(budget.load_percent_nominal, 1) == 88.8
     assert budget.load_percent_worst == pytest.approx(108.0)
     assert any("worst-case bit stuffing" in w for w in budget.warnings)
-    assert any("1080 µs on the wire" in w for w in budget.warnings)
+    assert any("1,080 µs on the wire, in a 1,000 µs period" in w for w in budget.warnings)
+    assert len(budget.warnings) == 1  # the cycle's wire time is the same fact: said once
 
 
 def test_light_load_has_no_warning(registry: Registry, channel: str) -> None:

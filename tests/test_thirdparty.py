@@ -179,3 +179,17 @@ def test_yaml_device_type_may_not_shadow_a_plugin(registry: Registry, tmp_path: 
         load_system(tmp_path / "c.yaml", registry.device_types)
     assert f"{tmp_path / 'c.yaml'}:1: device_types[0]: device type 'cubemars_ak80_9'" in str(info.value)
     assert "already provided" in str(info.value)
+
+
+def test_the_tutorial_check_names_its_bus_and_channel(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """The tutorial's bus was called can0 (the default name) beside channel
+    tutorial-yaml: it names its bus, and check shows the channel beside it."""
+    from canplug.cli import main
+
+    config = tmp_path / "robot.yaml"
+    config.write_text((TUTORIAL / "robot_yaml_only.yaml").read_text(encoding="utf-8")
+                      .replace("canplug-acme/", f"{ACME}/"), encoding="utf-8")
+    assert main(["check", str(config)]) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert "on bus tutorial (virtual channel 'tutorial-yaml', 1000000 bit/s)" in head, head

@@ -209,3 +209,19 @@ def test_check_prints_each_warning_as_one_line(tmp_path: Path, capsys: pytest.Ca
 
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["warnings"]) == 2
+
+
+# ---- item 9: the quickstart ----------------------------------------------------------------
+
+def test_the_quickstart_prints_the_one_warning_the_readme_explains(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from conftest import EXAMPLES
+
+    readme = (EXAMPLES.parent / "README.md").read_text(encoding="utf-8")
+    explained = [line.strip() for line in readme.splitlines() if line.strip().startswith("warning: bus arm")]
+    assert main(["check", str(EXAMPLES / "arm4.yaml")]) == 0
+    printed = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert printed == explained, (printed, explained)
+    # and at the rate the README gives as the way out, none
+    assert main(["run", str(EXAMPLES / "arm4.yaml"), "--rate", "750", "--duration", "0", "--json"]) == 0
+    assert not [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]

@@ -73,7 +73,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         print(json.dumps(summary))
     else:
         buses = ", ".join(
-            f"{b.name} ({b.interface}, {b.bitrate} bit/s"
+            # the channel beside the name: a bus left unnamed is "can0" whatever its channel
+            f"{b.name} ({b.interface} channel {b.channel!r}, {b.bitrate} bit/s"
             + (f", CAN FD{f' data {b.data_bitrate} bit/s' if b.data_bitrate else ''}" if b.fd else "")
             + ")" for b in spec.bus_specs)
         print(escape(f"{path}: valid: {len(system.devices)} device(s) on "

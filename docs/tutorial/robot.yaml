@@ -1,5 +1,5 @@
 # Step 5 of the tutorial: the installed plugin's geared servo.
-bus: {interface: virtual, channel: tutorial-plugin, bitrate: 1000000}
+bus: {name: tutorial, interface: virtual, channel: tutorial-plugin, bitrate: 1000000}
 loop: {rate_hz: 500}
 devices:
   - {name: elbow, type: acme_servo_geared, node_id: 3, joint: elbow}

@@ -1,6 +1,6 @@
 # Step 3 of the tutorial: the pure-YAML device type, no plugin installed.
 device_types: [canplug-acme/canplug_acme/acme_servo.yaml]
-bus: {interface: virtual, channel: tutorial-yaml, bitrate: 1000000}
+bus: {name: tutorial, interface: virtual, channel: tutorial-yaml, bitrate: 1000000}
 loop: {rate_hz: 500}
 devices:
   - {name: left,  type: acme_servo, node_id: 1, joint: left_wheel}
