@@ -72,6 +72,8 @@ class NodeIdField:
 
     def carries(self, node_id: int) -> bool:
         """Whether ``node_id`` is one of the values the field holds exactly."""
+        if self.scale == 0:  # a signal of scale 0 holds its offset only
+            return node_id == self.offset
         raw = (node_id - self.offset) / self.scale
         if self.integral:
             whole = round(raw)

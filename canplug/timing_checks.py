@@ -87,7 +87,7 @@ def frames_per_cycle(system: CanSystem) -> dict[str, int]:
     """Per bus, the most command frames one cycle sends: over the dividers'
     phases as the scheduler staggers them (each divider's commands spread
     over its cycles), within the bus's ``max_frames_per_cycle``."""
-    per_bus: dict[str, dict[int, list[int]]] = {}
+    per_bus: dict[str, dict[int, dict[int, int]]] = {}  # bus -> divider -> phase -> commands
     seen: dict[int, int] = {}
     for device in system.devices:
         for command in device.command_messages:
@@ -96,12 +96,12 @@ def frames_per_cycle(system: CanSystem) -> dict[str, int]:
             # as TxScheduler staggers them
             phase = seen.get(divider, 0)
             seen[divider] = phase + 1
-            counts = per_bus.setdefault(device.bus, {}).setdefault(divider, [0] * divider)
-            counts[phase % divider] += 1
+            counts = per_bus.setdefault(device.bus, {}).setdefault(divider, {})
+            counts[phase % divider] = counts.get(phase % divider, 0) + 1
     out: dict[str, int] = {}
     budgets = {b.name: b.max_frames_per_cycle for b in system.spec.bus_specs}
     for bus, by_divider in per_bus.items():
-        most = sum(max(counts) for counts in by_divider.values())  # phases may align: the bound
+        most = sum(max(counts.values()) for counts in by_divider.values())  # phases may align
         budget = budgets.get(bus)
         out[bus] = most if budget is None else min(most, budget)
     return out
