@@ -69,9 +69,17 @@ class NodeIdField:
     scale: float = 1.0
     offset: float = 0.0
     integral: bool = True
+    at_least: float | None = None
+    """The least node id a payload signal's declared range allows (its DBC minimum)."""
+    at_most: float | None = None
+    """The most one allows (its DBC maximum): an encoder clamps to it."""
 
     def carries(self, node_id: int) -> bool:
         """Whether ``node_id`` is one of the values the field holds exactly."""
+        if self.at_least is not None and node_id < self.at_least:
+            return False
+        if self.at_most is not None and node_id > self.at_most:
+            return False
         if self.scale == 0:  # a signal of scale 0 holds its offset only
             return node_id == self.offset
         raw = (node_id - self.offset) / self.scale
@@ -84,11 +92,15 @@ class NodeIdField:
 
     @property
     def values(self) -> str:
-        """The node ids it carries, for people: ``0..255``, ``0..510 in steps of 2``."""
+        """The node ids it carries, for people: ``0 to 255``, ``0 to 510 in steps of 2``."""
         first = self.offset + self.scale * self.low
         last = self.offset + self.scale * self.high
         first, last = min(first, last), max(first, last)
-        text = f"{first:.10g}..{last:.10g}"
+        if self.at_least is not None:
+            first = max(first, self.at_least)
+        if self.at_most is not None:
+            last = min(last, self.at_most)
+        text = f"{first:.10g} to {last:.10g}"
         if self.integral and abs(self.scale) != 1:
             text += f" in steps of {abs(self.scale):.10g}"
         return text
@@ -105,6 +117,9 @@ class PayloadSignal:
     is_float: bool
     scale: float
     offset: float
+    minimum: float | None = None
+    """Its declared range (the DBC's ``[min|max]``), if any."""
+    maximum: float | None = None
 
 
 def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id: int | None = None,
@@ -126,10 +141,11 @@ def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id:
     if spec.scheme == "offset":
         base = dbc_id if spec.base is None else spec.base
         if next_id is not None and base < next_id <= limit:
-            return NodeIdField(0, next_id - base - 1, f"offset addressing from 0x{base:X}: the "
-                               f"room below the type's next message on the wire (0x{next_id:X})")
-        return NodeIdField(0, max(0, limit - base), f"offset addressing from 0x{base:X}: the room "
-                           f"below the {width}-bit id limit 0x{limit:X}")
+            return NodeIdField(0, next_id - base - 1, f"the room offset addressing from "
+                               f"0x{base:X} leaves below the type's next message on the wire "
+                               f"(0x{next_id:X})")
+        return NodeIdField(0, max(0, limit - base), f"the room offset addressing from 0x{base:X} "
+                           f"leaves below the {width}-bit id limit 0x{limit:X}")
     if spec.scheme == "shift":
         assert spec.shift is not None  # guaranteed by AddressingSpec
         bits = max(0, width - spec.shift)
@@ -139,14 +155,21 @@ def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id:
         if signal.is_float:
             exact = 1 << (24 if signal.length == 32 else 53)  # whole numbers a float holds exactly
             return NodeIdField(-exact, exact, f"the {signal.length}-bit float payload signal "
-                               f"{signal.name}", signal.scale, signal.offset, integral=False)
+                               f"{signal.name}", signal.scale, signal.offset, integral=False,
+                               at_least=signal.minimum, at_most=signal.maximum)
         if signal.signed:
             low, high = -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
         else:
             low, high = 0, (1 << signal.length) - 1
         mapping = "" if (signal.scale, signal.offset) == (1, 0) else \
             f" (scale {signal.scale:.10g}, offset {signal.offset:.10g})"
+        ends = sorted((signal.offset + signal.scale * low, signal.offset + signal.scale * high))
+        narrower = ((signal.minimum is not None and signal.minimum > ends[0])
+                    or (signal.maximum is not None and signal.maximum < ends[1]))
+        declared = (f", declared {signal.minimum:.10g} to {signal.maximum:.10g}" if narrower
+                    else "")  # said only when the DBC's range is narrower than its bits
         return NodeIdField(low, high, f"the {signal.length}-bit "
                            f"{'signed ' if signal.signed else ''}payload signal "
-                           f"{signal.name}{mapping}", signal.scale, signal.offset)
+                           f"{signal.name}{mapping}{declared}", signal.scale, signal.offset,
+                           at_least=signal.minimum, at_most=signal.maximum)
     return None

@@ -20,7 +20,8 @@ from typing import Annotated, Any, Literal
 import can
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from canplug.device_type_spec import LocatedValueError, OnStale, SignalRange
+from canplug.device_type_spec import (AddressingSpec, InterfaceScale, LocatedValueError, OnStale,
+                                      SignalRange)
 
 __all__ = [
     "LocatedValueError",
@@ -489,8 +490,10 @@ class SimSpec(_Strict):
     """Depth of the device's CAN TX queue (on a simulated wire): a reply or
     broadcast finding it full is dropped and counted."""
     lag_ms: Annotated[float, Field(ge=0), _within(None, 3_600_000.0, "ms", high_note="1 h")] = 20.0
-    """Generic model: time constant of the first-order lag by which a state
-    interface follows the same-named command interface (0: at once)."""
+    """Generic model: time constant of its position and velocity laws (the
+    drive's own loop as a first-order lag to its target), and of the lag by
+    which a state interface follows the same-named command interface (0: at
+    once)."""
 
     @property
     def firmware_limited(self) -> bool:
@@ -529,6 +532,15 @@ class DeviceSpec(_Strict):
     command_defaults: dict[str, _Magnitude] = Field(default_factory=dict)
     out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
+    interface_scales: dict[str, InterfaceScale] = Field(default_factory=dict)
+    """Interface name -> this device's own ``scale`` and ``offset`` of it (its
+    state and its command interface of that name alike), over the device
+    type's: a constant of the device, such as the torque constant that makes a
+    current an effort (``{effort: {scale: 2.6}}``, N·m per A)."""
+    message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
+    """DBC message -> this device's own addressing of it, over the device
+    type's: a setting of the device itself, such as the master id a Damiao
+    motor answers on (``{DM_Feedback: {scheme: fixed, wire_id: 0x11}}``)."""
     sim: SimSpec = Field(default_factory=SimSpec)  # a new one is 4x cheaper than a copy (10,000 devices)
 
     @field_validator("name")

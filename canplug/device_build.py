@@ -20,9 +20,10 @@ from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device_type import DeviceType
-from canplug.device_type_spec import (ActionSpec, AddressingSpec, DeviceTypeSpec, PolicySpec,
+from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfaceSpec,
+                                      DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
-from canplug.errors import ConfigError, DbcError, DeviceTypeError, exception_text
+from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError, exception_text
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
 
@@ -53,6 +54,7 @@ class _Compiler:
         self.own_ranges = bool(spec.signal_ranges)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
+        self.spec = spec
         self.device_name = spec.name  # names its streams and faults in the log
         self.ranges: dict[str, dict[str, SignalRange]] = {}
         # the device type's ranges are the plugin's business; the config's are the user's,
@@ -66,29 +68,44 @@ class _Compiler:
             if cache is not None:
                 cache[type_key] = {message: dict(ranges) for message, ranges in self.ranges.items()}
         self._take_ranges("config", spec.signal_ranges)
+        self.addressing: dict[str, AddressingSpec] = {}
+        """The device's own addressing of a message, over the type's."""
+        used = type_spec.messages_used() if spec.message_addressing else set()
+        for message, own in spec.message_addressing.items():
+            if message not in used:
+                raise ConfigError(f"message_addressing: expected a message the device type "
+                                  f"uses ({sorted(used)}), found {message!r}",
+                                  key_path=f"message_addressing.{message}")
+            self.addressing[message] = own
         self.routes: dict[str, Route] = {}
 
     def _take_ranges(self, origin: str, given: Mapping[str, SignalRange]) -> None:
         """Check and keep the signal ranges of the type (``origin`` "type") or
         of the configuration's entry ("config")."""
-        used = self.type_spec.messages_used() if given else set()
-        if given:
-            for key, rng in given.items():
-                path = f"signal_ranges.{key}"
-                error = ConfigError if origin == "config" else DeviceTypeError
-                message, _, signal = key.partition(".")
-                if not signal:
-                    raise error(f"signal range key: expected 'Message.signal', found {key!r}",
-                                key_path=path)
-                if message not in used:
-                    raise error(f"signal range for message {message!r}: expected a message the "
-                                f"device type uses ({sorted(used)}), found {message!r}",
-                                key_path=path)
-                signals = sorted(s.name for s in self._message(message).signals)
-                if signal not in signals:
-                    raise error(f"expected a signal of {message} (one of {signals}), "
-                                f"found {signal!r}", key_path=path)
-                self.ranges.setdefault(message, {})[signal] = rng
+        if not given:
+            return
+        used = self.type_spec.messages_used()
+        for key, rng in given.items():
+            path = f"signal_ranges.{key}"
+            error = ConfigError if origin == "config" else DeviceTypeError
+            message, _, signal = key.partition(".")
+            if not signal:
+                raise error(f"signal range key: expected 'Message.signal', found {key!r}",
+                            key_path=path)
+            if message not in used:
+                raise error(f"signal range for message {message!r}: expected a message the "
+                            f"device type uses ({sorted(used)}), found {message!r}",
+                            key_path=path)
+            signals = sorted(s.name for s in self._message(message).signals)
+            if signal not in signals:
+                raise error(f"expected a signal of {message} (one of {signals}), "
+                            f"found {signal!r}", key_path=path)
+            self.ranges.setdefault(message, {})[signal] = rng
+
+    def addressing_of(self, message: str) -> AddressingSpec | None:
+        """The addressing of ``message`` for this device: its own, else the type's."""
+        own = self.addressing.get(message)
+        return own if own is not None else self.type_spec.addressing_of(message)
 
     def _message(self, name: str) -> Any:
         try:
@@ -102,7 +119,7 @@ class _Compiler:
         if name not in self.routes:
             # devices of one type without signal ranges of their own share its codecs:
             # looked up by the type, not by the ranges' values (10,000 devices)
-            shared_key = ("codec", id(self.device_type), name) if self.own_ranges is False else None
+            shared_key = ("codec", id(self.device_type), name) if not self.own_ranges else None
             codec = None if shared_key is None or self.cache is None else self.cache.get(shared_key)
             if codec is None:
                 try:
@@ -119,7 +136,7 @@ class _Compiler:
                     f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
                     f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
                     f"{self.bus.name!r} with fd: false", key_path="type")
-            addressing = self.type_spec.addressing_of(name)
+            addressing = self.addressing_of(name)
             if addressing is None:
                 raise DeviceTypeError(f"message {name} has no addressing; expected 'addressing' "
                                       f"(every message) or 'message_addressing.{name}'",
@@ -129,46 +146,58 @@ class _Compiler:
             except ConfigError as exc:
                 raise exc.located(key_path="node_id") from None
             node_signal = addressing.signal if is_shared(addressing) else None
+            own = name in self.addressing
             if node_signal is not None and node_signal not in codec.signals:
-                key = (f"message_addressing.{name}" if name in self.type_spec.message_addressing
+                key = (f"message_addressing.{name}" if own or name in self.type_spec.message_addressing
                        else "addressing")
-                raise DeviceTypeError(f"addressing signal {node_signal!r} is not a signal of "
-                                      f"{codec.name} in {self.source}", key_path=f"{key}.signal")
-            self._check_node_field(codec, addressing, node_signal)
+                error = ConfigError if own else DeviceTypeError
+                raise error(f"addressing signal {node_signal!r} is not a signal of "
+                            f"{codec.name} in {self.source}", key_path=f"{key}.signal")
             self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
                                       node_signal=node_signal, fd=codec.is_fd,
                                       bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
         return self.routes[name]
 
-    def _check_node_field(self, codec: MessageCodec, addressing: AddressingSpec,
-                          node_signal: str | None) -> None:
-        """Refuse a node id the message's node-id field cannot carry (its
-        addressing scheme says which field): the device would never be heard,
-        or another one would answer in its place."""
+    def check_node_fields(self) -> None:
+        """Every message the device sends and receives can carry its node id,
+        in the field its addressing scheme reports
+        (:func:`~canplug.addressing.node_id_field`): else its frames would name
+        another node (or none), or land on another message's id, and the
+        device would stay lost, silently. Judged once every route is compiled,
+        after the wire ids' own checks."""
+        for name, route in self.routes.items():
+            addressing = self.addressing_of(name)
+            if addressing is not None:
+                self._node_fits(route.codec, addressing, route.node_signal)
+
+    def _node_fits(self, codec: MessageCodec, addressing: AddressingSpec,
+                   node_signal: str | None) -> None:
         payload = None
         if node_signal is not None:
             sig = codec.signals[node_signal]
             payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float, sig.scale,
-                                    sig.offset)
+                                    sig.offset, sig.minimum, sig.maximum)
         base = codec.frame_id if addressing.base is None else addressing.base
         field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
                               next_id=self._next_id(base, codec.is_extended), signal=payload)
         if field is not None and not field.carries(self.node_id):
             raise ConfigError(
-                f"node id {self.node_id} cannot be carried by message {codec.name} of device type "
-                f"{self.type_name!r}: {field.where} holds node ids {field.values}; expected a node "
-                f"id in {field.values} (the device's own node id set to it)", key_path="node_id")
+                f"expected a node id {field.values}, found {self.node_id}: message {codec.name} "
+                f"of device type {self.type_name!r} carries the node id in {field.where}, which "
+                f"holds no more (or give the device its own addressing of {codec.name} with "
+                f"message_addressing)", key_path="node_id")
 
     def _next_id(self, base: int, extended: bool) -> int | None:
-        """The lowest wire id (at node 0) of the type's messages above ``base``."""
+        """The lowest wire id (at node 0) of the device's messages above ``base``."""
         key = ("layout", id(self.device_type))
-        known = None if self.cache is None else self.cache.get(key)
+        shared = self.cache is not None and not self.addressing  # a device's own: its own layout
+        known = self.cache.get(key) if shared and self.cache is not None else None
         layout: list[tuple[bool, int]] = []
         if isinstance(known, list):
             layout = known
         else:
             for message in self.db.messages:
-                addressing = self.type_spec.addressing_of(message.name)
+                addressing = self.addressing_of(message.name)
                 if addressing is None:
                     continue
                 ext = bool(message.is_extended_frame)
@@ -176,7 +205,7 @@ class _Compiler:
                     layout.append((ext, wire_id(addressing, message.frame_id, 0, extended=ext)))
                 except ConfigError:
                     continue  # an id this addressing cannot carry at all: never on the wire
-            if self.cache is not None:
+            if shared and self.cache is not None:
                 self.cache[key] = layout
         above = [wire for ext, wire in layout if ext == extended and wire > base]
         return min(above) if above else None
@@ -197,7 +226,7 @@ class _Compiler:
         under the type's addressing (messages it cannot address are left out)."""
         out: dict[int, str] = {}
         for message in self.db.messages:
-            addressing = self.type_spec.addressing_of(message.name)
+            addressing = self.addressing_of(message.name)
             if addressing is None:
                 continue
             try:
@@ -245,7 +274,13 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
         for signal in fb.match:
             comp.signal(route, signal, f"{where}.match.{signal}")
         health = type_spec.stream_counts_for_health(name)
-        if fb.kind == "reply":
+        if fb.kind == "reply" and type_spec.owed_by_actions_only(name):
+            # an action's answer: owed only when the action goes out, never late for being quiet
+            freshness = Freshness(stale_timeout_ns=_NEVER_NS, lost_timeout_ns=_NEVER_NS,
+                                  max_missed=policy.max_missed, recover_after=1,
+                                  name=f"device {comp.device_name}, stream {name}", owed_only=True)
+            streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
+        elif fb.kind == "reply":
             stale = round(fb.stale_timeout_ms * 1e6) if fb.stale_timeout_ms is not None else stale_ns
             freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, stale),
                                   max_missed=policy.max_missed, recover_after=policy.recover_after,
@@ -273,6 +308,8 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
             if request is not None:
                 for signal in fb.payload:
                     comp.signal(request, signal, f"{where}.payload.{signal}", encode=True)
+                _check_sendable(request, dict(fb.payload), comp.node_id, f"{where}.payload",
+                                f"query {name!r}")
             if fb.rate_hz is None:
                 stale, lost = _NEVER_NS, _NEVER_NS
             else:
@@ -319,6 +356,9 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
             owner = owners[0]
         comp.signal(owner.route, iface.signal, f"{where}.signal", encode=True)
         owner.interfaces[local] = iface.signal
+        scale = _scale_of(local, iface, spec)
+        if scale != (1.0, 0.0):
+            owner.scales[local] = scale
     for local, mode in spec.out_of_range.items():
         if mode == "reject":
             for command in commands.values():
@@ -328,10 +368,27 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
                     command.reject[rejected] = (codec_signal.minimum, codec_signal.maximum)
     identity = type(comp.device_type).convert_command is DeviceType.convert_command
     for command in commands.values():
-        if identity and not command.reject:
+        _check_sendable(command.route, command.fixed, spec.node_id,
+                        f"commands.{command.name}.signals", f"command {command.name!r}")
+        if identity and not command.reject and not command.scales:
             locals_, signals = zip(*command.interfaces.items()) if command.interfaces else ((), ())
             command.direct = command.route.codec.encoder(list(signals), command.fixed, keys=list(locals_))
     return list(commands.values())
+
+
+def _check_sendable(route: Route, fixed: Mapping[str, float], node_id: int, where: str,
+                    what: str) -> None:
+    """A frame of ``route`` with these fixed signal values can be sent: of a
+    multiplexed message, the values select a frame (a multiplexer value off
+    the message's branches would fail every time the frame is built, in the
+    control loop)."""
+    values = dict(fixed)
+    if route.node_signal is not None:
+        values[route.node_signal] = float(node_id)
+    try:
+        route.codec.encode(values)
+    except EncodeError as exc:
+        raise DeviceTypeError(f"{what} cannot be sent: {exc}", key_path=where) from None
 
 
 def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
@@ -395,12 +452,14 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
         monitors.append(FaultMonitor(name, signal=fault.signal, kind=fault.kind, names=names,
                                      confirm=fault.confirm,
                                      streams=frozenset({fault.stream}) if fault.stream else None,
-                                     device=f"device {comp.device_name}"))
+                                     device=f"device {comp.device_name}",
+                                     scale=codec_signal.scale, offset=codec_signal.offset,
+                                     ok_codes=frozenset(fault.ok_codes)))
     return monitors
 
 
 def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0",
-                 cache: dict[object, object] | None = None) -> Device:
+                 cache: dict[object, object] | None = None, probing: bool = False) -> Device:
     """Compile a device's codecs, routes, streams, commands, actions and fault
     monitors from its device type and config.
 
@@ -414,7 +473,11 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     or a CAN FD message on a classic bus (key path ``type``).
 
     ``cache`` (an empty dict, passed to each device of one system) keeps what
-    devices of one type share while they are built (their loaded DBC).
+    devices of one type share while they are built (their loaded DBC, their
+    codecs). ``probing``: the device is built to probe its node id
+    (``canplug scan``), not to run: its node-id fields are not judged, only
+    the wire ids' own limits (a scan asks every id the wire can carry, and
+    tells what answers apart itself).
     """
     type_spec = device_type.spec
     bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
@@ -425,6 +488,14 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     command_messages = _commands(comp, spec, streams)
     actions = _actions(comp, device_type, spec.node_id, streams)
     faults = _faults(comp, streams)
+    if not probing:
+        comp.check_node_fields()
+    unknown_scales = sorted(set(spec.interface_scales) - set(type_spec.state_interfaces)
+                            - set(type_spec.command_interfaces))
+    if unknown_scales:
+        known = sorted(set(type_spec.state_interfaces) | set(type_spec.command_interfaces))
+        raise ConfigError(f"expected an interface of {type_spec.name} ({known}), found "
+                          f"{unknown_scales[0]!r}", key_path=f"interface_scales.{unknown_scales[0]}")
     for key, given in (("command_defaults", spec.command_defaults), ("out_of_range", spec.out_of_range)):
         unknown = set(given) - set(type_spec.command_interfaces)
         if unknown:
@@ -434,7 +505,8 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
                               key_path=f"{key}.{name}")
     return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
                   queries=queries, command_messages=command_messages, actions=actions,
-                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name)
+                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name,
+                  addressing=comp.addressing)
 
 
 def check_device_type(device_type: DeviceType) -> None:
@@ -450,6 +522,13 @@ def check_device_type(device_type: DeviceType) -> None:
         raise
     except ConfigError:
         pass  # a matter of the configuration (node id 0, say), not of the type
+
+
+def _scale_of(local: str, iface: StateInterfaceSpec | CommandInterfaceSpec,
+              spec: DeviceSpec) -> tuple[float, float]:
+    """An interface's (scale, offset): the device's own, else its type's."""
+    own = spec.interface_scales.get(local)
+    return (own.scale, own.offset) if own is not None else (iface.scale, iface.offset)
 
 
 def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: list[RxStream],
@@ -470,8 +549,33 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
                 # the message of the first stream is the one users expect to be named
                 raise DeviceTypeError(_unknown_signal(iface.signal, streams[0].route.codec,
                                                       comp.source), key_path=f"{where}.signal")
+            # of a multiplexed message, the streams whose frames all hold the signal
+            holding = [s for s in chosen if s.route.codec.carries(iface.signal, s.match)]
+            if holding or iface.optional:
+                chosen = holding or chosen
         for stream in chosen:
             comp.signal(stream.route, iface.signal, f"{where}.signal")
+            if not iface.optional and not stream.route.codec.carries(iface.signal, stream.match):
+                raise DeviceTypeError(_branch_only(iface.signal, stream, streams, iface.stream),
+                                      key_path=f"{where}.stream" if iface.stream else where)
             stream.signals[name] = iface.signal
+            scale = _scale_of(name, iface, comp.spec)
+            if scale != (1.0, 0.0):
+                stream.scales[name] = scale
             if iface.optional:
                 stream.optional = stream.optional | {name}
+
+
+def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: str | None) -> str:
+    """Why ``stream`` cannot feed ``signal`` (some of its frames lack it), and
+    the way out: the streams whose frames all hold it, or the ``match`` that
+    would take only those frames."""
+    codec = stream.route.codec
+    holders = sorted(s.name for s in streams if s.route.codec is codec and codec.carries(signal, s.match))
+    branches = " or ".join(", ".join(f"{k}={v}" for k, v in sel.items()) for sel in codec.selectors(signal))
+    way = (f"expected 'stream' to name one of {holders}" if holders else
+           f"expected a stream of {codec.name} whose 'match' takes only those frames ({branches})")
+    chosen = "named" if named else "the one whose message has it"
+    return (f"signal {signal!r} is only in the frames of {codec.name} where {branches}, and "
+            f"stream {stream.name!r} ({chosen}) takes others too: each of them would be "
+            f"malformed; {way}, or 'optional: true' to keep the last value")

@@ -30,12 +30,14 @@ cannot say.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, field_validator,
+                      model_validator)
 
 __all__ = [
     "StreamKind",
@@ -50,6 +52,9 @@ __all__ = [
     "CommandInterfaceSpec",
     "FaultSpec",
     "SignalRange",
+    "InterfaceScale",
+    "SimStatusSpec",
+    "TypeSimSpec",
     "OnStale",
     "FeedbackOutOfRange",
     "PolicySpec",
@@ -258,18 +263,84 @@ class ActionSpec(_Strict):
         return None if self.raw is None else bytes.fromhex(self.raw.replace(" ", ""))
 
 
+_SCALE_BOUND = 1e12
+_TOKEN = re.compile(r"\s*(?:(pi)|(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+(?:[eE][-+]?\d+)?))\s*")
+
+
+def _scale_value(value: Any) -> Any:
+    """A scale or offset as written: a number, or a product and quotient of
+    numbers and ``pi`` (``pi/180``, ``2*pi``, ``0.01*pi/180``), so units are
+    written as what they are rather than as 0.017453292519943295."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    sign = -1.0 if text.startswith("-") else 1.0
+    result, op, pos = sign, "*", 1 if text[:1] in "+-" and text else 0
+    while True:
+        match = _TOKEN.match(text, pos)
+        if match is None or match.end() == pos:
+            raise ValueError(f"expected a number or a product/quotient of numbers and pi "
+                             f"(e.g. pi/180, 2*pi), found {value!r}")
+        number = math.pi if match.group(1) else float(match.group(2))
+        if op == "/" and number == 0:
+            raise ValueError(f"expected no division by 0, found {value!r}")
+        result = result * number if op == "*" else result / number
+        pos = match.end()
+        if pos == len(text):
+            return result
+        op = text[pos]
+        if op not in "*/":
+            raise ValueError(f"expected '*' or '/' at {text[pos:]!r} in {value!r}")
+        pos += 1
+
+
+def _nonzero(value: float) -> float:
+    if value == 0 or not abs(value) >= 1 / _SCALE_BOUND:
+        raise ValueError(f"expected a scale of magnitude {1 / _SCALE_BOUND:g} .. "
+                         f"{_SCALE_BOUND:g}, found {value}")
+    return value
+
+
+Scale = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, le=_SCALE_BOUND),
+                  AfterValidator(_nonzero)]
+"""An interface's scale: a non-zero factor (see :class:`StateInterfaceSpec`)."""
+Offset = Annotated[float, BeforeValidator(_scale_value), Field(ge=-_SCALE_BOUND, le=_SCALE_BOUND)]
+"""An interface's offset, in the interface's unit."""
+
+
+class InterfaceScale(_Strict):
+    """An interface's ``scale`` and ``offset`` (``interface = signal * scale +
+    offset``), as a device's configuration gives them over its type's: a
+    constant of the device itself, such as a motor's torque constant."""
+
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+
+
 class StateInterfaceSpec(_Strict):
     """A state interface backed by one DBC signal of a feedback stream.
 
     ``stream`` names the stream (default: the only stream whose message has
     ``signal``). ``optional``: the signal may be missing from short frames
     (some firmware omits trailing bytes); the previous value is kept then.
+
+    ``scale`` and ``offset`` turn the signal's physical value (the DBC's, in
+    the DBC's unit) into the interface's: ``interface = signal * scale +
+    offset`` (degrees to radians: ``scale: pi/180``; turns: ``2*pi``). The
+    DBC's limits stay the signal's: a frame is judged in signal units.
     """
 
     signal: str
     scope: Scope = "joint"
     optional: bool = False
     stream: str | None = None
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+
+    @property
+    def scaled(self) -> bool:
+        """Whether the interface is not the signal's value as it is."""
+        return self.scale != 1.0 or self.offset != 0.0
 
 
 class CommandInterfaceSpec(_Strict):
@@ -279,12 +350,26 @@ class CommandInterfaceSpec(_Strict):
     has ``signal``). ``default`` is the value used while the controller never
     set the interface; ``None`` makes it required: until it is set, the
     command is not sent.
+
+    ``scale`` and ``offset`` are those of :class:`StateInterfaceSpec`, the
+    same way round: ``interface = signal * scale + offset``, so the signal
+    sent is ``(interface - offset) / scale``. The signal's DBC limits clamp
+    (or, with ``out_of_range: reject``, refuse) that signal value; a
+    ``default``, the ``zero_command`` and a device's ``command_defaults``
+    are interface values.
     """
 
     signal: str
     scope: Scope = "joint"
     default: SignalValue | None = None
     command: str | None = None
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+
+    @property
+    def scaled(self) -> bool:
+        """Whether the signal is not the interface's value as it is."""
+        return self.scale != 1.0 or self.offset != 0.0
 
 
 class FaultSpec(_Strict):
@@ -296,7 +381,10 @@ class FaultSpec(_Strict):
     (``VAL_``). ``stream`` names the feedback stream carrying it (default:
     the only one whose message has the signal). A value becomes the device's
     fault only after ``confirm`` consecutive frames carry it (and clears the
-    same way), so one corrupt frame raises no fault event.
+    same way), so one corrupt frame raises no fault event. Codes and masks
+    are the signal's raw values (what its value table is keyed by), whatever
+    scale the DBC gives it. ``ok_codes`` (``kind: code``): the codes that are
+    no fault, 0 by default.
     """
 
     signal: str
@@ -304,6 +392,16 @@ class FaultSpec(_Strict):
     names: dict[int, str] = Field(default_factory=dict)
     stream: str | None = None
     confirm: int = Field(default=2, ge=1, le=1000)
+    ok_codes: tuple[int, ...] = (0,)
+    """``kind: code``: the codes that are no fault (a state field's 0 disabled
+    and 1 enabled, say); every other code is one. By default only 0."""
+
+    @model_validator(mode="after")
+    def _ok_codes_of_codes(self) -> FaultSpec:
+        if "ok_codes" in self.model_fields_set and self.kind != "code":
+            raise LocatedValueError("'ok_codes' is only for kind: code (a bit mask's 0 is its "
+                                    "only no-fault value)", ("ok_codes",))
+        return self
 
 
 class SignalRange(_Strict):
@@ -325,6 +423,91 @@ class SignalRange(_Strict):
                 f"expected maximum > minimum, got minimum={self.minimum}, maximum={self.maximum}"
             )
         return self
+
+
+class SimStatusSpec(_Strict):
+    """A signal of the device's feedback that reports its lifecycle: the
+    value it carries while enabled and while disabled (Damiao's state
+    nibble: 1 and 0). A fault of the simulator's ``fault`` schedule on the
+    same signal reports its code instead."""
+
+    signal: str
+    enabled: SignalValue
+    disabled: SignalValue
+
+
+JointQuantity = Literal["position", "velocity", "effort", "temperature"]
+"""What a simulated joint reports."""
+
+
+class TypeSimSpec(_Strict):
+    """What the generic simulator cannot derive from a device type's roles:
+    its control law. Each key names one of the type's command interfaces.
+
+    - ``kp`` and ``kd`` (both): the MIT law, ``torque = kp (position -
+      p) + kd (velocity - v) + effort`` on a rigid joint (``position``,
+      ``velocity`` and ``effort`` the targets and feed-forward torque, each
+      optional);
+    - else ``position``: a position target the drive's own loop reaches
+      through a first-order lag (the device's ``sim.lag_ms``);
+    - else ``velocity``: a velocity target reached the same way, the
+      position its integral;
+    - else ``effort``: a torque driving the joint (inertia, damping).
+
+    Without a ``sim:`` section these come from the interfaces' names
+    (ros2_control's ``position``, ``velocity``, ``effort``, and ``kp`` /
+    ``kd``); with one, exactly what it says. The model reports its joint on
+    the state interfaces ``position``, ``velocity``, ``effort`` and
+    ``temperature`` (in their declared units).
+
+    ``status``: a signal that reports the lifecycle (see
+    :class:`SimStatusSpec`). ``fault``: the fault (a key of ``faults``)
+    the device's ``sim.fault`` schedule sets (default: the first).
+    ``zero``: actions that make the current position the zero. ``values``:
+    constant values of state interfaces the model cannot know (a supply
+    voltage, a firmware version), in their units. ``states``: other state
+    interfaces that report one of the joint's quantities (a finer position
+    read by query: ``{fine_position: position}``).
+
+    Enabling and disabling are the type's lifecycle roles, never action
+    names: the ``on_activate`` and ``on_recover`` actions enable the joint,
+    the ``on_deactivate`` and ``on_watchdog`` ones disable it; a type with
+    no enabling action is enabled by its commands (a drive whose control
+    commands start its loop)."""
+
+    position: str | None = None
+    velocity: str | None = None
+    effort: str | None = None
+    kp: str | None = None
+    kd: str | None = None
+    status: SimStatusSpec | None = None
+    fault: str | None = None
+    zero: tuple[str, ...] = ()
+    values: dict[str, SignalValue] = Field(default_factory=dict)
+    states: dict[str, JointQuantity] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _gains_in_pairs(self) -> TypeSimSpec:
+        if (self.kp is None) != (self.kd is None):
+            raise LocatedValueError("the MIT law takes both gains: 'kp' and 'kd', or neither",
+                                    ("kd" if self.kd is None else "kp",))
+        return self
+
+    @property
+    def law(self) -> Literal["mit", "position", "velocity", "effort"] | None:
+        """The control law the keys give (``None``: no joint to simulate)."""
+        if self.kp is not None:
+            return "mit"
+        if self.position is not None:
+            return "position"
+        if self.velocity is not None:
+            return "velocity"
+        return "effort" if self.effort is not None else None
+
+    def targets(self) -> dict[str, str]:
+        """The law's role -> command interface, for the keys given."""
+        return {role: name for role in ("position", "velocity", "effort", "kp", "kd")
+                if (name := getattr(self, role)) is not None}
 
 
 OnStale = Literal["hold", "zero", "disable", "error"]
@@ -424,6 +607,9 @@ class DeviceTypeSpec(_Strict):
     zero_command: dict[str, SignalValue] = Field(default_factory=dict)
     faults: dict[str, FaultSpec] = Field(default_factory=dict)
     sim_model: str | None = None
+    sim: TypeSimSpec | None = None
+    """What the generic simulator cannot derive (the control law, a status
+    signal, ...): see :class:`TypeSimSpec`."""
     every_frame: bool = False
     """Whether the device must see every frame it sends, even the older ones a
     drain finds behind a newer frame of the same id (events, counters kept by
@@ -496,7 +682,42 @@ class DeviceTypeSpec(_Strict):
         if unknown:
             raise LocatedValueError(f"expected command interfaces ({sorted(self.command_interfaces)}), "
                                     f"got {unknown}", ("zero_command", unknown[0]))
+        if self.sim is not None:
+            self._check_sim(self.sim)
         return self
+
+    def _check_sim(self, sim: TypeSimSpec) -> None:
+        """Every name of the ``sim:`` section is one of the type's."""
+        for role, name in sim.targets().items():
+            if name not in self.command_interfaces:
+                raise LocatedValueError(f"expected a command interface of the type "
+                                        f"({sorted(self.command_interfaces)}), got {name!r}",
+                                        ("sim", role))
+        if sim.fault is not None and sim.fault not in self.faults:
+            raise LocatedValueError(f"expected a fault of the type ({sorted(self.faults)}), got "
+                                    f"{sim.fault!r}", ("sim", "fault"))
+        for index, action in enumerate(sim.zero):
+            if action not in self.actions:
+                raise LocatedValueError(f"expected an action of the type ({sorted(self.actions)}), "
+                                        f"got {action!r}", ("sim", "zero", index))
+        for name in (*sim.values, *sim.states):
+            if name not in self.state_interfaces:
+                raise LocatedValueError(f"expected a state interface of the type "
+                                        f"({sorted(self.state_interfaces)}), got {name!r}",
+                                        ("sim", "values" if name in sim.values else "states", name))
+
+    def sim_hints(self) -> TypeSimSpec:
+        """The ``sim:`` section, or without one what the interfaces' names
+        say (``position``, ``velocity``, ``effort``, ``kp`` and ``kd``)."""
+        if self.sim is not None:
+            return self.sim
+        def named(role: str) -> str | None:
+            return role if role in self.command_interfaces else None
+
+        gains = named("kp") is not None and named("kd") is not None
+        return TypeSimSpec(position=named("position"), velocity=named("velocity"),
+                           effort=named("effort"), kp="kp" if gains else None,
+                           kd="kd" if gains else None)
 
     @property
     def recover_actions(self) -> tuple[str, ...]:
@@ -523,13 +744,26 @@ class DeviceTypeSpec(_Strict):
         return names
 
     def stream_counts_for_health(self, name: str) -> bool:
-        """Whether stream ``name``'s freshness counts in the device's health."""
+        """Whether stream ``name``'s freshness counts in the device's health:
+        by default broadcasts and the replies to commands do; the answers to
+        actions alone (an echo) and queries do not, unless the device has
+        nothing else."""
         stream = self.feedback[name]
         if stream.health is not None:
             return stream.health
+        if self.owed_by_actions_only(name):
+            return False
         if stream.kind != "query":
             return True
         return all(s.kind == "query" for s in self.feedback.values())
+
+    def owed_by_actions_only(self, name: str) -> bool:
+        """Whether reply stream ``name`` answers actions and no command: it is
+        owed something only when an action goes out (an echo, set-zero's new
+        offset), so it is judged by those answers alone, never for being quiet."""
+        stream = self.feedback[name]
+        return (stream.kind == "reply" and not any(c.reply == name for c in self.commands.values())
+                and any(a.reply == name for a in self.actions.values()))
 
     @property
     def summary(self) -> str:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 from canplug.bus_open import filters_pass
 from canplug.config_model import SystemSpec
+from canplug.demo_controller import DemoController
 from canplug.device import Device
 from canplug.system import CanSystem
 from canplug.timing_checks import frames_per_cycle, timing_findings
@@ -93,37 +94,43 @@ def _filter_findings(system: CanSystem) -> list[Finding]:
 
 def _no_effect_findings(system: CanSystem) -> list[Finding]:
     """Every key that can have no effect on what runs: refused where the entry
-    can only be a mistake (a ``controller`` entry for a joint the demo
-    controller cannot drive, a command rate for a device that takes no
-    commands), warned where it merely does nothing in this configuration, as
-    an unknown key is one line today. Only keys the file gives are judged."""
+    can only be a mistake (a command rate for a device that takes no
+    commands), warned where it does nothing in this configuration (a
+    ``controller`` entry for a joint the demo controller cannot drive, in its
+    own words, and the rest below), as an unknown key is one line today.
+    Only keys the file gives are judged."""
     spec = system.spec
     out: list[Finding] = []
     by_joint = {d.joint: (i, d) for i, d in enumerate(system.devices)}
     commands = set(system.command_interface_names)
-    driven = sorted(j for j in by_joint if f"{j}/position" in commands)
+    # what the demo controller cannot drive, or a required interface nothing sets: its words
+    for line in DemoController(system, spec.controller).advice():
+        key, _, text = line.partition(": ")
+        out.append(Finding(key, text, refused=False))
     for joint, trajectory in spec.controller.items():
         index, device = by_joint[joint]
         kind = device.device_type.name
-        if f"{joint}/position" not in commands:
-            takes = ("takes no commands" if not device.command_messages
-                     else f"has no command interface {joint}/position")
-            out.append(Finding(f"controller.{joint}", (
-                f"device {device.name!r} ({kind}) {takes}: the demo controller drives only joints "
-                f"with a position command, so this entry can have no effect; expected a joint of "
-                f"{driven or 'a device with a position command (none here)'}"), refused=True))
-            continue
         given = trajectory.model_fields_set
         idle = sorted(k for k in ("amplitude", "frequency_hz", "phase_deg") if k in given)
         if trajectory.kind == "hold" and idle:
             out.append(Finding(f"controller.{joint}.{idle[0]}", (
                 f"{', '.join(idle)} of a 'hold' trajectory have no effect (it holds offset); "
                 f"expected kind: sine to use them"), refused=False))
-        for gain in ("kp", "kd"):
-            if gain in given and f"{joint}/{gain}" not in commands:
-                out.append(Finding(f"controller.{joint}.{gain}", (
-                    f"device {device.name!r} ({kind}) has no command interface {joint}/{gain}: "
-                    f"this gain is never sent"), refused=False))
+        # the gains: sent with a position command that has them, used by the PD law of an
+        # effort joint, and of no use to a velocity joint
+        if f"{joint}/position" in commands:
+            unused = [g for g in ("kp", "kd") if g in given and f"{joint}/{g}" not in commands]
+            why = "it has no command interface {joint}/{gain}: this gain is never sent"
+        elif f"{joint}/velocity" in commands:
+            unused = [g for g in ("kp", "kd") if g in given]
+            why = "the demo controller drives its velocity: {gain} is never used"
+        else:
+            unused = []
+            why = ""
+        for gain in unused:
+            out.append(Finding(f"controller.{joint}.{gain}", (
+                f"device {device.name!r} ({kind}): " + why.format(joint=joint, gain=gain)),
+                refused=False))
     for index, (dev_spec, device) in enumerate(zip(spec.devices, system.devices, strict=True)):
         where = f"devices[{index}]"
         kind = device.device_type.name
@@ -134,7 +141,8 @@ def _no_effect_findings(system: CanSystem) -> list[Finding]:
         out.extend(_policy_findings(where, dev_spec.policy.model_fields_set, device))
         scopes = [s.scope for s in device.state_specs.values()]
         scopes += [c.scope for c in device.command_specs.values()]
-        if dev_spec.joint is not None and "joint" not in scopes:
+        if dev_spec.joint is not None and "joint" not in scopes \
+                and dev_spec.joint not in spec.controller:  # else the controller's words say it
             out.append(Finding(f"{where}.joint", (
                 f"device {device.name!r} ({kind}) has no joint interface (its interfaces are "
                 f"{device.name}/...): the joint name has no effect"), refused=False))

@@ -238,6 +238,8 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
+        if self.spec.simulate and self._bus_factory is _open_bus:
+            self._note_unsimulated()  # (a bus factory of the caller's own: the caller's business)
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
@@ -277,6 +279,21 @@ class CanSystem:
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
 
+    def _note_unsimulated(self) -> None:
+        """``simulate: true``, but nothing listens on a virtual bus it is about
+        to open (a simulation opens its side first): a bare ``CanSystem``
+        simulates nothing itself, which a user of it should hear once."""
+        import can.interfaces.virtual as virtual
+
+        with virtual.channels_lock:
+            empty = [b.name for b in self.spec.bus_specs
+                     if b.interface == "virtual" and not virtual.channels.get(b.channel)]
+        if empty:
+            _log.warning("simulate: true, but nothing simulates the devices on bus %s: a "
+                         "CanSystem talks to its buses as they are; canplug.build_app() assembles "
+                         "the simulated devices too (or canplug.sim.simulate_system before "
+                         "configure())", ", ".join(empty))
+
     def _opener(self, bus_spec: BusSpec) -> Callable[[], can.BusABC]:
         """How to open (and later reopen) a bus, with its fault injection if any."""
         factory = self._bus_factory
@@ -296,6 +313,7 @@ class CanSystem:
         # then deactivates, so no device is left enabled by a half-done activation
         self.lifecycle = LifecycleState.ACTIVE
         self.watchdog.note_write(self.clock.now_ns())
+        self.watchdog.release()  # an activation ends a hold (trip_watchdog)
         result = self._send_lifecycle("activate")
         if self._watchdog_thread:
             self.watchdog.start(self.check_watchdog)
@@ -555,6 +573,7 @@ class CanSystem:
             if self.lifecycle is not LifecycleState.ACTIVE:
                 return ReturnType.OK  # deactivated while we waited for the lock
             self.watchdog.note_write(self.clock.now_ns())
+            held = self.watchdog.held  # trip_watchdog(): nothing is commanded until released
             if self._scheduled_tx:
                 # What the last plan left unsent is superseded now, before this
                 # cycle's frames are built, so that a device whose command never
@@ -574,7 +593,7 @@ class CanSystem:
                 failed = failed or device.cycle_failed
                 return out
 
-            for bus_name, bus_frames, bus_owners in self.scheduler.build(
+            for bus_name, bus_frames, bus_owners in () if held else self.scheduler.build(
                     cycle, build, lambda name: self.buses[name].lock):
                 if bus_frames:
                     frames[bus_name] = bus_frames
@@ -624,14 +643,48 @@ class CanSystem:
         with self._tx_lock:
             if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.expire(self.clock.now_ns()):
                 return False
-            frames: dict[str, list[can.Message]] = {}
-            for device in self.devices:
-                with self.buses[device.bus].lock:
-                    frames.setdefault(device.bus, []).extend(device.safe_frames())
-            for executor in self.executors.values():
-                executor.cancel()
-            self._execute(frames)
+            self._send_safe_frames()
             return True
+
+    def trip_watchdog(self, reason: str) -> bool:
+        """Apply the command watchdog now, whatever ``tx.command_timeout_ms``
+        (a command publisher went away): every device's zero command and
+        ``on_watchdog`` actions, once, from the caller's thread (any thread),
+        counted as a timeout's trip is; ``reason`` says why in the log. It
+        then holds: ``write()`` commands nothing until :meth:`release_watchdog`
+        (or the next :meth:`activate`), after which the next ``write()``
+        re-enables the devices (``on_recover``) before commanding them.
+        Returns whether frames went out now (``False`` when not active, or
+        when the watchdog had fired already: it holds from now on all the same)."""
+        if self.lifecycle is not LifecycleState.ACTIVE:
+            return False
+        with self._tx_lock:
+            if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.trip(reason):
+                return False
+            self._send_safe_frames()
+            return True
+
+    def release_watchdog(self) -> None:
+        """End the hold of :meth:`trip_watchdog`: the next ``write()``
+        re-enables the devices (``on_recover``), then commands them."""
+        with self._tx_lock:
+            self.watchdog.release()
+
+    @property
+    def watchdog_held(self) -> bool:
+        """Whether :meth:`trip_watchdog` holds the devices (nothing commanded)."""
+        return self.watchdog.held
+
+    def _send_safe_frames(self) -> None:
+        """Every device's watchdog frames, the plans left unsent cancelled
+        (the caller holds the TX lock)."""
+        frames: dict[str, list[can.Message]] = {}
+        for device in self.devices:
+            with self.buses[device.bus].lock:
+                frames.setdefault(device.bus, []).extend(device.safe_frames())
+        for executor in self.executors.values():
+            executor.cancel()
+        self._execute(frames)
 
     def act(self, device: str, action: str) -> ExecuteResult:
         """Send ``device``'s action ``action`` now (zero the encoder, clear

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import os
+from importlib.metadata import distribution
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,8 +22,10 @@ from canplug.sim import Simulation, simulate_system
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
-PINNED_PLUGINS = "boards,cubemars,odrive"
-"""The entry points of the bundled plugins: the plugin set every test runs with."""
+PINNED_PLUGINS = ",".join(sorted(ep.name for ep in distribution("canplug").entry_points
+                                  if ep.group == "canplug"))
+"""The entry points of the bundled plugins (canplug's own distribution's, as
+pyproject.toml declares them): the plugin set every test runs with."""
 os.environ["CANPLUG_PLUGINS"] = PINNED_PLUGINS  # before any test loads plugins or starts canplug
 _channels = itertools.count()
 

@@ -150,7 +150,7 @@ def test_a_payload_field_follows_its_signals_sign_scale_and_offset() -> None:
     stepped = node_id_field(spec, 0, extended=False, signal=PayloadSignal("n", 8, False, False, 2, 1))
     assert stepped is not None and stepped.carries(1) and stepped.carries(511)
     assert not stepped.carries(2) and not stepped.carries(513)
-    assert stepped.values == "1..511 in steps of 2"
+    assert stepped.values == "1 to 511 in steps of 2"
     floating = node_id_field(spec, 0, extended=False, signal=PayloadSignal("n", 32, False, True, 1, 0))
     assert floating is not None and floating.carries(1 << 20) and not floating.carries((1 << 24) + 2)
 
@@ -158,13 +158,13 @@ def test_a_payload_field_follows_its_signals_sign_scale_and_offset() -> None:
 def test_a_new_scheme_only_says_its_own_field() -> None:
     """What issue 22's id bit field will report: its width, nothing else."""
     field = NodeIdField(0, (1 << 7) - 1, "the 7-bit node field at bit 8 of the 29-bit id")
-    assert field.carries(127) and not field.carries(128) and field.values == "0..127"
+    assert field.carries(127) and not field.carries(128) and field.values == "0 to 127"
 
 
 @pytest.mark.parametrize(("type_name", "node", "carried"), [
-    ("cubemars_ak80_9", 256, "0..255"),   # the reply's 8-bit payload node signal
-    ("canplug_imu", 16, "0..15"),         # offset: 16 ids between its broadcasts
-    ("canplug_power_board", 8, "0..7"),   # offset: its request sits 8 ids below its answer
+    ("cubemars_ak80_9", 256, "0 to 255"),   # the reply's 8-bit payload node signal
+    ("canplug_imu", 16, "0 to 15"),         # offset: 16 ids between its broadcasts
+    ("canplug_power_board", 8, "0 to 7"),   # offset: its request sits 8 ids below its answer
 ])
 def test_a_node_id_a_message_cannot_carry_is_refused(registry: Registry, type_name: str, node: int,
                                                      carried: str) -> None:
@@ -172,6 +172,6 @@ def test_a_node_id_a_message_cannot_carry_is_refused(registry: Registry, type_na
     with pytest.raises(ConfigError) as info:
         CanSystem(load_config_text(text), registry.device_types, watchdog_thread=False)
     assert info.value.key_path == "devices[0].node_id"
-    assert f"holds node ids {carried}; expected a node id in {carried}" in str(info.value)
+    assert f"expected a node id {carried}, found {node}: message " in str(info.value)
     below = text.replace(f"node_id: {node}", f"node_id: {node - 1}")
     CanSystem(load_config_text(below), registry.device_types, watchdog_thread=False)  # fits

@@ -320,10 +320,11 @@ def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> 
     with pytest.raises(ConfigError) as info:
         CanSystem(load_config_text(text), {"odrive_mixed": mixed})
     message = str(info.value)
-    assert message == ("devices[1].node_id: node id 1 cannot be carried by message Set_Input_Pos "
-                       "of device type 'odrive_mixed': offset addressing from 0xC: the room below "
-                       "the type's next message on the wire (0xD) holds node ids 0..0; expected a "
-                       "node id in 0..0 (the device's own node id set to it)")
+    assert message == ("devices[1].node_id: expected a node id 0 to 0, found 1: message "
+                       "Set_Input_Pos of device type 'odrive_mixed' carries the node id in the room "
+                       "offset addressing from 0xC leaves below the type's next message on the "
+                       "wire (0xD), which holds no more (or give the device its own addressing of "
+                       "Set_Input_Pos with message_addressing)")
     assert info.value.key_path == "devices[1].node_id"
 
 

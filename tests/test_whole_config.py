@@ -225,3 +225,22 @@ def test_the_quickstart_prints_the_one_warning_the_readme_explains(
     # and at the rate the README gives as the way out, none
     assert main(["run", str(EXAMPLES / "arm4.yaml"), "--rate", "750", "--duration", "0", "--json"]) == 0
     assert not [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+
+
+def test_a_controller_entry_for_a_device_without_commands_is_warned(tmp_path: Path,
+                                                                    registry: Registry) -> None:
+    """The issue's IMU: its entry was accepted in silence; it is one located warning."""
+    path = _config(tmp_path, "devices:\n  - {name: imu, type: canplug_imu, node_id: 1}\n"
+                             "controller:\n  imu: {kind: sine, amplitude: 0.5, kp: 3}\n")
+    warnings = _warnings(path, registry)
+    assert len(warnings) == 1, warnings
+    assert warnings[0].startswith(f"{path}:4: controller.imu: the demo controller drives")
+    assert "this entry does not apply" in warnings[0]
+
+
+def test_gains_a_joint_never_uses_are_warned(tmp_path: Path, registry: Registry) -> None:
+    path = _config(tmp_path, "devices:\n  - {name: axis0, type: odrive_velocity, node_id: 0, joint: w}\n"
+                             "controller:\n  w: {kind: sine, amplitude: 1, kp: 3}\n")
+    warnings = _warnings(path, registry)
+    assert any(": controller.w.kp: " in w and "drives its velocity: kp is never used" in w
+               for w in warnings), warnings

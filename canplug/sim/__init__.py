@@ -31,6 +31,7 @@ from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_type import DeviceType
 from canplug.errors import ConfigError, DbcError, PluginError, exception_text
+from canplug.plugins import LazyFactory
 from canplug.sim.actuator import ActuatorPhysics, SimActuator
 from canplug.sim.firmware import Firmware, FirmwareCounters
 from canplug.sim.generic import GenericSim
@@ -78,7 +79,7 @@ def _types_of(system: HostSystem) -> dict[str, DeviceType]:
 
 
 def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
-                      models: Mapping[str, Callable[..., Any]] | None = None
+                      models: Mapping[str, Callable[..., Any] | str] | None = None
                       ) -> dict[str, list[tuple[SimDevice, SimSpec]]]:
     """Per bus (by name), the simulated side of every device of ``spec``,
     with its ``sim:`` section, built from the configuration and
@@ -89,7 +90,9 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
     an unknown device type, a device its type cannot build, a ``sim_model``
     that no plugin provides, or one that cannot serve the type.
     """
-    known: dict[str, Callable[..., Any]] = {**SIM_MODELS, **(models or {})}
+    known: dict[str, Callable[..., Any]] = {**SIM_MODELS}
+    for name, given in (models or {}).items():  # a hook's own result: a factory, or its "module:name"
+        known[name] = LazyFactory(given, name) if isinstance(given, str) else given
     per_bus: dict[str, list[tuple[SimDevice, SimSpec]]] = {b.name: [] for b in spec.bus_specs}
     cache: dict[object, object] = {}  # what devices of one type share while built
     buses = {b.name: b for b in spec.bus_specs}  # by name: not a scan per device
