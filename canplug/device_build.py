@@ -12,7 +12,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from canplug.addressing import PayloadSignal, is_shared, node_id_field, wire_id
+from canplug.addressing import NodeIdField, PayloadSignal, is_shared, node_id_field, wire_id
 from canplug.bus import route_key
 from canplug.codec import MessageCodec, closest_names, compile_message
 from canplug.config_model import BusSpec, DeviceSpec
@@ -172,14 +172,24 @@ class _Compiler:
 
     def _node_fits(self, codec: MessageCodec, addressing: AddressingSpec,
                    node_signal: str | None) -> None:
-        payload = None
-        if node_signal is not None:
-            sig = codec.signals[node_signal]
-            payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float, sig.scale,
-                                    sig.offset, sig.minimum, sig.maximum)
-        base = codec.frame_id if addressing.base is None else addressing.base
-        field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
-                              next_id=self._next_id(base, codec.is_extended), signal=payload)
+        # the same for every device of the type with no addressing or ranges of its own
+        shared = self.cache is not None and not self.addressing and not self.own_ranges
+        key = ("node field", id(self.device_type), codec.name)
+        field = self.cache.get(key) if shared and self.cache is not None else None
+        if field is None:
+            payload = None
+            if node_signal is not None:
+                sig = codec.signals[node_signal]
+                payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float,
+                                        sig.scale, sig.offset, sig.minimum, sig.maximum)
+            base = codec.frame_id if addressing.base is None else addressing.base
+            field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
+                                  next_id=self._next_id(base, codec.is_extended), signal=payload)
+            if shared and self.cache is not None:
+                self.cache[key] = field if field is not None else False
+        if field is False:
+            return
+        assert field is None or isinstance(field, NodeIdField)
         if field is not None and not field.carries(self.node_id):
             raise ConfigError(
                 f"expected a node id {field.values}, found {self.node_id}: message {codec.name} "
