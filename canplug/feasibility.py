@@ -65,14 +65,15 @@ def _filter_findings(system: CanSystem) -> list[Finding]:
     warning). The filters' shape is checked before (:mod:`canplug.bus_open`)."""
     out: list[Finding] = []
     spec = system.spec
+    on_bus: dict[str, list[Device]] = {}
+    for device in system.devices:
+        on_bus.setdefault(device.bus, []).append(device)
     for bus in spec.bus_specs:
         filters = bus.options.get("can_filters")
         if not filters:
             continue
         where = f"{_bus_key(spec, bus.name)}.options.can_filters"
-        for device in system.devices:
-            if device.bus != bus.name:
-                continue
+        for device in on_bus.get(bus.name, ()):
             for stream in device.streams:
                 route = stream.route
                 if filters_pass(filters, route.wire_id, route.extended):
@@ -163,9 +164,10 @@ def _no_effect_findings(system: CanSystem) -> list[Finding]:
                     f"timing.{key} has no effect: spin_us ({timing.spin_us:g}) fixes both spin "
                     f"thresholds"), refused=False))
     per_cycle = frames_per_cycle(system)
+    used = {d.bus for d in system.devices}  # a set: not a scan of every device per bus
     for index, bus in enumerate(spec.bus_specs):
         where = f"buses[{index}]" if spec.buses else "bus"
-        if not any(d.bus == bus.name for d in system.devices):
+        if bus.name not in used:
             out.append(Finding(where, f"bus {bus.name!r} has no device: it is opened and read for "
                                       f"nothing", refused=False))
         cap = bus.max_frames_per_cycle
