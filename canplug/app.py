@@ -155,11 +155,13 @@ def check_loop_rate(rate_hz: float) -> None:
 
 
 def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None = None,
-                 clock: Clock | None = None, bus_factory: BusFactory | None = None) -> LoadedSystem:
+                 clock: Clock | None = None, bus_factory: BusFactory | None = None,
+                 probe: bool = False) -> LoadedSystem:
     """Every check ``canplug run`` makes before it opens a bus, as ``canplug
     check`` runs them: the configuration, the device types, the bus budget,
     and with ``simulate: true`` the simulated side of every device (built,
-    not opened), errors located in the file."""
+    not opened), errors located in the file. ``probe``: see
+    :func:`canplug.config.load_system`."""
     def simulator(system: CanSystem) -> None:
         if system.spec.simulate:
             from canplug.sim import sim_devices  # a configuration on hardware never loads the simulator
@@ -167,7 +169,7 @@ def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None 
             sim_devices(system, registry.sim_models)
 
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
-                       bus_factory=bus_factory, checks=[simulator])
+                       bus_factory=bus_factory, checks=[simulator], probe=probe)
 
 
 def build_app(
@@ -178,6 +180,7 @@ def build_app(
     clock: Clock | None = None,
     bus_factory: BusFactory | None = None,
     sim_threaded: bool = False,
+    probe: bool = False,
 ) -> App:
     """Load the config at ``path`` and build everything without opening a bus.
 
@@ -185,13 +188,15 @@ def build_app(
     thread polls, sends and simulates in turn, so no thread competes with the
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
+    ``probe=True`` builds a probe (a tune step): see :func:`check_config`.
     """
     if rate_hz is not None:
         try:
             check_loop_rate(rate_hz)
         except ValueError as exc:
             raise ConfigError(f"--rate: {exc}") from None
-    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory)
+    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory,
+                          probe=probe)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
     sim: Simulation | None = None

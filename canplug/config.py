@@ -641,14 +641,18 @@ SystemCheck = Callable[[CanSystem], object]
 def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                 rate_hz: float | None = None, clock: Clock | None = None,
                 bus_factory: BusFactory | None = None,
-                checks: Sequence[SystemCheck] = ()) -> LoadedSystem:
+                checks: Sequence[SystemCheck] = (), probe: bool = False) -> LoadedSystem:
     """Every check of ``canplug check``: read the file once and compose it
     once, validate it, build the system against ``device_types``, run the
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
-    composed tree)."""
+    composed tree).
+
+    ``probe``: the configuration is a probe (a step of ``canplug tune``, run to
+    see how it fails), not one to run: what the whole-configuration checks
+    (:mod:`canplug.feasibility`) refuse is only a warning."""
     with _collector_paused():
-        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks)
+        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks, probe)
 
 
 @contextlib.contextmanager
@@ -668,7 +672,7 @@ def _collector_paused() -> Iterator[None]:
 
 def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_hz: float | None,
                  clock: Clock | None, bus_factory: BusFactory | None,
-                 checks: Sequence[SystemCheck]) -> LoadedSystem:
+                 checks: Sequence[SystemCheck], probe: bool) -> LoadedSystem:
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
     locate = _locator(tree)
@@ -705,7 +709,7 @@ def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_
     for finding in check_system(system, rate_hz=rate_hz):
         loc = _parse_key_path(finding.key_path)
         error = ConfigError(finding.message, file=file, line=locate(loc), key_path=finding.key_path)
-        if finding.refused:
+        if finding.refused and not probe:
             raise error
         warnings.append(str(error))
     used = {d.type for d in spec.devices}

@@ -60,7 +60,8 @@ def _ms(ns: float) -> str:
 
 
 def _us(ns: float) -> str:
-    return f"{ns / 1e3:,.4g} µs"
+    us = ns / 1e3
+    return f"{us:,.0f} µs" if us >= 1000 else f"{us:.4g} µs"
 
 
 def stream_gap_ns(system: CanSystem, device: Device, stream: RxStream, period_ns: int,

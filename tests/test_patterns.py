@@ -240,15 +240,25 @@ COLLIDING = [
                  "{name: right, type: cubemars_ak70_10, node_id: 1, joint: r}",
                  "wire id 0x1 collision: device 'left' message MIT_Command and device 'right' "
                  "message MIT_Command", id="same node id"),
-    pytest.param("{name: imu, type: canplug_imu, node_id: 0x101}",
-                 "{name: power, type: canplug_power_board, node_id: 1}",
-                 "wire id 0x401 collision: device 'imu' message IMU_Orientation and device 'power' "
-                 "message PWR_Status", id="offset ranges overlap across types"),
-    pytest.param("{name: imu0, type: canplug_imu, node_id: 0}",
-                 "{name: imu16, type: canplug_imu, node_id: 16}",
-                 "wire id 0x310 collision: device 'imu0' message IMU_AngularRate and device 'imu16' "
-                 "message IMU_Orientation", id="offset ranges overlap within a type"),
+    # (offset ranges overlapping within a type, or an IMU at node 0x101 meeting a power
+    # board's ids, are node ids the IMU's 16 ids of room cannot carry: refused before, by
+    # test_a_node_id_past_the_room_of_its_type_is_refused_whatever_the_bus)
+    pytest.param("{name: imu, type: canplug_imu, node_id: 1}",
+                 "{name: axis, type: odrive_position, node_id: 24}",
+                 "wire id 0x301 collision: device 'imu' message IMU_Orientation and device 'axis' "
+                 "message Heartbeat", id="offset and shift ranges overlap across types"),
 ]
+
+
+def test_a_node_id_past_the_room_of_its_type_is_refused_whatever_the_bus(
+        registry: Registry, channel: str) -> None:
+    for node in (16, 0x101):
+        spec = load_config_text(_buses_yaml(channel, [f"{{name: imu, type: canplug_imu, "
+                                                      f"node_id: {node}, bus: b}}"]))
+        with pytest.raises(ConfigError) as info:
+            CanSystem(spec, registry.device_types)
+        assert info.value.message.startswith(f"expected a node id 0 to 15, found {node}: ")
+        assert info.value.key_path == "devices[0].node_id"
 
 
 def _on(device: str, bus: str) -> str:

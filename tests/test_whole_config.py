@@ -244,3 +244,14 @@ def test_gains_a_joint_never_uses_are_warned(tmp_path: Path, registry: Registry)
     warnings = _warnings(path, registry)
     assert any(": controller.w.kp: " in w and "drives its velocity: kp is never used" in w
                for w in warnings), warnings
+
+
+def test_a_probe_runs_what_check_refuses(tmp_path: Path, registry: Registry) -> None:
+    """canplug tune's steps go past the edge to see how they fail: a probe gets
+    the refusal as a warning (tests/test_tune.py counts the missed frames)."""
+    path = _config(tmp_path, "tx: {inter_frame_delay_us: 400}\ndevices:\n" + "".join(
+        f"  - {{name: m{i}, type: cubemars_ak80_9, node_id: {i}}}\n" for i in range(1, 5)))
+    with pytest.raises(ConfigError):
+        check_config(path, registry)
+    [warning] = check_config(path, registry, probe=True).warnings
+    assert ": tx.inter_frame_delay_us: bus can0: 4 frames a cycle" in warning

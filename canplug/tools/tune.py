@@ -701,7 +701,10 @@ class Tuner:
 
         path = self._step_config(step)
         try:
-            app = build_app(path, self.registry, clock=FakeClock() if self.fake_clock else None)
+            # a step is a probe: one past the edge (a plan that cannot fit) is run, to count
+            # how it fails, not refused as check refuses it
+            app = build_app(path, self.registry, clock=FakeClock() if self.fake_clock else None,
+                            probe=True)
         except ConfigError as exc:
             if exc.key_path is not None and exc.key_path.endswith("bitrate"):
                 step.failed.append("budget")  # the bus budget refuses the rate outright
