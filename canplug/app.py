@@ -5,7 +5,7 @@ in-process."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
@@ -43,6 +43,9 @@ class App:
     budgets: list[BusBudget]
     queries: QueryScheduler
     realtime: RealtimeSettings
+    warnings: list[str] = field(default_factory=list)
+    """The whole-configuration checks' warnings (located lines), as ``check``
+    prints them."""
     _stopped: bool = False
 
     def start(self) -> list[str]:
@@ -152,11 +155,13 @@ def check_loop_rate(rate_hz: float) -> None:
 
 
 def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None = None,
-                 clock: Clock | None = None, bus_factory: BusFactory | None = None) -> LoadedSystem:
+                 clock: Clock | None = None, bus_factory: BusFactory | None = None,
+                 probe: bool = False) -> LoadedSystem:
     """Every check ``canplug run`` makes before it opens a bus, as ``canplug
     check`` runs them: the configuration, the device types, the bus budget,
     and with ``simulate: true`` the simulated side of every device (built,
-    not opened), errors located in the file."""
+    not opened), errors located in the file. ``probe``: see
+    :func:`canplug.config.load_system`."""
     def simulator(system: CanSystem) -> None:
         if system.spec.simulate:
             from canplug.sim import sim_devices  # a configuration on hardware never loads the simulator
@@ -164,7 +169,7 @@ def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None 
             sim_devices(system, registry.sim_models)
 
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
-                       bus_factory=bus_factory, checks=[simulator])
+                       bus_factory=bus_factory, checks=[simulator], probe=probe)
 
 
 def build_app(
@@ -175,6 +180,7 @@ def build_app(
     clock: Clock | None = None,
     bus_factory: BusFactory | None = None,
     sim_threaded: bool = False,
+    probe: bool = False,
 ) -> App:
     """Load the config at ``path`` and build everything without opening a bus.
 
@@ -182,13 +188,15 @@ def build_app(
     thread polls, sends and simulates in turn, so no thread competes with the
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
+    ``probe=True`` builds a probe (a tune step): see :func:`check_config`.
     """
     if rate_hz is not None:
         try:
             check_loop_rate(rate_hz)
         except ValueError as exc:
             raise ConfigError(f"--rate: {exc}") from None
-    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory)
+    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory,
+                          probe=probe)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
     sim: Simulation | None = None
@@ -199,7 +207,7 @@ def build_app(
     controller = DemoController(system, spec.controller)
     loop = ControlLoop(system, rate, controller)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
-              RealtimeSettings(spec.timing))
+              RealtimeSettings(spec.timing), list(loaded.warnings))
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     if sim is not None and not sim_threaded and sim.timed:

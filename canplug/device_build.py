@@ -12,7 +12,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from canplug.addressing import is_shared, wire_id
+from canplug.addressing import NodeIdField, PayloadSignal, is_shared, node_id_field, wire_id
 from canplug.bus import route_key
 from canplug.codec import MessageCodec, closest_names, compile_message
 from canplug.config_model import BusSpec, DeviceSpec
@@ -23,7 +23,7 @@ from canplug.device_type import DeviceType
 from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfaceSpec,
                                       DeviceTypeSpec, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
-from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
+from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError, exception_text
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
 
@@ -36,40 +36,41 @@ _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fr
 class _Compiler:
     """Compiles one device's messages once each, with their signal ranges."""
 
-    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec,
+                 cache: dict[object, object] | None = None) -> None:
         type_spec = device_type.spec
         self.type_spec = type_spec
         self.device_type = device_type
         self.bus = bus
         self.type_name = type_spec.name
-        self.db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)
+        dbc_key = ("dbc", str(type_spec.dbc), type_spec.dbc_encoding)
+        db = None if cache is None else cache.get(dbc_key)
+        if db is None:
+            db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)  # resolves the path: stat calls
+            if cache is not None:
+                cache[dbc_key] = db
+        self.db: Any = db
+        self.cache = cache
+        self.own_ranges = bool(spec.signal_ranges)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
         self.spec = spec
         self.device_name = spec.name  # names its streams and faults in the log
         self.ranges: dict[str, dict[str, SignalRange]] = {}
-        used = type_spec.messages_used()
         # the device type's ranges are the plugin's business; the config's are the user's,
         # and their errors carry the key path of the config
-        for origin, given in (("type", type_spec.signal_ranges), ("config", spec.signal_ranges)):
-            for key, rng in given.items():
-                path = f"signal_ranges.{key}"
-                error = ConfigError if origin == "config" else DeviceTypeError
-                message, _, signal = key.partition(".")
-                if not signal:
-                    raise error(f"signal range key: expected 'Message.signal', found {key!r}",
-                                key_path=path)
-                if message not in used:
-                    raise error(f"signal range for message {message!r}: expected a message the "
-                                f"device type uses ({sorted(used)}), found {message!r}",
-                                key_path=path)
-                signals = sorted(s.name for s in self._message(message).signals)
-                if signal not in signals:
-                    raise error(f"expected a signal of {message} (one of {signals}), "
-                                f"found {signal!r}", key_path=path)
-                self.ranges.setdefault(message, {})[signal] = rng
+        type_key = ("type ranges", id(device_type))
+        known = None if cache is None else cache.get(type_key)
+        if isinstance(known, dict):  # the type's own: checked with its first device
+            self.ranges = {message: dict(ranges) for message, ranges in known.items()}
+        else:
+            self._take_ranges("type", type_spec.signal_ranges)
+            if cache is not None:
+                cache[type_key] = {message: dict(ranges) for message, ranges in self.ranges.items()}
+        self._take_ranges("config", spec.signal_ranges)
         self.addressing: dict[str, AddressingSpec] = {}
         """The device's own addressing of a message, over the type's."""
+        used = type_spec.messages_used() if spec.message_addressing else set()
         for message, own in spec.message_addressing.items():
             if message not in used:
                 raise ConfigError(f"message_addressing: expected a message the device type "
@@ -77,6 +78,29 @@ class _Compiler:
                                   key_path=f"message_addressing.{message}")
             self.addressing[message] = own
         self.routes: dict[str, Route] = {}
+
+    def _take_ranges(self, origin: str, given: Mapping[str, SignalRange]) -> None:
+        """Check and keep the signal ranges of the type (``origin`` "type") or
+        of the configuration's entry ("config")."""
+        if not given:
+            return
+        used = self.type_spec.messages_used()
+        for key, rng in given.items():
+            path = f"signal_ranges.{key}"
+            error = ConfigError if origin == "config" else DeviceTypeError
+            message, _, signal = key.partition(".")
+            if not signal:
+                raise error(f"signal range key: expected 'Message.signal', found {key!r}",
+                            key_path=path)
+            if message not in used:
+                raise error(f"signal range for message {message!r}: expected a message the "
+                            f"device type uses ({sorted(used)}), found {message!r}",
+                            key_path=path)
+            signals = sorted(s.name for s in self._message(message).signals)
+            if signal not in signals:
+                raise error(f"expected a signal of {message} (one of {signals}), "
+                            f"found {signal!r}", key_path=path)
+            self.ranges.setdefault(message, {})[signal] = rng
 
     def addressing_of(self, message: str) -> AddressingSpec | None:
         """The addressing of ``message`` for this device: its own, else the type's."""
@@ -93,11 +117,20 @@ class _Compiler:
     def route(self, name: str, where: str) -> Route:
         """The route of DBC message ``name`` (``where`` says which key names it)."""
         if name not in self.routes:
-            try:
-                codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
-            except DbcError as exc:
-                raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
-                                      key_path=where) from None
+            # devices of one type without signal ranges of their own share its codecs:
+            # looked up by the type, not by the ranges' values (10,000 devices)
+            shared_key = ("codec", id(self.device_type), name) if not self.own_ranges else None
+            codec = None if shared_key is None or self.cache is None else self.cache.get(shared_key)
+            if codec is None:
+                try:
+                    codec = compile_message(self.db, name, self.ranges.get(name, {}),
+                                            source=self.source)
+                except DbcError as exc:
+                    raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
+                                          key_path=where) from None
+                if shared_key is not None and self.cache is not None:
+                    self.cache[shared_key] = codec
+            assert isinstance(codec, MessageCodec)
             if codec.is_fd and not self.bus.fd:
                 raise ConfigError(
                     f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
@@ -125,28 +158,67 @@ class _Compiler:
                                       bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
         return self.routes[name]
 
-    def check_node_signals(self) -> None:
-        """Every payload-routed message can name this device (see
-        :meth:`_node_fits`): judged once every route is compiled, after the
-        wire ids' own checks."""
-        for route in self.routes.values():
-            if route.node_signal is not None:
-                self._node_fits(route.codec, route.node_signal)
+    def check_node_fields(self) -> None:
+        """Every message the device sends and receives can carry its node id,
+        in the field its addressing scheme reports
+        (:func:`~canplug.addressing.node_id_field`): else its frames would name
+        another node (or none), or land on another message's id, and the
+        device would stay lost, silently. Judged once every route is compiled,
+        after the wire ids' own checks."""
+        for name, route in self.routes.items():
+            addressing = self.addressing_of(name)
+            if addressing is not None:
+                self._node_fits(route.codec, addressing, route.node_signal)
 
-    def _node_fits(self, codec: MessageCodec, node_signal: str) -> None:
-        """A payload-routed message names its device by a signal's value: the
-        node id must be one the signal can carry, else its frames would name
-        another node (or none) and the device would stay lost, silently. Judged
-        for an integer signal of scale 1, offset 0 (a node id as it is)."""
-        sig = codec.signals[node_signal]
-        if sig.is_float or sig.scale != 1 or sig.offset != 0:
+    def _node_fits(self, codec: MessageCodec, addressing: AddressingSpec,
+                   node_signal: str | None) -> None:
+        # the same for every device of the type with no addressing or ranges of its own
+        shared = self.cache is not None and not self.addressing and not self.own_ranges
+        key = ("node field", id(self.device_type), codec.name)
+        field = self.cache.get(key) if shared and self.cache is not None else None
+        if field is None:
+            payload = None
+            if node_signal is not None:
+                sig = codec.signals[node_signal]
+                payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float,
+                                        sig.scale, sig.offset, sig.minimum, sig.maximum)
+            base = codec.frame_id if addressing.base is None else addressing.base
+            field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
+                                  next_id=self._next_id(base, codec.is_extended), signal=payload)
+            if shared and self.cache is not None:
+                self.cache[key] = field if field is not None else False
+        if field is False:
             return
-        low, high = max(sig.raw_low, sig.minimum), min(sig.raw_high, sig.maximum)
-        if not low <= self.node_id <= high:
+        assert field is None or isinstance(field, NodeIdField)
+        if field is not None and not field.carries(self.node_id):
             raise ConfigError(
-                f"expected a node id {low:g} to {high:g}, found {self.node_id}: {codec.name} "
-                f"names its device by {node_signal!r}, which holds no more (or give the device "
-                f"its own addressing of {codec.name} with message_addressing)", key_path="node_id")
+                f"expected a node id {field.values}, found {self.node_id}: message {codec.name} "
+                f"of device type {self.type_name!r} carries the node id in {field.where}, which "
+                f"holds no more (or give the device its own addressing of {codec.name} with "
+                f"message_addressing)", key_path="node_id")
+
+    def _next_id(self, base: int, extended: bool) -> int | None:
+        """The lowest wire id (at node 0) of the device's messages above ``base``."""
+        key = ("layout", id(self.device_type))
+        shared = self.cache is not None and not self.addressing  # a device's own: its own layout
+        known = self.cache.get(key) if shared and self.cache is not None else None
+        layout: list[tuple[bool, int]] = []
+        if isinstance(known, list):
+            layout = known
+        else:
+            for message in self.db.messages:
+                addressing = self.addressing_of(message.name)
+                if addressing is None:
+                    continue
+                ext = bool(message.is_extended_frame)
+                try:
+                    layout.append((ext, wire_id(addressing, message.frame_id, 0, extended=ext)))
+                except ConfigError:
+                    continue  # an id this addressing cannot carry at all: never on the wire
+            if shared and self.cache is not None:
+                self.cache[key] = layout
+        above = [wire for ext, wire in layout if ext == extended and wire > base]
+        return min(above) if above else None
 
     def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
         """Check that ``signal`` is a signal of ``route``'s message (and that it
@@ -341,7 +413,7 @@ def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
             payload = bytes(device_type.action_payload(name, node_id, default))
         except Exception as exc:  # the plugin's code, run once here: its error is the type's
             raise DeviceTypeError(f"action_payload({name!r}, {node_id}) raised "
-                                  f"{type(exc).__name__}: {exc}", key_path=where) from None
+                                  f"{type(exc).__name__}: {exception_text(exc)}", key_path=where) from None
         limit = 64 if route.fd else 8
         if len(payload) > limit:
             raise DeviceTypeError(f"expected at most {limit} bytes for {route.codec.name}, "
@@ -396,7 +468,8 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
     return monitors
 
 
-def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0") -> Device:
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0",
+                 cache: dict[object, object] | None = None, probing: bool = False) -> Device:
     """Compile a device's codecs, routes, streams, commands, actions and fault
     monitors from its device type and config.
 
@@ -408,17 +481,25 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
     faults) naming what is missing and which key of the device type names it,
     or a CAN FD message on a classic bus (key path ``type``).
+
+    ``cache`` (an empty dict, passed to each device of one system) keeps what
+    devices of one type share while they are built (their loaded DBC, their
+    codecs). ``probing``: the device is built to probe its node id
+    (``canplug scan``), not to run: its node-id fields are not judged, only
+    the wire ids' own limits (a scan asks every id the wire can carry, and
+    tells what answers apart itself).
     """
     type_spec = device_type.spec
     bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
-    comp = _Compiler(spec, device_type, bus_spec)
+    comp = _Compiler(spec, device_type, bus_spec, cache)
     policy = _merged_policy(type_spec, spec)
     streams, queries = _streams(comp, policy)
     _assign_interfaces(type_spec.state_interfaces, streams, comp)
     command_messages = _commands(comp, spec, streams)
     actions = _actions(comp, device_type, spec.node_id, streams)
     faults = _faults(comp, streams)
-    comp.check_node_signals()
+    if not probing:
+        comp.check_node_fields()
     unknown_scales = sorted(set(spec.interface_scales) - set(type_spec.state_interfaces)
                             - set(type_spec.command_interfaces))
     if unknown_scales:

@@ -18,7 +18,7 @@ from canplug.config import load_device_type_file, load_system
 from canplug.errors import ConfigError
 from canplug.plugins import ENTRY_POINT_GROUP
 
-from conftest import assert_healthy_run
+from conftest import PINNED_PLUGINS, assert_healthy_run
 
 TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial"
 ACME = TUTORIAL / "canplug-acme"
@@ -41,7 +41,13 @@ def acme_site(tmp_path: Path) -> Path:
 
 
 def _canplug(args: list[str], site: Path, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(site)}
+    # the suite's pin widened to the plugins of this site only (a canplug-acme installed
+    # beside it, as the tutorial has one do, would provide acme_servo twice)
+    names = [line.split("=")[0].strip() for info in site.glob("*.dist-info")
+             for line in (info / "entry_points.txt").read_text(encoding="utf-8").splitlines()
+             if "=" in line]
+    env = {**os.environ, "PYTHONPATH": str(site),
+           "CANPLUG_PLUGINS": ",".join([PINNED_PLUGINS, *names])}
     return subprocess.run([sys.executable, "-m", "canplug", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=60)
 
@@ -79,6 +85,7 @@ def test_without_the_distribution_the_type_is_unknown(tmp_path: Path) -> None:
 def test_geared_servo_converts_joint_and_motor_units(acme_site: Path, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.syspath_prepend(str(acme_site))  # the dist-info is found by entry points
+    monkeypatch.setenv("CANPLUG_PLUGINS", f"{PINNED_PLUGINS},acme")
     registry = load_plugins(strict=True)
     assert "acme_servo_geared" in registry.device_types
     config = tmp_path / "robot.yaml"
@@ -218,3 +225,17 @@ def test_yaml_device_type_may_not_shadow_a_plugin(registry: Registry, tmp_path: 
         load_system(tmp_path / "c.yaml", registry.device_types)
     assert f"{tmp_path / 'c.yaml'}:1: device_types[0]: device type 'cubemars_ak80_9'" in str(info.value)
     assert "already provided" in str(info.value)
+
+
+def test_the_tutorial_check_names_its_bus_and_channel(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """The tutorial's bus was called can0 (the default name) beside channel
+    tutorial-yaml: it names its bus, and check shows the channel beside it."""
+    from canplug.cli import main
+
+    config = tmp_path / "robot.yaml"
+    config.write_text((TUTORIAL / "robot_yaml_only.yaml").read_text(encoding="utf-8")
+                      .replace("canplug-acme/", f"{ACME}/"), encoding="utf-8")
+    assert main(["check", str(config)]) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert "on bus tutorial (virtual channel 'tutorial-yaml', 1000000 bit/s)" in head, head

@@ -203,7 +203,7 @@ def probe_devices(device_type: DeviceType, nodes: Sequence[int], bus: BusSpec) -
     for node in nodes:
         spec = DeviceSpec(name=f"node{node}", type=device_type.name, node_id=node)
         try:
-            devices.append(build_device(spec, device_type, bus=bus))
+            devices.append(build_device(spec, device_type, bus=bus, probing=True))
         except ConfigError as exc:
             if exc.key_path == "node_id":
                 raise ConfigError(f"--nodes: node id {node}: {exc.message}") from None
