@@ -25,6 +25,8 @@ from pathlib import Path as _Path
 __version__ = "0.1.0"
 
 if typing.TYPE_CHECKING:  # the table of public names
+    from canplug.app import App as App
+    from canplug.app import build_app as build_app
     from canplug.bus import BusCounters as BusCounters
     from canplug.bus import CanBus as CanBus
     from canplug.bus import route_key as route_key
@@ -36,6 +38,7 @@ if typing.TYPE_CHECKING:  # the table of public names
     from canplug.config import load_config as load_config
     from canplug.config import load_config_text as load_config_text
     from canplug.config import load_device_type_file as load_device_type_file
+    from canplug.config import load_device_types_file as load_device_types_file
     from canplug.config import validate_system as validate_system
     from canplug.config_model import DeviceSpec as DeviceSpec
     from canplug.config_model import SimSpec as SimSpec
@@ -55,10 +58,13 @@ if typing.TYPE_CHECKING:  # the table of public names
     from canplug.device_type_spec import FeedbackSpec as FeedbackSpec
     from canplug.device_type_spec import PolicySpec as PolicySpec
     from canplug.device_type_spec import SignalRange as SignalRange
+    from canplug.device_type_spec import SimStatusSpec as SimStatusSpec
     from canplug.device_type_spec import StateInterfaceSpec as StateInterfaceSpec
+    from canplug.device_type_spec import TypeSimSpec as TypeSimSpec
     from canplug.errors import CanplugError as CanplugError
     from canplug.errors import ConfigError as ConfigError
     from canplug.errors import DbcError as DbcError
+    from canplug.errors import DeviceTypeError as DeviceTypeError
     from canplug.errors import EncodeError as EncodeError
     from canplug.errors import FrameError as FrameError
     from canplug.errors import LifecycleError as LifecycleError

@@ -28,6 +28,8 @@ import difflib
 import math
 import struct
 import sys
+import threading
+import weakref
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -48,6 +50,7 @@ from canplug.codegen import (
     mux_value_fits,
 )
 from canplug.device_type_spec import SignalRange
+from canplug.dbc import message_flaw
 from canplug.errors import DbcError, EncodeError, FrameError
 from canplug.frame_timing import CAN_FD_LENGTHS
 from canplug.signal_codec import (FLOAT_FORMATS, FLOAT_MAX, SignalCodec, range_mapping)
@@ -56,6 +59,10 @@ __all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "
            "range_mapping"]
 
 
+_MAX_MADE_ENCODERS = 4096
+"""Most encoders :meth:`MessageCodec.encoder` keeps for reuse (one per set of
+names, fixed values and keys: devices with their node id fixed in the frame
+each have their own)."""
 _MAX_CACHED_ENCODERS = 32  # encode() generates one per set of names; past this, the loop
 _MAX_FRAMES = 256  # a multiplexed message's frames generated; beyond, signal by signal
 
@@ -137,6 +144,7 @@ class MessageCodec:
                                         self._decode_generic)
         self.decode = self.decoder
         self._encoders: dict[tuple[str, ...], Encoder] = {}
+        self._made: dict[Hashable, Encoder] = {}  # encoder()'s, by what it was asked
         # of every signal (of a frame), read by name: made when first used
         self._whole: Callable[[Mapping[str, float]], tuple[bytes, int] | None] | None = None
 
@@ -181,9 +189,20 @@ class MessageCodec:
             raise ValueError(f"{self.name}: expected one key per signal ({len(names)}), got {len(keys)}")
         if not self._fast:
             return self._generic_encoder(names, fixed, keys)
+        # devices of one type share this codec, and their encoders are mostly alike
+        # (the same interfaces, no fixed node id): each is generated once
+        key = (tuple(names), tuple(sorted((fixed or {}).items())),
+               None if keys is None else tuple(keys))
+        made = self._made.get(key)
+        if made is not None:
+            return made
         if self.is_multiplexed:
-            return make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
-        return make_encoder(self.name, self.length, signals, names, fixed, keys)
+            made = make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
+        else:
+            made = make_encoder(self.name, self.length, signals, names, fixed, keys)
+        if len(self._made) < _MAX_MADE_ENCODERS:
+            self._made[key] = made
+        return made
 
     def _generic_encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None,
                          keys: Sequence[str] | None) -> Encoder:
@@ -369,6 +388,40 @@ class MessageCodec:
         the root of its signal tree): their values say which frame it is."""
         return tuple(mux for mux, _ in self._tree.muxes)
 
+    def carries(self, name: str, match: Mapping[str, float]) -> bool:
+        """Whether every frame whose signals equal ``match`` holds signal
+        ``name`` (a signal of one multiplexer branch is held only by the
+        frames whose ``match`` selects that branch)."""
+        node = self._tree
+        while name not in node.signals:
+            chosen = None
+            for mux, branches in node.muxes:
+                if mux in match:
+                    child = branches.get(int(match[mux])) if math.isfinite(match[mux]) else None
+                    if child is not None and name in _subtree_signals(child):
+                        chosen = child
+            if chosen is None:
+                return False
+            node = chosen
+        return True
+
+    def selectors(self, name: str) -> list[dict[str, int]]:
+        """The multiplexer values that select the frames holding signal
+        ``name``: one mapping per branch (``[{}]`` for a signal of every
+        frame), what a stream's ``match`` says to take only those frames."""
+        out: list[dict[str, int]] = []
+
+        def walk(node: MuxNode, path: dict[str, int]) -> None:
+            if name in node.signals:
+                out.append(path)
+                return
+            for mux, branches in node.muxes:
+                for value, child in branches.items():
+                    walk(child, {**path, mux: value})
+
+        walk(self._tree, {})
+        return out
+
     def raw_keys(self, names: Sequence[str]) -> Callable[[bytes | bytearray], Hashable]:
         """:meth:`raw_key` of several signals at once: a function of a frame's
         bytes equal for two frames exactly when each signal's raw bits are
@@ -397,6 +450,15 @@ class MessageCodec:
 def _number_text(value: float) -> str:
     """A decoded value as an error shows it: ``5``, not ``5.0``."""
     return str(int(value)) if isinstance(value, float) and value.is_integer() else repr(value)
+
+
+def _subtree_signals(node: MuxNode) -> set[str]:
+    """Every signal of ``node`` and of the branches under it."""
+    out = set(node.signals)
+    for _, branches in node.muxes:
+        for child in branches.values():
+            out |= _subtree_signals(child)
+    return out
 
 
 def _mux_tree(message: Message) -> MuxNode:
@@ -542,7 +604,30 @@ def compile_message(
         raise DbcError(f"expected a message of the DBC, found {name!r}; "
                        f"{closest_names(name, (m.name for m in db.messages))}",
                        file=source or None) from None
+    flaw = message_flaw(message)
+    if flaw is not None:
+        raise DbcError(f"message {name}: expected a layout whose signals each have bits of their "
+                       f"own inside the message, found: {flaw} (the DBC's other messages are "
+                       f"usable)", file=source or None)
+    key = (name, tuple(sorted((n, r.minimum, r.maximum) for n, r in (ranges or {}).items())))
+    with _COMPILED_LOCK:
+        per_db = _COMPILED.setdefault(db, {})
+        codec = per_db.get(key)
+    if codec is not None:
+        return codec
     try:
-        return MessageCodec(message, ranges or {})
+        codec = MessageCodec(message, ranges or {})
     except DbcError as exc:
         raise exc.located(file=source or None) from None
+    with _COMPILED_LOCK:
+        return per_db.setdefault(key, codec)
+
+
+_COMPILED: weakref.WeakKeyDictionary[Database, dict[Hashable, MessageCodec]] = \
+    weakref.WeakKeyDictionary()
+"""The codecs compiled of each loaded DBC, by message and signal ranges:
+devices of one type (and their simulated side) share them, as they share the
+parsed DBC (:func:`canplug.dbc.load_dbc`). A codec is immutable once made,
+but for caches of what it generates; 10,000 devices of a few types compile a
+few codecs, not 10,000 (``canplug check`` on them took 70 s)."""
+_COMPILED_LOCK = threading.Lock()

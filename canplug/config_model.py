@@ -20,7 +20,8 @@ from typing import Annotated, Any, Literal
 import can
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from canplug.device_type_spec import LocatedValueError, OnStale, SignalRange
+from canplug.device_type_spec import (AddressingSpec, InterfaceScale, LocatedValueError, OnStale,
+                                      SignalRange)
 
 __all__ = [
     "LocatedValueError",
@@ -31,6 +32,8 @@ __all__ = [
     "MAX_SCHEDULE_S",
     "MAX_MAGNITUDE",
     "MAX_COUNT",
+    "MAX_DEVICES",
+    "MAX_BUSES",
     "SIM_STEP_S",
     "SIM_MAX_KP",
     "SIM_MAX_KD",
@@ -103,6 +106,14 @@ MAX_MAGNITUDE = 1e9
 value, a signal range, a demo controller's offset or gain)."""
 MAX_COUNT = 1_000_000
 """Largest count (frames per read, missed replies, ...)."""
+MAX_DEVICES = 20_000
+"""Most devices of one configuration: twice the 10,000 ``canplug check``
+takes 3 s of CPU for (docs/performance.md), far past what one loop can serve
+each cycle (a device costs microseconds of a period)."""
+MAX_BUSES = 1_000
+"""Most buses of one configuration: far past the CAN interfaces one machine
+has; each costs a python-can bus, an executor and, with ``rx.mode: thread``,
+a thread."""
 
 # The constraints sit inside the Annotated, before the bound, so that they are
 # checked first (keeping pydantic's words for 0 and negatives) also when the
@@ -489,8 +500,10 @@ class SimSpec(_Strict):
     """Depth of the device's CAN TX queue (on a simulated wire): a reply or
     broadcast finding it full is dropped and counted."""
     lag_ms: Annotated[float, Field(ge=0), _within(None, 3_600_000.0, "ms", high_note="1 h")] = 20.0
-    """Generic model: time constant of the first-order lag by which a state
-    interface follows the same-named command interface (0: at once)."""
+    """Generic model: time constant of its position and velocity laws (the
+    drive's own loop as a first-order lag to its target), and of the lag by
+    which a state interface follows the same-named command interface (0: at
+    once)."""
 
     @property
     def firmware_limited(self) -> bool:
@@ -529,7 +542,16 @@ class DeviceSpec(_Strict):
     command_defaults: dict[str, _Magnitude] = Field(default_factory=dict)
     out_of_range: dict[str, Literal["clamp", "reject"]] = Field(default_factory=dict)
     signal_ranges: dict[str, SignalRange] = Field(default_factory=dict)
-    sim: SimSpec = SimSpec()
+    interface_scales: dict[str, InterfaceScale] = Field(default_factory=dict)
+    """Interface name -> this device's own ``scale`` and ``offset`` of it (its
+    state and its command interface of that name alike), over the device
+    type's: a constant of the device, such as the torque constant that makes a
+    current an effort (``{effort: {scale: 2.6}}``, N·m per A)."""
+    message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
+    """DBC message -> this device's own addressing of it, over the device
+    type's: a setting of the device itself, such as the master id a Damiao
+    motor answers on (``{DM_Feedback: {scheme: fixed, wire_id: 0x11}}``)."""
+    sim: SimSpec = Field(default_factory=SimSpec)  # a new one is 4x cheaper than a copy (10,000 devices)
 
     @field_validator("name")
     @classmethod
@@ -585,6 +607,17 @@ class SystemSpec(_Strict):
     device_types: list[str] = Field(default_factory=list)
     """YAML device-type files (relative to the configuration file), for device
     types that need no Python."""
+
+    @field_validator("devices", "buses", mode="before")
+    @classmethod
+    def _bounded_count(cls, value: Any, info: Any) -> Any:
+        # counted before each entry is validated: 10^6 entries are refused at once,
+        # not after a minute of validating them
+        bound = MAX_DEVICES if info.field_name == "devices" else MAX_BUSES
+        if isinstance(value, list) and len(value) > bound:
+            raise ValueError(f"expected at most {bound:,} {info.field_name} (canplug check "
+                             f"and run are measured up to 10,000 devices), found {len(value):,}")
+        return value
 
     @property
     def bus_specs(self) -> list[BusSpec]:

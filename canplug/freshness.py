@@ -18,6 +18,11 @@ timeout, or the replies missed in a row), back to ``ok`` an INFO (how long
 it was not), the first ``ok`` a DEBUG; a stream that has received nothing
 for its lost timeout since it was first judged, one WARNING. Nothing is
 logged while the state holds: the cost per cycle stays one comparison.
+
+A stream that is only owed answers now and then (``owed_only``: the reply
+to an action, never to the control loop's commands) is judged by those
+answers alone: ``ok`` from the start and while quiet, ``stale`` after
+``max_missed`` answers in a row did not come, never ``lost``.
 """
 
 from __future__ import annotations
@@ -61,7 +66,7 @@ class Freshness:
 
     def __init__(self, *, stale_timeout_ns: int, lost_timeout_ns: int, max_missed: int | None,
                  recover_after: int, name: str = "a feedback stream",
-                 max_late: int | None = None) -> None:
+                 owed_only: bool = False, max_late: int | None = None) -> None:
         if recover_after < 1:
             raise ValueError(f"Freshness: expected recover_after >= 1, got {recover_after}")
         if max_late is not None and max_late < 1:
@@ -72,7 +77,10 @@ class Freshness:
         self.max_late = max_late
         self.recover_after = recover_after
         self.name = name
-        self.state = Health.LOST
+        self.owed_only = owed_only
+        """A stream judged only by what it was owed (an action's answer): ok
+        while nothing is missing, never stale or lost for being quiet."""
+        self.state = Health.OK if owed_only else Health.LOST
         self.stamp_ns: int | None = None
         self.consecutive_missed = 0
         self.consecutive_late = 0
@@ -80,7 +88,7 @@ class Freshness:
         self._good_run = 0
         self._missed_peak = 0
         self._late_peak = 0
-        self._ever_ok = False
+        self._ever_ok = owed_only
         self._left_ok_ns: int | None = None  # when it last stopped being ok
         self._silent_since_ns: int | None = None  # first judged with nothing received
         self._silence_logged = False
@@ -140,7 +148,12 @@ class Freshness:
         too_late = self.max_late is not None and late >= self.max_late
         if age is None or age > self.stale_timeout_ns:
             self._good_run = 0  # a run of good frames must be a fresh one
-        if age is None or age > self.lost_timeout_ns:
+        if self.owed_only:
+            if too_late or (self.max_missed is not None and missed >= self.max_missed):
+                target = Health.STALE
+            else:
+                target = Health.OK
+        elif age is None or age > self.lost_timeout_ns:
             target = Health.LOST
             if age is None and not self._silence_logged:
                 self._note_silence(now_ns)
@@ -183,8 +196,7 @@ class Freshness:
             self.state = Health.STALE
             if state is Health.OK:
                 self._left_ok_ns = now_ns
-            assert age is not None
-            if age > self.stale_timeout_ns:
+            if age is not None and age > self.stale_timeout_ns:
                 why = f"no frame for {_ms(age)} ms (stale timeout {_ms(self.stale_timeout_ns)} ms)"
             elif self.max_missed is not None and missed >= self.max_missed:
                 why = f"{missed} replies missed in a row (max_missed {self.max_missed})"

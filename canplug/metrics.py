@@ -60,7 +60,7 @@ def require_prometheus() -> None:
 # ---- what each snapshot field is ----------------------------------------------
 # field -> (metric name, kind, help); kind: "counter" (name without _total), "gauge",
 # "flag" (a bool as 0/1), or a scale factor for gauges in other units ("us": µs -> s,
-# "percent": % -> ratio).
+# "ns": ns -> s, "percent": % -> ratio).
 
 _Spec = tuple[str, str, str]
 
@@ -170,6 +170,8 @@ _BUS: dict[str, _Spec] = {
     "tx": ("canplug_bus_tx_frames", "counter", "Frames sent."),
     "tx_errors": ("canplug_bus_tx_errors", "counter", "Frames the bus refused."),
     "tx_retries": ("canplug_bus_tx_retries", "counter", "Sends retried after a transient error."),
+    "tx_wait_max_ns": ("canplug_bus_tx_wait_max_seconds", "ns",
+                       "Longest a send waited for the TX path to take its frame."),
     "reopens": ("canplug_bus_reopens", "counter", "Times the bus was opened again."),
     "reopen_failures": ("canplug_bus_reopen_failures", "counter", "Failed reopen attempts."),
     "wire_bits": ("canplug_bus_wire_bits", "counter",
@@ -248,6 +250,8 @@ def _section(out: _Families, entry: Mapping[str, Any], table: Mapping[str, _Spec
         name, kind, doc = spec
         if kind == "us":
             number, kind = number / 1e6, "gauge"
+        elif kind == "ns":
+            number, kind = number / 1e9, "gauge"
         elif kind == "percent":
             number, kind = number / 100.0, "gauge"
         elif kind == "flag":

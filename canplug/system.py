@@ -25,14 +25,14 @@ from typing import TYPE_CHECKING
 import can
 
 from canplug.bus import CanBus
-from canplug.bus_open import check_bus_arguments, open_python_can_bus
+from canplug.bus_open import cannot_open, check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock, is_real_time
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError
+from canplug.errors import ConfigError, DbcError, LifecycleError, TransportError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
@@ -78,6 +78,12 @@ _SHUTDOWN_BUDGET_NS = 1_000_000_000
 """How long deactivation may spend sending exit frames, in all: a bus that
 takes every frame's timeout must not hold the others' frames, nor the exit."""
 
+_ACTIVATION_BUDGET_NS = 1_000_000_000
+"""How long activation may spend sending enable frames, in all: whatever
+``tx.frame_timeout_ms`` is, a TX path that stays full cannot hold the start
+(frames that would start later are skipped, counted, and ``activate()``
+returns ``ERROR``)."""
+
 
 def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
     """The real clock with ``timing``'s spin threshold settings: those of the
@@ -116,6 +122,8 @@ class CanSystem:
         self.lifecycle = LifecycleState.UNCONFIGURED
         self._check_bus_arguments()
         self.devices: list[Device] = []
+        buses_by_name = {b.name: b for b in spec.bus_specs}
+        build_cache: dict[object, object] = {}  # what devices of one type share while built
         for index, dev_spec in enumerate(spec.devices):
             device_type = device_types.get(dev_spec.type)
             if device_type is None:
@@ -125,8 +133,9 @@ class CanSystem:
                     key_path=f"devices[{index}].type",
                 )
             try:
-                bus_spec = next(b for b in spec.bus_specs if b.name == spec.bus_of(dev_spec))
-                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec))
+                bus_spec = buses_by_name[spec.bus_of(dev_spec)]
+                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec,
+                                                 cache=build_cache))
             except DbcError as exc:
                 raise DbcError(f"device type {dev_spec.type!r}: {exc}",
                                key_path=f"devices[{index}].type") from None
@@ -142,8 +151,11 @@ class CanSystem:
         self._commands: dict[str, tuple[Device, str]] = {}
         # per bus: its devices, each with its state bindings (full name, local), read
         # under the bus's lock
+        on_bus: dict[str, list[Device]] = {b.name: [] for b in spec.bus_specs}
+        for device in self.devices:
+            on_bus[device.bus].append(device)
         self._per_bus: list[tuple[str, list[Device], list[tuple[Device, list[tuple[str, str]]]]]] = [
-            (b.name, [d for d in self.devices if d.bus == b.name], []) for b in spec.bus_specs]
+            (b.name, on_bus[b.name], []) for b in spec.bus_specs]
         self._bind_interfaces()
         self._polled: list[CanBus] = []
         self._behind: dict[str, int] = {}
@@ -181,8 +193,9 @@ class CanSystem:
         """Name every interface; two of one name (a device-scope ``p/position``
         and joint ``p``'s position) would each hide the other."""
         owners: dict[str, tuple[int, str]] = {}
+        bindings_of = {name: bindings for name, _, bindings in self._per_bus}
         for index, device in enumerate(self.devices):
-            per_bus = next(b for b in self._per_bus if b[0] == device.bus)[2]
+            per_bus = bindings_of[device.bus]
             bindings: list[tuple[str, str]] = []
             per_bus.append((device, bindings))
             for kind, specs in (("state", device.state_specs), ("command", device.command_specs)):
@@ -225,11 +238,20 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
+        if self.spec.simulate and self._bus_factory is _open_bus:
+            self._note_unsimulated()  # (a bus factory of the caller's own: the caller's business)
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
                 first, longest = bus_spec.reopen_backoff_s
-                bus = CanBus(opener(), name=bus_spec.name, clock=self.clock, reopen=opener,
+                try:
+                    opened = opener()
+                except TransportError:
+                    raise
+                except Exception as exc:  # a factory of one's own, an injected down window:
+                    # the same one line as python-can's own failure to open
+                    raise cannot_open(bus_spec.interface, bus_spec.channel, exc) from None
+                bus = CanBus(opened, name=bus_spec.name, clock=self.clock, reopen=opener,
                              backoff_initial_s=first, backoff_max_s=longest,
                              bitrate=bus_spec.bitrate, data_bitrate=bus_spec.data_bitrate,
                              coalesce=self.spec.rx.coalesce)
@@ -259,6 +281,21 @@ class CanSystem:
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
 
+    def _note_unsimulated(self) -> None:
+        """``simulate: true``, but nothing listens on a virtual bus it is about
+        to open (a simulation opens its side first): a bare ``CanSystem``
+        simulates nothing itself, which a user of it should hear once."""
+        import can.interfaces.virtual as virtual
+
+        with virtual.channels_lock:
+            empty = [b.name for b in self.spec.bus_specs
+                     if b.interface == "virtual" and not virtual.channels.get(b.channel)]
+        if empty:
+            _log.warning("simulate: true, but nothing simulates the devices on bus %s: a "
+                         "CanSystem talks to its buses as they are; canplug.build_app() assembles "
+                         "the simulated devices too (or canplug.sim.simulate_system before "
+                         "configure())", ", ".join(empty))
+
     def _opener(self, bus_spec: BusSpec) -> Callable[[], can.BusABC]:
         """How to open (and later reopen) a bus, with its fault injection if any."""
         factory = self._bus_factory
@@ -278,6 +315,7 @@ class CanSystem:
         # then deactivates, so no device is left enabled by a half-done activation
         self.lifecycle = LifecycleState.ACTIVE
         self.watchdog.note_write(self.clock.now_ns())
+        self.watchdog.release()  # an activation ends a hold (trip_watchdog)
         result = self._send_lifecycle("activate")
         if self._watchdog_thread:
             self.watchdog.start(self.check_watchdog)
@@ -307,7 +345,7 @@ class CanSystem:
             if self.lifecycle is LifecycleState.ACTIVE:
                 result = self.deactivate(timeout_s=timeout_s)
         except Exception as exc:  # one fault must not leave the buses open
-            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exception_text(exc)}")
             result = ReturnType.ERROR
         finally:
             self._close_buses()
@@ -326,7 +364,7 @@ class CanSystem:
         try:
             step()
         except Exception as exc:
-            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exception_text(exc)}")
             return False
         return True
 
@@ -345,7 +383,7 @@ class CanSystem:
                     out = device.lifecycle_messages(event, now)
             except Exception as exc:  # one device's fault costs that device's frames only
                 self.shutdown_errors.append(f"{event} frames of {device.name}: "
-                                            f"{type(exc).__name__}: {exc}")
+                                            f"{type(exc).__name__}: {exception_text(exc)}")
                 continue
             if out:
                 frames.setdefault(device.bus, []).extend(out)
@@ -353,7 +391,8 @@ class CanSystem:
 
     def _send_lifecycle(self, event: LifecycleEvent) -> ReturnType:
         with self._tx_lock:
-            return self._execute(self._lifecycle_frames(event))
+            deadline = self.clock.now_ns() + _ACTIVATION_BUDGET_NS
+            return self._execute(self._lifecycle_frames(event), deadline_ns=deadline)
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None,
               owners: Sequence[Device | None] | None = None) -> WritePlan:
@@ -388,7 +427,7 @@ class CanSystem:
                     # submit() sends only what is due now; its later frames are judged by release_tx()
                     result = executor.submit(plan) if scheduled else executor.execute(plan)
                 except Exception as exc:
-                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exc}")
+                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exception_text(exc)}")
                     ok = False
                     continue
                 self.last_write = result
@@ -402,7 +441,7 @@ class CanSystem:
             results = execute_interleaved([(executor, plan) for _, executor, plan in jobs], self.clock)
         except Exception as exc:
             self.shutdown_errors.append(f"send on buses {[n for n, _, _ in jobs]}: "
-                                        f"{type(exc).__name__}: {exc}")
+                                        f"{type(exc).__name__}: {exception_text(exc)}")
             return ReturnType.ERROR
         for result in results:
             self.last_write = result
@@ -538,6 +577,7 @@ class CanSystem:
             if self.lifecycle is not LifecycleState.ACTIVE:
                 return ReturnType.OK  # deactivated while we waited for the lock
             self.watchdog.note_write(self.clock.now_ns())
+            held = self.watchdog.held  # trip_watchdog(): nothing is commanded until released
             if self._scheduled_tx:
                 # What the last plan left unsent is superseded now, before this
                 # cycle's frames are built, so that a device whose command never
@@ -558,7 +598,7 @@ class CanSystem:
                 failed = failed or device.cycle_failed
                 return out
 
-            for bus_name, bus_frames, bus_owners in self.scheduler.build(
+            for bus_name, bus_frames, bus_owners in () if held else self.scheduler.build(
                     cycle, build, lambda name: self.buses[name].lock):
                 if bus_frames:
                     frames[bus_name] = bus_frames
@@ -608,14 +648,49 @@ class CanSystem:
         with self._tx_lock:
             if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.expire(self.clock.now_ns()):
                 return False
-            frames: dict[str, list[can.Message]] = {}
-            for device in self.devices:
-                with self.buses[device.bus].lock:
-                    frames.setdefault(device.bus, []).extend(device.safe_frames(self.clock.now_ns()))
-            for executor in self.executors.values():
-                executor.cancel()
-            self._execute(frames)
+            self._send_safe_frames()
             return True
+
+    def trip_watchdog(self, reason: str) -> bool:
+        """Apply the command watchdog now, whatever ``tx.command_timeout_ms``
+        (a command publisher went away): every device's zero command and
+        ``on_watchdog`` actions, once, from the caller's thread (any thread),
+        counted as a timeout's trip is; ``reason`` says why in the log. It
+        then holds: ``write()`` commands nothing until :meth:`release_watchdog`
+        (or the next :meth:`activate`), after which the next ``write()``
+        re-enables the devices (``on_recover``) before commanding them.
+        Returns whether frames went out now (``False`` when not active, or
+        when the watchdog had fired already: it holds from now on all the same)."""
+        if self.lifecycle is not LifecycleState.ACTIVE:
+            return False
+        with self._tx_lock:
+            if self.lifecycle is not LifecycleState.ACTIVE or not self.watchdog.trip(reason):
+                return False
+            self._send_safe_frames()
+            return True
+
+    def release_watchdog(self) -> None:
+        """End the hold of :meth:`trip_watchdog`: the next ``write()``
+        re-enables the devices (``on_recover``), then commands them."""
+        with self._tx_lock:
+            self.watchdog.release()
+
+    @property
+    def watchdog_held(self) -> bool:
+        """Whether :meth:`trip_watchdog` holds the devices (nothing commanded)."""
+        return self.watchdog.held
+
+    def _send_safe_frames(self) -> None:
+        """Every device's watchdog frames, the plans left unsent cancelled
+        (the caller holds the TX lock)."""
+        frames: dict[str, list[can.Message]] = {}
+        now = self.clock.now_ns()  # the replies they owe are owed from now
+        for device in self.devices:
+            with self.buses[device.bus].lock:
+                frames.setdefault(device.bus, []).extend(device.safe_frames(now))
+        for executor in self.executors.values():
+            executor.cancel()
+        self._execute(frames)
 
     def act(self, device: str, action: str) -> ExecuteResult:
         """Send ``device``'s action ``action`` now (zero the encoder, clear

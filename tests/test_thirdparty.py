@@ -18,10 +18,11 @@ from canplug.config import load_device_type_file, load_system
 from canplug.errors import ConfigError
 from canplug.plugins import ENTRY_POINT_GROUP
 
-from conftest import assert_healthy_run
+from conftest import PINNED_PLUGINS, assert_healthy_run
 
 TUTORIAL = Path(__file__).resolve().parent.parent / "docs" / "tutorial"
 ACME = TUTORIAL / "canplug-acme"
+ACME_YAML = TUTORIAL / "canplug-acme-yaml"
 
 
 @pytest.fixture
@@ -40,7 +41,13 @@ def acme_site(tmp_path: Path) -> Path:
 
 
 def _canplug(args: list[str], site: Path, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(site)}
+    # the suite's pin widened to the plugins of this site only (a canplug-acme installed
+    # beside it, as the tutorial has one do, would provide acme_servo twice)
+    names = [line.split("=")[0].strip() for info in site.glob("*.dist-info")
+             for line in (info / "entry_points.txt").read_text(encoding="utf-8").splitlines()
+             if "=" in line]
+    env = {**os.environ, "PYTHONPATH": str(site),
+           "CANPLUG_PLUGINS": ",".join([PINNED_PLUGINS, *names])}
     return subprocess.run([sys.executable, "-m", "canplug", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=60)
 
@@ -78,6 +85,7 @@ def test_without_the_distribution_the_type_is_unknown(tmp_path: Path) -> None:
 def test_geared_servo_converts_joint_and_motor_units(acme_site: Path, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.syspath_prepend(str(acme_site))  # the dist-info is found by entry points
+    monkeypatch.setenv("CANPLUG_PLUGINS", f"{PINNED_PLUGINS},acme")
     registry = load_plugins(strict=True)
     assert "acme_servo_geared" in registry.device_types
     config = tmp_path / "robot.yaml"
@@ -101,6 +109,45 @@ def test_geared_servo_converts_joint_and_motor_units(acme_site: Path, tmp_path: 
     finally:
         app.stop()
     sys.modules.pop("canplug_acme", None)
+
+
+@pytest.fixture
+def acme_yaml_site(tmp_path: Path) -> Path:
+    """The YAML-only canplug-acme-yaml distribution as an installer leaves it:
+    a package directory with no __init__.py, and the entry point naming it."""
+    site = tmp_path / "yaml-site"
+    shutil.copytree(ACME_YAML / "canplug_acme_yaml", site / "canplug_acme_yaml")
+    assert not list((site / "canplug_acme_yaml").glob("*.py"))
+    info = site / "canplug_acme_yaml-1.0.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: canplug-acme-yaml\nVersion: 1.0.0\n", encoding="utf-8")
+    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\nacme_yaml = canplug_acme_yaml\n",
+                                           encoding="utf-8")
+    return site
+
+
+def test_a_yaml_only_distribution_is_a_plugin(acme_yaml_site: Path, tmp_path: Path) -> None:
+    """Step 5 of the tutorial: the same YAML and DBC, installed, no Python."""
+    result = _canplug(["plugins", "--json"], acme_yaml_site, tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = {row["plugin"]: row for row in json.loads(result.stdout)}
+    assert rows["acme_yaml"] == {"plugin": "acme_yaml", "distribution": "canplug-acme-yaml 1.0.0",
+                                 "device_types": ["acme_servo"]}
+    config = tmp_path / "robot.yaml"
+    text = (TUTORIAL / "robot_yaml_only.yaml").read_text(encoding="utf-8")
+    text = "\n".join(line for line in text.splitlines() if not line.startswith("device_types"))
+    config.write_text(text.replace("tutorial-yaml", f"yp-{tmp_path.name}") + "\n", encoding="utf-8")
+    result = _canplug(["run", str(config), "--duration", "1", "--json", "--status-interval", "0.1"],
+                      acme_yaml_site, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert_healthy_run(result.stdout, "left")
+
+
+def test_the_tutorials_two_copies_of_the_yaml_type_agree() -> None:
+    for name in ("acme_servo.yaml", "acme_servo.dbc"):
+        assert (ACME_YAML / "canplug_acme_yaml" / name).read_bytes() == \
+            (ACME / "canplug_acme" / name).read_bytes(), name
 
 
 def test_pure_yaml_device_type_runs(registry: Registry, tmp_path: Path) -> None:
@@ -178,3 +225,17 @@ def test_yaml_device_type_may_not_shadow_a_plugin(registry: Registry, tmp_path: 
         load_system(tmp_path / "c.yaml", registry.device_types)
     assert f"{tmp_path / 'c.yaml'}:1: device_types[0]: device type 'cubemars_ak80_9'" in str(info.value)
     assert "already provided" in str(info.value)
+
+
+def test_the_tutorial_check_names_its_bus_and_channel(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """The tutorial's bus was called can0 (the default name) beside channel
+    tutorial-yaml: it names its bus, and check shows the channel beside it."""
+    from canplug.cli import main
+
+    config = tmp_path / "robot.yaml"
+    config.write_text((TUTORIAL / "robot_yaml_only.yaml").read_text(encoding="utf-8")
+                      .replace("canplug-acme/", f"{ACME}/"), encoding="utf-8")
+    assert main(["check", str(config)]) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert "on bus tutorial (virtual channel 'tutorial-yaml', 1000000 bit/s)" in head, head

@@ -47,30 +47,34 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         error(str(exc))
         return EXIT_BAD_INPUT
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
-    summary = {
-        "valid": True,
-        "file": str(path),
-        "loop_rate_hz": spec.loop.rate_hz,
-        "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
-                   "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
-                  for b in spec.bus_specs],
-        "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
-                "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
-        "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
-                     "joint": d.joint} for d in system.devices],
-        "simulate": spec.simulate,
-        "budget": [b.as_dict() for b in budgets],
-    }
     verbose: bool = getattr(args, "verbose", False)
     codecs = codec_report(system.devices) if verbose else []
-    if verbose:
-        summary["codecs"] = codecs
     warn_budget(budgets)
-    if as_json:
+    for warning in loaded.warnings:  # holds only in part, or has no effect: one line each
+        warn(warning)
+    if as_json:  # built only when asked: 10,000 devices' entries are not free
+        summary: dict[str, Any] = {
+            "valid": True,
+            "file": str(path),
+            "loop_rate_hz": spec.loop.rate_hz,
+            "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
+                       "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
+                      for b in spec.bus_specs],
+            "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
+                    "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
+            "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
+                         "joint": d.joint} for d in system.devices],
+            "simulate": spec.simulate,
+            "budget": [b.as_dict() for b in budgets],
+            "warnings": [*(w for b in budgets for w in b.warnings), *loaded.warnings],
+        }
+        if verbose:
+            summary["codecs"] = codecs
         print(json.dumps(summary))
     else:
         buses = ", ".join(
-            f"{b.name} ({b.interface}, {b.bitrate} bit/s"
+            # the channel beside the name: a bus left unnamed is "can0" whatever its channel
+            f"{b.name} ({b.interface} channel {b.channel!r}, {b.bitrate} bit/s"
             + (f", CAN FD{f' data {b.data_bitrate} bit/s' if b.data_bitrate else ''}" if b.fd else "")
             + ")" for b in spec.bus_specs)
         print(escape(f"{path}: valid: {len(system.devices)} device(s) on "
@@ -88,7 +92,7 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
     (``used``: whether the type uses it). A message that cannot be compiled
     at all (a DBC error) is listed with its error."""
     from canplug.codec import MessageCodec
-    from canplug.dbc import load_dbc
+    from canplug.dbc import load_dbc, message_flaw
     from canplug.errors import DbcError
 
     out: list[dict[str, Any]] = []
@@ -103,6 +107,11 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
         used = spec.messages_used()
         fallbacks: list[dict[str, Any]] = []
         for message in db.messages:
+            flaw = message_flaw(message)
+            if flaw is not None:
+                fallbacks.append({"message": message.name, "used": message.name in used,
+                                  "reason": f"left out: {flaw}"})
+                continue
             try:
                 reason = MessageCodec(message, {}).fallback_reason
                 if reason is not None:

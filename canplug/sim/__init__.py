@@ -30,7 +30,8 @@ from canplug.config_model import BusSpec, SimSpec, SystemSpec
 from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError
+from canplug.errors import ConfigError, DbcError, PluginError, exception_text
+from canplug.plugins import LazyFactory
 from canplug.sim.actuator import ActuatorPhysics, SimActuator
 from canplug.sim.firmware import Firmware, FirmwareCounters
 from canplug.sim.generic import GenericSim
@@ -76,13 +77,9 @@ def _types_of(system: HostSystem) -> dict[str, DeviceType]:
     return {d.device_type.name: d.device_type for d in system.devices}
 
 
-def _bus_of(spec: SystemSpec, index: int) -> BusSpec:
-    name = spec.bus_of(spec.devices[index])
-    return next(b for b in spec.bus_specs if b.name == name)
-
 
 def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
-                      models: Mapping[str, Callable[..., Any]] | None = None
+                      models: Mapping[str, Callable[..., Any] | str] | None = None
                       ) -> dict[str, list[tuple[SimDevice, SimSpec]]]:
     """Per bus (by name), the simulated side of every device of ``spec``,
     with its ``sim:`` section, built from the configuration and
@@ -93,17 +90,21 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
     an unknown device type, a device its type cannot build, a ``sim_model``
     that no plugin provides, or one that cannot serve the type.
     """
-    known: dict[str, Callable[..., Any]] = {**SIM_MODELS, **(models or {})}
+    known: dict[str, Callable[..., Any]] = {**SIM_MODELS}
+    for name, given in (models or {}).items():  # a hook's own result: a factory, or its "module:name"
+        known[name] = LazyFactory(given, name) if isinstance(given, str) else given
     per_bus: dict[str, list[tuple[SimDevice, SimSpec]]] = {b.name: [] for b in spec.bus_specs}
+    cache: dict[object, object] = {}  # what devices of one type share while built
+    buses = {b.name: b for b in spec.bus_specs}  # by name: not a scan per device
     for index, dev_spec in enumerate(spec.devices):
         where = f"devices[{index}]"
         device_type = device_types.get(dev_spec.type)
         if device_type is None:
             raise ConfigError(f"unknown device type {dev_spec.type!r}; expected one of "
                               f"{sorted(device_types)} (see `canplug plugins`)", key_path=f"{where}.type")
-        bus_spec = _bus_of(spec, index)
+        bus_spec = buses[spec.bus_of(dev_spec)]
         try:
-            device = build_device(dev_spec, device_type, bus=bus_spec)
+            device = build_device(dev_spec, device_type, bus=bus_spec, cache=cache)
         except DbcError as exc:
             raise DbcError(f"device type {dev_spec.type!r}: {exc}", key_path=f"{where}.type") from None
         except ConfigError as exc:
@@ -120,10 +121,14 @@ def build_sim_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType],
             sim_device = factory(device, dev_spec.sim)
         except ConfigError as exc:
             raise exc.located(key_path=f"{where}.type") from None
-        except Exception as exc:  # a plugin's simulator: its bug is a bad device type
+        except PluginError as exc:  # a simulator model that cannot be imported: it says so
+            raise ConfigError(str(exc), key_path=f"{where}.type") from None
+        except BaseException as exc:  # a plugin's simulator: its bug is a bad device type
+            if isinstance(exc, KeyboardInterrupt) and type(exc) is not KeyboardInterrupt:
+                raise  # raised by a signal handler: a real interrupt, not the model's fault
             raise ConfigError(f"simulate: true, but simulator model {model or 'generic'!r} of "
                               f"device type {device_type.name!r} failed: {type(exc).__name__}: "
-                              f"{exc}", key_path=f"{where}.type") from None
+                              f"{exception_text(exc)}", key_path=f"{where}.type") from None
         per_bus[bus_spec.name].append((sim_device, dev_spec.sim))
     return per_bus
 

@@ -33,6 +33,7 @@ import can.interfaces.virtual as virtual
 from canplug.bus import route_key
 from canplug.clock import Clock, arrival_ns, is_real_time
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
+from canplug.errors import exception_text
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]
@@ -108,6 +109,7 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
         stamp = msg.timestamp if preserve else now()
         payload: bytes | bytearray = msg.data
         data = payload if type(payload) is bytes else bytes(payload)
+        full = 0
         for bus_queue in queues:
             if bus_queue is own and not echo:
                 continue
@@ -118,7 +120,16 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
                           bitrate_switch=msg.bitrate_switch,
                           error_state_indicator=msg.error_state_indicator, check=False)
             out.data = data  # type: ignore[assignment]  # not through the constructor: it makes a bytearray
-            bus_queue.put(out)  # python-can's virtual queues are unbounded: never full
+            try:
+                # never blocks: a receiver opened with a bounded queue (python-can's
+                # rx_queue_size) that is full loses the frame, as a driver's full ring
+                # does; waiting would hang the inline simulator, the host's own thread
+                bus_queue.put_nowait(out)
+            except queue.Full:
+                full += 1
+        if full:
+            raise can.CanOperationError(f"frame 0x{msg.arbitration_id:X} dropped: the receive queue "
+                                        f"of {full} bus(es) on the channel is full")
     return send
 
 
@@ -305,8 +316,10 @@ class SimNetwork:
                         self.model.host_frame(item[0], item[1])
                     item = self._receive(0.0)
                 self.model.run_until(self._clock.now_ns())
-        except Exception as exc:  # the simulated devices fall silent; say why
-            self.thread_error = f"{type(exc).__name__}: {exc}"
+        except BaseException as exc:  # noqa: BLE001 - the simulated devices fall silent; say why
+            # (a plugin's model raising SystemExit or KeyboardInterrupt in this
+            # thread too: the thread ends, and whoever watches it must be told)
+            self.thread_error = f"{type(exc).__name__}: {exception_text(exc) or '(no message)'}"
 
     def stop(self) -> None:
         """Stop the background thread, if any."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import contextlib
 import gzip
 import math
-from collections.abc import Generator, Sequence
+from collections.abc import Generator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
@@ -35,10 +35,11 @@ import can
 from canplug.bus import route_key
 from canplug.device_parts import Action, Command, Query, Route, RxStream
 from canplug.device import Device
-from canplug.errors import ConfigError, FrameError
+from canplug.errors import ConfigError, FrameError, exception_text
 from canplug.recording import log_format
 
 if TYPE_CHECKING:
+    from canplug.codec import MessageCodec
     from canplug.config_model import BusSpec
 
 __all__ = ["Role", "Decoded", "WireMap", "LogFrame", "read_log", "bus_resolver"]
@@ -105,14 +106,19 @@ class Decoded:
 
     def command_values(self) -> dict[str, float]:
         """A command frame's values by local command interface (``position``,
-        ``kp``): the signals the command carries for each interface, at signal
-        level, as sent (after the device type's ``convert_command``, clamped
-        to the signal's range and quantized); empty for any other frame."""
+        ``kp``): the signals the command carries for each interface, as sent
+        (after the device type's ``convert_command``, clamped to the signal's
+        range and quantized), in the interface's declared unit (its ``scale``
+        and ``offset`` applied); empty for any other frame."""
         command = None if self.role is None else self.role.command
         if command is None or self.status != "ok":
             return {}
-        return {local: self.signals[signal] for local, signal in command.interfaces.items()
-                if signal in self.signals}
+        out: dict[str, float] = {}
+        for local, signal in command.interfaces.items():
+            if signal in self.signals:
+                scale, offset = command.scales.get(local, (1.0, 0.0))
+                out[local] = self.signals[signal] * scale + offset
+        return out
 
 
 def _finite_problem(signals: dict[str, float], message: str) -> str | None:
@@ -200,7 +206,7 @@ class WireMap:
         problem = _finite_problem(signals, codec.name)
         if problem is not None:
             return Decoded("malformed", roles[0], signals, problem)
-        role = roles[0]
+        role = _sent_role(roles, signals, codec) or roles[0]
         if role.kind == "stream":
             matching = [r for r in roles if r.stream is not None
                         and all(signals.get(k) == v for k, v in r.stream.match.items())]
@@ -230,7 +236,7 @@ class WireMap:
         try:
             node = shared[0].device.device_type.node_id_of(data, route.codec, signal)
         except Exception as exc:  # the plugin's code: its fault is this frame's
-            return roles, f"{route.codec.name}: node_id_of raised {type(exc).__name__}: {exc}"
+            return roles, f"{route.codec.name}: node_id_of raised {type(exc).__name__}: {exception_text(exc)}"
         if node is None:
             return roles, f"{route.codec.name}: {len(data)} bytes do not hold {signal!r}"
         return [r for r in roles if not r.route.shared or r.device.node_id == node], None
@@ -245,6 +251,39 @@ class WireMap:
         except FrameError as exc:
             return Decoded("malformed", role, reason=str(exc))
         return Decoded("ok", role, signals)
+
+
+def _sent_role(roles: Sequence[Role], signals: Mapping[str, float],
+               codec: MessageCodec) -> Role | None:
+    """Of the commands and query requests on one wire id (a drive that
+    multiplexes every request on a command byte, as MyActuator RMD-X does on
+    0x140 + id), the one whose fixed signals (a command's ``signals``, a
+    query's ``payload``: the multiplexer value among them) the frame carries,
+    the most specific first; ``None`` when none of them has any, or none fits
+    and the id has but one kind of frame."""
+    candidates: list[tuple[int, Role]] = []
+    for role in roles:
+        if role.command is not None:
+            fixed: Mapping[str, float] = role.command.fixed
+        elif role.query is not None and not role.remote:
+            fixed = role.query.spec.payload
+        else:
+            continue
+        if all(_carries(codec, signals, name, value) for name, value in fixed.items()):
+            candidates.append((len(fixed), role))
+    if not candidates:
+        return None
+    return max(candidates, key=lambda c: c[0])[1]
+
+
+def _carries(codec: MessageCodec, signals: Mapping[str, float], name: str, value: float) -> bool:
+    """Whether a decoded frame holds ``value`` for signal ``name``, to within
+    half a step of the signal's scale (what sending ``value`` puts on the wire)."""
+    got = signals.get(name)
+    sig = codec.signals.get(name)
+    if got is None or sig is None:
+        return False
+    return abs(got - value) <= abs(sig.scale) / 2
 
 
 class LogFrame(NamedTuple):
