@@ -102,7 +102,10 @@ class RxStream:
     the reply's arrival (the frame's own stamp, when it is on the host's
     clock or the wall clock, else the time it was drained); the owed frames
     before it are missed, and the older replies of a coalescing drain answer
-    the frames just before it. So a
+    the frames just before it. The frames of one cycle (an action and a
+    command) are owed from one time, so none of them is newer than another:
+    a reply to one is not late for the other having gone out, and a drain's
+    replies answer all of them before the frames of older cycles. So a
     dropped reply costs one miss, and later replies on time stay on time (a
     counter matched first come, first served would call every later reply
     late), while a device whose replies always come a cycle late is late in
@@ -204,17 +207,26 @@ class RxStream:
                 if distance >= best:
                     break
                 newest, best = index, distance
+        # frames that went out together (a cycle's action and command) share one
+        # expected reply: a coalesced drain's replies answer as many of them
+        # first, the frames before only with the replies left over
+        end = newest
+        while end + 1 < n and pending[end + 1] == pending[newest]:
+            end += 1
+        newest = min(newest + count - 1, end)
         # the older replies of a coalesced drain answer the frames before; more of
         # them than frames before: they answered frames already written off
         first = max(newest - count + 1, 0)
+        latest = pending[n - 1]  # the newest owed frame out before the reply arrived
         verdict = self._verdict
         for _ in range(first):
             verdict(pending.popleft(), MISSED)
         sent = 0
-        for index in range(max(first, 0), newest + 1):
+        for _ in range(first, newest + 1):
             sent = pending.popleft()
-            # late: a newer frame owing a reply went out before this one arrived
-            verdict(sent, LATE if index < n - 1 else ON_TIME)
+            # late: a newer frame owing a reply (of a later cycle: a cycle's frames
+            # go out at one time) went out before this one arrived
+            verdict(sent, LATE if sent < latest else ON_TIME)
         trip = arrival_ns - sent
         # a mean of the last few (half weight on the newest): a growing backlog is
         # followed a reply behind, and one odd reply moves it only half way

@@ -153,6 +153,41 @@ def test_replies_a_drain_coalesced_answer_the_frames_before() -> None:
     assert verdicts[-2:] == [LATE, ON_TIME] and not stream.pending
 
 
+def test_the_frames_of_one_cycle_are_none_of_them_newer_than_another() -> None:
+    """An action and a command of one cycle owe two replies from the cycle's
+    time: the first reply is not late because the command went out behind the
+    action, drained apart or together."""
+    for coalesced in (False, True):
+        stream, verdicts = _stream()
+        replies = _on_time(0.3, 5)
+        _run(stream, 5, replies)
+        _run_one(stream, 5, replies)  # cycle 4's reply
+        stream.owe(5 * P, 2)  # cycle 5: an action and a command
+        if coalesced:
+            stream.answer(5 * P + 300 * US, 2)  # both replies, one drain, the newer decoded
+        else:
+            stream.answer(5 * P + 250 * US)
+            stream.answer(5 * P + 300 * US)
+        assert verdicts[-2:] == [ON_TIME, ON_TIME] and not stream.pending, coalesced
+        stream.settle(6 * P)
+        assert stream.freshness.counters.missed == stream.freshness.counters.late == 0
+
+
+def test_a_cycles_frames_answered_after_the_next_cycles_went_out_are_late() -> None:
+    stream, verdicts = _stream(max_late=None)
+    stream.owe(0)
+    stream.owe(P)
+    stream.answer(P + P // 2)  # cycle 0's: 1.5 periods, after cycle 1's frame
+    stream.owe(2 * P, 2)  # cycle 2: an action and a command
+    stream.answer(2 * P + P // 2)  # cycle 1's
+    stream.owe(3 * P)
+    stream.answer(3 * P + P // 2)  # cycle 2's action's
+    stream.answer(3 * P + P // 2 + 1)  # and its command's
+    stream.owe(4 * P)
+    stream.answer(4 * P + P // 2)  # cycle 3's
+    assert verdicts == [LATE] * 5 and list(stream.pending) == [4 * P]
+
+
 def test_a_device_that_never_answered_is_written_off_unknown_lag_frames_behind() -> None:
     stream, verdicts = _stream()
     _run(stream, 10, {})  # owed at reads 0..9; the judgement at read 9 keeps 3, then 9 is owed
