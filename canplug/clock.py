@@ -215,7 +215,7 @@ def is_real_time(clock: object) -> bool:
 _WALL_SLACK_NS = 1_000_000  # a wall stamp up to 1 ms ahead of the host's reading of it
 
 
-def arrival_ns(stamp: object, now_ns: int, wall: bool = False, *,
+def arrival_ns(stamp: object, now_ns: int, wall: bool = False, offset_ns: int | None = None, *,
                window_ns: int = 1_000_000_000) -> int:
     """When a frame drained at ``now_ns`` (the host's clock) arrived: its own
     stamp when that is on the host's clock (the simulator's, a replay's) or,
@@ -223,12 +223,19 @@ def arrival_ns(stamp: object, now_ns: int, wall: bool = False, *,
     (SocketCAN's and udp_multicast's kernel stamps), within ``window_ns``
     before the drain (1 s: :data:`canplug.bus.CLOCK_STEP_S`, no receive
     path delays a frame longer); else the drain's time (an adapter's own
-    clock, no stamp)."""
+    clock, no stamp). ``offset_ns``, when given, is how the stamps' clock
+    stands against the host's (a replay: the log's clock moved to the
+    replay's start), and decides."""
     if type(stamp) is not float:
         if not isinstance(stamp, int | float) or isinstance(stamp, bool):
             return now_ns
         stamp = float(stamp)
     ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
+    if offset_ns is not None:
+        ns += offset_ns
+        if now_ns - window_ns <= ns <= now_ns + _WALL_SLACK_NS:
+            return min(round(ns), now_ns)
+        return now_ns
     if now_ns - window_ns <= ns <= now_ns:
         return round(ns)  # a stamp of whole ns (the simulator's) comes back whole
     if wall and ns > 0:

@@ -156,6 +156,9 @@ class Device:
         """Whether a frame stamped on the wall clock is placed on the host's
         clock by the wall clock's offset (the host's clock runs in real time;
         see :func:`arrival_ns`). Set by :class:`~canplug.system.CanSystem`."""
+        self.stamp_offset_ns: int | None = None
+        """How the frames' stamps stand against the host's clock, when that is
+        known (a replay: the log's clock moved to the replay's start)."""
         self._reject_feedback = policy.feedback_out_of_range == "reject"
 
     def addressing_of(self, message: str) -> AddressingSpec | None:
@@ -396,8 +399,10 @@ class Device:
                     stamp = msg.timestamp
                     # arrival_ns's first case inlined: a stamp on the host's clock
                     at = stamp * 1e9 if type(stamp) is float else -1.0
-                    only.answer(round(at) if now_ns - step_ns <= at <= now_ns
-                                else arrival_ns(stamp, now_ns, self.wall_stamps), 1 + skipped)
+                    offset = self.stamp_offset_ns
+                    only.answer(round(at) if offset is None and now_ns - step_ns <= at <= now_ns
+                                else arrival_ns(stamp, now_ns, self.wall_stamps, offset),
+                                1 + skipped)
                 freshness.on_good_frame(now_ns)
                 only.rx += 1
                 if skipped:
@@ -440,8 +445,8 @@ class Device:
                 state.update(values)
                 self.dirty = True
                 if stream.pending:
-                    stream.answer(arrival_ns(msg.timestamp, now_ns, self.wall_stamps),
-                                  1 + skipped)
+                    stream.answer(arrival_ns(msg.timestamp, now_ns, self.wall_stamps,
+                                             self.stamp_offset_ns), 1 + skipped)
                 stream.freshness.on_good_frame(now_ns)
                 stream.rx += 1
                 if skipped:

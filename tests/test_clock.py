@@ -1,11 +1,12 @@
-"""Clock logic that needs no sleeping: the adaptive spin threshold and FakeClock."""
+"""Clock logic that needs no sleeping: the adaptive spin threshold, FakeClock and
+where a drained frame arrived (``arrival_ns``)."""
 
 from __future__ import annotations
 
 import pytest
 
 from canplug import FakeClock
-from canplug.clock import MonotonicClock, SpinThreshold
+from canplug.clock import MonotonicClock, SpinThreshold, arrival_ns
 
 
 def test_spin_threshold_learns_the_lateness_quantile() -> None:
@@ -69,3 +70,26 @@ def test_short_waits_teach_the_default_threshold() -> None:
     for _ in range(40):
         clock.sleep_until(clock.now_ns() + 30_000)
     assert clock.spin.observed >= 32
+
+
+def test_a_frame_arrived_at_its_own_stamp_on_the_hosts_clock_else_when_drained() -> None:
+    now = 5_000_000_000
+    assert arrival_ns(4.9995, now) == 4_999_500_000  # the simulator's stamp, on the host's clock
+    assert arrival_ns(3.0, now) == now  # more than a second before the drain: another clock's
+    assert arrival_ns(5.001, now) == now  # after the drain: another clock's
+    for unusable in (None, True, "4.9", float("nan"), float("inf")):
+        assert arrival_ns(unusable, now) == now
+
+
+def test_a_replays_stamps_arrive_moved_by_its_offset() -> None:
+    """A replay's frames keep the log's stamps (epoch seconds); moved by the
+    offset from the log's clock to the replay's, they are where they arrived,
+    never after the drain (a stamp's sub-µs part against the µs-rounded time
+    the frame came due)."""
+    now = 1_002_000_000
+    offset = 1_000_000_000 - 1_700_000_000_000_000_000  # the log's first frame at 1.7e9 s
+    assert arrival_ns(1_700_000_000.0015, now, offset_ns=offset) == \
+        pytest.approx(1_001_500_000, abs=1_000)  # a float epoch stamp: ~0.2 µs
+    assert arrival_ns(1_700_000_000.0020004, now, offset_ns=offset) == now
+    assert arrival_ns(1_699_999_990.0, now, offset_ns=offset) == now  # 10 s before: not its arrival
+    assert arrival_ns(0.0015, now, offset_ns=1_000_000_000) == 1_001_500_000  # a relative log

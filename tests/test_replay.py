@@ -202,6 +202,26 @@ def test_injected_faults_and_receive_threads_are_not_replayed(tmp_path: Path, ch
         assert bus.counters.rx_errors == 0 and not bus.rx_threaded
 
 
+def test_a_replay_judges_duplicates_on_the_logs_own_stamps(tmp_path: Path, channel: str,
+                                                           registry: Registry) -> None:
+    """A replayed frame keeps its stamp in the log (a .blf's, to the ns): two
+    replies with the same bytes 400 ns apart are two frames, as they were
+    live; the same frame twice at one stamp is a duplicate."""
+    config = tmp_path / "config.yaml"
+    config.write_text(_config(channel, "") + "rx: {coalesce: false}\n", encoding="utf-8")
+    log = tmp_path / "run.blf"
+    reply = bytes.fromhex("0180008008020000")  # driver 1, mid-range, 25 °C
+    writer = can.Logger(log)
+    for t in (10.0, 10.0000004, 10.002, 10.002):
+        writer.on_message_received(can.Message(timestamp=t, arbitration_id=0, data=reply,
+                                               is_extended_id=False, channel=0))
+    writer.stop()
+    with Replay(log, config, registry.device_types) as replay:
+        list(replay.steps())
+        m1 = replay.system.device("m1")
+        assert (m1.rx, m1.duplicates) == (3, 1)
+
+
 # ---- canplug replay -------------------------------------------------------------------------
 
 @pytest.fixture

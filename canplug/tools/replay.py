@@ -14,7 +14,11 @@ enable frame, no ``write()``, no query, no watchdog); the bus refuses
 ``send``.
 
 Time: a frame of log time ``t`` is due at ``start + (t - t0)`` on the fake
-clock (``t0``: the log's first frame), to the microsecond. The steps follow
+clock (``t0``: the log's first frame), to the microsecond. A frame keeps
+its stamp in the log (out-of-order frames and duplicates are judged on it,
+as they were live); where a reply arrived is its stamp placed on the fake
+clock by the same move (``Device.stamp_offset_ns``), to the ns, so replies
+are matched to the frames that owe them as live. The steps follow
 the live loop's own cycles where the log shows them: a live cycle reads, then
 sends each of its commands once, so a step falls on the time of a cycle's
 first command frame (the live ``read()`` ran just before it), and the next
@@ -94,11 +98,7 @@ class LogBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         frames = self._frames
         if frames and frames[0][0] <= self._clock.now_ns():
-            due, msg = frames.popleft()
-            # stamped on the replay's clock, as the live frame was on the live one
-            # (the log's times, moved to the replay's start: order and ties kept)
-            msg.timestamp = due / 1e9
-            return msg, False
+            return frames.popleft()[1], False
         return None, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -209,6 +209,12 @@ class Replay:
                                   f"timestamp, found {frame.time_s}")
             if t0 is None:
                 t0 = self.first_s = frame.time_s
+                # the frames keep the log's stamps (duplicates judged on them, as
+                # live); their arrival is placed on the replay's clock as the
+                # frames are, so replies match commands as they did live
+                offset = _START_NS - round(t0 * 1e9)
+                for device in self.system.devices:
+                    device.stamp_offset_ns = offset
             self.frames += 1
             self.last_s = frame.time_s if self.last_s is None else max(self.last_s, frame.time_s)
             # to the µs: what the text formats keep, and a float epoch time's
