@@ -222,6 +222,31 @@ def test_a_replay_judges_duplicates_on_the_logs_own_stamps(tmp_path: Path, chann
         assert (m1.rx, m1.duplicates) == (3, 1)
 
 
+def test_a_cycles_action_logged_before_its_command_owes_from_that_cycle(
+        tmp_path: Path, channel: str, registry: Registry) -> None:
+    """An action a cycle sends goes out before its commands: logged between
+    the last cycle's commands and this one's, it is this cycle's (its reply
+    is owed from this step's time, not a period earlier)."""
+    config = tmp_path / "config.yaml"
+    config.write_text(_config(channel, ""), encoding="utf-8")
+    log = tmp_path / "run.log"
+    enter = bytes.fromhex("FFFFFFFFFFFFFFFC")  # enter_motor_mode
+    command = bytes.fromhex("7FFF7FF000000800")
+    writer = can.Logger(log)
+    for k in range(6):
+        t = 1.0 + k * PERIOD_S
+        frames = [enter, command] if k == 3 else [command]
+        for data in frames:
+            writer.on_message_received(can.Message(timestamp=t, arbitration_id=1, data=data,
+                                                   is_extended_id=False, is_rx=False,
+                                                   channel="can0"))
+    writer.stop()
+    with Replay(log, config, registry.device_types) as replay:
+        sent = [[decoded.role.name for _, decoded in step.sent if decoded.role is not None]
+                for step in replay.steps()]
+    assert sent[2] == ["mit"] and sorted(sent[3]) == ["enter_motor_mode", "mit"], sent
+
+
 # ---- canplug replay -------------------------------------------------------------------------
 
 @pytest.fixture

@@ -37,9 +37,11 @@ as answered on time, late (after the next frame owing a reply went out) or
 missed (``max_missed`` and ``max_late`` make a device stale before its
 ``stale_timeout``). A replay sends nothing, so it takes the frames from the
 log: after each step's ``read()``, every command and action frame the log
-says was sent in that step's cycle owes its reply from the step's time, as
-the live ``write()`` owes them from its own (activation, deactivation and
-the watchdog's frames owe theirs too, live and replayed). The replay drains
+says was sent in that step's cycle owes its reply from the step's time (the
+actions logged just before a cycle's first command are that cycle's: they
+went out in its write), as the live ``write()`` owes them from its own
+(activation, deactivation and the watchdog's frames owe theirs too, live
+and replayed). The replay drains
 at the live cycles' times, so it matches as the live run did, within what
 the log holds: a frame the log lost, or a live drain the replay's steps do
 not reproduce (a cycle without commands), moves the verdicts.
@@ -313,9 +315,14 @@ class Replay:
         once, so the first command frame that repeats one of this cycle's
         begins the next cycle (at any spacing: a loop catching up after an
         overrun runs cycles back to back); with none before ``horizon``, the
-        next step is ``nominal``."""
+        next step is ``nominal``. A cycle's actions go out before its
+        commands (``frames_for_cycle``'s, an ``act()`` between the read and
+        the write): the sent frames after this cycle's last command that are
+        nearer the next cycle's first command than that one begin the next
+        cycle, and owe their replies from its time."""
         seen: set[tuple[str, str]] = set()
         ordered = sorted(kept, key=lambda e: e[0])  # stable: frames of one time in file order
+        last = t  # this cycle's newest command frame (before any: the step's time)
         for index, (due, _, decoded) in enumerate(ordered):
             if due >= horizon:
                 break
@@ -325,8 +332,15 @@ class Replay:
             # a step that is not at a cycle's commands (a nominal one) ends at the next
             # command: the live read() of that cycle came just before it
             if due >= t and (ident in seen or (not seen and due > t)):
-                return due, [(f, d) for _, f, d in ordered[:index] if d is not None]
+                start = index
+                while start > 0:
+                    before, _, what = ordered[start - 1]
+                    if before < t or _command(what) or due - before > before - last:
+                        break
+                    start -= 1  # an action of the next cycle (or a frame received: not sent)
+                return due, [(f, d) for _, f, d in ordered[:start] if d is not None]
             seen.add(ident)
+            last = max(last, due)
         return nominal, [(f, d) for due, f, d in ordered if d is not None and due < nominal]
 
     def _account(self, frames: list[tuple[LogFrame, Decoded]], step: Step, sent_ns: int) -> None:
