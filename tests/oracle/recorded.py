@@ -129,18 +129,35 @@ def check_replay(run: Run, log: Path, config: Path,
                     problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "
                                     f"{(live_ns - run.first_frame_ns) / 1e6:g} ms): {name}: replay "
                                     f"{got!r}, oracle {value!r}, live engine {engine[name]!r}")
-            # the replies the replay counts missed, from the commands the log says were sent
+            if problems:
+                break
+            # the replies the replay counts missed, from the commands the log says were sent,
+            # at a live read's own instant: old debts are written off by age at each read,
+            # and a step after the last live read (or between two) judges a time the live
+            # engine never judged
+            if abs(at - live_ns) >= 1000:  # the replay's times are whole µs
+                continue
+            # Two replies of a device drained together, with the same bytes, are in the
+            # log at the drain's one stamp (this recorder stamps with it): a replay cannot
+            # tell them from one frame taken twice (a duplicate, ignored), so it matches one
+            # reply fewer to the frames that owe them; those devices are not compared either
             replies = {d.name: {s.name: s.freshness.counters.missed for s in d.streams
                                 if s.kind == "reply"} for d in replay.system.devices
-                       if d.name not in unaccountable}
+                       if d.name not in unaccountable and not d.duplicates}
             live_replies = {name: {k: v for k, v in streams.items() if k in replies[name]}
                             for name, streams in run.missed[index].items()
                             if name in replies} \
                 if index < len(run.missed) else replies
-            if replies != live_replies:
+            # This recorder stamps a received frame with its drain's time, so the replay
+            # takes a reply's round trip from the drain, longer than the live engine's from
+            # the reply's own stamp, and writes an old debt off at most one read after the
+            # live engine did: its count is between the live one of the read before and
+            # this one's (so by the next read it has caught up)
+            before = run.missed[index - 1] if 0 < index <= len(run.missed) else live_replies
+            if any(not before[name][k] <= v <= live_replies[name][k]
+                   for name, streams in replies.items() for k, v in streams.items()):
                 problems.append(f"replay step at {step.t_s * 1e3:g} ms (live read at "
                                 f"{(live_ns - run.first_frame_ns) / 1e6:g} ms): missed replies "
                                 f"{replies}, live {live_replies}")
-            if problems:
                 break
     return problems, compared
