@@ -1,6 +1,6 @@
 """Assembly of what ``canplug run`` runs: config -> system (+ simulator) ->
-demo controller -> control loop. Tests use it to run the same engine
-in-process."""
+demo controller, or the ROS 2 bridge -> control loop. Tests use it to run
+the same engine in-process."""
 
 from __future__ import annotations
 
@@ -20,29 +20,38 @@ from canplug.loop import ControlLoop, period_ns
 from canplug.plugins import Registry
 from canplug.query_scheduler import QueryScheduler
 from canplug.realtime import RealtimeSettings
-from canplug.snapshot import AppSnapshot, QuerySnapshot
+from canplug.snapshot import AppSnapshot, QuerySnapshot, TimingSnapshot
 from canplug.config_model import LoopSpec, SystemSpec
+from canplug.ros2_spec import Ros2Config
 from canplug.system import BusFactory, CanSystem
 
 if TYPE_CHECKING:
+    from canplug.ros2 import Ros2Bridge
     from canplug.sim import Simulation
 
-__all__ = ["App", "build_app", "check_config", "check_loop_rate"]
+__all__ = ["App", "build_app", "check_config", "check_loop_rate", "ros2_section"]
 
 
 @dataclass
 class App:
-    """A configured engine, ready to :meth:`start`."""
+    """A configured engine, ready to :meth:`start`.
+
+    With ROS 2 on, ``bridge`` is the loop's controller (``controller``, the
+    demo controller, is then ``None``): :meth:`open` starts it, :meth:`stop`
+    closes it before the system's shutdown."""
 
     spec: SystemSpec
     system: CanSystem
-    controller: DemoController
+    controller: DemoController | None
     loop: ControlLoop
     sim: Simulation | None
     sim_threaded: bool
     budgets: list[BusBudget]
     queries: QueryScheduler
     realtime: RealtimeSettings
+    bridge: Ros2Bridge | None = None
+    other_joints: tuple[str, ...] = ()
+    """With a bus selected (``--bus``): the joints of the configuration's other buses."""
     _stopped: bool = False
 
     def start(self) -> list[str]:
@@ -56,9 +65,12 @@ class App:
         and configure the system: the buses open, nothing is sent yet. Until
         :meth:`activate`, no device has been enabled, so a command may abandon
         the run here with no frame to send (``canplug run`` ends at once on a
-        signal up to this point)."""
+        signal up to this point). With ROS 2 on, the bridge starts here (DDS
+        opens: :class:`~canplug.ros2.Ros2Error` if it cannot)."""
         self.realtime.apply_timer_slack()
         self.system.configure()
+        if self.bridge is not None:
+            self.bridge.start()
 
     def activate(self) -> list[str]:
         """Start a threaded simulator, activate the system (the enable frames go
@@ -82,13 +94,22 @@ class App:
             self.sim.pump()
 
     def stop(self) -> None:
-        """Deactivate (the exit frames), shut down, release the ``timing`` OS
-        settings, close the simulator. The last two happen whatever the
-        shutdown does, even if it raises (its exception then propagates). Safe
-        to call twice: the second call does nothing."""
+        """Close the ROS 2 bridge (no DDS callback can then apply the
+        watchdog during the shutdown), deactivate (the exit frames), shut
+        down, release the ``timing`` OS settings, close the simulator. What
+        follows the bridge happens whatever it does, and the last two
+        whatever the shutdown does, even if it raises (its exception then
+        propagates). Safe to call twice: the second call does nothing."""
         if self._stopped:
             return
         self._stopped = True
+        try:
+            if self.bridge is not None:
+                self.bridge.close()
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
         try:
             self.system.shutdown()
         finally:
@@ -105,12 +126,14 @@ class App:
         ``docs/snapshot.md``) and JSON-ready (:func:`~canplug.snapshot.to_json`)."""
         system = self.system.snapshot()
         realtime = self.realtime.as_dict()
-        snapshot: AppSnapshot = {
-            "loop": self.loop.stats(), **system,
-            "timing": {"spin_threshold_us": _spin_us(self.system.clock),
-                       "cycle_spin_threshold_us": _spin_us(getattr(self.loop.clock, "inner",
-                                                                   self.loop.clock)),
-                       "applied": realtime["applied"], "warnings": realtime["warnings"]}}
+        timing: TimingSnapshot = {
+            "spin_threshold_us": _spin_us(self.system.clock),
+            "cycle_spin_threshold_us": _spin_us(getattr(self.loop.clock, "inner", self.loop.clock)),
+            "applied": realtime["applied"], "warnings": realtime["warnings"]}
+        # (a literal with **system cannot hold the optional ros2 key for mypy: cast, then set)
+        snapshot = cast(AppSnapshot, {"loop": self.loop.stats(), **system, "timing": timing})
+        if self.bridge is not None:
+            snapshot["ros2"] = self.bridge.snapshot()
         devices = snapshot["devices"]
         for name, queries in self.queries.snapshot().items():
             devices[name]["queries"] = cast(dict[str, QuerySnapshot], queries)
@@ -135,6 +158,20 @@ def _spin_us(clock: Clock) -> float | None:
     return clock.spin.value_ns / 1e3 if isinstance(clock, MonotonicClock) else None
 
 
+def _bridge(system: CanSystem, config: Ros2Config, other_joints: tuple[str, ...]) -> Ros2Bridge:
+    """The ROS 2 bridge of ``system`` (built, DDS not opened); without the
+    ``ros2`` extra a :class:`ConfigError` naming it."""
+    from canplug.ros2.errors import Ros2Error, require_dds
+
+    try:
+        require_dds()
+    except Ros2Error as exc:  # bad input, as a missing extra is for --metrics-port: exit 2
+        raise ConfigError(str(exc)) from None
+    from canplug.ros2.bridge import Ros2Bridge
+
+    return Ros2Bridge(system, config, other_joints=other_joints)
+
+
 def check_loop_rate(rate_hz: float) -> None:
     """Raise :class:`ValueError` (``expected ..., found ...``) unless ``rate_hz``
     is a rate ``loop.rate_hz`` accepts (the schema's bounds) and the loop can
@@ -151,20 +188,52 @@ def check_loop_rate(rate_hz: float) -> None:
     period_ns(rate_hz)
 
 
+def ros2_section(spec: SystemSpec, ros2: bool | None = None,
+                 bus: str | None = None) -> Ros2Config | None:
+    """The ``ros2`` section a run uses, or ``None`` with ROS 2 off: on with
+    the section, or when ``ros2`` (``--ros2``) says so (the defaults then
+    stand in for a missing section); ``ros2=False`` (``--no-ros2``) turns it
+    off. With ``bus`` (``--bus``), the section of that bus's process
+    (:meth:`~canplug.ros2_spec.Ros2Config.for_bus`: its own node name)."""
+    if not (ros2 if ros2 is not None else spec.ros2 is not None):
+        return None
+    config = spec.ros2 if spec.ros2 is not None else Ros2Config()
+    return config if bus is None else config.for_bus(bus)
+
+
 def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None = None,
-                 clock: Clock | None = None, bus_factory: BusFactory | None = None) -> LoadedSystem:
+                 clock: Clock | None = None, bus_factory: BusFactory | None = None,
+                 ros2: bool | None = None, bus: str | None = None) -> LoadedSystem:
     """Every check ``canplug run`` makes before it opens a bus, as ``canplug
     check`` runs them: the configuration, the device types, the bus budget,
-    and with ``simulate: true`` the simulated side of every device (built,
-    not opened), errors located in the file."""
+    with ``simulate: true`` the simulated side of every device (built, not
+    opened), and with ROS 2 on (see :func:`ros2_section`) the ``ros2``
+    section against the devices (:func:`canplug.ros2.build_plan`: no DDS
+    opened, none needed), errors located in the file. ``bus``: the whole file
+    is checked, then that bus alone is built (``--bus``,
+    :func:`canplug.config.load_system`)."""
     def simulator(system: CanSystem) -> None:
         if system.spec.simulate:
             from canplug.sim import sim_devices  # a configuration on hardware never loads the simulator
 
             sim_devices(system, registry.sim_models)
 
+    def ros2_plan(system: CanSystem) -> None:
+        config = ros2_section(system.spec, ros2)
+        if config is None:
+            return
+        from canplug.ros2.plan import build_plan  # no DDS: the section against the devices
+
+        try:
+            build_plan(system, config)
+        except ConfigError as exc:
+            if system.spec.ros2 is not None:
+                raise  # located in the file's section
+            raise ConfigError(f"{exc.message} (--ros2, and the file has no ros2: section: add "
+                              f"one)", file=str(path), key_path=exc.key_path) from None
+
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
-                       bus_factory=bus_factory, checks=[simulator])
+                       bus_factory=bus_factory, checks=[simulator, ros2_plan], bus=bus)
 
 
 def build_app(
@@ -175,6 +244,8 @@ def build_app(
     clock: Clock | None = None,
     bus_factory: BusFactory | None = None,
     sim_threaded: bool = False,
+    ros2: bool | None = None,
+    bus: str | None = None,
 ) -> App:
     """Load the config at ``path`` and build everything without opening a bus.
 
@@ -182,24 +253,36 @@ def build_app(
     thread polls, sends and simulates in turn, so no thread competes with the
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
+
+    ROS 2 (:func:`ros2_section`: the config's ``ros2`` section, or ``ros2``
+    forcing it on or off): the bridge replaces the demo controller; without
+    the ``ros2`` extra, a :class:`ConfigError` naming it (nothing opened).
+    ``bus``: only that bus of the configuration, its devices and their
+    joints (``--bus``); the others' joints are the bridge's
+    ``other_joints``.
     """
     if rate_hz is not None:
         try:
             check_loop_rate(rate_hz)
         except ValueError as exc:
             raise ConfigError(f"--rate: {exc}") from None
-    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory)
+    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory,
+                          ros2=ros2, bus=bus)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
+    ros2_config = ros2_section(spec, ros2, bus)
+    bridge: Ros2Bridge | None = None
+    if ros2_config is not None:
+        bridge = _bridge(system, ros2_config, loaded.other_joints)
     sim: Simulation | None = None
     if spec.simulate:
         from canplug.sim import simulate_system
 
         sim = simulate_system(system, models=registry.sim_models)
-    controller = DemoController(system, spec.controller)
-    loop = ControlLoop(system, rate, controller)
+    controller = DemoController(system, spec.controller) if bridge is None else None
+    loop = ControlLoop(system, rate, controller if bridge is None else bridge)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
-              RealtimeSettings(spec.timing))
+              RealtimeSettings(spec.timing), bridge, loaded.other_joints)
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     if sim is not None and not sim_threaded and sim.timed:

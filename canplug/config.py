@@ -54,6 +54,7 @@ __all__ = [
     "check_budget",
     "format_key_path",
     "SystemCheck",
+    "select_bus",
 ]
 
 Loc = tuple[str | int, ...]
@@ -574,11 +575,39 @@ def _check_budget(system: CanSystem, file: str | None, locate: _Locate,
 
 @dataclass(frozen=True)
 class LoadedSystem:
-    """A validated configuration: its spec, the (unconfigured) system, the bus budgets."""
+    """A validated configuration: its spec, the (unconfigured) system, the bus
+    budgets; with a bus selected (``--bus``), the spec and system of that bus
+    alone, and the joints of the configuration's other buses."""
 
     spec: SystemSpec
     system: CanSystem
     budgets: list[BusBudget]
+    other_joints: tuple[str, ...] = ()
+    """With a bus selected: the joints of the devices on the other buses of
+    the configuration (another process runs them)."""
+
+
+def select_bus(spec: SystemSpec, name: str, *, file: str | None = None) -> SystemSpec:
+    """The part of ``spec`` on bus ``name`` (``--bus``): that bus, the devices
+    on it and the demo controller's targets of their joints; every other
+    section as it is (the ``ros2`` section's gains of other joints are for the
+    processes that run them). :class:`ConfigError` for a bus the
+    configuration does not have, or one no device is on."""
+    names = [bus.name for bus in spec.bus_specs]
+    if name not in names:
+        raise ConfigError(f"--bus: expected a bus of this configuration ({', '.join(names)}), "
+                          f"found {name!r}", file=file)
+    devices = [device for device in spec.devices if spec.bus_of(device) == name]
+    if not devices:
+        raise ConfigError(f"--bus {name}: no device of this configuration is on bus {name!r}",
+                          file=file)
+    joints = {device.joint_name for device in devices}
+    update: dict[str, Any] = {
+        "devices": devices,
+        "controller": {j: t for j, t in spec.controller.items() if j in joints}}
+    if spec.buses:
+        update["buses"] = [bus for bus in spec.buses if bus.name == name]
+    return spec.model_copy(update=update)
 
 
 SystemCheck = Callable[[CanSystem], object]
@@ -589,12 +618,16 @@ SystemCheck = Callable[[CanSystem], object]
 def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                 rate_hz: float | None = None, clock: Clock | None = None,
                 bus_factory: BusFactory | None = None,
-                checks: Sequence[SystemCheck] = ()) -> LoadedSystem:
+                checks: Sequence[SystemCheck] = (), bus: str | None = None) -> LoadedSystem:
     """Every check of ``canplug check``: read the file once and compose it
     once, validate it, build the system against ``device_types``, run the
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
-    composed tree)."""
+    composed tree).
+
+    ``bus`` (``--bus NAME``): the whole file is checked as without it, then
+    the system of that bus alone is built (:func:`select_bus`), with that
+    bus's budget; :attr:`LoadedSystem.other_joints` names the rest."""
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
     locate = _locator(tree)
@@ -625,7 +658,14 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
             line = locate(_parse_key_path(exc.key_path)) if exc.key_path else None
             raise exc.located(file=file, line=line) from None
     budgets = _check_budget(system, file, locate, rate_hz)
-    return LoadedSystem(spec, system, budgets)
+    if bus is None:
+        return LoadedSystem(spec, system, budgets)
+    # the whole file is checked (its errors located by its own indices); now that bus alone
+    part = select_bus(spec, bus, file=file)
+    mine = {d.joint_name for d in part.devices}
+    return LoadedSystem(part, _validate_system(part, types, file, locate, clock, bus_factory),
+                        [b for b in budgets if b.bus == bus],
+                        tuple(d.joint_name for d in spec.devices if d.joint_name not in mine))
 
 
 def _parse_key_path(path: str) -> Loc:

@@ -1,5 +1,6 @@
 """Pydantic models of a system configuration: bus, loop, transmit and receive
-settings, devices, the demo controller and the simulator switch.
+settings, devices, the demo controller, the simulator switch and the ``ros2``
+section (its model in :mod:`canplug.ros2_spec`).
 
 These are plain data, validated field by field; :mod:`canplug.config` loads
 them from YAML and adds the checks that need the plugin registry.
@@ -21,6 +22,7 @@ import can
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from canplug.device_type_spec import LocatedValueError, OnStale, SignalRange
+from canplug.ros2_spec import Ros2Config
 
 __all__ = [
     "LocatedValueError",
@@ -572,6 +574,10 @@ class SystemSpec(_Strict):
     devices: list[DeviceSpec] = Field(min_length=1)
     controller: dict[str, TrajectorySpec] = Field(default_factory=dict)
     simulate: bool = False
+    ros2: Ros2Config | None = None
+    """ROS 2 (``docs/ros2.md``): with the section, ``canplug run`` plays the
+    robot side of ros2_control's topic-based hardware interface instead of
+    running the demo controller (``--no-ros2``: not)."""
     device_types: list[str] = Field(default_factory=list)
     """YAML device-type files (relative to the configuration file), for device
     types that need no Python."""

@@ -190,6 +190,31 @@ _BUS_TEXT = {"last_error", "rx_thread_error", "events",
              "transport_healthy",  # the same value as healthy
              "watchdog_trips"}  # the system's watchdog, served once as canplug_watchdog_trips_total
 
+_ROS2: dict[str, _Spec] = {
+    "command_messages": ("canplug_ros2_command_messages", "counter", "ROS 2 command messages received."),
+    "commands_staged": ("canplug_ros2_commands_staged", "counter",
+                        "Command interface values staged from ROS 2 commands."),
+    "unknown_joints": ("canplug_ros2_unknown_joints", "counter",
+                       "Joint names in ROS 2 commands that no device drives."),
+    "other_bus_joints": ("canplug_ros2_other_bus_joints", "counter",
+                         "Joint names in ROS 2 commands of the configuration's other buses (--bus)."),
+    "refused": ("canplug_ros2_refused_values", "counter", "ROS 2 command values not finite."),
+    "malformed": ("canplug_ros2_malformed", "counter", "ROS 2 command arrays or samples dropped."),
+    "unsupported": ("canplug_ros2_unsupported_values", "counter",
+                    "ROS 2 command values for an interface the joint lacks."),
+    "command_publishers": ("canplug_ros2_command_publishers", "gauge", "Command publishers matched."),
+    "state_subscribers": ("canplug_ros2_state_subscribers", "gauge", "Joint state subscribers matched."),
+    "states_published": ("canplug_ros2_states_published", "counter", "Joint states written."),
+    "states_superseded": ("canplug_ros2_states_superseded", "counter",
+                          "Cycles whose states a newer cycle's replaced before they were written."),
+    "dynamic_published": ("canplug_ros2_dynamic_published", "counter", "Dynamic joint states written."),
+    "diagnostics_published": ("canplug_ros2_diagnostics_published", "counter",
+                              "Diagnostic arrays written."),
+    "watchdog_trips": ("canplug_ros2_watchdog_trips", "counter",
+                       "Times the ROS 2 bridge applied the command watchdog."),
+    "publish_errors": ("canplug_ros2_errors", "counter", "DDS writes and takes that failed."),
+}
+
 _HEALTH_STATES = ("ok", "stale", "lost")
 _LIFECYCLE_STATES = ("unconfigured", "inactive", "active", "finalized")
 
@@ -308,7 +333,14 @@ def snapshot_metrics(snapshot: Snapshot, state_interfaces: Mapping[str, Iterable
             _section(out, value, {
                 "trips": ("canplug_watchdog_trips", "counter", "Command watchdog trips."),
                 "tripped": ("canplug_watchdog_tripped", "flag", "1 while the watchdog holds the devices safe."),
-            }, {}, {"thread"}, "watchdog")
+                "held": ("canplug_watchdog_held", "flag",
+                         "1 while the watchdog is held on purpose (a ROS 2 command publisher gone)."),
+            }, {}, {"thread", "held_reason"}, "watchdog")
+        elif key == "ros2":
+            _section(out, value, _ROS2, {}, {"node", "domain_id", "held", "last_error"}, "ros2")
+            out.add("canplug_ros2_held", "gauge",
+                    "1 while the ROS 2 bridge holds the command watchdog.", {},
+                    0.0 if value.get("held") is None else 1.0)
         elif key == "timing":
             _timing(out, value)
         elif key in _TIME:

@@ -38,8 +38,8 @@ if TYPE_CHECKING:
     from canplug.lifecycle import LifecycleState
     from canplug.watchdog import CommandWatchdog
 
-__all__ = ["AppSnapshot", "BusEventSnapshot", "BusSnapshot", "DeviceSnapshot", "FaultSignalSnapshot",
-           "JointSnapshot", "LoopStats", "QuerySnapshot", "SnapshotBuilder", "SnapshotSource", "StreamSnapshot",
+__all__ = ["AppSnapshot", "BridgeStats", "BusEventSnapshot", "BusSnapshot", "DeviceSnapshot", "FaultSignalSnapshot",
+           "JointSnapshot", "LoopStats", "QuerySnapshot", "Ros2Snapshot", "SnapshotBuilder", "SnapshotSource", "StreamSnapshot",
            "SystemSnapshot", "ThreadSnapshot", "TimingSnapshot", "WatchdogSnapshot", "finite",
            "iso_utc", "to_json"]
 
@@ -186,6 +186,10 @@ class WatchdogSnapshot(TypedDict):
 
     trips: int
     tripped: bool
+    held: bool
+    """Applied on purpose (``CanSystem.trip_watchdog``: a ROS 2 command
+    publisher gone): nothing is commanded until it is released."""
+    held_reason: str | None
     thread: ThreadSnapshot | None
 
 
@@ -227,12 +231,61 @@ class TimingSnapshot(TypedDict):
     warnings: list[str]
 
 
+class BridgeStats(TypedDict):
+    """The ROS 2 bridge's counters (:attr:`canplug.ros2.Ros2Bridge.stats`)."""
+
+    command_messages: int
+    """Command messages received."""
+    commands_staged: int
+    """Interface values staged on the system from them."""
+    unknown_joints: int
+    """Joint names in command messages that canplug does not drive."""
+    other_bus_joints: int
+    """Joint names in command messages of the configuration's other buses
+    (``--bus``: another process drives them), skipped quietly."""
+    refused: int
+    """Command values refused for not being finite."""
+    malformed: int
+    """Command arrays dropped for not being as long as ``name``."""
+    unsupported: int
+    """Command values for an interface the joint lacks."""
+    command_publishers: int
+    """Command publishers matched now."""
+    state_subscribers: int
+    """Joint state subscribers matched now."""
+    states_published: int
+    states_superseded: int
+    """Cycles whose states a newer cycle's replaced before the thread wrote them."""
+    dynamic_published: int
+    diagnostics_published: int
+    watchdog_trips: int
+    """Times the bridge applied the watchdog (publisher gone, command timeout)."""
+    publish_errors: int
+    """Writes (and takes) that failed: counted, never raised into the loop."""
+    last_error: str | None
+
+
+class Ros2Snapshot(BridgeStats):
+    """The ROS 2 bridge in an app's snapshot: its node, its domain, whether
+    (and why) it holds the command watchdog, and its counters."""
+
+    node: str
+    """The node's fully qualified name (``/canplug``)."""
+    domain_id: int | None
+    """The DDS domain (``None`` before the bridge started)."""
+    held: str | None
+    """Why the bridge holds the command watchdog (the command publisher went
+    away, or no command for ``command_timeout_ms``), or ``None``."""
+
+
 class AppSnapshot(SystemSnapshot):
     """What :meth:`App.snapshot() <canplug.app.App.snapshot>` returns: the
     system's snapshot with the loop and the timing."""
 
     loop: LoopStats
     timing: TimingSnapshot
+    ros2: NotRequired[Ros2Snapshot]
+    """With ROS 2 on (``canplug run --ros2``): the bridge."""
 
 
 # ---- JSON --------------------------------------------------------------------

@@ -43,6 +43,8 @@ class CommandWatchdog:
         self.held = False
         """Applied on purpose (:meth:`trip`): ``write()`` commands nothing
         until :meth:`release`."""
+        self.held_reason: str | None = None
+        """Why it holds (the reason :meth:`trip` was given), while it does."""
         self._thread: PeriodicThread | None = None
         self._stopped: PeriodicThread | None = None  # kept after stop(), for the snapshot
         self._failures_seen = 0
@@ -72,6 +74,7 @@ class CommandWatchdog:
         ``reason`` says why in the log. Returns whether it fired now (``False``
         when it had fired already: it holds from now on all the same)."""
         self.held = True
+        self.held_reason = reason
         if self.tripped:
             return False
         self.tripped = True
@@ -85,6 +88,7 @@ class CommandWatchdog:
         if self.held:
             _log.info("command watchdog released: the next write() re-enables the devices")
         self.held = False
+        self.held_reason = None
 
     def rearm(self) -> bool:
         """Whether the devices must be re-enabled now (it had fired, and is
@@ -130,7 +134,9 @@ class CommandWatchdog:
         return thread.alive and not failed
 
     def as_dict(self) -> dict[str, object]:
-        """For a snapshot: trips, whether it is tripped, and its thread's state."""
+        """For a snapshot: trips, whether it is tripped, whether (and why) it
+        holds, and its thread's state."""
         thread = self._thread if self._thread is not None else self._stopped
-        return {"trips": self.trips, "tripped": self.tripped,
+        return {"trips": self.trips, "tripped": self.tripped, "held": self.held,
+                "held_reason": self.held_reason,
                 "thread": None if thread is None else thread.as_dict()}

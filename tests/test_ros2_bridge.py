@@ -183,6 +183,23 @@ def test_states_reach_a_sensor_data_subscriber(make_rig: Callable[..., Rig],
     assert rig.bridge.stats["state_subscribers"] == 1
 
 
+def test_peers_there_before_the_bridge_are_counted(make_rig: Callable[..., Rig],
+                                                   make_peer: Callable[..., TopicBasedPeer]) -> None:
+    """A controller that was running before canplug started: Cyclone calls no
+    matched listener for the matches made while an endpoint is created, so
+    the bridge reads the counts then (else it would never write its states,
+    thinking nobody listens)."""
+    peer = make_peer()
+    rig = make_rig(publish="inline")
+    assert rig.bridge.stats["state_subscribers"] == 1
+    assert rig.bridge.stats["command_publishers"] == 1
+    assert rig.until(lambda: peer.state is not None)
+    peer.command(["j1"], position=[0.3])
+    assert rig.until(lambda: rig.system.get_command("j1/position") == 0.3)
+    peer.close()  # and its leaving applies the watchdog as for any other
+    assert rig.until(lambda: rig.bridge.held is not None)
+
+
 def test_states_every_cycle_while_someone_listens(make_rig: Callable[..., Rig],
                                                   make_peer: Callable[..., TopicBasedPeer]) -> None:
     rig = make_rig(publish="inline")

@@ -9,8 +9,8 @@ import pytest
 from pydantic import ValidationError
 
 from canplug import CanSystem, ConfigError, Registry, load_config_text
-from canplug.ros2.config import Ros2Config
-from canplug.ros2.names import (
+from canplug.ros2_spec import Ros2Config
+from canplug.ros2_spec import (
     check_namespace,
     check_node_name,
     check_topic_name,
@@ -103,8 +103,9 @@ def test_defaults_are_the_topic_based_interfaces() -> None:
 def test_domain_id_bounds() -> None:
     assert Ros2Config(domain_id=0).domain_id == 0
     assert Ros2Config(domain_id=232).domain_id == 232
-    assert "less than or equal to 232" in _error(domain_id=233)
-    assert "greater than or equal to 0" in _error(domain_id=-1)
+    assert "expected a ROS 2 domain id from 0 to 232 (the RTPS ports of a higher one pass " \
+        "65535), found 233" in _error(domain_id=233)
+    assert "from 0 to 232" in _error(domain_id=-1)
     assert _error(domain_id=True).startswith("domain_id")  # strict: true is not domain 1
 
 

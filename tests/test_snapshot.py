@@ -19,15 +19,16 @@ import pytest
 
 from canplug import FakeClock, Registry
 from canplug.app import App, build_app
-from canplug.snapshot import (AppSnapshot, BusEventSnapshot, BusSnapshot, DeviceSnapshot,
-                              FaultSignalSnapshot, JointSnapshot, LoopStats, QuerySnapshot,
-                              StreamSnapshot, SystemSnapshot, ThreadSnapshot, TimingSnapshot,
-                              WatchdogSnapshot, finite, iso_utc, to_json)
+from canplug.snapshot import (AppSnapshot, BridgeStats, BusEventSnapshot, BusSnapshot,
+                              DeviceSnapshot, FaultSignalSnapshot, JointSnapshot, LoopStats,
+                              QuerySnapshot, Ros2Snapshot, StreamSnapshot, SystemSnapshot,
+                              ThreadSnapshot, TimingSnapshot, WatchdogSnapshot, finite, iso_utc,
+                              to_json)
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "snapshot.md"
-TYPED = (AppSnapshot, BusEventSnapshot, BusSnapshot, DeviceSnapshot, FaultSignalSnapshot,
-         JointSnapshot, LoopStats, QuerySnapshot, StreamSnapshot, SystemSnapshot, ThreadSnapshot,
-         TimingSnapshot, WatchdogSnapshot)
+TYPED = (AppSnapshot, BridgeStats, BusEventSnapshot, BusSnapshot, DeviceSnapshot,
+         FaultSignalSnapshot, JointSnapshot, LoopStats, QuerySnapshot, Ros2Snapshot,
+         StreamSnapshot, SystemSnapshot, ThreadSnapshot, TimingSnapshot, WatchdogSnapshot)
 
 
 def mixed_config(channel: str, m2: str = "") -> str:
@@ -79,7 +80,7 @@ def keys(typed: type) -> set[str]:
 
 def test_a_live_snapshot_has_every_typed_field_and_no_other(running: App) -> None:
     snapshot = running.snapshot()
-    assert set(snapshot) == keys(AppSnapshot)
+    assert set(snapshot) == keys(AppSnapshot) - {"ros2"}  # ROS 2 off (tests/test_ros2_cli.py: on)
     assert set(running.system.snapshot()) == keys(SystemSnapshot)
     assert set(snapshot["loop"]) == keys(LoopStats)
     assert set(snapshot["timing"]) == keys(TimingSnapshot)

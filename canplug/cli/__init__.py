@@ -98,6 +98,7 @@ def _main(argv: Sequence[str] | None, signals: Signals) -> int:
 
 def _command(args: argparse.Namespace, signals: Signals) -> int:
     from canplug.errors import ConfigError, PluginError, TransportError
+    from canplug.ros2.errors import Ros2Error
 
     try:
         registry = _load_registry(args.strict_plugins, signals)
@@ -107,7 +108,7 @@ def _command(args: argparse.Namespace, signals: Signals) -> int:
     except (ConfigError, PluginError) as exc:
         error(str(exc))
         return EXIT_BAD_INPUT
-    except TransportError as exc:
+    except (TransportError, Ros2Error) as exc:  # a bus, or DDS, that cannot be had
         error(str(exc))
         return EXIT_RUNTIME
     except BrokenPipeError:

@@ -12,10 +12,12 @@ from canplug.cli.signals import Signals
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.budget import BusBudget
+    from canplug.config import LoadedSystem
     from canplug.device import Device
     from canplug.plugins import Registry
+    from canplug.ros2_spec import Ros2Config
 
-__all__ = ["NAME", "configure", "run", "warn_budget", "print_budget", "codec_report", "print_codecs"]
+__all__ = ["NAME", "configure", "run", "add_selection_options", "warn_budget", "print_budget", "codec_report", "print_codecs"]
 
 NAME = "check"
 
@@ -29,18 +31,38 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--verbose", "-v", action="store_true",
                         help="also say, per device type, which DBC messages are not compiled "
                              "to generated code, and why")
+    add_selection_options(parser)
     return parser
 
 
+def add_selection_options(parser: argparse.ArgumentParser, *, ros2: bool = True) -> None:
+    """``--bus NAME`` (and with ``ros2``, ``--ros2`` / ``--no-ros2``) on a
+    command that reads a configuration (``run``, ``check``; ``sim``: ``--bus``)."""
+    parser.add_argument("--bus", default=None, metavar="NAME",
+                        help="only the bus NAME of the configuration and the devices on it "
+                             "(one process per bus: the others run the other buses)")
+    if ros2:
+        parser.add_argument("--ros2", action=argparse.BooleanOptionalAction, default=None,
+                            help="play the robot side of ros2_control's topic-based hardware "
+                                 "interface over DDS instead of running the demo controller "
+                                 "(on by default with a ros2: section; docs/ros2.md); needs "
+                                 'pip install "canplug[ros2]"')
+
+
+
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
-    """Check ``args.config``; print what it holds and its bus budget."""
-    from canplug.app import check_config
+    """Check ``args.config``; print what it holds and its bus budget (with
+    ``--bus``, that bus's part; with ROS 2 on, what the bridge would publish
+    and take: no DDS opened, none needed)."""
+    from canplug.app import check_config, ros2_section
     from canplug.errors import ConfigError
 
     path: Path = args.config
     as_json: bool = args.json
+    ros2: bool | None = getattr(args, "ros2", None)
+    bus: str | None = getattr(args, "bus", None)
     try:
-        loaded = check_config(path, registry)
+        loaded = check_config(path, registry, ros2=ros2, bus=bus)
     except ConfigError as exc:
         if as_json:
             print(json.dumps({"valid": False, "error": str(exc)}))
@@ -60,7 +82,10 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                      "joint": d.joint} for d in system.devices],
         "simulate": spec.simulate,
         "budget": [b.as_dict() for b in budgets],
+        "ros2": (ros := _ros2_summary(loaded, ros2_section(spec, ros2, bus))),
     }
+    if bus is not None:
+        summary["other_joints"] = list(loaded.other_joints)
     verbose: bool = getattr(args, "verbose", False)
     codecs = codec_report(system.devices) if verbose else []
     if verbose:
@@ -75,11 +100,39 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             + ")" for b in spec.bus_specs)
         print(escape(f"{path}: valid: {len(system.devices)} device(s) on "
                       f"bus{'es' if len(spec.bus_specs) > 1 else ''} {buses}, loop {spec.loop.rate_hz:g} Hz"))
+        if bus is not None:
+            print(escape(f"--bus {bus}: the devices of bus {bus} alone; the joints of the other "
+                         f"buses ({', '.join(loaded.other_joints) or 'none'}) are other processes'"))
+        if ros is not None:
+            print(escape(f"ros2: node {ros['node']} (domain {ros['domain']}), publishing "
+                         f"{ros['joint_states_topic']} ({len(ros['joints'])} joints), "
+                         f"{ros['dynamic_joint_states_topic']}, {ros['diagnostics_topic']}; taking "
+                         f"{ros['joint_commands_topic']} for {', '.join(ros['commanded']) or 'none'}"))
         for budget in budgets:
             print_budget(budget)
         for entry in codecs:
             print_codecs(entry)
     return EXIT_OK
+
+
+def _ros2_summary(loaded: LoadedSystem, config: Ros2Config | None) -> dict[str, Any] | None:
+    """What the ROS 2 bridge of ``loaded`` would publish and take (its plan:
+    no DDS), or ``None`` with ROS 2 off."""
+    if config is None:
+        return None
+    from canplug.ros2.plan import build_plan
+
+    plan = build_plan(loaded.system, config, other_joints=loaded.other_joints)
+    namespace = "" if plan.namespace == "/" else plan.namespace
+    return {"node": f"{namespace}/{plan.node}",
+            "domain": config.domain_id if config.domain_id is not None else "ROS_DOMAIN_ID or 0",
+            "joint_states_topic": plan.joint_states_topic,
+            "joint_commands_topic": plan.joint_commands_topic,
+            "dynamic_joint_states_topic": plan.dynamic_joint_states_topic,
+            "diagnostics_topic": plan.diagnostics_topic,
+            "joints": [j.name for j in plan.joints],
+            "commanded": sorted(plan.commanded),
+            "gains": {j.name: j.gains for j in plan.joints if j.gains}}
 
 
 def codec_report(devices: list[Device]) -> list[dict[str, Any]]:

@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from canplug.cli.check import warn_budget
+from canplug.cli.check import add_selection_options, warn_budget
 from canplug.cli.output import EXIT_OK, line, warn
 from canplug.cli.signals import Signals
 from canplug.cli.values import bounded, duration, interval, plain, rate, whole
@@ -35,10 +35,11 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
         "run", formatter_class=argparse.RawDescriptionHelpFormatter,
         help="run the engine with the demo controller",
         description=plain(
-            "Run the engine with the demo controller until ``--duration`` has passed or a\n"
-            "signal comes. SIGINT (Ctrl-C), SIGTERM and SIGHUP stop the loop; the exit\n"
-            "frames of every device go out (a second signal does not cut them short),\n"
-            "then ``canplug`` exits with 130, 143 or 129."))
+            "Run the engine with the demo controller (with ROS 2 on, the commands of\n"
+            "ros2_control's topic-based interface instead) until ``--duration`` has passed\n"
+            "or a signal comes. SIGINT (Ctrl-C), SIGTERM and SIGHUP stop the loop; the\n"
+            "exit frames of every device go out (a second signal does not cut them\n"
+            "short), then ``canplug`` exits with 130, 143 or 129."))
     parser.add_argument("config", type=Path)
     parser.add_argument("--duration", type=duration, default=None, metavar="S",
                         help="stop after S seconds (default: until a signal, e.g. Ctrl-C)")
@@ -49,6 +50,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "unix_s and monotonic_s); the last line is final")
     parser.add_argument("--sim-thread", action="store_true",
                         help="run simulated devices in a background thread instead of inline")
+    add_selection_options(parser)
     parser.add_argument("--status-interval", type=interval, default=0.25, metavar="S",
                         help="seconds between status refreshes (default 0.25)")
     parser.add_argument("--metrics-port", type=port, default=None, metavar="PORT",
@@ -79,7 +81,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
 
         require_prometheus()  # before anything opens: one line naming the extra
     with _log_file(args.log_file, args.log_level):
-        app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
+        app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread,
+                        ros2=args.ros2, bus=args.bus)
         metrics: MetricsServer | None = None
         printer: StatusPrinter | None = None
         recorder: Recorder | None = None
@@ -90,7 +93,11 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             warn_budget(app.budgets)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
-            app.open()  # the buses open; nothing is enabled yet, a signal still ends at once
+            app.open()  # the buses open (and DDS with ROS 2 on); nothing is enabled yet
+            if app.bridge is not None:
+                line(f"ros2: node {app.bridge.node} on DDS domain {app.bridge.domain_id}, "
+                     f"publishing {app.bridge.plan.joint_states_topic}, taking "
+                     f"{app.bridge.plan.joint_commands_topic}")
             if recorder is not None:  # before the first enable frame: every frame is in the file
                 recorder.attach(app.system.buses.values())
             # From the first enable frame on, a signal only asks the loop to stop: the

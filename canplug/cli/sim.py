@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from canplug.cli.check import add_selection_options
 from canplug.cli.output import EXIT_OK, EXIT_RUNTIME, error, escape
 from canplug.cli.signals import Signals
 from canplug.cli.values import duration, interval, plain
@@ -48,6 +49,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "refresh (the first says ready, the last is final)")
     parser.add_argument("--status-interval", type=interval, default=1.0, metavar="S",
                         help="seconds between status lines with --json (default 1)")
+    add_selection_options(parser, ros2=False)
     return parser
 
 
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         check_transport(system.spec)
         build_sim_devices(system.spec, _types(system), registry.sim_models)
 
-    loaded = load_system(args.config, registry.device_types, checks=[simulator])
+    loaded = load_system(args.config, registry.device_types, checks=[simulator], bus=args.bus)
     spec = loaded.spec
     signals.check()
     sim = open_simulation(spec, _types(loaded.system), models=registry.sim_models)

@@ -15,7 +15,7 @@ import typing
 
 if typing.TYPE_CHECKING:
     from canplug.ros2.bridge import BridgeStats, PublishMode, Ros2Bridge
-    from canplug.ros2.config import Ros2Config
+    from canplug.ros2_spec import Ros2Config
     from canplug.ros2.errors import Ros2Error, require_dds
     from canplug.ros2.msgdefs import dds_type_name, type_hash
     from canplug.ros2.peer import TopicBasedPeer
@@ -29,7 +29,7 @@ _WHERE: dict[str, str] = {
     "BridgeStats": "canplug.ros2.bridge",
     "PublishMode": "canplug.ros2.bridge",
     "Ros2Bridge": "canplug.ros2.bridge",
-    "Ros2Config": "canplug.ros2.config",
+    "Ros2Config": "canplug.ros2_spec",
     "Ros2Error": "canplug.ros2.errors",
     "TopicBasedPeer": "canplug.ros2.peer",
     "build_plan": "canplug.ros2.plan",

@@ -52,17 +52,18 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
-from typing import Any, Literal, TypedDict
+from collections.abc import Iterable, Mapping
+from typing import Any, Literal
 
 from canplug import CanSystem, CommandHandle
-from canplug.ros2.config import Ros2Config
+from canplug.ros2_spec import Ros2Config
 from canplug.ros2.cdr import DynamicJointStateEncoder, JointStateEncoder
 from canplug.ros2.dds import (
     Participant,
     command_reader_qos,
     domain_id,
     listener,
+    matched_count,
     offered_qos,
     serialized,
 )
@@ -76,7 +77,7 @@ from canplug.ros2.messages import (
     MalformedSample,
 )
 from canplug.ros2.plan import BridgePlan, JointPlan, build_plan
-from canplug.snapshot import SystemSnapshot
+from canplug.snapshot import BridgeStats, Ros2Snapshot, SystemSnapshot
 
 __all__ = ["PublishMode", "BridgeStats", "Ros2Bridge"]
 
@@ -87,37 +88,6 @@ PublishMode = Literal["thread", "inline"]
 
 _NAN = float("nan")
 _CARRIED = ("position", "velocity", "effort")
-
-
-class BridgeStats(TypedDict):
-    """The bridge's counters (:attr:`Ros2Bridge.stats`)."""
-
-    command_messages: int
-    """Command messages received."""
-    commands_staged: int
-    """Interface values staged on the system from them."""
-    unknown_joints: int
-    """Joint names in command messages that canplug does not drive."""
-    refused: int
-    """Command values refused for not being finite."""
-    malformed: int
-    """Command arrays dropped for not being as long as ``name``."""
-    unsupported: int
-    """Command values for an interface the joint lacks."""
-    command_publishers: int
-    """Command publishers matched now."""
-    state_subscribers: int
-    """Joint state subscribers matched now."""
-    states_published: int
-    states_superseded: int
-    """Cycles whose states a newer cycle's replaced before the thread wrote them."""
-    dynamic_published: int
-    diagnostics_published: int
-    watchdog_trips: int
-    """Times the bridge applied the watchdog (publisher gone, command timeout)."""
-    publish_errors: int
-    """Writes (and takes) that failed: counted, never raised into the loop."""
-    last_error: str | None
 
 
 class _StateJob:
@@ -150,17 +120,20 @@ class Ros2Bridge:
     :meth:`update` once per control cycle, and :meth:`close` it when the
     loop has stopped. ``environ`` stands in for ``os.environ`` (``ROS_*``,
     ``CYCLONEDDS_URI``); ``dds_config`` replaces the Cyclone configuration
-    the environment would make.
+    the environment would make. ``other_joints``: the joints of the
+    configuration's other buses, which other processes run (``--bus``): a
+    command naming them is skipped quietly (``other_bus_joints``), not
+    unknown.
     """
 
     def __init__(self, system: CanSystem, config: Ros2Config | None = None, *,
                  publish: PublishMode = "inline", environ: Mapping[str, str] | None = None,
-                 dds_config: str | None = None) -> None:
+                 dds_config: str | None = None, other_joints: Iterable[str] = ()) -> None:
         if publish not in ("thread", "inline"):
             raise ValueError(f"Ros2Bridge: expected publish 'thread' or 'inline', found {publish!r}")
         self.system = system
         self.config = config if config is not None else Ros2Config()
-        self.plan: BridgePlan = build_plan(system, self.config)
+        self.plan: BridgePlan = build_plan(system, self.config, other_joints=other_joints)
         self.publish_mode: PublishMode = publish
         self._environ = environ
         self._dds_config = dds_config
@@ -168,6 +141,7 @@ class Ros2Bridge:
         self.participant: Participant | None = None
         plan = self.plan
         self._commanded: dict[str, JointPlan] = plan.commanded
+        self._other_joints = plan.other_joints
         self._joint_of: dict[CommandHandle, JointPlan] = {
             handle: joint for joint in plan.joints for handle in joint.commands.values()}
         self._driven: set[str] = set()  # joints a ROS command drives (gains on), since idle
@@ -207,7 +181,8 @@ class Ros2Bridge:
         self._dynamic_encoder = DynamicJointStateEncoder(
             [(group.name, group.interfaces) for group in plan.dynamic])
         self._counts: dict[str, int] = {
-            "command_messages": 0, "commands_staged": 0, "unknown_joints": 0, "refused": 0,
+            "command_messages": 0, "commands_staged": 0, "unknown_joints": 0,
+            "other_bus_joints": 0, "refused": 0,
             "malformed": 0, "unsupported": 0, "command_publishers": 0, "state_subscribers": 0,
             "states_published": 0, "states_superseded": 0, "dynamic_published": 0,
             "diagnostics_published": 0, "watchdog_trips": 0, "publish_errors": 0}
@@ -245,6 +220,11 @@ class Ros2Bridge:
                 listener(on_subscription_matched=self._on_command_matched,
                          on_error=self._callback_failed))
             participant.announce(plan.node, plan.namespace)
+            # the peers matched while the endpoints were created get no callback: count them now
+            self._counts["state_subscribers"] = max(self._counts["state_subscribers"],
+                                                    matched_count(self._states_writer))
+            self._counts["command_publishers"] = max(self._counts["command_publishers"],
+                                                     matched_count(self._reader))
         except BaseException:
             participant.close()
             self.participant = None
@@ -382,6 +362,9 @@ class Ros2Bridge:
             for index, name in enumerate(names):
                 joint = self._commanded.get(name)
                 if joint is None:
+                    if name in self._other_joints:
+                        counts["other_bus_joints"] += 1  # another process's, not unknown
+                        continue
                     counts["unknown_joints"] += 1
                     self._warn_once("unknown", name, f"a command names joint {name!r}, which no "
                                     f"device drives here: ignored (counted; known: "
@@ -559,7 +542,8 @@ class Ros2Bridge:
         counts = self._counts
         return {"command_messages": counts["command_messages"],
                 "commands_staged": counts["commands_staged"],
-                "unknown_joints": counts["unknown_joints"], "refused": counts["refused"],
+                "unknown_joints": counts["unknown_joints"],
+                "other_bus_joints": counts["other_bus_joints"], "refused": counts["refused"],
                 "malformed": counts["malformed"], "unsupported": counts["unsupported"],
                 "command_publishers": counts["command_publishers"],
                 "state_subscribers": counts["state_subscribers"],
@@ -573,3 +557,14 @@ class Ros2Bridge:
     def stats_dict(self) -> dict[str, Any]:
         """:attr:`stats` as a plain dict (the bridge's diagnostic key values)."""
         return dict(self.stats)
+
+    @property
+    def node(self) -> str:
+        """The node's fully qualified name (``/canplug``, ``/arm/canplug_front``)."""
+        namespace = self.plan.namespace
+        return f"{'' if namespace == '/' else namespace}/{self.plan.node}"
+
+    def snapshot(self) -> Ros2Snapshot:
+        """The bridge in an app's snapshot (``ros2``): node, domain, hold, counters."""
+        return {"node": self.node, "domain_id": self.domain_id, "held": self._tripped,
+                **self.stats}

@@ -42,15 +42,16 @@ from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-from canplug.ros2.config import MAX_DOMAIN_ID
+from canplug.ros2_spec import MAX_DOMAIN_ID
 from canplug.ros2.errors import Ros2Error
 from canplug.ros2.messages import ROS_TYPE, Gid, Message, NodeEntitiesInfo, ParticipantEntitiesInfo
 from canplug.ros2.msgdefs import type_hash
-from canplug.ros2.names import dds_topic
+from canplug.ros2_spec import dds_topic
 
 __all__ = ["Ros2Error", "DISCOVERY_TOPIC", "ENCLAVE_USER_DATA", "domain_id", "discovery_range",
-           "domain_config", "loopback_config", "type_hash_user_data", "offered_qos", "command_reader_qos",
-           "sensor_data_qos", "joint_command_qos", "default_qos", "discovery_qos", "listener", "serialized", "Participant"]
+           "domain_config", "loopback_config", "type_hash_user_data", "offered_qos",
+           "command_reader_qos", "sensor_data_qos", "joint_command_qos", "default_qos",
+           "discovery_qos", "listener", "matched_count", "serialized", "Participant"]
 
 _log = logging.getLogger(__name__)
 
@@ -232,6 +233,21 @@ def listener(*, on_data_available: Callable[[Any], None] | None = None,
         ("on_publication_matched", on_publication_matched)) if callback is not None}
     made: Listener = cast(Any, Listener)(**callbacks)  # the binding's constructor is untyped
     return made
+
+
+def matched_count(endpoint: Any) -> int:
+    """How many remote endpoints a writer or reader is matched with now.
+
+    Cyclone calls the publication- or subscription-matched listener given at
+    an endpoint's creation for the matches made later, not for those made
+    while it was created (with the endpoints its participant had discovered
+    already): a subscriber that was there before canplug started would
+    never be counted. So read the status once after creating the endpoint;
+    the listener keeps the count from then on."""
+    entity: Any = endpoint  # the binding's status getters are untyped
+    if isinstance(endpoint, DataWriter):
+        return int(entity.get_publication_matched_status().current_count)
+    return int(entity.get_subscription_matched_status().current_count)
 
 
 _SERIALIZED: dict[type[Any], type[Any]] = {}

@@ -36,6 +36,7 @@ from canplug.ros2.dds import (
     default_qos,
     joint_command_qos,
     listener,
+    matched_count,
     sensor_data_qos,
 )
 from canplug.ros2.messages import (
@@ -99,6 +100,8 @@ class TopicBasedPeer:
             self._diagnostics = self.participant.reader(
                 diagnostics_topic, DiagnosticArray, default_qos(DiagnosticArray),
                 listener(on_data_available=self._take_diagnostics))
+            self.command_subscribers = max(self.command_subscribers, matched_count(self.commands))
+            self.state_publishers = max(self.state_publishers, matched_count(self._states))
         except BaseException:
             self.participant.close()
             raise

@@ -7,11 +7,12 @@ fully qualified topic names. :func:`build_plan` is also the check behind
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from canplug import CanSystem, CommandHandle, ConfigError, Device, StateHandle
-from canplug.ros2.config import CARRIED, Ros2Config
-from canplug.ros2.names import resolve_topic
+from canplug.ros2_spec import CARRIED, Ros2Config
+from canplug.ros2_spec import resolve_topic
 
 __all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values"]
 
@@ -59,6 +60,9 @@ class BridgePlan:
     """Every joint with a joint-scoped state or command interface, in device order."""
     devices: list[Device]
     dynamic: list[DynamicGroup]
+    other_joints: frozenset[str] = frozenset()
+    """Joints of the configuration's other buses (``--bus``): another
+    process drives them; a command naming them is theirs, not unknown."""
 
     @property
     def commanded(self) -> dict[str, JointPlan]:
@@ -70,12 +74,16 @@ _TOPICS = ("joint_states_topic", "joint_commands_topic", "dynamic_joint_states_t
            "diagnostics_topic")
 
 
-def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
+def build_plan(system: CanSystem, config: Ros2Config, *,
+               other_joints: Iterable[str] = ()) -> BridgePlan:
     """The plan of ``config`` over ``system`` (built, not necessarily
     configured). :class:`~canplug.ConfigError` (key path ``ros2...``) for a
     topic that does not resolve, a joint whose command interfaces a
     JointState cannot carry have no gains, a gain for an interface the joint
-    lacks, or gains for a joint no device drives."""
+    lacks, or gains for a joint no device drives. ``other_joints``: the
+    joints of the configuration's other buses, run by other processes
+    (``--bus``): their gains are theirs."""
+    others = frozenset(other_joints)
     topics: dict[str, str] = {}
     for key in _TOPICS:
         try:
@@ -115,13 +123,13 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
         joints.append(plan)
     known = {j.name for j in joints}
     for joint in config.gains:
-        if joint not in known:
+        if joint not in known and joint not in others:
             raise ConfigError(f"expected a joint of a device ({sorted(known)}), found {joint!r}",
                               key_path=f"ros2.gains.{joint}")
     return BridgePlan(config, config.namespace, config.node_name, topics["joint_states_topic"],
                       topics["joint_commands_topic"], topics["dynamic_joint_states_topic"],
                       topics["diagnostics_topic"], joints, list(system.devices),
-                      _dynamic_groups(system))
+                      _dynamic_groups(system), others - known)
 
 
 def idle_values(device: Device, handles: dict[str, CommandHandle],
