@@ -198,3 +198,26 @@ def test_without_the_extra_one_line_names_it() -> None:
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == ('ROS 2 needs Cyclone DDS, which is not installed: pip install '
                                      '"canplug[ros2]" (from a checkout: pip install ".[ros2]")')
+
+
+def test_a_process_per_bus_is_a_node_of_its_own(system: CanSystem) -> None:
+    """``--bus NAME``: the node is canplug_NAME (the name made a node name)
+    unless node_name is set; a private topic is then each process's own."""
+    config = Ros2Config(joint_states_topic="~/robot_joint_states", gains=GAINS)
+    front = config.for_bus("front")
+    assert front.node_name == "canplug_front" and front.gains == config.gains
+    assert build_plan(system, front).joint_states_topic == "/canplug_front/robot_joint_states"
+    assert build_plan(system, front).joint_commands_topic == "/robot_joint_commands"
+    assert config.for_bus("can-1.left").node_name == "canplug_can_1_left"
+    named = Ros2Config(node_name="legs", gains=GAINS)
+    assert named.for_bus("front") is named
+
+
+def test_gains_of_another_buses_joints(system: CanSystem) -> None:
+    """With --bus, the section's gains of the other buses' joints are theirs."""
+    config = Ros2Config(gains={**GAINS, "rear_knee": {"kp": 1.0, "kd": 0.1}})
+    with pytest.raises(ConfigError, match=r"^ros2.gains.rear_knee: expected a joint of a device"):
+        build_plan(system, config)
+    plan = build_plan(system, config, other_joints=["rear_knee", "rear_hip"])
+    assert plan.other_joints == frozenset({"rear_knee", "rear_hip"})
+    assert sorted(plan.commanded) == ["j1", "j2", "j3", "j4"]
