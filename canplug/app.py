@@ -52,7 +52,18 @@ class App:
     bridge: Ros2Bridge | None = None
     other_joints: tuple[str, ...] = ()
     """With a bus selected (``--bus``): the joints of the configuration's other buses."""
+    loaded: LoadedSystem | None = None
+    """What :func:`check_config` found (the file's indices of a selected bus's devices)."""
     _stopped: bool = False
+
+    def advice(self) -> list[str]:
+        """What the demo controller cannot do of what the configuration asks
+        (:meth:`DemoController.advice`, key paths the file's), one line each;
+        none with ROS 2 on (the bridge sets the commands)."""
+        if self.controller is None:
+            return []
+        lines = self.controller.advice()
+        return lines if self.loaded is None else [self.loaded.in_file(a) for a in lines]
 
     def start(self) -> list[str]:
         """:meth:`open`, then :meth:`activate`; returns the warnings for settings
@@ -282,7 +293,7 @@ def build_app(
     controller = DemoController(system, spec.controller) if bridge is None else None
     loop = ControlLoop(system, rate, controller if bridge is None else bridge)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
-              RealtimeSettings(spec.timing), bridge, loaded.other_joints)
+              RealtimeSettings(spec.timing), bridge, loaded.other_joints, loaded)
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     if sim is not None and not sim_threaded and sim.timed:

@@ -225,6 +225,8 @@ class CanSystem:
         :class:`~canplug.errors.TransportError` if a bus cannot open (the
         buses already opened are closed again)."""
         self._require(LifecycleState.UNCONFIGURED)
+        if self.spec.simulate and self._bus_factory is _open_bus:
+            self._note_unsimulated()  # (a bus factory of the caller's own: the caller's business)
         try:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
@@ -256,6 +258,21 @@ class CanSystem:
             device.reuse_frames = not self._scheduled_tx and self.buses[device.bus].reads_frames_only
         self.lifecycle = LifecycleState.INACTIVE
         return ReturnType.OK
+
+    def _note_unsimulated(self) -> None:
+        """``simulate: true``, but nothing listens on a virtual bus it is about
+        to open (a simulation opens its side first): a bare ``CanSystem``
+        simulates nothing itself, which a user of it should hear once."""
+        import can.interfaces.virtual as virtual
+
+        with virtual.channels_lock:
+            empty = [b.name for b in self.spec.bus_specs
+                     if b.interface == "virtual" and not virtual.channels.get(b.channel)]
+        if empty:
+            _log.warning("simulate: true, but nothing simulates the devices on bus %s: a "
+                         "CanSystem talks to its buses as they are; canplug.build_app() assembles "
+                         "the simulated devices too (or canplug.sim.simulate_system before "
+                         "configure())", ", ".join(empty))
 
     def _opener(self, bus_spec: BusSpec) -> Callable[[], can.BusABC]:
         """How to open (and later reopen) a bus, with its fault injection if any."""

@@ -91,6 +91,14 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     if verbose:
         summary["codecs"] = codecs
     warn_budget(budgets)
+    from canplug.demo_controller import DemoController
+
+    # the demo controller's, off with ROS 2 on (the bridge sets every command interface then)
+    advice = ([] if ros is not None else
+              [loaded.in_file(a) for a in DemoController(system, spec.controller).advice()])
+    for line in advice:
+        warn(line)
+    summary["warnings"] = advice
     if as_json:
         print(json.dumps(summary))
     else:
@@ -141,7 +149,7 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
     (``used``: whether the type uses it). A message that cannot be compiled
     at all (a DBC error) is listed with its error."""
     from canplug.codec import MessageCodec
-    from canplug.dbc import load_dbc
+    from canplug.dbc import load_dbc, message_flaw
     from canplug.errors import DbcError
 
     out: list[dict[str, Any]] = []
@@ -156,6 +164,11 @@ def codec_report(devices: list[Device]) -> list[dict[str, Any]]:
         used = spec.messages_used()
         fallbacks: list[dict[str, Any]] = []
         for message in db.messages:
+            flaw = message_flaw(message)
+            if flaw is not None:
+                fallbacks.append({"message": message.name, "used": message.name in used,
+                                  "reason": f"left out: {flaw}"})
+                continue
             try:
                 reason = MessageCodec(message, {}).fallback_reason
                 if reason is not None:

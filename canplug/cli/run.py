@@ -91,6 +91,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.record is not None:
                 recorder = _recorder(args.record, app)
             warn_budget(app.budgets)
+            for advice in app.advice():
+                warn(advice)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
             app.open()  # the buses open (and DDS with ROS 2 on); nothing is enabled yet

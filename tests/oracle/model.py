@@ -12,7 +12,8 @@ the candidate device's own DBC), decoded by cantools with that device's
 ranges, matched to the device's streams by their ``match`` signals, judged
 as the device-type schema says a frame is judged (a missing non-optional
 signal, a non-finite value, a value outside its range under policy
-``reject``: the frame refreshes nothing), passed through the type's
+``reject``: the frame refreshes nothing), put in each interface's declared
+unit (``signal * scale + offset``), passed through the type's
 ``convert_feedback`` (the plugin's declared conversion), and kept as the
 device's newest state. Fault signals are taken raw (the code the device
 sent) and confirmed after ``confirm`` consecutive frames, as
@@ -91,6 +92,20 @@ def node_range(device_type: DeviceType) -> tuple[int, int]:
             signal = message.get_signal_by_name(addressing.signal)
             high = min(high, (1 << signal.length) - 1)
     return 0, high
+
+
+def _carries(stream: OStream, signal_name: str) -> bool:
+    """Whether every frame of ``stream`` holds the signal, as cantools lays the
+    message out: a signal of no multiplexer branch always; one of a branch
+    when the stream's ``match`` selects that branch (nested branches each)."""
+    message = stream.message
+    signal = message.get_signal_by_name(signal_name)
+    while signal.multiplexer_signal is not None:
+        selected = stream.match.get(signal.multiplexer_signal)
+        if selected is None or int(selected) not in (signal.multiplexer_ids or ()):
+            return False
+        signal = message.get_signal_by_name(signal.multiplexer_signal)
+    return True
 
 
 # ---- cantools, with the ranges rewritten --------------------------------------------
@@ -266,6 +281,10 @@ class OracleDevice:
             else:
                 chosen = [s for s in self.streams.values()
                           if iface.signal in {sig.name for sig in s.message.signals}]
+                # of a multiplexed message, the streams whose every frame carries it (the
+                # schema's rule): those whose match selects a branch that has the signal
+                carrying = [s for s in chosen if _carries(s, iface.signal)]
+                chosen = carrying or chosen
             for stream in chosen:
                 stream.interfaces[local] = iface.signal
                 if iface.optional:
@@ -360,7 +379,9 @@ class OracleDevice:
                         continue
                     out.reason, out.count = f"{len(data)} bytes lack {signal!r}", "malformed"
                     return out
-                picked[local] = float(signals[signal])
+                iface = self.type_spec.state_interfaces[local]
+                # the declared units: cantools' value, then the interface's scale and offset
+                picked[local] = float(signals[signal]) * iface.scale + iface.offset
             if picked and self.converts:
                 try:
                     converted = dict(self.device_type.convert_feedback(dict(picked)))
