@@ -178,6 +178,30 @@ def test_the_plain_line_escapes_and_names_faults(
     assert "unhealthy: gone\\r\\n" in line
 
 
+def test_the_ros2_bridge_has_a_line(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> None:
+    """With ROS 2 on, the plain line and the table say the bridge's node,
+    its traffic and why it holds the watchdog (escaped)."""
+    _, snapshot = quadruped
+    snapshot = copy.deepcopy(snapshot)
+    snapshot["ros2"] = {"node": "/canplug_front", "domain_id": 7, "held": None,
+                        "command_messages": 14, "command_publishers": 1,
+                        "states_published": 2500, "state_subscribers": 1, "unknown_joints": 0,
+                        "refused": 0, "malformed": 0, "publish_errors": 0}
+    line = status_line(snapshot)
+    assert line.split(" | ")[-1] == ("ros2 /canplug_front domain 7: commands 14 from 1 "
+                                     "publisher(s), states 2500 to 1 subscriber(s)")
+    snapshot["ros2"].update(held="the last command publisher went\naway", unknown_joints=3)
+    assert line_end(status_line(snapshot)) == (
+        ", unknown joints 3; watchdog held: the last command publisher went\\naway")
+    console = Console(file=io.StringIO(), width=200, color_system=None)
+    console.print(StatusTable(snapshot))
+    assert "watchdog held: the last command publisher went\\naway" in console.file.getvalue()
+
+
+def line_end(line: str) -> str:
+    return line[line.index(" subscriber(s)") + len(" subscriber(s)"):]
+
+
 # ---- the feed ----------------------------------------------------------------------
 
 @pytest.fixture

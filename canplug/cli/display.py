@@ -148,6 +148,22 @@ def _bus_text(name: str, bus: Mapping[str, Any], rates: Rates, *, unit: str = " 
     return ", ".join(parts)
 
 
+def _ros2_text(ros2: Mapping[str, Any]) -> str:
+    """The ROS 2 bridge's line: ``ros2 /canplug domain 7: commands 14 from 1
+    publisher(s), states 2500 to 1 subscriber(s)``, and why it holds the
+    watchdog when it does."""
+    text = (f"ros2 {escape(str(ros2.get('node')))} domain {ros2.get('domain_id')}: commands "
+            f"{ros2.get('command_messages', 0)} from {ros2.get('command_publishers', 0)} "
+            f"publisher(s), states {ros2.get('states_published', 0)} to "
+            f"{ros2.get('state_subscribers', 0)} subscriber(s)")
+    for key in ("unknown_joints", "refused", "malformed", "publish_errors"):
+        if ros2.get(key):
+            text += f", {key.replace('_', ' ')} {ros2[key]}"
+    if ros2.get("held"):
+        text += f"; watchdog held: {escape(str(ros2['held']))}"
+    return text
+
+
 def _stream_ages(device: Mapping[str, Any]) -> list[tuple[str, str]]:
     """(age in ms, health) of each stream of ``device``."""
     return [(_ms(s.get("age_s")), str(s.get("health", "lost")))
@@ -184,6 +200,8 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
         if not bus.get("healthy", True):
             text += f" unhealthy: {escape(str(bus.get('last_error')))}"
         parts.append(text)
+    if snapshot.get("ros2"):
+        parts.append(_ros2_text(snapshot["ros2"]))
     if dropped:
         parts.append(f"display dropped {dropped}")
     return escape(" | ".join(parts))
@@ -310,6 +328,10 @@ class StatusTable:
             if not bus.get("healthy", True):
                 text.append(f" unhealthy: {escape(str(bus.get('last_error')))}", style="red")
             yield text
+        ros2 = snapshot.get("ros2")
+        if ros2:
+            yield Text(_ros2_text(ros2), overflow="fold",
+                       style="yellow" if ros2.get("held") else "")
         if self.dropped:
             yield Text(f"display: {self.dropped} refreshes dropped (the display was behind)",
                        style="yellow", overflow="fold")
