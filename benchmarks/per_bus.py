@@ -24,9 +24,22 @@ time. ``--ros2``: each process also runs its ROS 2 bridge (no subscriber:
 diagnostics and dynamic joint states are written, the joint states are not).
 
     python benchmarks/per_bus.py [--buses 2] [--seconds 3] [--repeat 2] [--start 4]
-                                 [--step 4] [--max 48] [--ros2]
+                                 [--step 4] [--max 48] [--budget-us 800] [--ros2]
 
-The last line is a JSON summary; ``ratio`` is per bus's most over one's.
+On a machine others share, *held* follows their load as much as canplug (a
+process that must wake every millisecond waits for a core another holds), so
+each process also measures its **work per cycle in CPU time** (from the start
+of ``read()`` to the end of the simulator's pump: read, controller, write,
+simulator; ``time.thread_time_ns``, so neither the wait for the next cycle
+nor the time another process held the core counts). The *CPU model* then
+gives the most actuators whose busiest process's median work fits
+``--budget-us`` of the 1 ms cycle (default 800 µs, the rest for the wait and
+the wake-up's jitter), one core per process: what the machine allows with
+its cores to itself. The search of a layout goes on until it both stopped
+holding and passed the budget.
+
+The last line is a JSON summary; ``ratio`` is per bus's most held over
+one's, ``work_ratio`` the same in the CPU model.
 """
 
 from __future__ import annotations
@@ -80,6 +93,7 @@ def worker(args: argparse.Namespace) -> int:
     from canplug.app import build_app
 
     app = build_app(args.config, load_plugins(), bus=args.bus or None, ros2=args.ros2 or None)
+    work = _WorkTimer(app)
     try:
         app.open()
         time.sleep(max(0.0, args.start_at - time.time()))
@@ -91,6 +105,7 @@ def worker(args: argparse.Namespace) -> int:
         snapshot = app.snapshot()
     finally:
         app.stop()
+    costs = sorted(work.samples)
     loop = snapshot["loop"]
     health = [d["health"] for d in snapshot["devices"].values()]
     share = loop["overruns"] / max(1, loop["cycles"])
@@ -100,9 +115,38 @@ def worker(args: argparse.Namespace) -> int:
         "ok": health.count("ok"), "late_start_s": round(late_s, 3),
         "cpu_percent": round(100 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system))
                              / args.seconds, 1),
+        "work_us_p50": round(costs[len(costs) // 2] / 1e3, 1) if costs else None,
+        "work_us_p90": round(costs[len(costs) * 9 // 10] / 1e3, 1) if costs else None,
         "held": loop["rate_hz"] >= 990 and share <= 0.01 and health.count("ok") == len(health)}),
         flush=True)
     return 0
+
+
+class _WorkTimer:
+    """Each cycle's work in CPU time of the loop's thread, from the start of
+    ``read()`` to the end of the loop's idle work (the inline simulator):
+    read, controller (or bridge), write, simulator. CPU time leaves out the
+    time the thread waited (for its next cycle, or for a core another process
+    held), so it is the work a cycle needs whatever else the machine runs."""
+
+    def __init__(self, app: Any) -> None:
+        self.samples: list[int] = []
+        self._start = 0
+        system, loop = app.system, app.loop
+        read, idle = system.read, loop.idle
+        clock = time.thread_time_ns
+
+        def timed_read(*a: Any, **k: Any) -> Any:
+            self._start = clock()
+            return read(*a, **k)
+
+        def timed_idle() -> None:
+            if idle is not None:
+                idle()
+            self.samples.append(clock() - self._start)
+
+        system.read = timed_read  # an instance attribute: the loop looks it up each cycle
+        loop.idle = timed_idle
 
 
 # ---- the parent ------------------------------------------------------------------------------
@@ -128,7 +172,9 @@ def run_layout(config: Path, buses: int, split: bool, seconds: float, ros2: bool
             raise RuntimeError(f"worker failed ({proc.returncode}): {err[-2000:]}")
         results.append(json.loads(out.strip().splitlines()[-1]))
     late = max(r["late_start_s"] for r in results)
+    work = [r["work_us_p50"] for r in results if r["work_us_p50"] is not None]
     return {"processes": results, "held": all(r["held"] for r in results) and late < 0.5,
+            "work_us_p50": max(work) if work else None,
             "rate_hz": min(r["rate_hz"] for r in results),
             "overrun_share": max(r["overrun_share"] for r in results),
             "ok": sum(r["ok"] for r in results), "devices": sum(r["devices"] for r in results),
@@ -147,6 +193,8 @@ def main() -> int:
     parser.add_argument("--startup", type=float, default=4.0,
                         help="seconds the processes get to start before the common start (4)")
     parser.add_argument("--ros2", action="store_true", help="each process runs its ROS 2 bridge")
+    parser.add_argument("--budget-us", type=float, default=800.0,
+                        help="work per 1 ms cycle a process may take in the CPU model (800)")
     # a worker's own arguments (this script runs itself as one)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--config", default="", help=argparse.SUPPRESS)
@@ -175,7 +223,9 @@ def main() -> int:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for per_bus in range(args.start, args.max + 1, args.step):
-            active = [name for name in layouts if misses[name] < 2]
+            active = [name for name in layouts if misses[name] < 2
+                      or not any(r["layout"] == name and r["work_us_p50_best"] is not None
+                                 and r["work_us_p50_best"] > args.budget_us for r in rows)]
             if not active:
                 break
             config = Path(tmp) / f"n{per_bus}.yaml"
@@ -192,7 +242,11 @@ def main() -> int:
                 shares = ", ".join(f"{r['overrun_share']:.2%}" for r in runs[name])
                 rows.append({"layout": name, "per_bus": per_bus, "actuators": total, **best,
                              "runs_overrun_share": [r["overrun_share"] for r in runs[name]]})
+                work = min((r["work_us_p50"] for r in runs[name] if r["work_us_p50"] is not None),
+                           default=None)
+                rows[-1]["work_us_p50_best"] = work
                 print(f"  {name:8} {total:3d} actuators ({per_bus} a bus): "
+                      f"work {work} us/cycle (CPU, busiest process), "
                       f"{best['rate_hz']:7.1f} Hz (slowest process), overruns "
                       f"{best['overrun_share']:6.2%} (runs: "
                       f"{shares}), ok "
@@ -208,9 +262,25 @@ def main() -> int:
     print(f"most held at 1 kHz: one process {most['one']}, one process per bus "
           f"({args.buses} processes) {most['per_bus']}"
           + (f": {ratio:.2f}x" if ratio is not None else ""))
+    # what the CPU allows, whatever else the machine runs: the most actuators whose busiest
+    # process's work fits --budget-us of the 1 ms cycle (the rest for its wait and jitter)
+    fits = {name: max((r["actuators"] for r in rows if r["layout"] == name
+                       and r["work_us_p50_best"] is not None
+                       and r["work_us_p50_best"] <= args.budget_us), default=0)
+            for name in layouts}
+    fit_ratio = fits["per_bus"] / fits["one"] if fits["one"] else None
+    print(f"work within {args.budget_us:g} us of the cycle (CPU time, one core per process): "
+          f"one process {fits['one']}, one per bus {fits['per_bus']}"
+          + (f": {fit_ratio:.2f}x" if fit_ratio is not None else ""))
+    try:
+        load_end = os.getloadavg()[0]
+    except OSError:
+        load_end = float("nan")
     print(json.dumps({"benchmark": "per_bus", "buses": args.buses, "seconds": args.seconds,
                       "repeat": args.repeat, "ros2": args.ros2, "load_average": load,
-                      "most_held": most, "ratio": ratio, "runs": rows}))
+                      "load_average_end": load_end, "most_held": most, "ratio": ratio,
+                      "budget_us": args.budget_us, "work_fits": fits, "work_ratio": fit_ratio,
+                      "runs": rows}))
     return 0
 
 

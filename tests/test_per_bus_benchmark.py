@@ -32,3 +32,5 @@ def test_per_bus_benchmark_runs_one_process_and_one_per_bus(tmp_path: Path) -> N
     for row in rows.values():
         assert row["actuators"] == 4 and row["devices"] == 4
         assert all(p["cycles"] > 0 for p in row["processes"])
+        assert row["work_us_p50_best"] is not None and row["work_us_p50_best"] > 0
+    assert set(summary["work_fits"]) == {"one", "per_bus"} and "work_ratio" in summary
