@@ -20,7 +20,10 @@ counting (a shared machine's stall falls on one run or another); the search
 of a layout stops after two sizes in a row that do not hold. Every process
 opens its buses, then waits for a common start time before enabling its
 devices and running, so the per-bus processes run side by side the whole
-time. ``--ros2``: each process also runs its ROS 2 bridge (no subscriber:
+time, each in a session of its own (as services or terminals of their own
+would be: with Linux's autogroup the CPU is shared between sessions first,
+so two processes of one session would share what one gets while other
+sessions are busy). ``--ros2``: each process also runs its ROS 2 bridge (no subscriber:
 diagnostics and dynamic joint states are written, the joint states are not).
 
     python benchmarks/per_bus.py [--buses 2] [--seconds 3] [--repeat 2] [--start 4]
@@ -163,8 +166,11 @@ def run_layout(config: Path, buses: int, split: bool, seconds: float, ros2: bool
                    str(start_at)]
         if ros2:
             command.append("--ros2")
+        # a session of its own, as a service or a terminal of its own would run it: with
+        # Linux's autogroup (sched_autogroup_enabled) the CPU is shared between sessions
+        # first, so processes of one session share what one process would get
         procs.append(subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True))
+                                      text=True, start_new_session=True))
     results = []
     for proc in procs:
         out, err = proc.communicate(timeout=seconds + startup_s + 120)
