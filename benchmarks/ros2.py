@@ -12,7 +12,9 @@
    case that many times, interleaved, and keeps the run with the fewest
    overruns (a shared machine's stalls fall on one run or another);
 2. **latency**, on arm4 with the bridge as the only controller and a second
-   participant (another process) streaming position commands for ``j1`` at
+   participant (another process, in a session of its own: with Linux's
+   autogroup a process of this session would share the loop's CPU share)
+   streaming position commands for ``j1`` at
    ``--command-hz`` while taking the states:
 
    - *command -> CAN frame*: from the peer's ``write()`` of a command (wall
@@ -106,7 +108,10 @@ def _spawn_peer(domain: int, seconds: float, out: Path, *, listen: bool, joint: 
                "--command-hz", str(command_hz)]
     if listen:
         command.append("--listen")
-    return subprocess.Popen(command, env=dict(os.environ))
+    # a session of its own, as a ROS 2 controller's process would be: with Linux's autogroup
+    # the CPU is shared between sessions first, so a peer in this session would take its CPU
+    # from the loop's share while other sessions are busy
+    return subprocess.Popen(command, env=dict(os.environ), start_new_session=True)
 
 
 # ---- this process ---------------------------------------------------------------------------
