@@ -45,7 +45,7 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
         width = "29" if extended else "11"
         raise ConfigError(
             f"addressing {spec.scheme!r}: node id {node_id} gives wire id 0x{result:X}, "
-            f"expected at most 0x{limit:X} for a {width}-bit id"
+            f"expected at most 0x{limit:X} for {'an' if width == '11' else 'a'} {width}-bit id"
         )
     return result
 
@@ -122,17 +122,16 @@ class PayloadSignal:
     maximum: float | None = None
 
 
-def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id: int | None = None,
+def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool,
                   signal: PayloadSignal | None = None) -> NodeIdField | None:
     """The field that carries the node id of DBC message ``dbc_id`` under
     ``spec``, or ``None`` when the scheme carries none (``fixed``: one wire id
     for one device).
 
-    - ``offset``: the node ids from ``base`` up to the next message of the
-      device type on the wire (``next_id``: the lowest wire id of its other
-      messages above ``base``, at node 0), else up to the id width's limit: a
-      node id past that puts this message on the other's id, where node
-      ``id - base`` of the other message answers;
+    - ``offset``: the node ids from ``base`` up to the id width's limit. A
+      node id past the type's next message on the wire is carried too: on a
+      bus with one such device its ids are its own; two devices whose ids
+      overlap that way are refused by the wire-id checks, which know both;
     - ``shift``: the id bits above the ``shift`` low bits (11 or 29 in all);
     - ``payload``: the value range of ``signal``, the DBC signal holding the
       node id (its width, sign, scale and offset)."""
@@ -140,10 +139,6 @@ def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id:
     width = 29 if extended else 11
     if spec.scheme == "offset":
         base = dbc_id if spec.base is None else spec.base
-        if next_id is not None and base < next_id <= limit:
-            return NodeIdField(0, next_id - base - 1, f"the room offset addressing from "
-                               f"0x{base:X} leaves below the type's next message on the wire "
-                               f"(0x{next_id:X})")
         return NodeIdField(0, max(0, limit - base), f"the room offset addressing from 0x{base:X} "
                            f"leaves below the {width}-bit id limit 0x{limit:X}")
     if spec.scheme == "shift":

@@ -182,9 +182,8 @@ class _Compiler:
                 sig = codec.signals[node_signal]
                 payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float,
                                         sig.scale, sig.offset, sig.minimum, sig.maximum)
-            base = codec.frame_id if addressing.base is None else addressing.base
             field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
-                                  next_id=self._next_id(base, codec.is_extended), signal=payload)
+                                  signal=payload)
             if shared and self.cache is not None:
                 self.cache[key] = field if field is not None else False
         if field is False:
@@ -196,29 +195,6 @@ class _Compiler:
                 f"of device type {self.type_name!r} carries the node id in {field.where}, which "
                 f"holds no more (or give the device its own addressing of {codec.name} with "
                 f"message_addressing)", key_path="node_id")
-
-    def _next_id(self, base: int, extended: bool) -> int | None:
-        """The lowest wire id (at node 0) of the device's messages above ``base``."""
-        key = ("layout", id(self.device_type))
-        shared = self.cache is not None and not self.addressing  # a device's own: its own layout
-        known = self.cache.get(key) if shared and self.cache is not None else None
-        layout: list[tuple[bool, int]] = []
-        if isinstance(known, list):
-            layout = known
-        else:
-            for message in self.db.messages:
-                addressing = self.addressing_of(message.name)
-                if addressing is None:
-                    continue
-                ext = bool(message.is_extended_frame)
-                try:
-                    layout.append((ext, wire_id(addressing, message.frame_id, 0, extended=ext)))
-                except ConfigError:
-                    continue  # an id this addressing cannot carry at all: never on the wire
-            if shared and self.cache is not None:
-                self.cache[key] = layout
-        above = [wire for ext, wire in layout if ext == extended and wire > base]
-        return min(above) if above else None
 
     def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
         """Check that ``signal`` is a signal of ``route``'s message (and that it

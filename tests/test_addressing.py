@@ -127,8 +127,8 @@ from canplug.addressing import NodeIdField, PayloadSignal, node_id_field  # noqa
 
 def test_each_scheme_reports_the_field_that_carries_the_node_id() -> None:
     offset = AddressingSpec(scheme="offset")
-    room = node_id_field(offset, 0x100, extended=False, next_id=0x180)
-    assert room is not None and (room.low, room.high) == (0, 0x7F)
+    room = node_id_field(offset, 0x100, extended=False)  # the next message does not bound it
+    assert room is not None and (room.low, room.high) == (0, 0x6FF)
     top = node_id_field(offset, 0x700, extended=False)
     assert top is not None and top.high == 0xFF  # up to 0x7FF
     wide = node_id_field(offset, 0x700, extended=True)
@@ -163,8 +163,6 @@ def test_a_new_scheme_only_says_its_own_field() -> None:
 
 @pytest.mark.parametrize(("type_name", "node", "carried"), [
     ("cubemars_ak80_9", 256, "0 to 255"),   # the reply's 8-bit payload node signal
-    ("canplug_imu", 16, "0 to 15"),         # offset: 16 ids between its broadcasts
-    ("canplug_power_board", 8, "0 to 7"),   # offset: its request sits 8 ids below its answer
 ])
 def test_a_node_id_a_message_cannot_carry_is_refused(registry: Registry, type_name: str, node: int,
                                                      carried: str) -> None:

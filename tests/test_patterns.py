@@ -250,15 +250,18 @@ COLLIDING = [
 ]
 
 
-def test_a_node_id_past_the_room_of_its_type_is_refused_whatever_the_bus(
+def test_a_node_id_past_the_id_limit_of_its_type_is_refused_whatever_the_bus(
         registry: Registry, channel: str) -> None:
-    for node in (16, 0x101):
+    for node in (1248, 0x601):  # the IMU's acceleration, 0x320 + node, past 0x7FF
         spec = load_config_text(_buses_yaml(channel, [f"{{name: imu, type: canplug_imu, "
                                                       f"node_id: {node}, bus: b}}"]))
         with pytest.raises(ConfigError) as info:
             CanSystem(spec, registry.device_types)
-        assert info.value.message.startswith(f"expected a node id 0 to 15, found {node}: ")
+        assert "expected at most 0x7FF for an 11-bit id" in info.value.message
         assert info.value.key_path == "devices[0].node_id"
+    # past its next message's id (0x310 - 0x300) but alone on its bus: its ids are its own
+    CanSystem(load_config_text(_buses_yaml(channel, ["{name: imu, type: canplug_imu, node_id: 16, "
+                                                     "bus: b}"])), registry.device_types)
 
 
 def _on(device: str, bus: str) -> str:

@@ -307,8 +307,7 @@ def test_budget_is_within_ten_percent_of_the_measured_load(example: str, seconds
 
 def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> None:
     """Node 1's position setpoints on `offset` land on node 0's
-    Set_Input_Vel id (0x0D) under `shift`: the offset leaves no room for
-    node 1, refused naming the message and the room."""
+    Set_Input_Vel id (0x0D) under `shift`: refused, naming both."""
     base = registry.device_types["odrive_position"]
     spec = base.spec.model_copy(update={
         "name": "odrive_mixed",
@@ -320,12 +319,12 @@ def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> 
     with pytest.raises(ConfigError) as info:
         CanSystem(load_config_text(text), {"odrive_mixed": mixed})
     message = str(info.value)
-    assert message == ("devices[1].node_id: expected a node id 0 to 0, found 1: message "
-                       "Set_Input_Pos of device type 'odrive_mixed' carries the node id in the room "
-                       "offset addressing from 0xC leaves below the type's next message on the "
-                       "wire (0xD), which holds no more (or give the device its own addressing of "
-                       "Set_Input_Pos with message_addressing)")
+    assert "wire id 0xD of device 'axis1' (message Set_Input_Pos)" in message
+    assert "device 'axis0''s message Set_Input_Vel at its node id 0" in message
     assert info.value.key_path == "devices[1].node_id"
+    # alone on its bus, the same device at node 1 is heard: its ids are its own
+    CanSystem(load_config_text("devices:\n  - {name: axis1, type: odrive_mixed, node_id: 1}\n"),
+              {"odrive_mixed": mixed})
 
 
 def test_an_unused_message_of_the_dbc_counts_in_the_address_space(registry: Registry,
