@@ -132,20 +132,25 @@ def main() -> None:
         raise SystemExit("valgrind is not installed")
     pythons = args.python or [sys.executable]
     config = _CONFIGS[args.config]
-    results: dict[str, float] = {}
-    hand = per_cycle(pythons[0], _HAND, config, args.cycles)
+    results: dict[str, dict[str, float]] = {}
     print(f"config {args.config}, {args.cycles} and {2 * args.cycles} cycles, instructions per cycle "
-          f"(simulator included)")
-    print(f"  hand-written loop ({pythons[0]}): {hand / 1e6:.3f} M")
+          f"(the inline simulator included in both loops: the hand loop's change between two "
+          f"environments is the simulator's)")
     for python in pythons:
+        hand = per_cycle(python, _HAND, config, args.cycles)
         cost = per_cycle(python, _CANPLUG, config, args.cycles)
-        results[_which(python)] = cost
-        print(f"  canplug {_which(python)}: {cost / 1e6:.3f} M ({cost / hand:.2f}x the hand loop)")
+        where = _which(python)
+        results[where] = {"hand": hand, "canplug": cost}
+        print(f"  {where}: hand loop {hand / 1e6:.3f} M, canplug {cost / 1e6:.3f} M "
+              f"({cost / hand:.2f}x the hand loop)")
     if len(pythons) == 2:
-        first, second = results.values()
-        print(f"  second / first: {second / first:.3f}")
-    print(json.dumps({"config": args.config, "cycles": args.cycles, "hand": hand,
-                      "canplug": results}))
+        (first, a), (second, b) = results.items()
+        sim = b["hand"] - a["hand"]
+        engine = (b["canplug"] - a["canplug"]) - sim
+        print(f"  second / first: canplug {b['canplug'] / a['canplug']:.3f}, hand loop "
+              f"{b['hand'] / a['hand']:.3f}; the engine's own change per cycle, the simulator's "
+              f"taken out: {engine / 1e3:+.1f} k instructions")
+    print(json.dumps({"config": args.config, "cycles": args.cycles, "results": results}))
 
 
 if __name__ == "__main__":

@@ -15,13 +15,16 @@ import threading
 import types
 import typing
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, Final, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import can
 
 from canplug.bus_errors import describe
-from canplug.errors import TransportError
+from canplug.errors import ConfigError, TransportError
 from canplug.own_echoes import ECHOING_INTERFACES, DropOwnEchoes
+
+if TYPE_CHECKING:
+    from canplug.config_model import SystemSpec
 
 __all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open",
            "filters_pass", "KNOWN_OPTION_TYPES"]
@@ -405,3 +408,16 @@ def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
         return BusArgumentProblem(key, f"{backend} does not take {unexpected[0]!r}; expected one of: "
                                   f"{accepted or 'nothing but the channel'}")
     return typed
+
+
+def check_bus_specs(spec: SystemSpec) -> None:
+    """What python-can's backend would refuse at open, for every bus of a
+    configuration (``socketcand`` without host and port, a bad
+    ``can_filters``, an option of the wrong type): a
+    :class:`~canplug.errors.ConfigError` located at the bus's key."""
+    for index, bus in enumerate(spec.bus_specs):
+        problem = check_bus_arguments(bus.interface, bus.channel, bus.bitrate, dict(bus.options),
+                                      bus.fd, bus.data_bitrate)
+        if problem is not None:
+            where = f"buses[{index}]" if spec.buses else "bus"
+            raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")

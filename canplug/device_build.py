@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from canplug.addressing import NodeIdField, PayloadSignal, is_shared, node_id_field, wire_id
 from canplug.bus import route_key
 from canplug.codec import MessageCodec, closest_names, compile_message
-from canplug.config_model import BusSpec, DeviceSpec
+from canplug.config_model import BusSpec, DeviceSpec, SystemSpec
 from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Action, Command, Query, Route, RxStream
@@ -26,8 +26,9 @@ from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfa
 from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError, exception_text
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
+from canplug.wire_ids import check_wire_ids
 
-__all__ = ["build_device", "check_device_type"]
+__all__ = ["build_device", "build_devices", "check_device_type"]
 
 
 _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
@@ -565,3 +566,31 @@ def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: 
     return (f"signal {signal!r} is only in the frames of {codec.name} where {branches}, and "
             f"stream {stream.name!r} ({chosen}) takes others too: each of them would be "
             f"malformed; {way}, or 'optional: true' to keep the last value")
+
+
+def build_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> list[Device]:
+    """Every device of configuration ``spec``, built (:func:`build_device`)
+    and checked together (:func:`~canplug.wire_ids.check_wire_ids`: wire-id
+    collisions, address spaces). Errors are located at the device
+    (``devices[i]...``): an unknown device type, what its type or its entry
+    says wrong, a wire id two devices would share."""
+    devices: list[Device] = []
+    buses_by_name = {b.name: b for b in spec.bus_specs}
+    cache: dict[object, object] = {}  # what devices of one type share while built
+    for index, dev_spec in enumerate(spec.devices):
+        device_type = device_types.get(dev_spec.type)
+        if device_type is None:
+            raise ConfigError(f"unknown device type {dev_spec.type!r}; expected one of "
+                              f"{sorted(device_types)} (see `canplug plugins`)",
+                              key_path=f"devices[{index}].type")
+        try:
+            devices.append(build_device(dev_spec, device_type, bus=buses_by_name[spec.bus_of(dev_spec)],
+                                        cache=cache))
+        except DbcError as exc:
+            raise DbcError(f"device type {dev_spec.type!r}: {exc}",
+                           key_path=f"devices[{index}].type") from None
+        except ConfigError as exc:  # device-level key paths are relative to the device's entry
+            path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
+            raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
+    check_wire_ids(devices)
+    return devices

@@ -25,14 +25,14 @@ from typing import TYPE_CHECKING
 import can
 
 from canplug.bus import CanBus
-from canplug.bus_open import cannot_open, check_bus_arguments, open_python_can_bus
+from canplug.bus_open import cannot_open, check_bus_specs, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
-from canplug.device_build import build_device
+from canplug.device_build import build_devices
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError, TransportError, exception_text
+from canplug.errors import ConfigError, LifecycleError, TransportError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
@@ -42,7 +42,6 @@ from canplug.routing import rx_observers
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
 from canplug.tx_scheduler import TxScheduler
 from canplug.watchdog import CommandWatchdog
-from canplug.wire_ids import check_wire_ids
 
 if TYPE_CHECKING:
     from canplug.device_type_spec import LifecycleEvent
@@ -100,9 +99,11 @@ def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
 class CanSystem:
     """A set of CAN devices behind ``read()`` / ``write()``.
 
-    Construction validates the configuration against the device types (DBC
-    messages and signals, wire-id collisions, the devices' address spaces)
-    without touching a bus, so it is also the check behind ``canplug check``.
+    Construction builds the devices from the configuration and the device
+    types (:func:`~canplug.device_build.build_devices`: DBC messages and
+    signals, wire-id collisions, the devices' address spaces; the buses'
+    arguments, :func:`~canplug.bus_open.check_bus_specs`) without touching a
+    bus, so it is also the check behind ``canplug check``.
     """
 
     def __init__(
@@ -120,30 +121,8 @@ class CanSystem:
         """The clock of a control loop's wait for its next cycle (same time base)."""
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
-        self._check_bus_arguments()
-        self.devices: list[Device] = []
-        buses_by_name = {b.name: b for b in spec.bus_specs}
-        build_cache: dict[object, object] = {}  # what devices of one type share while built
-        for index, dev_spec in enumerate(spec.devices):
-            device_type = device_types.get(dev_spec.type)
-            if device_type is None:
-                raise ConfigError(
-                    f"unknown device type {dev_spec.type!r}; expected one of "
-                    f"{sorted(device_types)} (see `canplug plugins`)",
-                    key_path=f"devices[{index}].type",
-                )
-            try:
-                bus_spec = buses_by_name[spec.bus_of(dev_spec)]
-                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec,
-                                                 cache=build_cache))
-            except DbcError as exc:
-                raise DbcError(f"device type {dev_spec.type!r}: {exc}",
-                               key_path=f"devices[{index}].type") from None
-            except ConfigError as exc:
-                # device-level key paths are relative to the device's entry
-                path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
-                raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
-        check_wire_ids(self.devices)
+        check_bus_specs(spec)
+        self.devices: list[Device] = build_devices(spec, device_types)
         self.buses: dict[str, CanBus] = {}
         self.executors: dict[str, FrameExecutor] = {}
         self.fault_schedules: dict[str, FaultSchedule] = {}
@@ -217,16 +196,6 @@ class CanSystem:
                         self._commands[full] = (device, local)
 
     # ---- validation ----------------------------------------------------
-    def _check_bus_arguments(self) -> None:
-        """What python-can's backend would refuse at open (``socketcand``
-        without host and port, a bad ``can_filters``), refused now."""
-        for index, bus in enumerate(self.spec.bus_specs):
-            problem = check_bus_arguments(bus.interface, bus.channel, bus.bitrate, dict(bus.options),
-                                          bus.fd, bus.data_bitrate)
-            if problem is not None:
-                where = f"buses[{index}]" if self.spec.buses else "bus"
-                raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")
-
     # ---- lifecycle -----------------------------------------------------
     def _require(self, *states: LifecycleState) -> None:
         if self.lifecycle not in states:

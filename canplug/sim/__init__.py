@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import can
 
 from canplug.clock import Clock, MonotonicClock
-from canplug.config_model import BusSpec, SimSpec, SystemSpec
+from canplug.config_model import SimSpec, SystemSpec
 from canplug.device import Device
 from canplug.device_build import build_device
 from canplug.device_type import DeviceType
