@@ -111,6 +111,10 @@ class Device:
         self.last_command: dict[str, float] | None = None
         self.zero_command: dict[str, float] = dict(type_spec.zero_command)
         self.query_listener: QueryListener | None = None
+        self.state_units: dict[str, str | None] = {}
+        """Local state interface -> its unit (``rad``, ``°C``; ``None``: not known)."""
+        self.command_units: dict[str, str | None] = {}
+        """Local command interface -> its unit."""
         self.interface_streams: dict[str, RxStream] = {}
         """Local state interface -> the (first) stream feeding it."""
         for stream in streams:

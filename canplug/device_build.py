@@ -26,7 +26,41 @@ from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
 
-__all__ = ["build_device", "check_device_type"]
+__all__ = ["build_device", "check_device_type", "interface_unit", "normal_unit", "JOINT_UNITS"]
+
+JOINT_UNITS: dict[str, str] = {"position": "rad", "velocity": "rad/s", "effort": "N·m"}
+"""The units of a joint's position, velocity and effort interfaces, as
+ros2_control and canplug's interface contract have them."""
+
+_UNIT_SPELLINGS = {"degc": "°C", "deg c": "°C", "c": "°C", "°c": "°C", "celsius": "°C",
+                   "n.m": "N·m", "nm": "N·m", "n*m": "N·m", "n m": "N·m", "n-m": "N·m",
+                   "m/s2": "m/s²", "m/s^2": "m/s²", "rad/s2": "rad/s²", "rad/s^2": "rad/s²",
+                   "n.m/rad": "N·m/rad", "nm/rad": "N·m/rad", "n.m.s/rad": "N·m·s/rad",
+                   "nms/rad": "N·m·s/rad", "n.m*s/rad": "N·m·s/rad", "volt": "V", "v": "V",
+                   "amp": "A", "a": "A", "pct": "%", "percent": "%"}
+
+
+def normal_unit(unit: str | None) -> str | None:
+    """A DBC unit as people write it: ``degC`` -> ``°C``, ``N.m`` -> ``N·m``,
+    ``m/s2`` -> ``m/s²``; an empty one is ``None``."""
+    if unit is None or not unit.strip():
+        return None
+    text = unit.strip()
+    return _UNIT_SPELLINGS.get(text.lower(), text)
+
+
+def interface_unit(local: str, declared: str | None, scope: str, signal_unit: str | None, *,
+                   scaled: bool = False) -> str | None:
+    """An interface's unit: the one its device type declares, else ``rad``,
+    ``rad/s``, ``N·m`` for a joint's position, velocity, effort (canplug's
+    contract, whatever the DBC's signal is in: an ODrive's turns are
+    converted), else the DBC signal's unit, unless the interface scales it
+    (then it is not known)."""
+    if declared is not None:
+        return normal_unit(declared)
+    if scope == "joint" and local in JOINT_UNITS:
+        return JOINT_UNITS[local]
+    return None if scaled else normal_unit(signal_unit)
 
 
 _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
@@ -376,9 +410,38 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
             raise ConfigError(f"expected command interfaces of {type_spec.name} "
                               f"({sorted(type_spec.command_interfaces)}), found {name!r}",
                               key_path=f"{key}.{name}")
-    return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
-                  queries=queries, command_messages=command_messages, actions=actions,
-                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name)
+    device = Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
+                    queries=queries, command_messages=command_messages, actions=actions,
+                    faults=faults, claimed=comp.claimed(), bus=bus_spec.name)
+    device.state_units, device.command_units = _units(comp, streams, command_messages)
+    return device
+
+
+def _units(comp: _Compiler, streams: list[RxStream],
+           commands: list[Command]) -> tuple[dict[str, str | None], dict[str, str | None]]:
+    """Each state and command interface's unit (see :func:`interface_unit`),
+    from the DBC signal that feeds it."""
+    def signal_unit(message: str, signal: str) -> str | None:
+        try:
+            unit = comp.db.get_message_by_name(message).get_signal_by_name(signal).unit
+        except KeyError:
+            return None
+        return str(unit) if unit else None
+
+    spec = comp.type_spec
+    states: dict[str, str | None] = {}
+    for local, iface in spec.state_interfaces.items():
+        stream = next((s for s in streams if local in s.signals), None)
+        dbc_unit = None if stream is None else signal_unit(stream.route.codec.name, iface.signal)
+        states[local] = interface_unit(local, iface.unit, iface.scope, dbc_unit,
+                                       scaled=bool(getattr(iface, "scaled", False)))
+    out: dict[str, str | None] = {}
+    for local, ciface in spec.command_interfaces.items():
+        command = next((c for c in commands if local in c.interfaces), None)
+        dbc_unit = None if command is None else signal_unit(command.route.codec.name, ciface.signal)
+        out[local] = interface_unit(local, ciface.unit, ciface.scope, dbc_unit,
+                                    scaled=bool(getattr(ciface, "scaled", False)))
+    return states, out
 
 
 def check_device_type(device_type: DeviceType) -> None:

@@ -31,7 +31,7 @@ cannot say.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -73,6 +73,10 @@ FaultKind = Literal["code", "bitmask"]
 
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_INTERFACE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*$")
+"""An interface's local name: an identifier, or identifiers joined by dots
+(``orientation.x``, as ros2_control's IMU sensor broadcaster names them)."""
+_UNIT_MAX = 32
 _HEX = re.compile(r"^([0-9A-Fa-f]{2}){0,64}$")
 
 # Physical bounds: a timeout in hours, not 1e303 ms.
@@ -270,6 +274,10 @@ class StateInterfaceSpec(_Strict):
     scope: Scope = "joint"
     optional: bool = False
     stream: str | None = None
+    unit: str | None = Field(default=None, min_length=1, max_length=_UNIT_MAX)
+    """The interface's unit (``rad``, ``V``, ``°C``); unset: ``rad``,
+    ``rad/s`` and ``N·m`` for a joint's position, velocity and effort, else
+    the DBC signal's unit (see :func:`canplug.device_build.interface_unit`)."""
 
 
 class CommandInterfaceSpec(_Strict):
@@ -285,6 +293,8 @@ class CommandInterfaceSpec(_Strict):
     scope: Scope = "joint"
     default: SignalValue | None = None
     command: str | None = None
+    unit: str | None = Field(default=None, min_length=1, max_length=_UNIT_MAX)
+    """The interface's unit, as :attr:`StateInterfaceSpec.unit`."""
 
 
 class FaultSpec(_Strict):
@@ -437,6 +447,12 @@ class DeviceTypeSpec(_Strict):
     zero_command: dict[str, SignalValue] = Field(default_factory=dict)
     faults: dict[str, FaultSpec] = Field(default_factory=dict)
     sim_model: str | None = None
+    state_interface_aliases: dict[str, str] = Field(default_factory=dict)
+    """Old local names of state interfaces that still work, each mapped to
+    its new name (``orientation_x: orientation.x``): a lookup by the old
+    name (``CanSystem.get_state``, ``state_handle``, ``canplug plot
+    --signals``) gets the new interface, with one warning per name. Kept for
+    one release after a rename."""
     every_frame: bool = False
     """Whether the device must see every frame it sends, even the older ones a
     drain finds behind a newer frame of the same id (events, counters kept by
@@ -463,13 +479,30 @@ class DeviceTypeSpec(_Strict):
     @model_validator(mode="after")
     def _consistent(self) -> DeviceTypeSpec:
         for group, names in (("feedback", self.feedback), ("commands", self.commands),
-                             ("actions", self.actions), ("state_interfaces", self.state_interfaces),
-                             ("command_interfaces", self.command_interfaces),
-                             ("faults", self.faults)):
+                             ("actions", self.actions), ("faults", self.faults)):
             for name in names:
                 if not _NAME.match(name):
                     raise LocatedValueError(f"{group} name: expected an identifier "
                                             f"([A-Za-z_][A-Za-z0-9_]*), got {name!r}", (group, name))
+        interface_groups: tuple[tuple[str, Iterable[str]], ...] = (
+            ("state_interfaces", self.state_interfaces),
+            ("command_interfaces", self.command_interfaces),
+            ("state_interface_aliases", self.state_interface_aliases))
+        for group, interface_names in interface_groups:
+            for name in interface_names:
+                if not _INTERFACE.match(name):
+                    raise LocatedValueError(f"{group} name: expected an identifier, or identifiers "
+                                            f"joined by dots (orientation.x), got {name!r}",
+                                            (group, name))
+        for old, new in self.state_interface_aliases.items():
+            if old in self.state_interfaces:
+                raise LocatedValueError(f"alias {old!r} is also a state interface of the type; "
+                                        f"expected an old name no interface has now",
+                                        ("state_interface_aliases", old))
+            if new not in self.state_interfaces:
+                raise LocatedValueError(f"expected a state interface of the type "
+                                        f"({sorted(self.state_interfaces)}), got {new!r}",
+                                        ("state_interface_aliases", old))
         for event in ("on_activate", "on_deactivate", "on_watchdog", "on_fault", "on_recover"):
             for index, action in enumerate(getattr(self, event) or ()):
                 if action not in self.actions:

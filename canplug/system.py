@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -140,6 +141,8 @@ class CanSystem:
         self.fault_schedules: dict[str, FaultSchedule] = {}
         self._states: dict[str, float] = {}
         self._commands: dict[str, tuple[Device, str]] = {}
+        self._state_aliases: dict[str, str] = {}  # an old name of a renamed state interface -> its new one
+        self._aliases_warned: set[str] = set()
         # per bus: its devices, each with its state bindings (full name, local), read
         # under the bus's lock
         self._per_bus: list[tuple[str, list[Device], list[tuple[Device, list[tuple[str, str]]]]]] = [
@@ -202,6 +205,10 @@ class CanSystem:
                         bindings.append((full, local))
                     else:
                         self._commands[full] = (device, local)
+            for old, new in device.device_type.spec.state_interface_aliases.items():
+                target = device.state_specs[new]
+                self._state_aliases[device.interface_name(old, target)] = \
+                    device.interface_name(new, target)
 
     # ---- validation ----------------------------------------------------
     def _check_bus_arguments(self) -> None:
@@ -682,12 +689,30 @@ class CanSystem:
         """All command interfaces, ``<joint>/position`` style."""
         return list(self._commands)
 
+    def state_name(self, name: str) -> str:
+        """The state interface ``name`` stands for: itself, or for an old
+        name a device type keeps (``imu/orientation_x``), the new one
+        (``imu/orientation.x``), with a :class:`FutureWarning` the first time
+        each old name is used. :class:`KeyError` for a name neither is."""
+        if name in self._states:
+            return name
+        new = self._state_aliases.get(name)
+        if new is None:
+            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
+        if name not in self._aliases_warned:
+            self._aliases_warned.add(name)
+            warnings.warn(f"state interface {name!r} is now called {new!r}; the old name works "
+                          f"for one more release", FutureWarning, stacklevel=3)
+        return new
+
     def get_state(self, name: str) -> float:
-        """Value of a state interface as of the last ``read()`` (NaN before feedback)."""
+        """Value of a state interface as of the last ``read()`` (NaN before
+        feedback). An old name of a renamed interface works, with a warning
+        (see :meth:`state_name`)."""
         try:
             return self._states[name]
         except KeyError:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}") from None
+            return self._states[self.state_name(name)]
 
     def set_command(self, name: str, value: float) -> None:
         """Set a command interface; NaN clears it (its command is then not sent)."""
@@ -705,9 +730,7 @@ class CanSystem:
     def state_handle(self, name: str) -> StateHandle:
         """A state interface by reference, for a control loop: its ``.value`` is
         :meth:`get_state`'s without the look-up by name."""
-        if name not in self._states:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
-        return StateHandle(name, self._states)
+        return StateHandle(self.state_name(name), self._states)
 
     def command_handle(self, name: str) -> CommandHandle:
         """A command interface by reference, for a control loop: setting its

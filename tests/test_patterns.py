@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 import subprocess
 import sys
 from collections import Counter
@@ -34,9 +35,9 @@ from conftest import EXAMPLES, drain
 ORIENTATION, ANGULAR_RATE, ACCELERATION = 0x301, 0x311, 0x321  # node 1
 IMU_IDS = {ORIENTATION, ANGULAR_RATE, ACCELERATION}
 STREAMS = ["orientation", "angular_rate", "acceleration"]
-IMU_INTERFACES = ["orientation_w", "orientation_x", "orientation_y", "orientation_z",
-                  "angular_velocity_x", "angular_velocity_y", "angular_velocity_z",
-                  "linear_acceleration_x", "linear_acceleration_y", "linear_acceleration_z"]
+IMU_INTERFACES = ["orientation.w", "orientation.x", "orientation.y", "orientation.z",
+                  "angular_velocity.x", "angular_velocity.y", "angular_velocity.z",
+                  "linear_acceleration.x", "linear_acceleration.y", "linear_acceleration.z"]
 QUADRUPED = EXAMPLES / "quadruped.yaml"
 QUAD_DEVICES = ["fl_hip", "fl_knee", "fr_hip", "fr_knee", "rl_hip", "rl_knee", "rr_hip", "rr_knee",
                 "imu", "power"]
@@ -137,7 +138,7 @@ def test_imu_values_land_in_the_state_interfaces(imu_rig: _ImuRig) -> None:
     norms: list[float] = []
     for _ in range(500):
         imu_rig.cycle()
-        q = [system.get_state(f"imu/orientation_{c}") for c in "wxyz"]
+        q = [system.get_state(f"imu/orientation.{c}") for c in "wxyz"]
         norms.append(math.sqrt(sum(v * v for v in q)))
     assert all(abs(n - 1.0) < 1e-4 for n in norms), max(abs(n - 1.0) for n in norms)
     # pumped last at 499 ms: orientation and rate sent at 490 ms, acceleration at 480 ms
@@ -145,17 +146,38 @@ def test_imu_values_land_in_the_state_interfaces(imu_rig: _ImuRig) -> None:
     expected.update({k: v for k, v in imu_values(0.48).items() if k.startswith("linear_acceleration")})
     steps = {"orientation": 1 / 32767, "angular_velocity": 0.001, "linear_acceleration": 0.001}
     for name in IMU_INTERFACES:
-        step = steps[name.rsplit("_", 1)[0]]
+        step = steps[name.split(".")[0]]
         assert system.get_state(f"imu/{name}") == pytest.approx(expected[name], abs=step / 2 + 1e-9), name
-    assert system.get_state("imu/angular_velocity_z") == pytest.approx(0.2)
-    assert system.get_state("imu/linear_acceleration_z") == pytest.approx(9.81, abs=0.02)
+    assert system.get_state("imu/angular_velocity.z") == pytest.approx(0.2)
+    assert system.get_state("imu/linear_acceleration.z") == pytest.approx(9.81, abs=0.02)
     assert imu_rig.health[-1] == "ok"
     # the values move: the body yaws at 0.2 rad/s
-    z_at_490 = system.get_state("imu/orientation_z")
+    z_at_490 = system.get_state("imu/orientation.z")
     imu_rig.run(500)
-    assert system.get_state("imu/orientation_z") == pytest.approx(imu_values(0.99)["orientation_z"],
+    assert system.get_state("imu/orientation.z") == pytest.approx(imu_values(0.99)["orientation.z"],
                                                                    abs=1 / 65534 + 1e-9)
-    assert system.get_state("imu/orientation_z") - z_at_490 > 0.04
+    assert system.get_state("imu/orientation.z") - z_at_490 > 0.04
+
+
+def test_the_imus_old_interface_names_work_with_one_warning(imu_rig: _ImuRig) -> None:
+    """The IMU's interfaces were renamed to ros2_control's IMU sensor
+    broadcaster names; the old ones still read the same value, for one
+    release, each warning once."""
+    system = imu_rig.system
+    imu_rig.run(50)
+    with pytest.warns(FutureWarning, match=r"'imu/orientation_z' is now called 'imu/orientation\.z'"):
+        old = system.get_state("imu/orientation_z")
+    assert old == system.get_state("imu/orientation.z")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the second use is quiet
+        assert system.get_state("imu/orientation_z") == old
+    with pytest.warns(FutureWarning, match="linear_acceleration_x"):
+        handle = system.state_handle("imu/linear_acceleration_x")
+    assert handle.name == "imu/linear_acceleration.x"
+    assert handle.value == system.get_state("imu/linear_acceleration.x")
+    assert "imu/orientation_z" not in system.state_interface_names
+    with pytest.raises(KeyError, match="no state interface 'imu/orientation_q'"):
+        system.get_state("imu/orientation_q")
 
 
 def test_engine_never_transmits_to_the_imu(channel: str, clock: FakeClock, registry: Registry,
@@ -444,11 +466,11 @@ def test_quadruped_end_to_end(tmp_path: Path, channel: str, registry: Registry) 
     # values move with time: the last broadcasts at 1.49 s / 2.99 s, the last
     # status answers at 1.4 s / 2.9 s (0.01 A steps)
     for snapshot, t_imu, t_power in ((first, 1.49, 1.4), (final, 2.99, 2.9)):
-        assert snapshot["devices"]["imu"]["orientation_z"] == pytest.approx(
-            imu_values(t_imu)["orientation_z"], abs=1 / 65534 + 1e-9)
+        assert snapshot["devices"]["imu"]["orientation.z"] == pytest.approx(
+            imu_values(t_imu)["orientation.z"], abs=1 / 65534 + 1e-9)
         assert snapshot["devices"]["power"]["current"] == pytest.approx(
             power_board_values(t_power)["current"], abs=0.005 + 1e-9)
-    assert imu["orientation_z"] - first["devices"]["imu"]["orientation_z"] > 0.1
+    assert imu["orientation.z"] - first["devices"]["imu"]["orientation.z"] > 0.1
     assert power["current"] - first["devices"]["power"]["current"] > 0.4
     assert (power["firmware_major"], power["firmware_minor"], power["firmware_patch"]) == (1.0, 4.0, 2.0)
     assert power["queries"]["status"]["sent"] == power["queries"]["status"]["answered"] == 30

@@ -4,8 +4,8 @@ query-answering power board (sim model ``"power_board"``).
 Both speak their device type's protocol through the host's own compiled
 codecs and routes, and produce values by state-interface name:
 
-- ``imu``: ``orientation_w/x/y/z`` (a body yawing at 0.2 rad/s and pitching
-  by ±0.05 rad), ``angular_velocity_x/y/z``, ``linear_acceleration_x/y/z``
+- ``imu``: ``orientation.w/x/y/z`` (a body yawing at 0.2 rad/s and pitching
+  by ±0.05 rad), ``angular_velocity.x/y/z``, ``linear_acceleration.x/y/z``
   (gravity seen by the tilted body); each broadcast message at its DBC cycle
   time (``GenMsgCycleTime``).
 - ``power_board``: ``bus_voltage``, ``current``, ``temperature``,
@@ -46,16 +46,16 @@ def imu_values(t: float) -> dict[str, float]:
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     return {
         # q = q_yaw(z) * q_pitch(y)
-        "orientation_w": cy * cp,
-        "orientation_x": -sy * sp,
-        "orientation_y": cy * sp,
-        "orientation_z": sy * cp,
-        "angular_velocity_x": -math.sin(pitch) * _YAW_RATE * 0.0,
-        "angular_velocity_y": pitch_rate,
-        "angular_velocity_z": _YAW_RATE,
-        "linear_acceleration_x": -_GRAVITY * math.sin(pitch),
-        "linear_acceleration_y": 0.0,
-        "linear_acceleration_z": _GRAVITY * math.cos(pitch),
+        "orientation.w": cy * cp,
+        "orientation.x": -sy * sp,
+        "orientation.y": cy * sp,
+        "orientation.z": sy * cp,
+        "angular_velocity.x": -math.sin(pitch) * _YAW_RATE * 0.0,
+        "angular_velocity.y": pitch_rate,
+        "angular_velocity.z": _YAW_RATE,
+        "linear_acceleration.x": -_GRAVITY * math.sin(pitch),
+        "linear_acceleration.y": 0.0,
+        "linear_acceleration.z": _GRAVITY * math.cos(pitch),
     }
 
 

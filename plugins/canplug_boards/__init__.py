@@ -2,7 +2,11 @@
 
 - ``canplug_imu``: a 6-axis IMU broadcasting orientation, angular rate and
   acceleration on its own timer (three broadcast streams), rates from the DBC's
-  ``GenMsgCycleTime``: 100, 100 and 50 Hz.
+  ``GenMsgCycleTime``: 100, 100 and 50 Hz. Its state interfaces are named as
+  ros2_control's IMU sensor broadcaster reads them: ``<imu>/orientation.x``
+  (``.w``, ``.y``, ``.z``), ``angular_velocity.x`` (rad/s) and
+  ``linear_acceleration.x`` (m/s²); the old names (``orientation_x``, ...)
+  still work for one release, with a warning.
 - ``canplug_power_board``: a power / battery-management board answering
   queries (two query streams): its status by remote frame at 10 Hz,
   its firmware version by a register read, once.
@@ -47,18 +51,25 @@ def imu_device_type() -> DeviceType:
             "angular_rate": FeedbackSpec(message="IMU_AngularRate", kind="broadcast"),
             "acceleration": FeedbackSpec(message="IMU_Acceleration", kind="broadcast"),
         },
+        # ros2_control's IMU sensor broadcaster reads <sensor>/orientation.x, ...
         state_interfaces={
-            "orientation_w": _device("w"),
-            "orientation_x": _device("x"),
-            "orientation_y": _device("y"),
-            "orientation_z": _device("z"),
-            "angular_velocity_x": _device("rate_x"),
-            "angular_velocity_y": _device("rate_y"),
-            "angular_velocity_z": _device("rate_z"),
-            "linear_acceleration_x": _device("accel_x"),
-            "linear_acceleration_y": _device("accel_y"),
-            "linear_acceleration_z": _device("accel_z"),
+            "orientation.w": _device("w"),
+            "orientation.x": _device("x"),
+            "orientation.y": _device("y"),
+            "orientation.z": _device("z"),
+            "angular_velocity.x": _device("rate_x"),
+            "angular_velocity.y": _device("rate_y"),
+            "angular_velocity.z": _device("rate_z"),
+            "linear_acceleration.x": _device("accel_x"),
+            "linear_acceleration.y": _device("accel_y"),
+            "linear_acceleration.z": _device("accel_z"),
         },
+        # the names before 0.2 (orientation_x, ...), kept for one release
+        state_interface_aliases={f"{group}_{axis}": f"{group}.{axis}"
+                                 for group, axes in (("orientation", "wxyz"),
+                                                     ("angular_velocity", "xyz"),
+                                                     ("linear_acceleration", "xyz"))
+                                 for axis in axes},
         policy=PolicySpec(stale_timeout_ms=50.0, lost_timeout_ms=500.0, max_missed=None),
         sim_model="imu",
     ))
