@@ -46,6 +46,7 @@ written are counted in :attr:`RecorderStats.not_written` and named in
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import threading
 import time
@@ -53,7 +54,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, NamedTuple
+from typing import TYPE_CHECKING, Final, NamedTuple, Protocol
 
 import can
 
@@ -63,8 +64,9 @@ if TYPE_CHECKING:
     from canplug.bus import CanBus
     from canplug.system import CanSystem
 
-__all__ = ["FRAME_KINDS", "RECORD_FORMATS", "LogFormat", "Recorder", "RecorderStats",
-           "expected_frame_kinds", "log_format"]
+__all__ = ["FRAME_KINDS", "RECORD_FORMATS", "ROTATING_FORMATS", "LogFormat", "Recorder",
+           "RecorderStats", "RotatingLogger", "Tap", "add_tap", "expected_frame_kinds", "log_format",
+           "remove_tap"]
 
 _LOG = logging.getLogger("canplug.recording")
 
@@ -228,6 +230,116 @@ def _check_kinds(path: Path, fmt: LogFormat, expect: Mapping[str, str]) -> None:
                       f"{', '.join(able)}")
 
 
+class Tap(Protocol):
+    """A bus tap: called with each frame the bus received (``sent`` false)
+    or sent, and, through a fan-out of several, the wall-clock time the
+    fan-out took for all (``wall``)."""
+
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None: ...
+
+
+
+class _Writer(Protocol):
+    """What a recorder writes to: a python-can ``MessageWriter`` (or any
+    ``Listener`` of the frames, such as a rosbag2 bag)."""
+
+    def on_message_received(self, msg: can.Message) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+class _Taps:
+    """Several taps on one bus (``--record`` and ``--bag``, a command's own
+    look at the replies): each called in turn, as the bus's one tap."""
+
+    __slots__ = ("taps",)
+
+    def __init__(self, taps: list[Tap]) -> None:
+        self.taps = taps
+
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
+        when = time.time() if wall is None else wall  # one stamp: the recordings agree
+        for tap in self.taps:
+            tap(msg, sent, when)
+
+
+def add_tap(bus: CanBus, tap: Tap) -> None:
+    """Add ``tap`` to ``bus``'s taps (:attr:`CanBus.tap`, which holds one:
+    several go through a fan-out)."""
+    current = bus.tap
+    if current is None:
+        bus.tap = tap
+    elif isinstance(current, _Taps):
+        current.taps.append(tap)
+    else:
+        bus.tap = _Taps([_foreign(current), tap])
+
+
+def _foreign(fn: Callable[[can.Message, bool], None]) -> Tap:
+    """A tap set on the bus by other code (two arguments), in a fan-out."""
+    def tap(msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
+        fn(msg, sent)
+
+    return tap
+
+
+def remove_tap(bus: CanBus, tap: Tap) -> None:
+    """Remove ``tap`` from ``bus``'s taps (whatever order they were added in)."""
+    current = bus.tap
+    if current is tap:
+        bus.tap = None
+    elif isinstance(current, _Taps) and tap in current.taps:
+        rest = [t for t in current.taps if t is not tap]
+        bus.tap = rest[0] if len(rest) == 1 else _Taps(rest) if rest else None
+
+
+ROTATING_FORMATS: Final = frozenset({".asc", ".blf", ".csv", ".log"})
+"""The formats python-can's rotating loggers write (``SizedRotatingLogger``)."""
+
+
+def _check_rotation(path: Path, rotate_bytes: int | None, rotate_s: float | None) -> None:
+    """Refuse a rotation python-can cannot do: a format its rotating loggers
+    do not write (gzipped, ``.trc``, ``.mf4``), a size or time that is not
+    positive."""
+    suffix = "".join(s.lower() for s in path.suffixes[-1:])
+    if path.name.lower().endswith(".gz") or suffix not in ROTATING_FORMATS:
+        raise ConfigError(f"{path}: python-can's rotating loggers write "
+                          f"{', '.join(sorted(ROTATING_FORMATS))}, not gzipped; found "
+                          f"{''.join(path.suffixes[-2:]) or 'no extension'}")
+    if rotate_bytes is not None and rotate_bytes <= 0:
+        raise ConfigError(f"{path}: expected a rotation size > 0 bytes, found {rotate_bytes}")
+    if rotate_s is not None and not (math.isfinite(rotate_s) and rotate_s > 0):
+        raise ConfigError(f"{path}: expected a rotation time > 0 s, found {rotate_s}")
+
+
+class RotatingLogger(can.SizedRotatingLogger):
+    """python-can's :class:`~can.SizedRotatingLogger`, also rolling over by
+    time: a new file when the current one holds ``max_bytes`` (0: no size
+    limit) or its frames span ``max_seconds`` (``None``: no time limit), by
+    the frames' own stamps. The file being written keeps the given name;
+    each full one is renamed as python-can renames them,
+    ``NAME_<time>_#<n>.EXT``."""
+
+    def __init__(self, base_filename: str | Path, max_bytes: int = 0,
+                 max_seconds: float | None = None) -> None:
+        super().__init__(base_filename, max_bytes=max_bytes)
+        self.max_seconds = max_seconds
+        self._file_start: float | None = None
+
+    def should_rollover(self, msg: can.Message) -> bool:
+        """Past the size (python-can's check) or the time span of this file."""
+        if self._file_start is None:
+            self._file_start = msg.timestamp
+        if self.max_seconds is not None and msg.timestamp - self._file_start >= self.max_seconds:
+            return True
+        return bool(super().should_rollover(msg))
+
+    def do_rollover(self) -> None:
+        """Rename the full file, start a new one (python-can's), its clock anew."""
+        super().do_rollover()
+        self._file_start = None
+
+
 class Recorder:
     """Writes every frame of the buses it is attached to into ``path``.
 
@@ -249,10 +361,19 @@ class Recorder:
     def __init__(self, path: str | Path, bus_names: Iterable[str], *,
                  stamp: Callable[[], float] | None = None, flush_interval_s: float = 0.05,
                  chunk: int = 16, pause_s: float = 20e-6,
-                 expect: Mapping[str, str] | None = None) -> None:
+                 expect: Mapping[str, str] | None = None, rotate_bytes: int | None = None,
+                 rotate_s: float | None = None, writer: _Writer | None = None) -> None:
         self.path = Path(path)
-        self.format = _check_record_path(self.path)
-        _check_kinds(self.path, self.format, expect or {})
+        if writer is None:
+            self.format = _check_record_path(self.path)
+            _check_kinds(self.path, self.format, expect or {})
+        else:  # a writer of the caller's (a rosbag2 bag): it takes every frame, by bus index
+            self.format = LogFormat("index", True)
+        if (rotate_bytes is not None or rotate_s is not None) and writer is None:
+            _check_rotation(self.path, rotate_bytes, rotate_s)
+        self.on_round: Callable[[], None] | None = None
+        """Called by the writer thread after each round of frames (and at
+        :meth:`close`): a bag writes the messages queued beside the frames."""
         self.bus_names = list(bus_names)
         if not self.bus_names:
             raise ValueError("Recorder: expected at least one bus name")
@@ -273,7 +394,7 @@ class Recorder:
         self._not_held: dict[str, int] = {}
         self._error: str | None = None
         self._cpu = 0.0
-        self._buses: list[CanBus] = []
+        self._buses: list[tuple[CanBus, Tap]] = []
         self._closed = False
         kind = self.format.channel
         self._channels: list[str | int | None] = [
@@ -282,7 +403,10 @@ class Recorder:
         self._scratch = can.Message(check=False)
         self._unpack = _HEAD.unpack_from
         try:
-            self._writer: can.io.generic.MessageWriter | None = can.Logger(self.path)
+            self._writer: _Writer | None = (
+                writer if writer is not None
+                else RotatingLogger(self.path, max_bytes=rotate_bytes or 0, max_seconds=rotate_s)
+                if rotate_bytes is not None or rotate_s is not None else can.Logger(self.path))
         except NotImplementedError as exc:  # a writer's missing optional package
             raise ConfigError(f"{self.path}: python-can cannot write this format here: {exc}") from None
         except (OSError, ValueError) as exc:
@@ -291,18 +415,22 @@ class Recorder:
         self._thread.start()
 
     # ---- the loop's side -------------------------------------------------
-    def tap_for(self, bus_name: str) -> Callable[[can.Message, bool], None]:
+    def tap_for(self, bus_name: str) -> Tap:
         """The tap of bus ``bus_name``: one append to the queue per frame, of
         the frame's fields (the frame itself is not kept: the engine may
-        reuse or drop it)."""
+        reuse or drop it). With several taps on a bus (:func:`add_tap`), a
+        frame gets one wall-clock stamp for all, so two recordings of one run
+        agree to the nanosecond."""
         index = self.bus_names.index(bus_name)
         append = self._queue.append
-        clock = self._stamp if self._stamp is not None else time.time
+        own = self._stamp
+        clock = own if own is not None else time.time
 
         pack = _HEAD.pack
 
-        def tap(msg: can.Message, sent: bool) -> None:
-            append(pack(clock(), msg.timestamp, msg.arbitration_id, msg.is_extended_id,
+        def tap(msg: can.Message, sent: bool, wall: float | None = None) -> None:
+            stamp = wall if wall is not None and own is None else clock()
+            append(pack(stamp, msg.timestamp, msg.arbitration_id, msg.is_extended_id,
                         msg.is_remote_frame, msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
                         msg.error_state_indicator, sent, msg.dlc, index) + msg.data)
 
@@ -312,13 +440,14 @@ class Recorder:
         """Tap each of ``buses`` (a :class:`~canplug.system.CanSystem`'s
         ``buses.values()``, once it is configured)."""
         for bus in buses:
-            bus.tap = self.tap_for(bus.name)
-            self._buses.append(bus)
+            tap = self.tap_for(bus.name)
+            add_tap(bus, tap)
+            self._buses.append((bus, tap))
 
     def detach(self) -> None:
         """Untap the buses :meth:`attach` tapped (frames queued stay queued)."""
-        for bus in self._buses:
-            bus.tap = None
+        for bus, tap in self._buses:
+            remove_tap(bus, tap)
         self._buses.clear()
 
     # ---- the writer's side ----------------------------------------------
@@ -358,8 +487,10 @@ class Recorder:
                 self._wake.clear()
             self._peak = max(self._peak, len(queue))
             self._drain()
+            self._round()
             self._cpu = time.thread_time()
             if closing:
+                self._stop_writer()  # on this thread: a writer may be bound to it (sqlite3)
                 return
 
     def _drain(self) -> None:
@@ -403,6 +534,28 @@ class Recorder:
                 # the loop thread waits for the GIL one chunk at most.
                 time.sleep(self._pause)
 
+    def _stop_writer(self) -> None:
+        """Flush and close the writer, once; what it raises is noted, never raised."""
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            try:
+                writer.stop()
+            except Exception as exc:
+                self._error = self._error or f"closing {self.path} failed: {type(exc).__name__}: {exc}"
+
+    def _round(self) -> None:
+        """The caller's work after a round (:attr:`on_round`); what it raises
+        stops it, never the writer thread."""
+        hook = self.on_round
+        if hook is None:
+            return
+        try:
+            hook()
+        except Exception as exc:
+            self.on_round = None
+            self._error = self._error or f"writing {self.path} failed: {type(exc).__name__}: {exc}"
+            _LOG.warning("%s", self._error)
+
     # ---- results ---------------------------------------------------------
     @property
     def stats(self) -> RecorderStats:
@@ -424,12 +577,7 @@ class Recorder:
         self._closing = True
         self._wake.set()
         self._thread.join()
-        writer, self._writer = self._writer, None
-        if writer is not None:
-            try:
-                writer.stop()
-            except Exception as exc:
-                self._error = self._error or f"closing {self.path} failed: {type(exc).__name__}: {exc}"
+        self._stop_writer()  # the writer thread stopped it, unless it died before
         stats = self.stats
         _LOG.info("recorded %d frames to %s (peak backlog %d, writer CPU %.3f s, %d received "
                   "frames restamped: their own stamps were on another clock)", stats.written,

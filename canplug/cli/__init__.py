@@ -1,5 +1,5 @@
-"""The ``canplug`` command: ``run``, ``check``, ``plugins``, ``act``, ``export-dbc``, ``scan``, ``sim``,
-``replay``, ``decode``, ``plot``, ``tune``.
+"""The ``canplug`` command: ``run``, ``check``, ``plugins``, ``act``, ``record``, ``export-dbc``,
+``scan``, ``sim``, ``replay``, ``decode``, ``plot``, ``bag``, ``tune``.
 
 Exit status: 0 success; 1 a runtime failure, such as a bus that cannot open;
 2 bad input (configuration, DBC, plugin, command-line value); 128 + the
@@ -25,7 +25,8 @@ from collections.abc import Sequence
 from types import ModuleType
 from typing import TYPE_CHECKING
 
-from canplug.cli import act, check, decode, export_dbc, plot, plugins, replay, run, scan, sim, tune
+from canplug.cli import (act, bag, check, decode, export_dbc, plot, plugins, record, replay, run,
+                         scan, sim, tune)
 from canplug.cli.output import (EXIT_BAD_INPUT, EXIT_RUNTIME, EXIT_SIGNAL_BASE, LineHandler, error,
                                 one_line_logging, warn)
 from canplug.cli.signals import Signals
@@ -36,8 +37,8 @@ if TYPE_CHECKING:
 
 __all__ = ["main", "entry_point", "COMMANDS"]
 
-COMMANDS: tuple[ModuleType, ...] = (run, check, plugins, act, export_dbc, scan, sim, replay, decode,
-                                     plot, tune)
+COMMANDS: tuple[ModuleType, ...] = (run, check, plugins, act, record, export_dbc, scan, sim, replay,
+                                     decode, plot, bag, tune)
 """The subcommands, each a module with ``NAME``, ``configure(sub)`` and
 ``run(args, registry, signals) -> status``."""
 

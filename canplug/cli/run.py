@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # imported when a command runs: a signal during the imports e
     from canplug.metrics import MetricsServer
     from canplug.plugins import Registry
     from canplug.recording import Recorder
+    from canplug.rosbag import LiveBag
 
 __all__ = ["NAME", "configure", "run", "log_file"]
 
@@ -58,6 +59,13 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--log-file", type=log_file, default=None, metavar="FILE",
                         help="also append log records (INFO and above: health transitions, "
                              "faults, bus loss) to FILE, with timestamps")
+    parser.add_argument("--bag", type=Path, default=None, metavar="DIR",
+                        help="write a rosbag2 bag to DIR (a new directory): the joint states, "
+                             "every interface, the diagnostics, every frame (can_msgs/Frame on "
+                             "/from_can_bus, /to_can_bus), as the ROS 2 bridge names them; needs "
+                             'pip install "canplug[bag]"')
+    parser.add_argument("--bag-storage", choices=("mcap", "sqlite3"), default="mcap",
+                        help="the bag's storage (default mcap, as rosbag2 since Iron)")
     parser.add_argument("--record", type=Path, default=None, metavar="FILE",
                         help="write every frame received and sent, with its time, direction "
                              "and bus, to FILE through python-can's writers; the format is "
@@ -78,21 +86,33 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         from canplug.metrics import require_prometheus
 
         require_prometheus()  # before anything opens: one line naming the extra
+    if args.bag is not None:
+        from canplug.rosbag import require_rosbags
+
+        require_rosbags()
     with _log_file(args.log_file, args.log_level):
         app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
         metrics: MetricsServer | None = None
         printer: StatusPrinter | None = None
         recorder: Recorder | None = None
+        bag: LiveBag | None = None
         try:  # from here on the simulator's buses are open: app.stop() closes them
             signals.check()
             if args.record is not None:
                 recorder = _recorder(args.record, app)
+            if args.bag is not None:
+                bag = _bag(args.bag, args.bag_storage, app)
             warn_budget(app.budgets)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
             app.open()  # the buses open; nothing is enabled yet, a signal still ends at once
             if recorder is not None:  # before the first enable frame: every frame is in the file
                 recorder.attach(app.system.buses.values())
+            if bag is not None:
+                from canplug.rosbag import then
+
+                bag.attach(list(app.system.buses.values()))
+                app.loop.controller = then(app.loop.controller, bag.sampler.cycle)
             # From the first enable frame on, a signal only asks the loop to stop: the
             # shutdown below then sends every exit frame, whatever signal follows.
             signals.defer(app.loop.stop)
@@ -105,6 +125,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                 snapshot = app.snapshot()
                 if metrics is not None:
                     metrics.publish(snapshot)  # scrapes read this one, never the live engine
+                if bag is not None:
+                    bag.refresh(snapshot)
                 shown.show(snapshot, final=final)
 
             if metrics is not None:
@@ -126,8 +148,12 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                         if metrics is not None:
                             metrics.close()
                     finally:  # after the exit frames, so that they are in the file
-                        if recorder is not None:
-                            _close_recorder(recorder)
+                        try:
+                            if recorder is not None:
+                                _close_recorder(recorder)
+                        finally:
+                            if bag is not None:
+                                _close_bag(bag)
     return EXIT_OK
 
 
@@ -142,6 +168,26 @@ def _recorder(path: Path, app: App) -> Recorder:
                         expect=expected_frame_kinds(app.system))
     except ConfigError as exc:
         raise ConfigError(f"--record {exc.message}") from None
+
+
+def _bag(path: Path, storage: str, app: App) -> LiveBag:
+    """The bag of ``--bag`` (see :mod:`canplug.rosbag`), created: its topics
+    the ROS 2 bridge's, under the configuration's ``ros2:`` names."""
+    from canplug.rosbag import LiveBag, ros2_config
+
+    return LiveBag(path, app.system, storage=storage, config=ros2_config(app.spec))
+
+
+def _close_bag(bag: LiveBag) -> None:
+    """Close the bag; one warning line if messages could not be written."""
+    counts = bag.close()
+    stats = bag.recorder.stats
+    error = bag.bag.error or stats.error
+    if error is not None or bag.bag.not_written or stats.not_written:
+        warn(f"--bag {bag.bag.path}: {bag.bag.not_written + stats.not_written} message(s) not "
+             f"written: {error}")
+    logging.getLogger("canplug.rosbag").info(
+        "bag %s: %s", bag.bag.path, ", ".join(f"{topic} {n}" for topic, n in counts.items()))
 
 
 def _close_recorder(recorder: Recorder) -> None:

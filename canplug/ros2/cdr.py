@@ -27,7 +27,8 @@ _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
 
 __all__ = ["ENCAPSULATION", "Layout", "JointStateEncoder", "DynamicJointStateEncoder",
-           "Status", "encode_diagnostic_array", "DecodedJointState", "decode_joint_state"]
+           "Status", "encode_diagnostic_array", "DecodedJointState", "decode_joint_state",
+           "FrameEncoder"]
 
 ENCAPSULATION = b"\x00\x01\x00\x00"
 """CDR little-endian (the representation identifier), options 0."""
@@ -244,3 +245,33 @@ def decode_joint_state(data: bytes) -> DecodedJointState:
         else:
             arrays.append([])
     return sec, nanosec, frame_id, names, arrays[0], arrays[1], arrays[2]
+
+
+class FrameEncoder:
+    """``can_msgs/msg/Frame`` and ``ros2_socketcan_msgs/msg/FdFrame`` (what
+    ros2_socketcan publishes on ``from_can_bus`` and ``from_can_bus_fd``),
+    with a fixed ``header.frame_id`` (ros2_socketcan's is ``"can"``)."""
+
+    def __init__(self, frame_id: str = "can") -> None:
+        name = frame_id.encode("utf-8") + b"\0"
+        pad = b"\0" * (-len(name) % 4)
+        # stamp (8) + frame_id's length (4) + its bytes, padded: then the uint32 id is aligned
+        self._name = struct.pack("<I", len(name)) + name + pad
+        self._classic = struct.Struct(f"<4siI{len(self._name)}sI???B8s")
+        self._fd_head = struct.Struct(f"<4siI{len(self._name)}sI??B")
+
+    def classic(self, sec: int, nanosec: int, ident: int, remote: bool, extended: bool,
+                error: bool, dlc: int, data: bytes) -> bytes:
+        """One ``can_msgs/msg/Frame``: ``data`` padded with zeros to its 8 bytes."""
+        return self._classic.pack(ENCAPSULATION, sec, nanosec, self._name, ident, remote, extended,
+                                  error, dlc, bytes(data[:8]))
+
+    def fd(self, sec: int, nanosec: int, ident: int, extended: bool, error: bool,
+           data: bytes) -> bytes:
+        """One ``ros2_socketcan_msgs/msg/FdFrame`` (``len`` the data's length, up to 64)."""
+        payload = bytes(data[:64])
+        head = self._fd_head.pack(ENCAPSULATION, sec, nanosec, self._name, ident, extended, error,
+                                  len(payload))
+        # the uint8[<=64]'s length is a uint32: aligned on 4 from after the encapsulation
+        head += b"\0" * (-(len(head) - 4) % 4)
+        return head + struct.pack("<I", len(payload)) + payload

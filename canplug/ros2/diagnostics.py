@@ -21,25 +21,25 @@ device-scoped state interfaces (``temperature``, ...), as text.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
-from canplug.ros2.cdr import encode_diagnostic_array
-from canplug.ros2.messages import (
-    LEVEL_ERROR,
-    LEVEL_OK,
-    LEVEL_STALE,
-    LEVEL_WARN,
-    DiagnosticArray,
-    DiagnosticStatus,
-    Header,
-    KeyValue,
-    time_of_ns,
-)
+from canplug.ros2.cdr import Status, encode_diagnostic_array
 from canplug.snapshot import DeviceSnapshot, SystemSnapshot
 
+if TYPE_CHECKING:  # the message classes need DDS's binding: imported where they are built
+    from canplug.ros2.messages import DiagnosticArray, DiagnosticStatus
+
+# diagnostic_msgs/DiagnosticStatus's levels (canplug.ros2.messages has them too,
+# with the binding; these need none: a bag or Foxglove writes diagnostics without DDS)
+LEVEL_OK = 0
+LEVEL_WARN = 1
+LEVEL_ERROR = 2
+LEVEL_STALE = 3
+
 __all__ = ["device_level", "device_status", "bridge_status", "diagnostic_array",
-           "diagnostic_array_cdr"]
+           "diagnostic_array_cdr", "device_status_values", "diagnostic_statuses",
+           "diagnostics_cdr"]
 
 _KEYS = ("health", "rx", "tx", "missed", "faults", "fault", "feedback_age_ms", "bus", "type",
          "node_id", "joint", "transport_healthy", "stale_events", "lost_events", "recoveries",
@@ -77,29 +77,63 @@ def device_level(device: DeviceSnapshot, bus_error: str | None = None) -> tuple[
     return LEVEL_OK, "ok"
 
 
+def device_status_values(name: str, device: DeviceSnapshot, *, node: str = "canplug",
+                         bus_error: str | None = None) -> Status:
+    """The ``DiagnosticStatus`` of device ``name`` as plain values (level,
+    name ``<node>: <device>``, message, hardware id ``<type> node <id> on bus
+    <bus>``, key values): what :func:`device_status` holds, with no DDS."""
+    level, message = device_level(device, bus_error)
+    entries: Mapping[str, Any] = device
+    values: list[tuple[str, str]] = []
+    for key in _KEYS:
+        if key == "feedback_age_ms":
+            values.append((key, _ms(device["age_s"])))
+        else:
+            values.append((key, _text(entries[key])))
+    for key, value in entries.items():  # the device-scoped state interfaces
+        if key not in _KNOWN:
+            values.append((key, _text(value)))
+    return (level, f"{node}: {name}", message,
+            f"{device['type']} node {device['node_id']} on bus {device['bus']}", values)
+
+
 def device_status(name: str, device: DeviceSnapshot, *, node: str = "canplug",
                   bus_error: str | None = None) -> DiagnosticStatus:
     """The ``DiagnosticStatus`` of device ``name``: ``<node>: <device>``,
     hardware id ``<type> node <id> on bus <bus>``."""
-    level, message = device_level(device, bus_error)
-    entries: Mapping[str, Any] = device
-    values = []
-    for key in _KEYS:
-        if key == "feedback_age_ms":
-            values.append(KeyValue(key, _ms(device["age_s"])))
-        else:
-            values.append(KeyValue(key, _text(entries[key])))
-    for key, value in entries.items():  # the device-scoped state interfaces
-        if key not in _KNOWN:
-            values.append(KeyValue(key, _text(value)))
-    return DiagnosticStatus(level, f"{node}: {name}", message,
-                            f"{device['type']} node {device['node_id']} on bus {device['bus']}",
-                            values)
+    from canplug.ros2.messages import DiagnosticStatus, KeyValue
+
+    level, status_name, message, hardware_id, values = device_status_values(
+        name, device, node=node, bus_error=bus_error)
+    return DiagnosticStatus(level, status_name, message, hardware_id,
+                            [KeyValue(k, v) for k, v in values])
+
+
+def diagnostic_statuses(snapshot: SystemSnapshot, *, node: str) -> list[Status]:
+    """One status per device of ``snapshot``, in its order, as plain values."""
+    buses = snapshot["buses"]
+    return [device_status_values(name, device, node=node,
+                                 bus_error=buses[device["bus"]]["last_error"]
+                                 if device["bus"] in buses else None)
+            for name, device in snapshot["devices"].items()]
+
+
+def diagnostics_cdr(snapshot: SystemSnapshot, *, node: str, stamp_ns: int,
+                    extra: Sequence[Status] = ()) -> bytes:
+    """The serialized ``DiagnosticArray`` of ``snapshot`` stamped
+    ``stamp_ns`` (Unix time), its devices then ``extra``: the bytes
+    :func:`diagnostic_array_cdr` gives for :func:`diagnostic_array`, with no
+    DDS (a rosbag2 bag, Foxglove)."""
+    sec, nanosec = (0, 0) if stamp_ns <= 0 else divmod(stamp_ns, 1_000_000_000)
+    return encode_diagnostic_array(min(sec, 2**31 - 1), nanosec, "",
+                                   [*diagnostic_statuses(snapshot, node=node), *extra])
 
 
 def bridge_status(node: str, counters: Mapping[str, Any], held: str | None) -> DiagnosticStatus:
     """The bridge's own status: WARN while the watchdog holds the devices
     (``held`` says why), else OK; its counters as key values."""
+    from canplug.ros2.messages import DiagnosticStatus, KeyValue
+
     if held is not None:
         level, message = LEVEL_WARN, f"commands held by the watchdog: {held}"
     elif not counters.get("command_publishers"):
@@ -114,6 +148,8 @@ def diagnostic_array(snapshot: SystemSnapshot, *, node: str, stamp_ns: int,
                      bridge: DiagnosticStatus | None = None) -> DiagnosticArray:
     """The whole ``DiagnosticArray`` of a snapshot, stamped ``stamp_ns``
     (Unix time): the devices in the snapshot's order, then ``bridge``."""
+    from canplug.ros2.messages import DiagnosticArray, Header, time_of_ns
+
     buses = snapshot["buses"]
     status = [device_status(name, device, node=node,
                             bus_error=buses[device["bus"]]["last_error"] if device["bus"] in buses

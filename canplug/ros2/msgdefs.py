@@ -2,7 +2,8 @@
 
 The ``.msg`` texts are those of ROS 2 Jazzy (``builtin_interfaces``,
 ``std_msgs``, ``sensor_msgs``, ``diagnostic_msgs``, ``control_msgs``,
-``rmw_dds_common``), comments left out (they change no hash and no byte on
+``rmw_dds_common``) and of ros2_socketcan (``can_msgs/Frame`` from
+ros_canopen, ``ros2_socketcan_msgs/FdFrame``), comments left out (they change no hash and no byte on
 the wire). They are the one source of the field lists here: the type hash,
 and a rosbag2 writer's message definitions, are made from them.
 
@@ -42,6 +43,14 @@ MESSAGE_DEFINITIONS: dict[str, str] = {
         "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\n"
         "byte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n"),
     "diagnostic_msgs/msg/DiagnosticArray": "std_msgs/Header header\nDiagnosticStatus[] status\n",
+    # ros2_socketcan's messages: can_msgs (ros_canopen's, on from_can_bus / to_can_bus) and
+    # its own FdFrame (from_can_bus_fd / to_can_bus_fd)
+    "can_msgs/msg/Frame": (
+        "std_msgs/Header header\nuint32 id\nbool is_rtr\nbool is_extended\nbool is_error\n"
+        "uint8 dlc\nuint8[8] data\n"),
+    "ros2_socketcan_msgs/msg/FdFrame": (
+        "std_msgs/Header header\nuint32 id\nbool is_extended\nbool is_error\nuint8 len\n"
+        "uint8[<=64] data\n"),
     "rmw_dds_common/msg/Gid": "char[16] data\n",
     "rmw_dds_common/msg/NodeEntitiesInfo": (
         "string<=256 node_namespace\nstring<=256 node_name\nGid[] reader_gid_seq\n"

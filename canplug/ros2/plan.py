@@ -13,7 +13,8 @@ from canplug import CanSystem, CommandHandle, ConfigError, Device, StateHandle
 from canplug.ros2.config import CARRIED, Ros2Config
 from canplug.ros2.names import resolve_topic
 
-__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values"]
+__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values",
+           "resolve_topics", "state_joints", "dynamic_groups"]
 
 
 @dataclass(eq=False)
@@ -76,12 +77,7 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
     topic that does not resolve, a joint whose command interfaces a
     JointState cannot carry have no gains, a gain for an interface the joint
     lacks, or gains for a joint no device drives."""
-    topics: dict[str, str] = {}
-    for key in _TOPICS:
-        try:
-            topics[key] = resolve_topic(getattr(config, key), config.namespace, config.node_name)
-        except ValueError as exc:
-            raise ConfigError(str(exc), key_path=f"ros2.{key}") from None
+    topics = resolve_topics(config)
     states = set(system.state_interface_names)
     commands = set(system.command_interface_names)
     joints: list[JointPlan] = []
@@ -121,7 +117,39 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
     return BridgePlan(config, config.namespace, config.node_name, topics["joint_states_topic"],
                       topics["joint_commands_topic"], topics["dynamic_joint_states_topic"],
                       topics["diagnostics_topic"], joints, list(system.devices),
-                      _dynamic_groups(system))
+                      dynamic_groups(system))
+
+
+def resolve_topics(config: Ros2Config) -> dict[str, str]:
+    """The fully qualified name of each of the bridge's topics
+    (``joint_states_topic``, ``joint_commands_topic``,
+    ``dynamic_joint_states_topic``, ``diagnostics_topic``): the names a ROS
+    tool sees, for the bridge, a rosbag2 bag and Foxglove alike.
+    :class:`~canplug.ConfigError` (key path ``ros2.<key>``) for one that does
+    not resolve."""
+    topics: dict[str, str] = {}
+    for key in _TOPICS:
+        try:
+            topics[key] = resolve_topic(getattr(config, key), config.namespace, config.node_name)
+        except ValueError as exc:
+            raise ConfigError(str(exc), key_path=f"ros2.{key}") from None
+    return topics
+
+
+def state_joints(system: CanSystem) -> list[tuple[str, Device, tuple[StateHandle | None, ...]]]:
+    """The joints ``/robot_joint_states`` carries, in device order: each
+    joint with a position, velocity or effort state interface, its device
+    and those three handles (``None`` for one it lacks: published as NaN)."""
+    states = set(system.state_interface_names)
+    out: list[tuple[str, Device, tuple[StateHandle | None, ...]]] = []
+    for device in system.devices:
+        if not device.has_joint:
+            continue
+        handles = tuple(system.state_handle(f"{device.joint}/{local}")
+                        if f"{device.joint}/{local}" in states else None for local in CARRIED)
+        if any(h is not None for h in handles):
+            out.append((device.joint, device, handles))
+    return out
 
 
 def idle_values(device: Device, handles: dict[str, CommandHandle],
@@ -138,7 +166,7 @@ def idle_values(device: Device, handles: dict[str, CommandHandle],
             for local, handle in handles.items()}
 
 
-def _dynamic_groups(system: CanSystem) -> list[DynamicGroup]:
+def dynamic_groups(system: CanSystem) -> list[DynamicGroup]:
     """``/dynamic_joint_states``' layout: each state interface under its
     prefix (the joint, or the device for a device-scoped one), in the
     system's order, as joint_state_broadcaster groups them."""
