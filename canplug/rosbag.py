@@ -76,8 +76,9 @@ if TYPE_CHECKING:
     from canplug.snapshot import SystemSnapshot
     from canplug.system import CanSystem
 
-__all__ = ["BAG_HINT", "STORAGES", "FRAME_TYPE", "FD_FRAME_TYPE", "BagLayout", "RosBag",
-           "StateSampler", "bag_layout", "require_rosbags", "ros2_config", "then"]
+__all__ = ["BAG_HINT", "STORAGES", "FRAME_TYPE", "FD_FRAME_TYPE", "BagLayout", "TopicSink",
+           "RosBag", "StateSampler", "LiveSink", "LiveBag", "bag_layout", "require_rosbags",
+           "ros2_config", "then"]
 
 BAG_HINT: Final = 'pip install "canplug[bag]"'
 STORAGES: Final = ("mcap", "sqlite3")
@@ -185,16 +186,88 @@ def _split_ns(ns: int) -> tuple[int, int]:
     return min(sec, 2**31 - 1), nanosec
 
 
-class RosBag:
-    """A rosbag2 bag being written at ``path`` (a directory rosbags creates:
-    ``metadata.yaml`` and the storage file), its topics those of ``layout``.
+class TopicSink:
+    """Where a run's messages go, by topic (a rosbag2 bag, a Foxglove
+    server): the frames of a :class:`~canplug.recording.Recorder` (as a
+    python-can ``Listener``: each frame's ``channel`` the bus's index in
+    ``layout.buses``, ``is_rx`` its direction) and the messages other
+    threads :meth:`put`, all written by one thread (:meth:`write`,
+    :meth:`frame`, :meth:`drain`, :meth:`stop`). A subclass writes."""
 
-    One thread writes (:meth:`write`, :meth:`frame`, :meth:`drain`,
-    :meth:`close`); any thread may :meth:`put` messages for it to write.
-    It is also a python-can ``Listener`` of frames whose ``channel`` is the
-    bus's index in ``layout.buses`` (as :class:`~canplug.recording.Recorder`
-    hands them to a writer), so a recorder's writer thread writes frames
-    and queued messages alike.
+    def __init__(self, layout: BagLayout) -> None:
+        self.layout = layout
+        self.counts: Counter[str] = Counter()
+        """Messages written, by topic."""
+        self._queue: deque[tuple[str, int, bytes | dict[str, Any]]] = deque()
+        self._frames = FrameEncoder()
+        self.error: str | None = None
+        """Why writing stopped (a full disk), if it did."""
+        self.not_written = 0
+
+    # ---- any thread ----------------------------------------------------------
+    def put(self, topic: str, log_ns: int, data: bytes | dict[str, Any]) -> None:
+        """Queue one message (serialized, or a JSON object) for the writing
+        thread (one append)."""
+        self._queue.append((topic, log_ns, data))
+
+    # ---- the writing thread ------------------------------------------------
+    def write(self, topic: str, log_ns: int, data: bytes | dict[str, Any]) -> None:
+        """Write one message of ``topic`` logged at ``log_ns`` (Unix ns)."""
+        raise NotImplementedError
+
+    def wants(self, topic: str) -> bool:
+        """Whether a message of ``topic`` would go anywhere (a bag: always)."""
+        return True
+
+    def frame(self, bus: str, stamp_ns: int, msg: can.Message, sent: bool) -> None:
+        """Write one CAN frame of ``bus`` at its wall-clock ``stamp_ns``:
+        ``can_msgs/msg/Frame`` (``ros2_socketcan_msgs/msg/FdFrame`` for CAN
+        FD on an FD bus) on the bus's received or sent topic."""
+        sec, nanosec = _split_ns(stamp_ns)
+        fd = self.layout.fd_frames.get(bus)
+        if msg.is_fd and fd is not None:
+            topic = fd[0 if not sent else 1]
+            if not self.wants(topic):
+                return
+            data = self._frames.fd(sec, nanosec, msg.arbitration_id, msg.is_extended_id,
+                                   msg.is_error_frame, bytes(msg.data))
+        else:
+            topic = self.layout.frames[bus][0 if not sent else 1]
+            if not self.wants(topic):
+                return
+            data = self._frames.classic(sec, nanosec, msg.arbitration_id, msg.is_remote_frame,
+                                        msg.is_extended_id, msg.is_error_frame,
+                                        min(msg.dlc, 8), bytes(msg.data))
+        self.write(topic, stamp_ns, data)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """A frame from a :class:`~canplug.recording.Recorder`; the queued
+        messages go first, in the order they came."""
+        self.drain()
+        channel = msg.channel
+        index = channel if isinstance(channel, int) else 0
+        self.frame(self.layout.buses[index], round(msg.timestamp * 1e9), msg, not msg.is_rx)
+
+    def drain(self) -> None:
+        """Write what :meth:`put` queued."""
+        queue = self._queue
+        while queue:
+            topic, log_ns, data = queue.popleft()
+            self.write(topic, log_ns, data)
+
+    def stop(self) -> None:
+        """Write what is queued and close."""
+        self.drain()
+
+    def close(self) -> None:
+        """:meth:`stop`."""
+        self.stop()
+
+
+class RosBag(TopicSink):
+    """A rosbag2 bag being written at ``path`` (a directory rosbags creates:
+    ``metadata.yaml`` and the storage file), its topics those of ``layout``
+    (see :class:`TopicSink` for who writes).
 
     :class:`ConfigError` (one line) for rosbags missing, an unknown
     ``storage``, or a path that exists (rosbags never writes over one)."""
@@ -204,6 +277,7 @@ class RosBag:
         require_rosbags(what)
         from rosbags.rosbag2 import StoragePlugin, Writer
 
+        super().__init__(layout)
         if storage not in STORAGES:
             raise ConfigError(f"{what}: expected a storage of {', '.join(STORAGES)}, found "
                               f"{storage!r}")
@@ -214,34 +288,19 @@ class RosBag:
         if not self.path.parent.is_dir():
             raise ConfigError(f"{what} {self.path}: expected an existing parent directory, "
                               f"found none at {self.path.parent}")
-        self.layout = layout
-        self.storage = storage
         if not os.access(self.path.parent, os.W_OK):
             raise ConfigError(f"{what} {self.path}: cannot create the bag: {self.path.parent} is "
                               f"not writable")
+        self.storage = storage
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         self._writer: Any = Writer(self.path, version=_BAG_VERSION, storage_plugin=plugin)
         # opened by the thread that writes (sqlite3 binds a connection to its thread)
         self._connections: dict[str, Any] | None = None
-        self.counts: Counter[str] = Counter()
-        """Messages written, by topic."""
-        self._queue: deque[tuple[str, int, bytes]] = deque()
-        self._frames = FrameEncoder()
         self._closed = False
-        self.error: str | None = None
-        """Why writing stopped (a full disk), if it did."""
-        self.not_written = 0
 
-    # ---- any thread ----------------------------------------------------------
-    def put(self, topic: str, log_ns: int, data: bytes) -> None:
-        """Queue one serialized message for the writing thread (one append)."""
-        self._queue.append((topic, log_ns, data))
-
-    # ---- the writing thread ------------------------------------------------
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        """Write one serialized message of ``topic`` logged at ``log_ns``
-        (Unix ns); after a failed write, count it instead."""
-        if self.error is not None or self._closed:
+    def write(self, topic: str, log_ns: int, data: bytes | dict[str, Any]) -> None:
+        """Write one serialized message; after a failed write, count it instead."""
+        if self.error is not None or self._closed or not isinstance(data, bytes):
             self.not_written += 1
             return
         try:
@@ -265,39 +324,6 @@ class RosBag:
                                          rihs01=type_hash(msgtype), offered_qos_profiles=qos)
             for topic, msgtype in self.layout.topics()}
         return self._connections
-
-    def frame(self, bus: str, stamp_ns: int, msg: can.Message, sent: bool) -> None:
-        """Write one CAN frame of ``bus`` at its wall-clock ``stamp_ns``:
-        ``can_msgs/msg/Frame`` (``ros2_socketcan_msgs/msg/FdFrame`` for CAN
-        FD on an FD bus) on the bus's received or sent topic."""
-        sec, nanosec = _split_ns(stamp_ns)
-        fd = self.layout.fd_frames.get(bus)
-        if msg.is_fd and fd is not None:
-            topic = fd[0 if not sent else 1]
-            data = self._frames.fd(sec, nanosec, msg.arbitration_id, msg.is_extended_id,
-                                   msg.is_error_frame, bytes(msg.data))
-        else:
-            topic = self.layout.frames[bus][0 if not sent else 1]
-            data = self._frames.classic(sec, nanosec, msg.arbitration_id, msg.is_remote_frame,
-                                        msg.is_extended_id, msg.is_error_frame,
-                                        min(msg.dlc, 8), bytes(msg.data))
-        self.write(topic, stamp_ns, data)
-
-    def on_message_received(self, msg: can.Message) -> None:
-        """A frame from a :class:`~canplug.recording.Recorder` (its
-        ``channel`` the bus's index; ``is_rx`` its direction); the queued
-        messages go first, in the order they came."""
-        self.drain()
-        channel = msg.channel
-        index = channel if isinstance(channel, int) else 0
-        self.frame(self.layout.buses[index], round(msg.timestamp * 1e9), msg, not msg.is_rx)
-
-    def drain(self) -> None:
-        """Write what :meth:`put` queued."""
-        queue = self._queue
-        while queue:
-            topic, log_ns, data = queue.popleft()
-            self.write(topic, log_ns, data)
 
     def stop(self) -> None:
         """Write what is queued, then close the bag (rosbags writes its
@@ -340,10 +366,14 @@ class StateSampler:
     state interface of every joint and device."""
 
     def __init__(self, system: CanSystem, layout: BagLayout,
-                 put: Callable[[str, int, bytes], None]) -> None:
+                 put: Callable[[str, int, bytes | dict[str, Any]], None], *,
+                 devices: Mapping[str, str] | None = None) -> None:
         self.system = system
         self.layout = layout
         self._put = put
+        # device name -> the topic of its JSON state (Foxglove's decoded signals per device)
+        self._devices = [(d, devices[d.name]) for d in system.devices
+                         if devices is not None and d.name in devices]
         joints = state_joints(system)
         self._joints: list[tuple[str, Freshness, tuple[StateHandle | None, ...]]] = [
             (name, device.freshness, handles) for name, device, handles in joints]
@@ -384,6 +414,7 @@ class StateSampler:
         if period is not None and now >= self._next_dynamic_ns:
             self._next_dynamic_ns = max(self._next_dynamic_ns + period, now)
             self._dynamic_state(now + offset)
+            self._device_states(now, now + offset)
         if self._health_changed():
             self._diagnostics(self.system.snapshot(), now + offset)
 
@@ -402,6 +433,7 @@ class StateSampler:
             offset = log_ns - round(float(snapshot["monotonic_s"]) * 1e9)
         self._joint_state(log_ns, offset)
         self._dynamic_state(log_ns)
+        self._device_states(log_ns - offset, log_ns)
         self._diagnostics(snapshot, log_ns)
 
     # ---- the messages ----------------------------------------------------
@@ -439,6 +471,17 @@ class StateSampler:
         values = [[h.value for h in handles] for handles in self._groups]
         self._put(self.layout.dynamic_joint_states, log_ns, self._dynamic.encode(sec, nanosec, values))
 
+    def _device_states(self, now_ns: int, log_ns: int) -> None:
+        """Each device's state interfaces (by local name, in their units),
+        health and stream ages, as one JSON object per device."""
+        for device, topic in self._devices:
+            state: dict[str, Any] = {"health": device.health_state.value}
+            for local, value in device.state.items():
+                state[local] = value if math.isfinite(value) else None
+            state["age_ms"] = {s.name: None if (age := s.freshness.age_ns(now_ns)) is None
+                               else age / 1e6 for s in device.streams}
+            self._put(topic, log_ns, state)
+
     def _diagnostics(self, snapshot: Mapping[str, Any], log_ns: int) -> None:
         system_snapshot: SystemSnapshot = snapshot  # type: ignore[assignment]
         self._put(self.layout.diagnostics, log_ns,
@@ -466,30 +509,30 @@ def then(controller: Callable[[float, float], object] | None,
     return both
 
 
-class LiveBag:
-    """``canplug run --bag``: a :class:`RosBag` fed by a recorder's bus taps
-    (the frames) and a :class:`StateSampler` in the loop (the states), both
-    written by the recorder's writer thread.
+class LiveSink:
+    """A :class:`TopicSink` fed live: by a recorder's bus taps (the frames)
+    and a :class:`StateSampler` in the loop (the states), both written by
+    the recorder's writer thread, off the loop.
 
     :meth:`attach` the buses once the system is configured (before the
     first enable frame), run :attr:`sampler` after each ``read()`` (see
     :func:`then`) and :meth:`refresh` at each status snapshot; :meth:`close`
-    after the shutdown, so the exit frames are in the bag."""
+    after the shutdown, so the exit frames are in it."""
 
-    def __init__(self, path: str | Path, system: CanSystem, *, storage: str = "mcap",
-                 config: Ros2Config | None = None, stamp: Callable[[], float] | None = None) -> None:
+    def __init__(self, sink: TopicSink, system: CanSystem, *,
+                 stamp: Callable[[], float] | None = None,
+                 devices: Mapping[str, str] | None = None, path: str | Path = "sink") -> None:
         from canplug.recording import Recorder
 
-        self.layout = bag_layout(system, config)
-        self.bag = RosBag(path, self.layout, storage=storage)
-        self.sampler = StateSampler(system, self.layout, self.bag.put)
+        self.sink = sink
+        self.layout = sink.layout
+        self.sampler = StateSampler(system, self.layout, sink.put, devices=devices)
         try:
-            self.recorder = Recorder(path, self.layout.buses, writer=self.bag, stamp=stamp)
+            self.recorder = Recorder(path, self.layout.buses, writer=sink, stamp=stamp)
         except BaseException:
-            self.bag.close()
+            sink.close()
             raise
-        self.recorder.on_round = self.bag.drain
-        self._lock = threading.Lock()
+        self.recorder.on_round = sink.drain
 
     def attach(self, buses: Sequence[Any]) -> None:
         """Tap the system's buses (see :meth:`Recorder.attach`)."""
@@ -500,6 +543,15 @@ class LiveBag:
         self.sampler.refresh(snapshot)
 
     def close(self) -> dict[str, int]:
-        """Untap, write everything, close the bag; the messages per topic."""
-        self.recorder.close()  # stops the bag too (it is the recorder's writer)
-        return dict(self.bag.counts)
+        """Untap, write everything, close the sink; the messages per topic."""
+        self.recorder.close()  # stops the sink too (it is the recorder's writer)
+        return dict(self.sink.counts)
+
+
+class LiveBag(LiveSink):
+    """``canplug run --bag``: a :class:`RosBag` at ``path``, fed live."""
+
+    def __init__(self, path: str | Path, system: CanSystem, *, storage: str = "mcap",
+                 config: Ros2Config | None = None, stamp: Callable[[], float] | None = None) -> None:
+        self.bag = RosBag(path, bag_layout(system, config), storage=storage)
+        super().__init__(self.bag, system, stamp=stamp, path=path)

@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # imported when a command runs: a signal during the imports e
     from canplug.metrics import MetricsServer
     from canplug.plugins import Registry
     from canplug.recording import Recorder
+    from canplug.foxglove import LiveFoxglove
     from canplug.rosbag import LiveBag
 
 __all__ = ["NAME", "configure", "run", "log_file"]
@@ -66,6 +67,12 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              'pip install "canplug[bag]"')
     parser.add_argument("--bag-storage", choices=("mcap", "sqlite3"), default="mcap",
                         help="the bag's storage (default mcap, as rosbag2 since Iron)")
+    parser.add_argument("--foxglove", type=port, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="serve the joint states, every interface, the diagnostics, each "
+                             "device's signals and every frame to Foxglove on "
+                             "ws://127.0.0.1:PORT (default 8765; 0: a free port, printed); "
+                             'needs pip install "canplug[foxglove]"')
     parser.add_argument("--record", type=Path, default=None, metavar="FILE",
                         help="write every frame received and sent, with its time, direction "
                              "and bus, to FILE through python-can's writers; the format is "
@@ -90,12 +97,17 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         from canplug.rosbag import require_rosbags
 
         require_rosbags()
+    if args.foxglove is not None:
+        from canplug.foxglove import require_foxglove
+
+        require_foxglove()
     with _log_file(args.log_file, args.log_level):
         app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
         metrics: MetricsServer | None = None
         printer: StatusPrinter | None = None
         recorder: Recorder | None = None
         bag: LiveBag | None = None
+        foxglove: LiveFoxglove | None = None
         try:  # from here on the simulator's buses are open: app.stop() closes them
             signals.check()
             if args.record is not None:
@@ -105,14 +117,17 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             warn_budget(app.budgets)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
+            if args.foxglove is not None:
+                foxglove = _serve_foxglove(app, args.foxglove)
             app.open()  # the buses open; nothing is enabled yet, a signal still ends at once
             if recorder is not None:  # before the first enable frame: every frame is in the file
                 recorder.attach(app.system.buses.values())
-            if bag is not None:
-                from canplug.rosbag import then
+            for live in (bag, foxglove):  # states after each read(), frames through the taps
+                if live is not None:
+                    from canplug.rosbag import then
 
-                bag.attach(list(app.system.buses.values()))
-                app.loop.controller = then(app.loop.controller, bag.sampler.cycle)
+                    live.attach(list(app.system.buses.values()))
+                    app.loop.controller = then(app.loop.controller, live.sampler.cycle)
             # From the first enable frame on, a signal only asks the loop to stop: the
             # shutdown below then sends every exit frame, whatever signal follows.
             signals.defer(app.loop.stop)
@@ -127,6 +142,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                     metrics.publish(snapshot)  # scrapes read this one, never the live engine
                 if bag is not None:
                     bag.refresh(snapshot)
+                if foxglove is not None:
+                    foxglove.refresh(snapshot)
                 shown.show(snapshot, final=final)
 
             if metrics is not None:
@@ -152,8 +169,12 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                             if recorder is not None:
                                 _close_recorder(recorder)
                         finally:
-                            if bag is not None:
-                                _close_bag(bag)
+                            try:
+                                if bag is not None:
+                                    _close_bag(bag)
+                            finally:
+                                if foxglove is not None:
+                                    foxglove.close()
     return EXIT_OK
 
 
@@ -176,6 +197,17 @@ def _bag(path: Path, storage: str, app: App) -> LiveBag:
     from canplug.rosbag import LiveBag, ros2_config
 
     return LiveBag(path, app.system, storage=storage, config=ros2_config(app.spec))
+
+
+def _serve_foxglove(app: App, port_number: int) -> LiveFoxglove:
+    """Start the Foxglove server (see :mod:`canplug.foxglove`); a port that
+    cannot be had is a runtime failure."""
+    from canplug.foxglove import LiveFoxglove
+    from canplug.rosbag import ros2_config
+
+    live = LiveFoxglove(app.system, port=port_number, config=ros2_config(app.spec))
+    line(f"foxglove: serving {live.foxglove.url} (Foxglove: Open connection, Foxglove WebSocket)")
+    return live
 
 
 def _close_bag(bag: LiveBag) -> None:
