@@ -65,7 +65,7 @@ if TYPE_CHECKING:
     from canplug.system import CanSystem
 
 __all__ = ["FRAME_KINDS", "RECORD_FORMATS", "ROTATING_FORMATS", "LogFormat", "Recorder",
-           "RecorderStats", "RotatingLogger", "Tap", "add_tap", "expected_frame_kinds", "log_format",
+           "RecorderStats", "RotatingLogger", "Stamped", "Tap", "add_tap", "expected_frame_kinds", "log_format",
            "remove_tap"]
 
 _LOG = logging.getLogger("canplug.recording")
@@ -272,7 +272,20 @@ def add_tap(bus: CanBus, tap: Tap) -> None:
     elif isinstance(current, _Taps):
         current.taps.append(tap)
     else:
-        bus.tap = _Taps([_foreign(current), tap])
+        bus.tap = _Taps([current if isinstance(current, Stamped) else _foreign(current), tap])
+
+
+class Stamped:
+    """A tap that takes the fan-out's wall-clock stamp (``fn(msg, sent,
+    wall)``), as :meth:`Recorder.tap_for` makes them."""
+
+    __slots__ = ("fn",)
+
+    def __init__(self, fn: Tap) -> None:
+        self.fn = fn
+
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
+        self.fn(msg, sent, wall)
 
 
 def _foreign(fn: Callable[[can.Message, bool], None]) -> Tap:
@@ -434,7 +447,7 @@ class Recorder:
                         msg.is_remote_frame, msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
                         msg.error_state_indicator, sent, msg.dlc, index) + msg.data)
 
-        return tap
+        return Stamped(tap)
 
     def attach(self, buses: Iterable[CanBus]) -> None:
         """Tap each of ``buses`` (a :class:`~canplug.system.CanSystem`'s

@@ -229,7 +229,7 @@ def test_canplug_bag_makes_the_recording_into_the_same_bag(arm_run: Any, typesto
     for topic in ("/from_can_bus", "/to_can_bus"):
         for (t1, m1, _), (t2, m2, _) in zip(converted[topic], from_live[topic]):
             assert (m1.id, bytes(m1.data), m1.dlc) == (m2.id, bytes(m2.data), m2.dlc)
-            assert abs(t1 - t2) <= 10_000
+            assert abs(t1 - t2) <= 1_000
     # the replay's last state is the run's last: the same final feedback decoded
     last = converted["/robot_joint_states"][-1][1]
     joints = snapshots[-1]["joints"]
