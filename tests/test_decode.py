@@ -137,6 +137,8 @@ def test_decode_json_and_unknown_lines(tmp_path: Path, channel: str,
         (0.0, "ok", "m1", "tx"), (1.0, "ok", "m2", "rx"), (2.0, "unknown", None, "rx"),
         (3.0, "malformed", "m2", "rx")]
     assert records[0]["signals"]["p_des"] == pytest.approx(0.0, abs=1e-3)
+    # each line carries the frame's own wall-clock time, to join with snapshots and logs
+    assert [r["unix_s"] for r in records] == [100.0, 101.0, 102.0, 103.0]
 
 
 def test_decode_follows_a_live_bus(tmp_path: Path, channel: str,

@@ -23,8 +23,8 @@ from rich.console import Console
 
 from canplug import FakeClock, Registry
 from canplug.app import build_app
-from canplug.cli.display import (COLUMNS, OUTPUT_GONE, StatusFeed, StatusTable, _Unpickler,
-                             status_line)
+from canplug.cli.display import (COLUMNS, OUTPUT_GONE, PLAIN_LINE_MAX, StatusFeed, StatusTable,
+                                _Unpickler, status_line)
 
 from conftest import EXAMPLES
 
@@ -122,17 +122,48 @@ def test_ages_per_stream_rates_faults_and_colours(
     assert "fault" in view.columns_shown
     # the fault wraps in its cell rather than being cut
     assert "over temperature" in plain and "under voltage" in plain.replace("\n", " ")
-    imu = next(line for line in plain.splitlines() if line.startswith("imu"))
-    assert len(re.findall(r"\d+\.\d", imu)) >= 3  # one age per stream: orientation, angular rate, acceleration
+    lines = plain.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("imu "))
+    # one age per stream, each on a line of the cell, labelled by its stream
+    for offset, stream in enumerate(("orientation", "angular_rate", "acceleration")):
+        assert re.search(rf"\b{stream} \d+\.\d\b", lines[start + offset]), lines[start + offset]
     # rates between the two refreshes: 1 kHz actuators, 250 cycles apart under a fake clock
     row = next(line for line in plain.splitlines() if line.startswith("fl_hip"))
     assert re.search(r"\b1000\b", row), row
     coloured = render(StatusTable(snapshot, previous), 80, color=True)
     assert re.search(r"\x1b\[32mok\s*\x1b\[0m", coloured)  # health colours: green, yellow, red
     assert re.search(r"\x1b\[31mlost\s*\x1b\[0m", coloured)
-    imu = next(line for line in coloured.splitlines() if "imu" in line)
-    assert "\x1b[33m" in imu  # the stale stream's age
+    rate_line = next(line for line in coloured.splitlines() if "angular_rate" in line)
+    assert "\x1b[33m" in rate_line  # the stale stream's age
     assert "\x1b[31mover temperature" in coloured
+
+
+def test_units_in_the_headers_and_the_boards_values_under_the_table(
+        quadruped: tuple[dict[str, Any], dict[str, Any]], registry: Registry) -> None:
+    from canplug.cli.display import table_meta
+    from canplug.config import load_system
+
+    previous, snapshot = quadruped
+    meta = table_meta(load_system(EXAMPLES / "quadruped.yaml", registry.device_types).system)
+    assert meta["extras"]["imu"][:2] == ["orientation.w", "orientation.x"]
+    assert "temperature" not in meta["extras"]["fl_hip"]  # it has its column
+    assert "error_code" not in meta["extras"]["fl_hip"]  # a fault: the fault column names it
+    text = render(StatusTable(snapshot, previous, meta=meta), 200)
+    header = next(line for line in text.splitlines() if line.startswith("device"))
+    for column in ("position rad", "target rad", "velocity rad/s", "effort N·m", "temp °C"):
+        assert column in header, header
+    imu = next(line for line in text.splitlines() if line.startswith("imu: "))
+    assert re.match(r"imu: orientation w [\d.-]+ x [\d.e-]+ y [\d.e-]+ z [\d.e-]+, angular_velocity "
+                    r"\(rad/s\) x [\d.-]+ y [\d.-]+ z [\d.-]+, linear_acceleration \(m/s²\) x", imu)
+    z = float(re.search(r"linear_acceleration \(m/s²\) .* z ([\d.-]+)", imu).group(1))  # type: ignore[union-attr]
+    assert z == pytest.approx(snapshot["devices"]["imu"]["linear_acceleration.z"], rel=1e-3)
+    power = next(line for line in text.splitlines() if line.startswith("power: "))
+    assert re.match(r"power: bus_voltage [\d.]+ V, current [\d.]+ A, temperature [\d.]+ °C, "
+                    r"state_of_charge [\d.]+ %, firmware 1\.4\.2", power), power
+    # at 80 columns the values fold onto more lines, never cut
+    narrow = render(StatusTable(snapshot, previous, meta=meta), 80)
+    assert "…" not in narrow and all(len(line) <= 80 for line in narrow.splitlines())
+    assert "firmware 1.4.2" in narrow.replace("\n", " ")
 
 
 def test_names_and_errors_are_literal_text(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> None:
@@ -152,17 +183,39 @@ def test_the_plain_line(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> Non
     previous, snapshot = quadruped
     line = status_line(snapshot, previous, dropped=2)
     assert "\n" not in line and "\x1b" not in line
-    assert re.match(r"canplug t=\d+\.\d\ds loop \d+\.\d/1000Hz p50 \d+us p99 \d+us overruns \d+ \| ",
-                    line), line
+    assert len(line) <= PLAIN_LINE_MAX
+    assert re.match(r"canplug t=\d+\.\d\ds unix=\d+\.\d{3} loop \d+\.\d/1000Hz p50 \d+us "
+                    r"p99 \d+us overruns \d+ \| ", line), line
+    # the wall clock, to join the line with snapshots and other logs
+    assert f"unix={snapshot['unix_s']:.3f} " in line
     parts = line.split(" | ")
-    devices = parts[1:11]
-    for name, part in zip(snapshot["devices"], devices):
-        assert re.match(rf"{name} (ok|stale|lost) [\d./-]+ms rx \d+/s tx \d+/s missed \d+$", part), part
-    assert re.match(r"bus front: load \d+\.\d% \(budget \d+\.\d%\), rx \d+/s tx \d+/s", parts[11])
-    assert parts[12].startswith("bus rear: load")
+    assert parts[1] == "devices 10: ok 10, missed 0"
+    # the joints' positions, in rad, as the snapshot has them
+    assert parts[2].startswith("pos fl_hip ")
+    for joint, value in re.findall(r"(\w+) ([+-]\d+\.\d{3})", parts[2]):
+        assert float(value) == pytest.approx(snapshot["joints"][joint]["position"], abs=5e-4)
+    assert re.match(r"bus front \d+\.\d% rx \d+/s tx \d+/s$", parts[-3]), parts
+    assert parts[-2].startswith("bus rear ")
     assert parts[-1] == "display dropped 2"
-    # the first line has no previous refresh: rates over the run
-    assert re.search(r"fl_hip ok [\d.]+ms rx \d+/s", status_line(snapshot))
+
+
+def test_the_plain_line_is_bounded_however_many_devices(
+        quadruped: tuple[dict[str, Any], dict[str, Any]]) -> None:
+    """128 joints, long names, every one lost: the line stays one bounded
+    line, counting what it leaves out."""
+    _, snapshot = quadruped
+    snapshot = copy.deepcopy(snapshot)
+    template = snapshot["devices"]["fl_hip"]
+    joint = snapshot["joints"]["fl_hip"]
+    snapshot["devices"] = {f"a_rather_long_device_name_{i}": {**template, "health": "lost",
+                                                               "fault": "over temperature"}
+                           for i in range(128)}
+    snapshot["joints"] = {f"a_rather_long_joint_name_{i}": joint for i in range(128)}
+    line = status_line(snapshot)
+    assert len(line) <= PLAIN_LINE_MAX
+    assert "devices 128: ok 0, lost 128 [a_rather_long_device_name_0," in line
+    assert re.search(r"\+\d+ more\]", line)  # the names not shown, counted
+    assert re.search(r"pos a_rather_long_joint_name_0 [+-]\d\.\d{3} .*\+\d+ more", line)
 
 
 def test_the_plain_line_escapes_and_names_faults(
@@ -170,11 +223,13 @@ def test_the_plain_line_escapes_and_names_faults(
     _, snapshot = quadruped
     snapshot = copy.deepcopy(snapshot)
     snapshot["devices"]["imu"]["fault"] = "bad\nline\x1b[2J"
+    snapshot["devices"]["rr_hip"]["health"] = "stale"
     snapshot["buses"]["rear"]["healthy"] = False
     snapshot["buses"]["rear"]["last_error"] = "gone\r\n"
     line = status_line(snapshot)
     assert "\n" not in line and "\r" not in line and "\x1b" not in line
-    assert "imu ok" in line and "fault bad\\nline\\x1b[2J" in line
+    assert "devices 10: ok 9, stale 1 [rr_hip]" in line
+    assert "fault imu: bad\\nline\\x1b[2J" in line
     assert "unhealthy: gone\\r\\n" in line
 
 
@@ -333,10 +388,11 @@ def test_run_into_a_pipe_prints_one_plain_line_per_refresh(tmp_path: Path, chann
     assert len(lines) >= 2  # refreshes (the display may skip some on a busy host) and the final one
     assert "\x1b" not in result.stdout
     for line in lines:
-        assert re.match(r"canplug t=[\d.]+s loop [\d.]+/1000Hz p50 \d+us p99 \d+us overruns \d+", line)
-        for name in ("shoulder_yaw", "shoulder_pitch", "elbow", "wrist"):
-            assert f" | {name} " in line
-        assert " | bus arm: load " in line
+        assert re.match(r"canplug t=[\d.]+s unix=[\d.]+ loop [\d.]+/1000Hz p50 \d+us p99 \d+us "
+                        r"overruns \d+", line)
+        assert " | devices 4: ok " in line
+        assert re.search(r" \| pos j1 [+-][\d.]+ j2 [+-][\d.]+ j3 [+-][\d.]+ j4 [+-][\d.]+ \| ", line)
+        assert " | bus arm " in line and len(line) <= PLAIN_LINE_MAX
     assert " finalized | " in lines[-1]  # the final snapshot, after the shutdown
     assert "Traceback" not in result.stderr
 

@@ -247,8 +247,16 @@ def test_replay_json_and_csv(recorded: tuple[Path, Path], tmp_path: Path,
     assert summary["sent"] == summary["devices"]["m1"]["sent"] + summary["devices"]["m2"]["sent"]
     with out.open(encoding="utf-8", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["t_s", "device", "health", "rx", "missed", "position", "velocity",
-                             "effort", "temperature", "error_code"]
+    assert list(rows[0]) == ["t_s", "unix_s", "device", "health", "rx", "missed", "position",
+                             "velocity", "effort", "temperature", "error_code"]
+    # wall-clock time, as the snapshots carry it: the log's own (python-can reads its first frame)
+    with can.LogReader(log) as reader:
+        first = next(iter(reader)).timestamp
+    for record in records[:-1]:
+        assert record["unix_s"] == pytest.approx(first + record["t_s"], abs=1e-6), record
+    assert summary["first_unix_s"] == pytest.approx(first, abs=1e-6)
+    for row in rows[:10]:
+        assert float(row["unix_s"]) == pytest.approx(first + float(row["t_s"]), abs=2e-6)
     assert len(rows) == 2 * 501  # one per device per step
     m2 = [r for r in rows if r["device"] == "m2"]
     assert {r["health"] for r in m2} == {"ok", "stale", "lost"}

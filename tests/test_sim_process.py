@@ -125,6 +125,7 @@ def test_canplug_sim_answers_a_host_in_another_process(tmp_path: Path, registry:
         assert sim.stdout is not None
         ready = json.loads(sim.stdout.readline())  # blocks until the devices listen
         assert ready["ready"] is True and ready["devices"] == 2
+        assert abs(ready["unix_s"] - time.time()) < 60  # wall-clock time, as snapshots carry it
         system = CanSystem(load_config_text(_udp_config(port)), registry.device_types)
         system.configure()
         try:

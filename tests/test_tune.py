@@ -7,6 +7,7 @@ asserted: step counts and simulated time are."""
 from __future__ import annotations
 
 import json
+import time
 import math
 import os
 import shutil
@@ -488,8 +489,13 @@ def test_cli_json_is_one_object_with_the_grid_and_the_recommendation(
     status = main(["tune", str(config), "--fast", "--window", "0.3", "--json"])
     out = capsys.readouterr().out
     assert status == 0
+    before = time.time()
     data = json.loads(out)  # one object, nothing else on stdout
     assert data["clock"] == "fake" and data["simulated"] is True
+    # wall-clock times, as snapshots carry them: when it ended, and when each step ended
+    assert data["unix_s"] <= before and data["unix_s"] > before - 600
+    stamps = [step["unix_s"] for step in data["steps"]]
+    assert stamps == sorted(stamps) and stamps[-1] <= data["unix_s"]
     assert data["steps"][0]["phase"] == "verify"
     assert {"rate_hz", "delay_us", "stable", "failures", "reply_ratio"} <= set(data["steps"][0])
     rec = data["recommendation"]

@@ -153,7 +153,7 @@ def _record(frame: LogFrame, decoded: Decoded, first: float) -> dict[str, Any]:
     msg = frame.msg
     role = decoded.role
     return {
-        "t_s": frame.time_s - first, "bus": frame.bus, "direction": "tx" if frame.sent else "rx",
+        "t_s": frame.time_s - first, "unix_s": frame.time_s, "bus": frame.bus, "direction": "tx" if frame.sent else "rx",
         "direction_inferred": frame.inferred, "id": msg.arbitration_id, "extended": msg.is_extended_id,
         "data": bytes(msg.data).hex(), "status": decoded.status,
         "device": decoded.device, "role": None if role is None else role.kind,

@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from canplug.snapshot import AppSnapshot
 
 __all__ = ["JsonPrinter", "StatusFeed", "StatusPrinter", "StatusTable", "Rates", "status_line",
-           "COLUMNS", "OUTPUT_GONE", "main"]
+           "COLUMNS", "OUTPUT_GONE", "PLAIN_LINE_MAX", "device_values", "table_meta", "main"]
 
 _HEADER = struct.Struct("!I")  # each message: its length, then its pickle
 _PICKLE = pickle.HIGHEST_PROTOCOL
@@ -148,58 +148,180 @@ def _bus_text(name: str, bus: Mapping[str, Any], rates: Rates, *, unit: str = " 
     return ", ".join(parts)
 
 
-def _stream_ages(device: Mapping[str, Any]) -> list[tuple[str, str]]:
-    """(age in ms, health) of each stream of ``device``."""
-    return [(_ms(s.get("age_s")), str(s.get("health", "lost")))
-            for s in device.get("streams", {}).values()]
+def _stream_ages(device: Mapping[str, Any], health: bool | None = None
+                 ) -> list[tuple[str, str, str]]:
+    """(stream name, age in ms, health) of each stream of ``device`` (with
+    ``health``: only those that make the device's health, or only the others)."""
+    return [(str(name), _ms(s.get("age_s")), str(s.get("health", "lost")))
+            for name, s in device.get("streams", {}).items()
+            if health is None or bool(s.get("counts_for_health", True)) == health]
+
+
+PLAIN_LINE_MAX = 320
+"""The longest plain status line, in characters, whatever the number of
+devices: what does not fit is counted (``+6 more``), never cut mid-word."""
+_NAMES_MAX = 40  # the names of stale, of lost, of faulted devices: each at most
+_POSITIONS_MIN = 70  # the room positions always have
+
+
+def _listed(items: Sequence[str], room: int, sep: str = " ") -> str:
+    """As many of ``items`` as fit in ``room`` characters, then ``+N more``."""
+    out: list[str] = []
+    used = 0
+    for index, item in enumerate(items):
+        rest = len(items) - index - 1
+        tail = len(f"{sep}+{rest} more") if rest else 0
+        cost = len(item) + (len(sep) if out else 0)
+        if used + cost + tail > room:
+            return sep.join(out + [f"+{len(items) - index} more"])
+        out.append(item)
+        used += cost
+    return sep.join(out)
 
 
 def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None = None,
                 *, dropped: int = 0) -> str:
     """One plain line for ``snapshot`` (no table, no escape code, no line
-    break): ``canplug t=1.25s loop 999.8/1000Hz p50 1000us p99 1040us
-    overruns 0 | shoulder_yaw ok 1.0ms rx 1000/s tx 1000/s missed 0 | ... |
-    bus arm: load 88.8% (budget 88.8%), rx 4000/s tx 4000/s``. Rates are
-    since ``previous`` (over the run without it); ages per stream, ``/``
-    between. Every name and error text escaped."""
+    break, at most :data:`PLAIN_LINE_MAX` characters however many devices):
+    ``canplug t=1.25s unix=1738324800.250 loop 999.8/1000Hz p50 1000us p99
+    1040us overruns 0 | devices 4: ok 4, missed 0 | pos j1 +0.302 j2 -0.988
+    ... | bus arm 88.8% rx 4000/s tx 4000/s`` (the bus's measured load). ``unix`` is
+    the snapshot's wall-clock ``unix_s`` (to join with other logs); the
+    devices' part names those not ok and the faults; positions are the
+    joints', in rad; rates since ``previous`` (over the run without it).
+    Every name and error text escaped."""
     rates = Rates.between(snapshot, previous)
     loop = snapshot.get("loop", {})
-    parts = [f"canplug t={_fmt(loop.get('elapsed_s'), '.2f')}s "
-             f"loop {_loop_rate(snapshot, previous):.1f}/{_fmt(loop.get('target_hz'), 'g')}Hz "
-             f"p50 {_fmt(loop.get('period_p50_us'), '.0f')}us "
-             f"p99 {_fmt(loop.get('period_p99_us'), '.0f')}us overruns {loop.get('overruns', 0)}"
-             + ("" if snapshot.get("lifecycle") in (None, "active")
-                else f" {escape(str(snapshot['lifecycle']))}")]
-    for name, device in snapshot.get("devices", {}).items():
-        ages = "/".join(age for age, _ in _stream_ages(device))
-        rx = rates.of(_number(device.get("rx")), ("devices", name, "rx"))
-        tx = rates.of(_number(device.get("tx")), ("devices", name, "tx"))
-        text = (f"{escape(name)} {device.get('health')} {ages}ms rx {_fmt(rx, '.0f')}/s "
-                f"tx {_fmt(tx, '.0f')}/s missed {device.get('missed', 0)}")
+    head = (f"canplug t={_fmt(loop.get('elapsed_s'), '.2f')}s "
+            f"unix={_fmt(snapshot.get('unix_s'), '.3f')} "
+            f"loop {_loop_rate(snapshot, previous):.1f}/{_fmt(loop.get('target_hz'), 'g')}Hz "
+            f"p50 {_fmt(loop.get('period_p50_us'), '.0f')}us "
+            f"p99 {_fmt(loop.get('period_p99_us'), '.0f')}us overruns {loop.get('overruns', 0)}"
+            + ("" if snapshot.get("lifecycle") in (None, "active")
+               else f" {escape(str(snapshot['lifecycle']))}"))
+    devices: Mapping[str, Any] = snapshot.get("devices", {})
+    by_health: dict[str, list[str]] = {}
+    faults: list[str] = []
+    missed = 0
+    for name, device in devices.items():
+        by_health.setdefault(str(device.get("health")), []).append(escape(name))
+        missed += int(_number(device.get("missed")))
         if device.get("fault"):
-            text += f" fault {escape(str(device['fault']))}"
-        parts.append(text)
+            faults.append(f"{escape(name)}: {escape(str(device['fault']))}")
+    health = [f"devices {len(devices)}: ok {len(by_health.get('ok', []))}"]
+    for state in ("stale", "lost"):
+        names = by_health.get(state, [])
+        if names:
+            health.append(f"{state} {len(names)} [{_listed(names, _NAMES_MAX, ',')}]")
+    health.append(f"missed {missed}")
+    if faults:
+        health.append(f"fault {_listed(faults, _NAMES_MAX, '; ')}")
+    buses: list[str] = []
+    troubled: list[str] = []
     for name, bus in snapshot.get("buses", {}).items():
-        text = _bus_text(name, bus, rates, unit="")
+        rx = rates.of(_number(bus.get("rx")), ("buses", name, "rx"))
+        tx = rates.of(_number(bus.get("tx")), ("buses", name, "tx"))
+        text = (f"bus {escape(name)} {_fmt(bus.get('load_percent_measured'), '.1f')}% "
+                f"rx {_fmt(rx, '.0f')}/s tx {_fmt(tx, '.0f')}/s")
+        errors = [f"{label} {bus[key]}" for key, label in (
+            ("tx_errors", "tx errors"), ("unknown_id", "unknown"), ("malformed", "malformed"),
+            ("error_frames", "error frames"), ("rx_errors", "rx errors")) if bus.get(key)]
+        if errors:
+            text += " " + ", ".join(errors)
         if not bus.get("healthy", True):
-            text += f" unhealthy: {escape(str(bus.get('last_error')))}"
-        parts.append(text)
+            error = escape(str(bus.get("last_error")))
+            text += f" unhealthy: {error if len(error) <= _NAMES_MAX else error[:_NAMES_MAX] + '...'}"
+        (troubled if errors or not bus.get("healthy", True) else buses).append(text)
+    parts = [head, ", ".join(health), *troubled]  # a bus in trouble before the positions
+    dropped_text = f"display dropped {dropped}" if dropped else ""
+    used = sum(len(p) + 3 for p in parts) + (len(dropped_text) + 3 if dropped else 0)
+    positions = [f"{escape(joint)} {_fmt(entry.get('position'), '+.3f')}"
+                 for joint, entry in snapshot.get("joints", {}).items()
+                 if isinstance(entry, Mapping) and "position" in entry]
+    if positions:  # the buses take what they need of the rest, positions at least their minimum
+        need = sum(len(b) + 3 for b in buses)
+        room = max(_POSITIONS_MIN, PLAIN_LINE_MAX - used - need) - len("pos ")
+        parts.append("pos " + _listed(positions, room))
+        used += len(parts[-1]) + 3
+    if buses:
+        parts.append(_listed(buses, max(len("+9 more"), PLAIN_LINE_MAX - used), " | "))
     if dropped:
-        parts.append(f"display dropped {dropped}")
-    return escape(" | ".join(parts))
+        parts.append(dropped_text)
+    line = " | ".join(parts)
+    return line if len(line) <= PLAIN_LINE_MAX else line[:PLAIN_LINE_MAX - 4] + " ..."
 
 
 COLUMNS: tuple[tuple[str, str], ...] = (
     ("device", "left"), ("health", "left"), ("age ms", "left"), ("fault", "left"),
     ("rx/s", "right"), ("missed", "right"), ("tx/s", "right"), ("joint", "left"),
-    ("position", "right"), ("target", "right"), ("velocity", "right"), ("effort", "right"),
-    ("temp °C", "right"),
+    ("position rad", "right"), ("target rad", "right"), ("velocity rad/s", "right"),
+    ("effort N·m", "right"), ("temp °C", "right"),
 )
-"""The table's columns by priority: on a narrow terminal the last ones go first."""
+"""The table's columns by priority: on a narrow terminal the last ones go
+first. Each value column says its unit (a joint's position, velocity and
+effort are in rad, rad/s and N·m, whatever the drive's own units)."""
 _GAP = 3  # between two columns: a space of padding each side and the (blank) divider
 _FAULT_WIDTH = 24
-_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "fault", "position",
-          "target", "velocity", "effort", "temp °C")  # left to right
+_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "fault", "position rad",
+          "target rad", "velocity rad/s", "effort N·m", "temp °C")  # left to right
+
+
+def table_meta(system: Any) -> dict[str, Any]:
+    """What the table needs that a snapshot does not carry, sent to the
+    display once: each device's state interfaces' units, and the
+    device-scope interfaces shown under the table (an IMU's, a power
+    board's, a drive's bus voltage: every one but ``temperature``, which has
+    its column, and those of its faults, which the fault column names)."""
+    units: dict[str, dict[str, str | None]] = {}
+    extras: dict[str, list[str]] = {}
+    for device in system.devices:
+        units[device.name] = dict(device.state_units)
+        faults = {m.signal for m in device.fault_monitors}
+        extras[device.name] = [
+            local for local, spec in device.state_specs.items()
+            if spec.scope == "device" and spec.signal not in faults
+            and not (local == "temperature" and device.has_joint)]
+    return {"units": units, "extras": extras}
+
+
+def _value(value: object, unit: str | None) -> str:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        return "-"
+    text = f"{value:.0f}" if float(value).is_integer() and abs(value) < 1e6 else f"{value:.4g}"
+    return f"{text} {unit}" if unit else text
+
+
+def device_values(name: str, device: Mapping[str, Any], locals_: Sequence[str],
+                  units: Mapping[str, str | None]) -> str:
+    """One line of a device's values: interfaces grouped by what comes
+    before a dot (``orientation w +1.000 x ...``), each with its unit, the
+    ``firmware_*`` ones joined (``firmware 1.4.2``)."""
+    parts: list[str] = []
+    groups: dict[str, list[str]] = {}
+    firmware = [device.get(local) for local in locals_ if local.startswith("firmware_")]
+    for local in locals_:
+        if local.startswith("firmware_"):
+            continue
+        group, dot, axis = local.partition(".")
+        if dot:
+            if group not in groups:
+                groups[group] = []
+                parts.append(group)  # its place, filled below
+            unit = units.get(local)
+            groups[group].append(f"{axis} {_value(device.get(local), None)}")
+            if unit and not groups[group][0].startswith("("):
+                groups[group].insert(0, f"({unit})")
+        else:
+            parts.append(f"{local} {_value(device.get(local), units.get(local))}")
+    out = [f"{p} {' '.join(groups[p])}" if p in groups else p for p in parts]
+    if firmware:
+        known = all(isinstance(v, (int, float)) and math.isfinite(v) for v in firmware)
+        out.append("firmware " + (".".join(str(int(v)) for v in firmware  # type: ignore[arg-type]
+                                           ) if known else "-"))
+    others = [f"{escape(stream)} {age}" for stream, age, _ in _stream_ages(device, health=False)]
+    if others:  # the streams that make no health (queries): their ages here, not in the column
+        out.append("ages ms " + " ".join(others))
+    return f"{escape(name)}: " + ", ".join(out)
 
 
 class StatusTable:
@@ -210,10 +332,12 @@ class StatusTable:
     text from the snapshot is literal (no markup, no control character)."""
 
     def __init__(self, snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None = None,
-                 *, dropped: int = 0) -> None:
+                 *, dropped: int = 0, meta: Mapping[str, Any] | None = None) -> None:
         self.snapshot = snapshot
         self.previous = previous
         self.dropped = dropped
+        self.meta: Mapping[str, Any] = meta if meta is not None else {}
+        """:func:`table_meta`: the interfaces' units and the values shown under the table."""
         self.columns_shown: list[str] = []
         """The columns of the newest rendering (left to right)."""
 
@@ -225,10 +349,11 @@ class StatusTable:
         rows = []
         for name, device in self.snapshot.get("devices", {}).items():
             health = str(device.get("health", "lost"))
-            ages = Text()
-            for index, (age, stream_health) in enumerate(_stream_ages(device)):
+            ages = Text()  # one line per stream, each age labelled by its stream
+            for index, (stream, age, stream_health) in enumerate(_stream_ages(device, True)):
                 if index:
-                    ages.append(" ")
+                    ages.append("\n")
+                ages.append(f"{escape(stream)} ")
                 ages.append(age, style=HEALTH_STYLE.get(stream_health, "red"))
             joint = str(device.get("joint", ""))
             state = joints.get(joint, {}) if isinstance(joints, Mapping) else {}
@@ -247,10 +372,10 @@ class StatusTable:
                 "missed": Text(str(device.get("missed", 0)),
                                style="yellow" if device.get("missed") else ""),
                 "fault": Text(escape(str(fault)), style="red") if fault else Text("-"),
-                "position": Text(_fmt(state.get("position"), "+.3f")),
-                "target": Text(_fmt(state.get("command_position"), "+.3f")),
-                "velocity": Text(_fmt(state.get("velocity"), "+.3f")),
-                "effort": Text(_fmt(state.get("effort"), "+.3f")),
+                "position rad": Text(_fmt(state.get("position"), "+.3f")),
+                "target rad": Text(_fmt(state.get("command_position"), "+.3f")),
+                "velocity rad/s": Text(_fmt(state.get("velocity"), "+.3f")),
+                "effort N·m": Text(_fmt(state.get("effort"), "+.3f")),
                 "temp °C": Text(_fmt(device.get("temperature"), ".0f")),
             })
         return rows
@@ -277,7 +402,7 @@ class StatusTable:
             cells = [row[column] for row in rows]
             if cells and all(cell.plain == "-" for cell in cells):
                 continue
-            widest = max([len(column), *(cell.cell_len for cell in cells)])
+            widest = max([len(column), *(max(map(len, cell.plain.split("\n"))) for cell in cells)])
             # a fault's text wraps in its cell: it needs no more than a short line
             widths[column] = min(widest, _FAULT_WIDTH) if column == "fault" else widest
         chosen: list[str] = []
@@ -303,6 +428,13 @@ class StatusTable:
                    + ("" if lifecycle in ("", "active") else f" ({escape(lifecycle)})"),
                    style="bold")
         yield self._table(self.columns_shown, rows)
+        extras: Mapping[str, Sequence[str]] = self.meta.get("extras", {})
+        units: Mapping[str, Mapping[str, str | None]] = self.meta.get("units", {})
+        for name, device in snapshot.get("devices", {}).items():
+            shown = extras.get(name, ())
+            if shown or _stream_ages(device, False):
+                # an IMU's, a power board's values, the queries' ages: a line each, folded, never cut
+                yield Text(device_values(name, device, shown, units.get(name, {})), overflow="fold")
         yield Text(_loop_text(snapshot, self.previous), overflow="fold")
         rates = Rates.between(snapshot, self.previous)
         for name, bus in snapshot.get("buses", {}).items():
@@ -399,7 +531,8 @@ class StatusFeed(StatusPrinter):
 
     def __init__(self, mode: Literal["table", "plain"], *, command: Sequence[str] | None = None,
                  stdout: TextIO | int | None = None, forward_stderr: bool | None = None,
-                 final_wait_s: float = _FINAL_WAIT_S, ready_wait_s: float = _READY_WAIT_S) -> None:
+                 final_wait_s: float = _FINAL_WAIT_S, ready_wait_s: float = _READY_WAIT_S,
+                 meta: Mapping[str, Any] | None = None) -> None:
         self.mode = mode
         self.final_wait_s = final_wait_s
         self.sent = 0
@@ -438,6 +571,9 @@ class StatusFeed(StatusPrinter):
         assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()
         os.set_blocking(self._fd, False)
+        if meta is not None:  # once, before the first snapshot: what snapshots do not carry
+            self._pending += self._message({"meta": dict(meta)})
+            self._flush()
 
     @property
     def failure(self) -> str | None:
@@ -642,6 +778,7 @@ def _run_table(fd: int) -> None:
 
     console = Console()
     previous: Mapping[str, Any] | None = None
+    meta: Mapping[str, Any] = {}
     skipped = 0
     with Live(console=console, auto_refresh=False, transient=False, redirect_stdout=False,
               redirect_stderr=False) as live:
@@ -649,13 +786,15 @@ def _run_table(fd: int) -> None:
             for message in batch:
                 if "log" in message:
                     live.console.print(Text(message["log"]), soft_wrap=True)
+                if "meta" in message:
+                    meta = message["meta"]
             snapshots = [m for m in batch if "snapshot" in m]
             if not snapshots:
                 continue
             skipped += len(snapshots) - 1
             newest = snapshots[-1]
             live.update(StatusTable(newest["snapshot"], None if newest.get("final") else previous,
-                                    dropped=newest["dropped"] + skipped), refresh=True)
+                                    dropped=newest["dropped"] + skipped, meta=meta), refresh=True)
             previous = newest["snapshot"]
 
 

@@ -47,7 +47,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--json", action="store_true",
                         help="one JSON object per line: health events, state rows, a summary")
     parser.add_argument("--csv", type=Path, default=None, metavar="OUT",
-                        help="write one row per device per step to OUT: t_s, device, health, "
+                        help="write one row per device per step to OUT: t_s, unix_s, device, health, "
                              "counters, every state interface")
     return parser
 
@@ -108,7 +108,7 @@ def _replay(replay: Replay, args: argparse.Namespace, out: _Out, sink: TextIO | 
     writer = None
     if sink is not None:
         writer = csv.writer(sink)
-        writer.writerow(["t_s", "device", "health", "rx", "missed", *locals_])
+        writer.writerow(["t_s", "unix_s", "device", "health", "rx", "missed", *locals_])
     if not out.json:
         out.emit({}, f"replay of {args.log} with {args.config}: read() at {replay.rate_hz:g} Hz")
     every = round(args.interval * 1e9)
@@ -116,35 +116,43 @@ def _replay(replay: Replay, args: argparse.Namespace, out: _Out, sink: TextIO | 
     step: Step | None = None
     for step in replay.steps():
         for tr in step.transitions:
-            out.emit({"t_s": tr.t_s, "event": "health", "device": tr.device,
-                      "from": tr.before.value, "to": tr.after.value},
+            out.emit({"t_s": tr.t_s, "unix_s": _unix(replay, tr.t_s), "event": "health",
+                      "device": tr.device, "from": tr.before.value, "to": tr.after.value},
                      f"{tr.t_s:9.3f}  {tr.device}: {tr.before.value} -> {tr.after.value}")
         if next_row is None:
             next_row = step.t_ns
         if step.t_ns >= next_row:
             next_row += max(1, (step.t_ns - next_row) // every + 1) * every
-            _rows(out, step.t_s, devices)
+            _rows(out, step.t_s, devices, replay)
         if writer is not None:
+            unix = _unix(replay, step.t_s)
             for device in devices:
                 counters = device_counters(device)
-                writer.writerow([f"{step.t_s:.6f}", device.name, device.health_state.value,
+                writer.writerow([f"{step.t_s:.6f}", f"{unix:.6f}", device.name,
+                                 device.health_state.value,
                                  counters["rx"], counters["missed"],
                                  *(_csv(device.state.get(local)) for local in locals_)])
     if step is not None:
-        _rows(out, step.t_s, devices)  # the final state
+        _rows(out, step.t_s, devices, replay)  # the final state
     _summary(replay, out)
+
+
+def _unix(replay: Replay, t_s: float) -> float:
+    """Seconds since the log's first frame as the log's own wall-clock time
+    (``unix_s``, as a snapshot's): the frames' stamps are the wall clock's."""
+    return (replay.first_s or 0.0) + t_s
 
 
 def _csv(value: float | None) -> str:
     return "" if value is None or not math.isfinite(value) else repr(value)
 
 
-def _rows(out: _Out, t_s: float, devices: list[Device]) -> None:
+def _rows(out: _Out, t_s: float, devices: list[Device], replay: Replay) -> None:
     from canplug.tools.replay import device_counters
 
     for device in devices:
         counters = device_counters(device)
-        out.emit({"t_s": t_s, "event": "state", "device": device.name,
+        out.emit({"t_s": t_s, "unix_s": _unix(replay, t_s), "event": "state", "device": device.name,
                   "health": device.health_state.value, "state": _states(device),
                   "counters": counters}, _state_text(t_s, device, counters))
 
@@ -156,7 +164,8 @@ def _summary(replay: Replay, out: _Out) -> None:
     devices = {d.name: {**device_counters(d), "sent": replay.sent_by_device[d.name]}
                for d in replay.system.devices}
     buses = {name: bus.counters.as_dict() for name, bus in replay.system.buses.items()}
-    record = {"event": "summary", "frames": replay.frames, "received": replay.received,
+    record = {"event": "summary", "unix_s": replay.last_s, "first_unix_s": replay.first_s,
+              "frames": replay.frames, "received": replay.received,
               "sent": replay.sent, "duration_s": span, "devices": devices, "buses": buses}
     if out.json:
         out.emit(record, "")

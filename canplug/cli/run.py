@@ -133,7 +133,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             signals.defer(app.loop.stop)
             if signals.received:
                 return EXIT_OK  # main() turns it into the signal's status
-            printer = shown = _printer(args)
+            printer = shown = _printer(args, app)
             app.activate()  # a setting the OS refuses is a warning of canplug.realtime's log
 
             def refresh(final: bool = False) -> None:
@@ -304,15 +304,17 @@ def log_file(text: str) -> Path:
     return path
 
 
-def _printer(args: argparse.Namespace) -> StatusPrinter:
+def _printer(args: argparse.Namespace, app: App) -> StatusPrinter:
     """``--json``: JSON lines written here; else the status display, a process
     of its own fed through a pipe that never blocks the loop: a live table on
-    a terminal, one plain line per refresh otherwise."""
-    from canplug.cli.display import JsonPrinter, StatusFeed
+    a terminal (told the interfaces' units once), one plain line per refresh
+    otherwise."""
+    from canplug.cli.display import JsonPrinter, StatusFeed, table_meta
 
     if args.json:
         return JsonPrinter(sys.stdout)
-    return StatusFeed("table" if _is_terminal(sys.stdout) else "plain")
+    table = _is_terminal(sys.stdout)
+    return StatusFeed("table" if table else "plain", meta=table_meta(app.system) if table else None)
 
 
 def _is_terminal(stream: TextIO | None) -> bool:

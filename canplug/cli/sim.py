@@ -101,5 +101,6 @@ def _types(system: Any) -> dict[str, Any]:
 
 
 def _json(record: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(record) + "\n")
+    """One JSON line, stamped with the wall-clock ``unix_s`` as snapshots are."""
+    sys.stdout.write(json.dumps({"unix_s": time.time(), **record}) + "\n")
     sys.stdout.flush()

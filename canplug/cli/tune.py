@@ -156,7 +156,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             error(f"--plot {args.plot}: not written: {getattr(exc, 'strerror', None) or exc}")
             write_failed = True
     if args.json:
-        out = result.as_dict()
+        out = {"unix_s": time.time(), **result.as_dict()}  # when it ended, as snapshots say
         out["wall_s"] = wall_s
         out["written"] = written
         sys.stdout.write(json.dumps(out) + "\n")

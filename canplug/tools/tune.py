@@ -226,6 +226,9 @@ class Step:
     """Which attempt at this point it is (see :attr:`TuneSettings.retries`)."""
     retried: bool = False
     """It failed and was run again: the point's verdict is the next attempt's."""
+    unix_s: float | None = None
+    """Wall-clock time of the snapshot that ended the step (as a snapshot's
+    ``unix_s``), to join the step with recordings and logs."""
 
     @property
     def stable(self) -> bool:
@@ -771,6 +774,8 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
         return int(base_devices.get(name, {}).get(key, 0))
 
     loop = snapshot["loop"]
+    unix = snapshot.get("unix_s")
+    step.unix_s = float(unix) if isinstance(unix, (int, float)) else None
     step.cycles = int(loop["cycles"]) - int(base_loop.get("cycles", 0))
     step.overruns = int(loop["overruns"]) - int(base_loop.get("overruns", 0))
     step.period_max_us = loop.get("period_max_us")
