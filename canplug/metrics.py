@@ -26,6 +26,7 @@ prometheus-client); :func:`require_prometheus` says so in one line.
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -39,7 +40,7 @@ if TYPE_CHECKING:
     from prometheus_client.metrics_core import Metric
 
 __all__ = ["INSTALL_HINT", "require_prometheus", "SnapshotCollector", "MetricsServer",
-           "snapshot_metrics"]
+           "snapshot_metrics", "metric_name", "Units"]
 
 INSTALL_HINT = 'pip install "canplug[metrics]"'
 
@@ -65,16 +66,13 @@ def require_prometheus() -> None:
 _Spec = tuple[str, str, str]
 
 _LOOP: dict[str, _Spec] = {
-    "target_hz": ("canplug_loop_target_rate_hz", "gauge", "Loop rate asked for."),
-    "rate_hz": ("canplug_loop_rate_hz", "gauge", "Loop rate achieved over the run."),
+    "target_hz": ("canplug_loop_target_rate_hertz", "gauge", "Loop rate asked for."),
+    "rate_hz": ("canplug_loop_rate_hertz", "gauge", "Loop rate achieved over the run."),
     "cycles": ("canplug_loop_cycles", "counter", "Control cycles run."),
     "overruns": ("canplug_loop_overruns", "counter", "Cycles that ended after the next was due."),
     "read_errors": ("canplug_loop_read_errors", "counter", "Cycles whose read() did not return OK."),
     "write_errors": ("canplug_loop_write_errors", "counter",
                      "Cycles whose write() did not return OK."),
-    "period_p50_us": ("canplug_loop_period_p50_seconds", "us", "Median cycle period."),
-    "period_p99_us": ("canplug_loop_period_p99_seconds", "us", "99th percentile cycle period."),
-    "period_max_us": ("canplug_loop_period_max_seconds", "us", "Longest cycle period."),
     "elapsed_s": ("canplug_loop_elapsed_seconds", "gauge",
                   "Time from the first cycle's start to the newest one's."),
 }
@@ -190,6 +188,42 @@ _BUS_TEXT = {"last_error", "rx_thread_error", "events",
              "transport_healthy",  # the same value as healthy
              "watchdog_trips"}  # the system's watchdog, served once as canplug_watchdog_trips_total
 
+_PERIOD_QUANTILES = (("period_p50_us", "0.5"), ("period_p99_us", "0.99"), ("period_max_us", "1"))
+"""The loop's period percentiles, as the quantiles of one summary
+(``canplug_loop_period_seconds``; quantile 1 is the longest)."""
+
+_UNIT_NAMES: dict[str, tuple[str, float]] = {
+    "rad": ("radians", 1.0), "rad/s": ("radians_per_second", 1.0),
+    "rad/s²": ("radians_per_second_squared", 1.0), "N·m": ("newton_meters", 1.0),
+    "N·m/rad": ("newton_meters_per_radian", 1.0), "N·m·s/rad": ("newton_meter_seconds_per_radian", 1.0),
+    "N": ("newtons", 1.0), "m": ("meters", 1.0), "m/s": ("meters_per_second", 1.0),
+    "m/s²": ("meters_per_second_squared", 1.0), "V": ("volts", 1.0), "A": ("amperes", 1.0),
+    "W": ("watts", 1.0), "°C": ("celsius", 1.0), "%": ("ratio", 0.01), "s": ("seconds", 1.0),
+    "ms": ("seconds", 1e-3), "us": ("seconds", 1e-6), "µs": ("seconds", 1e-6), "Hz": ("hertz", 1.0),
+    "deg": ("degrees", 1.0), "rev": ("revolutions", 1.0), "rpm": ("revolutions_per_minute", 1.0),
+}
+"""An interface's unit -> the metric name's unit suffix (Prometheus' base
+units: a percentage becomes a ratio) and the factor to it."""
+_JOINT_UNITS = {"position": "rad", "velocity": "rad/s", "effort": "N·m"}  # canplug's contract
+_NOT_NAME = re.compile(r"[^a-zA-Z0-9_]")
+
+
+def metric_name(prefix: str, interface: str, unit: str | None) -> tuple[str, float]:
+    """The metric of one interface, its one unit in the name as Prometheus
+    has it: ``canplug_joint`` + ``position`` in ``rad`` ->
+    ``canplug_joint_position_radians``; ``orientation.x`` (no unit) ->
+    ``..._orientation_x``; ``state_of_charge`` in ``%`` -> ``..._ratio``
+    (values times 0.01). Returns the name and the factor to its unit."""
+    base = f"{prefix}_{_NOT_NAME.sub('_', interface)}"
+    if unit is None:
+        return base, 1.0
+    known = _UNIT_NAMES.get(unit)
+    if known is None:  # a unit of its own: spelled out as well as a name can
+        return f"{base}_{_NOT_NAME.sub('_', unit).strip('_').lower()}", 1.0
+    suffix, factor = known
+    return (base if base.endswith(f"_{suffix}") else f"{base}_{suffix}"), factor
+
+
 _HEALTH_STATES = ("ok", "stale", "lost")
 _LIFECYCLE_STATES = ("unconfigured", "inactive", "active", "finalized")
 
@@ -211,6 +245,18 @@ class _Families:
             family = self._types[kind](name, doc, labels=list(labels))
             self._families[name] = family
         family.add_metric(list(labels.values()), float(value))
+
+    def summary(self, name: str, doc: str, quantiles: Iterable[tuple[str, float]], count: float,
+                total: float) -> None:
+        """A summary: its quantiles (``"0.5"``, ...), ``_count`` and ``_sum``."""
+        from prometheus_client.metrics_core import Metric
+
+        family = Metric(name, doc, "summary")
+        for quantile, value in quantiles:
+            family.add_sample(name, {"quantile": quantile}, value)
+        family.add_sample(f"{name}_count", {}, count)
+        family.add_sample(f"{name}_sum", {}, total)
+        self._families[name] = family
 
     def values(self) -> Iterable[Metric]:
         return self._families.values()
@@ -269,17 +315,28 @@ def _states(out: _Families, name: str, doc: str, labels: Mapping[str, str], stat
         out.add(name, "gauge", doc, {**labels, "state": state}, 1.0 if current == state else 0.0)
 
 
+Units = Mapping[str, Mapping[str, str | None]]
+"""Per device (or joint), each of its interfaces' units."""
+
+
 def snapshot_metrics(snapshot: Snapshot, state_interfaces: Mapping[str, Iterable[str]] | None = None,
                      age_s: float | None = None,
-                     pause: Callable[[], object] | None = None) -> list[Metric]:
+                     pause: Callable[[], object] | None = None, *,
+                     units: Units | None = None, joint_units: Units | None = None) -> list[Metric]:
     """The metric families of one snapshot.
 
     ``state_interfaces`` names, per device, its device-scope state interfaces
     (``temperature``), which the snapshot puts among the device's counters:
-    they are served as ``canplug_device_state{device,interface}``; without it,
-    any unnamed numeric device field is. ``age_s``: how old the snapshot is.
-    ``pause`` is called after each device, joint and bus (to let other
-    threads run)."""
+    each is served as a metric of its own, its unit in its name
+    (``canplug_device_temperature_celsius{device}``, see
+    :func:`metric_name`; ``units``: per device, each interface's unit);
+    without it, any unnamed numeric device field is. A joint's interfaces
+    are ``canplug_joint_position_radians{joint}``, ...,
+    ``canplug_joint_command_kp_newton_meters_per_radian{joint}``
+    (``joint_units``: per joint, its state and ``command_*`` interfaces'
+    units; position, velocity and effort are rad, rad/s and N·m without).
+    ``age_s``: how old the snapshot is. ``pause`` is called after each
+    device, joint and bus (to let other threads run)."""
     pause = pause if pause is not None else _nothing
     out = _Families()
     if age_s is not None:
@@ -287,18 +344,20 @@ def snapshot_metrics(snapshot: Snapshot, state_interfaces: Mapping[str, Iterable
                 "How old the snapshot these values come from is.", {}, age_s)
     for key, value in snapshot.items():
         if key == "loop":
-            _section(out, value, _LOOP, {}, set(), "loop")
+            _section(out, value, _LOOP, {}, {q for q, _ in _PERIOD_QUANTILES}, "loop")
+            _period_summary(out, value)
         elif key == "lifecycle":
             _states(out, "canplug_lifecycle", "The system's lifecycle state.", {},
                     _LIFECYCLE_STATES, value)
         elif key == "devices":
             for name, device in value.items():
                 _device(out, name, device, None if state_interfaces is None
-                        else set(state_interfaces.get(name, ())))
+                        else set(state_interfaces.get(name, ())),
+                        {} if units is None else units.get(name, {}))
                 pause()
         elif key == "joints":
             for joint, entry in value.items():
-                _joint(out, joint, entry)
+                _joint(out, joint, entry, {} if joint_units is None else joint_units.get(joint, {}))
                 pause()
         elif key == "buses":
             for bus, entry in value.items():
@@ -320,6 +379,21 @@ def snapshot_metrics(snapshot: Snapshot, state_interfaces: Mapping[str, Iterable
     return list(out.values())
 
 
+def _period_summary(out: _Families, loop: Mapping[str, Any]) -> None:
+    """The loop's period as a Prometheus summary: its p50, p99 and longest
+    over the recent window as quantiles 0.5, 0.99 and 1, ``_count`` the
+    periods measured and ``_sum`` their total (seconds)."""
+    cycles = _number(loop.get("cycles"))
+    elapsed = _number(loop.get("elapsed_s"))
+    if cycles is None or elapsed is None:
+        return
+    quantiles = [(q, float(v) / 1e6) for key, q in _PERIOD_QUANTILES
+                 if (v := _number(loop.get(key))) is not None]
+    out.summary("canplug_loop_period_seconds",
+                "Time between cycle starts: the recent window's quantiles (1: the longest).",
+                quantiles, max(0.0, cycles - 1), elapsed)
+
+
 def _nothing() -> None:
     return None
 
@@ -329,7 +403,7 @@ def _yield_gil() -> None:
 
 
 def _device(out: _Families, name: str, device: Mapping[str, Any],
-            interfaces: set[str] | None) -> None:
+            interfaces: set[str] | None, units: Mapping[str, str | None]) -> None:
     labels = {"device": name}
     out.add("canplug_device_info", "gauge", "A device: its type, node id, joint, bus (always 1).",
             {**labels, "type": str(device.get("type", "")), "node_id": str(device.get("node_id", "")),
@@ -343,8 +417,10 @@ def _device(out: _Families, name: str, device: Mapping[str, Any],
         if isinstance(value, bool) or not isinstance(value, int | float | type(None)):
             return False
         if value is not None:
-            out.add("canplug_device_state", "gauge", "A device-scope state interface.",
-                    {**labels, "interface": key}, float(value))
+            unit = units.get(key)
+            metric, factor = metric_name("canplug_device", key, unit)
+            out.add(metric, "gauge", f"A device's state interface {key}"
+                    + (f" ({unit})." if unit else "."), labels, float(value) * factor)
         return True
 
     _section(out, device, _DEVICE, labels, _DEVICE_TEXT, f"devices.{name}", state_interface)
@@ -372,7 +448,8 @@ def _device(out: _Families, name: str, device: Mapping[str, Any],
                     {**signal_labels, "fault": str(fault)}, 1.0)
 
 
-def _joint(out: _Families, joint: str, entry: Mapping[str, Any]) -> None:
+def _joint(out: _Families, joint: str, entry: Mapping[str, Any],
+           units: Mapping[str, str | None]) -> None:
     labels = {"joint": joint}
     for key, value in entry.items():
         if key == "ages_s":
@@ -388,15 +465,15 @@ def _joint(out: _Families, joint: str, entry: Mapping[str, Any]) -> None:
             if number is not None:
                 out.add("canplug_joint_age_seconds", "gauge", "Age of the joint's position.",
                         labels, number)
-        elif key.startswith("command_"):
-            if number is not None:
-                out.add("canplug_joint_command", "gauge", "A joint's command interface.",
-                        {**labels, "interface": key.removeprefix("command_")}, number)
         elif isinstance(value, Mapping):
             _unknown(out, f"joints.{joint}.{key}", value)
         elif number is not None:
-            out.add("canplug_joint_state", "gauge", "A joint's state interface.",
-                    {**labels, "interface": key}, number)
+            local = key.removeprefix("command_")
+            unit = units.get(key, _JOINT_UNITS.get(local))
+            metric, factor = metric_name("canplug_joint", key, unit)
+            what = "command" if key.startswith("command_") else "state"
+            out.add(metric, "gauge", f"A joint's {what} interface {local}"
+                    + (f" ({unit})." if unit else "."), labels, number * factor)
 
 
 def _timing(out: _Families, timing: Mapping[str, Any]) -> None:
@@ -411,9 +488,12 @@ def _timing(out: _Families, timing: Mapping[str, Any]) -> None:
             for setting, applied in value.items():
                 number = _number(applied)
                 if number is not None:  # None: the OS refused it
-                    out.add("canplug_timing_applied", "gauge",
-                            "A timing setting the OS took, in its configuration units.",
-                            {"setting": str(setting)}, number)
+                    name = str(setting)
+                    unit = "us" if name.endswith("_us") else None
+                    metric, factor = metric_name("canplug_timing_applied",
+                                                 name.removesuffix("_us"), unit)
+                    out.add(metric, "gauge", f"The timing setting {name} as the OS took it.",
+                            {}, number * factor)
         elif key != "warnings":
             _unknown(out, f"timing.{key}", value)
 
@@ -426,11 +506,16 @@ class SnapshotCollector:
     changed afterwards (``App.snapshot()`` builds a new one each time)."""
 
     def __init__(self, state_interfaces: Mapping[str, Iterable[str]] | None = None, *,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, units: Units | None = None,
+                 joint_units: Units | None = None) -> None:
         self._interfaces = ({name: tuple(names) for name, names in state_interfaces.items()}
                             if state_interfaces is not None else None)
+        self._units = units
+        self._joint_units = joint_units
         self._clock = clock
         self._newest: tuple[Snapshot, float] | None = None
+        self.final_scraped = threading.Event()
+        """Set once a scrape has served a snapshot of a finalized system."""
 
     def publish(self, snapshot: Snapshot) -> None:
         """Make ``snapshot`` the one scrapes serve (one reference assignment)."""
@@ -450,9 +535,12 @@ class SnapshotCollector:
             return
         snapshot, when = newest
         for family in snapshot_metrics(snapshot, self._interfaces, self._clock() - when,
-                                       pause=_yield_gil):
+                                       pause=_yield_gil, units=self._units,
+                                       joint_units=self._joint_units):
             _yield_gil()
             yield family
+        if snapshot.get("lifecycle") == "finalized":
+            self.final_scraped.set()
 
 
 class _Quiet(WSGIRequestHandler):
@@ -469,11 +557,12 @@ class MetricsServer:
     in a thread of its own, for the snapshots given to :meth:`publish`."""
 
     def __init__(self, port: int, *, host: str = "127.0.0.1",
-                 state_interfaces: Mapping[str, Iterable[str]] | None = None) -> None:
+                 state_interfaces: Mapping[str, Iterable[str]] | None = None,
+                 units: Units | None = None, joint_units: Units | None = None) -> None:
         require_prometheus()
         from prometheus_client import CollectorRegistry, make_wsgi_app
 
-        self.collector = SnapshotCollector(state_interfaces)
+        self.collector = SnapshotCollector(state_interfaces, units=units, joint_units=joint_units)
         registry = CollectorRegistry(auto_describe=False)
         registry.register(self.collector)
         self._httpd = make_server(host, port, make_wsgi_app(registry), _Server, handler_class=_Quiet)
@@ -492,6 +581,11 @@ class MetricsServer:
     def publish(self, snapshot: Snapshot) -> None:
         """See :meth:`SnapshotCollector.publish`."""
         self.collector.publish(snapshot)
+
+    def linger(self, timeout_s: float) -> bool:
+        """Keep serving until a scrape has seen the final snapshot (a
+        finalized system's), at most ``timeout_s``; whether one did."""
+        return self.collector.final_scraped.wait(max(0.0, timeout_s))
 
     def close(self) -> None:
         """Stop serving and close the socket (idempotent)."""

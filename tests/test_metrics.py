@@ -12,7 +12,7 @@ import threading
 import time
 import urllib.request
 from collections.abc import Iterator
-from typing import IO
+from typing import IO, Any
 from pathlib import Path
 
 import pytest
@@ -55,10 +55,11 @@ def _scrape(url: str) -> tuple[Samples, dict[str, str]]:
         return _parse(response.read().decode("utf-8"))
 
 
-def _exposition(snapshot: dict[str, object], interfaces: dict[str, list[str]] | None = None) -> str:
+def _exposition(snapshot: dict[str, object], interfaces: dict[str, list[str]] | None = None,
+                units: Any = None, joint_units: Any = None) -> str:
     from prometheus_client import CollectorRegistry, generate_latest
 
-    collector = SnapshotCollector(interfaces)
+    collector = SnapshotCollector(interfaces, units=units, joint_units=joint_units)
     collector.publish(snapshot)
     registry = CollectorRegistry(auto_describe=False)
     registry.register(collector)
@@ -82,6 +83,7 @@ def _snapshot(tmp_path: Path, registry: Registry, example: str) -> tuple[dict[st
         app.stop()
     interfaces = {d.name: [n for n, s in d.state_specs.items() if s.scope == "device"]
                   for d in app.system.devices}
+    _snapshot.units = {d.name: dict(d.state_units) for d in app.system.devices}  # type: ignore[attr-defined]
     return snapshot, interfaces
 
 
@@ -180,7 +182,8 @@ def test_a_live_run_is_scraped_and_its_counters_grow(
     health = {s: _value(second, "canplug_device_health", device="wrist", state=s)
               for s in ("ok", "stale", "lost")}
     assert sorted(health.values()) == [0, 0, 1]
-    assert _value(second, "canplug_loop_rate_hz") > 0
+    assert _value(second, "canplug_loop_rate_hertz") > 0
+    assert types["canplug_loop_period_seconds"] == "summary"
     assert ("canplug_stream_age_seconds", (("device", "wrist"), ("stream", "reply"))) in second
     assert _value(second, "canplug_snapshot_age_seconds") >= 0
     assert not any(name == "canplug_snapshot_value" for name, _ in second)
@@ -200,21 +203,46 @@ def test_every_snapshot_field_has_a_proper_name(tmp_path: Path, registry: Regist
                      if name == "canplug_snapshot_value")
     assert unnamed == []
     for family, kind in types.items():  # counters are *_total in the exposition, gauges not
-        assert kind in ("counter", "gauge"), family
+        assert kind in ("counter", "gauge", "summary"), family
         assert family.startswith("canplug_")
         if kind == "gauge":
             assert not family.endswith("_total"), family
+        # rates in hertz, never _hz; one unit per metric: no mixed family left
+        assert not family.endswith("_hz"), family
+        assert family not in ("canplug_joint_state", "canplug_joint_command",
+                              "canplug_device_state", "canplug_timing_applied"), family
+    assert types["canplug_loop_period_seconds"] == "summary"
+    # each metric with an `interface` label has one unit: the ages, in seconds
+    mixed = {name for name, labels in samples if "interface" in dict(labels)}
+    assert mixed <= {"canplug_joint_interface_age_seconds"}, mixed
 
 
 @needs_prometheus
 def test_the_snapshot_values_are_served(tmp_path: Path, registry: Registry) -> None:
     snapshot, interfaces = _snapshot(tmp_path, registry, "quadruped")
-    samples, _ = _parse(_exposition(snapshot, interfaces))
+    units = _snapshot.units  # type: ignore[attr-defined]
+    samples, types = _parse(_exposition(snapshot, interfaces, units))
     devices = snapshot["devices"]
     assert isinstance(devices, dict)
     power = devices["power"]
     assert _value(samples, "canplug_device_rx_frames_total", device="power") == power["rx"]
-    assert _value(samples, "canplug_device_state", device="power", interface="firmware_minor") == 4
+    # one metric per interface, its unit in its name (Prometheus' base units)
+    assert _value(samples, "canplug_device_firmware_minor", device="power") == 4
+    assert _value(samples, "canplug_device_bus_voltage_volts", device="power") == power["bus_voltage"]
+    assert _value(samples, "canplug_device_current_amperes", device="power") == power["current"]
+    assert _value(samples, "canplug_device_temperature_celsius", device="power") == \
+        power["temperature"]
+    assert _value(samples, "canplug_device_state_of_charge_ratio", device="power") == \
+        pytest.approx(power["state_of_charge"] / 100)
+    assert _value(samples, "canplug_device_temperature_celsius", device="fl_hip") == \
+        devices["fl_hip"]["temperature"]
+    imu = devices["imu"]
+    assert _value(samples, "canplug_device_orientation_w", device="imu") == imu["orientation.w"]
+    assert _value(samples, "canplug_device_angular_velocity_z_radians_per_second", device="imu") \
+        == imu["angular_velocity.z"]
+    assert _value(samples, "canplug_device_linear_acceleration_z_meters_per_second_squared",
+                  device="imu") == imu["linear_acceleration.z"]
+    assert types["canplug_device_bus_voltage_volts"] == "gauge"
     assert _value(samples, "canplug_query_answers_total", device="power", query="firmware") == \
         power["queries"]["firmware"]["answered"]
     assert _value(samples, "canplug_device_info", device="imu", type="canplug_imu", node_id="1",
@@ -225,12 +253,26 @@ def test_the_snapshot_values_are_served(tmp_path: Path, registry: Registry) -> N
         buses["rear"]["load_percent_measured"] / 100)
     loop = snapshot["loop"]
     assert isinstance(loop, dict)
-    assert _value(samples, "canplug_loop_period_p50_seconds") == pytest.approx(
+    # the period as a summary: quantiles 0.5, 0.99 and 1 (the longest), its count and sum
+    assert _value(samples, "canplug_loop_period_seconds", quantile="0.5") == pytest.approx(
         loop["period_p50_us"] / 1e6)
+    assert _value(samples, "canplug_loop_period_seconds", quantile="0.99") == pytest.approx(
+        loop["period_p99_us"] / 1e6)
+    assert _value(samples, "canplug_loop_period_seconds", quantile="1") == pytest.approx(
+        loop["period_max_us"] / 1e6)
+    assert _value(samples, "canplug_loop_period_seconds_count") == loop["cycles"] - 1
+    assert _value(samples, "canplug_loop_period_seconds_sum") == pytest.approx(loop["elapsed_s"])
+    assert types["canplug_loop_period_seconds"] == "summary"
+    assert _value(samples, "canplug_loop_rate_hertz") == loop["rate_hz"]
     joints = snapshot["joints"]
     assert isinstance(joints, dict)
-    assert _value(samples, "canplug_joint_state", joint="fl_hip", interface="position") == \
-        joints["fl_hip"]["position"]
+    fl_hip = joints["fl_hip"]
+    assert _value(samples, "canplug_joint_position_radians", joint="fl_hip") == fl_hip["position"]
+    assert _value(samples, "canplug_joint_velocity_radians_per_second", joint="fl_hip") == \
+        fl_hip["velocity"]
+    assert _value(samples, "canplug_joint_effort_newton_meters", joint="fl_hip") == fl_hip["effort"]
+    assert _value(samples, "canplug_joint_command_position_radians", joint="fl_hip") == \
+        fl_hip["command_position"]
 
 
 @needs_prometheus
@@ -284,3 +326,38 @@ def test_a_port_in_use_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
 def test_a_bad_port_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", str(EXAMPLES / "arm4.yaml"), "--metrics-port", "70000"]) == 2
     assert "expected a port number 0..65535" in capsys.readouterr().err
+
+
+@needs_prometheus
+def test_the_last_scrape_sees_the_final_snapshot(tmp_path: Path) -> None:
+    """Scraped until the process is gone: the last answer is the finalized
+    system's (its final snapshot is served until a scrape has seen it), with
+    the units in the names."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "canplug", "run", str(EXAMPLES / "arm4.yaml"), "--json",
+         "--duration", "1", "--status-interval", "0.1", "--metrics-port", "0",
+         "--metrics-linger", "30"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        url = next(line.split()[-1] for line in proc.stderr if line.startswith("metrics: serving"))
+        last: Samples | None = None
+        end = time.monotonic() + _DEADLINE_S
+        while time.monotonic() < end:
+            try:
+                last, _ = _scrape(url)
+            except OSError:  # refused: the server is gone, the process exiting
+                break
+            time.sleep(0.2)  # a scrape interval longer than the run's last moments
+        assert proc.wait(timeout=_DEADLINE_S) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+    assert last is not None
+    assert _value(last, "canplug_lifecycle", state="finalized") == 1
+    assert _value(last, "canplug_lifecycle", state="active") == 0
+    assert ("canplug_joint_command_kp_newton_meters_per_radian", (("joint", "j1"),)) in last
+    assert ("canplug_device_temperature_celsius", (("device", "elbow"),)) in last

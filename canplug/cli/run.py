@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -57,6 +57,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                         help="serve Prometheus metrics of each status refresh on "
                              "http://127.0.0.1:PORT/metrics (0: a free port, printed); needs "
                              'pip install "canplug[metrics]"')
+    parser.add_argument("--metrics-linger", type=duration, default=1.0, metavar="S",
+                        help="after the run, keep serving the final snapshot until a scrape "
+                             "has seen it, at most S seconds (default 1; 0: exit at once)")
     parser.add_argument("--log-file", type=log_file, default=None, metavar="FILE",
                         help="also append log records (INFO and above: health transitions, "
                              "faults, bus loss) to FILE, with timestamps")
@@ -154,28 +157,37 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                 app.stop()
                 refresh(final=True)
         finally:
-            try:
-                app.stop()
-            finally:
-                try:
-                    if printer is not None:
-                        printer.close()
-                finally:
-                    try:
-                        if metrics is not None:
-                            metrics.close()
-                    finally:  # after the exit frames, so that they are in the file
-                        try:
-                            if recorder is not None:
-                                _close_recorder(recorder)
-                        finally:
-                            try:
-                                if bag is not None:
-                                    _close_bag(bag)
-                            finally:
-                                if foxglove is not None:
-                                    foxglove.close()
+            steps: list[Callable[[], object]] = [app.stop]  # the exit frames first
+            steps += [printer.close] if printer is not None else []
+            # after the exit frames, so that they are in the files
+            steps += [lambda: _close_recorder(recorder)] if recorder is not None else []
+            steps += [lambda: _close_bag(bag)] if bag is not None else []
+            steps += [foxglove.close] if foxglove is not None else []
+            if metrics is not None:  # last: the final snapshot served until the exit
+                steps.append(lambda: _close_metrics(metrics, app, args.metrics_linger))
+            _each(steps)
     return EXIT_OK
+
+
+def _each(steps: Sequence[Callable[[], object]]) -> None:
+    """Run every step, whatever the others raise; then raise the first
+    exception, if one came (a failing output never keeps the others open)."""
+    first: BaseException | None = None
+    for step in steps:
+        try:
+            step()
+        except BaseException as exc:  # noqa: B902 - re-raised below, after the rest ran
+            first = first if first is not None else exc
+    if first is not None:
+        raise first
+
+
+def _close_metrics(metrics: MetricsServer, app: App, linger_s: float) -> None:
+    """Serve the final snapshot until a scrape saw it (at most ``linger_s``),
+    then stop serving."""
+    if app.system.lifecycle.value == "finalized":
+        metrics.linger(linger_s)
+    metrics.close()
 
 
 def _recorder(path: Path, app: App) -> Recorder:
@@ -238,8 +250,15 @@ def _serve_metrics(app: App, port_number: int) -> MetricsServer:
 
     interfaces = {d.name: [n for n, s in d.state_specs.items() if s.scope == "device"]
                   for d in app.system.devices}
+    units = {d.name: dict(d.state_units) for d in app.system.devices}
+    joint_units = {d.joint: {**{local: d.state_units.get(local) for local, spec in d.state_specs.items()
+                                if spec.scope == "joint"},
+                             **{f"command_{local}": d.command_units.get(local)
+                                for local, cspec in d.command_specs.items() if cspec.scope == "joint"}}
+                   for d in app.system.devices if d.has_joint}
     try:
-        server = MetricsServer(port_number, state_interfaces=interfaces)
+        server = MetricsServer(port_number, state_interfaces=interfaces, units=units,
+                               joint_units=joint_units)
     except OSError as exc:
         raise TransportError(f"--metrics-port {port_number}: cannot serve on 127.0.0.1: "
                              f"{exc.strerror or exc}") from None
