@@ -225,6 +225,10 @@ def metric_name(prefix: str, interface: str, unit: str | None) -> tuple[str, flo
 
 
 _HEALTH_STATES = ("ok", "stale", "lost")
+_DEVICE_NAMES = ({spec[0] for spec in _DEVICE.values()}
+                 | {"canplug_device_info", "canplug_device_health", "canplug_device_fault_code",
+                    "canplug_device_fault_signal_events", "canplug_device_fault_active"})
+_JOINT_NAMES = {"canplug_joint_age_seconds", "canplug_joint_interface_age_seconds"}
 _LIFECYCLE_STATES = ("unconfigured", "inactive", "active", "finalized")
 
 
@@ -419,6 +423,8 @@ def _device(out: _Families, name: str, device: Mapping[str, Any],
         if value is not None:
             unit = units.get(key)
             metric, factor = metric_name("canplug_device", key, unit)
+            if metric in _DEVICE_NAMES:  # an interface named as a metric of canplug's own
+                metric, factor = metric_name("canplug_device_interface", key, unit)
             out.add(metric, "gauge", f"A device's state interface {key}"
                     + (f" ({unit})." if unit else "."), labels, float(value) * factor)
         return True
@@ -471,6 +477,8 @@ def _joint(out: _Families, joint: str, entry: Mapping[str, Any],
             local = key.removeprefix("command_")
             unit = units.get(key, _JOINT_UNITS.get(local))
             metric, factor = metric_name("canplug_joint", key, unit)
+            if metric in _JOINT_NAMES:
+                metric, factor = metric_name("canplug_joint_interface", key, unit)
             what = "command" if key.startswith("command_") else "state"
             out.add(metric, "gauge", f"A joint's {what} interface {local}"
                     + (f" ({unit})." if unit else "."), labels, number * factor)

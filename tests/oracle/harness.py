@@ -236,18 +236,24 @@ def _metrics_of(snap: Any, oracle: Oracle) -> dict[tuple[str, ...], float] | Non
     (``canplug.metrics.snapshot_metrics``, what ``--metrics-port`` serves),
     by (family, labels...); ``None`` without prometheus-client."""
     try:
-        from canplug.metrics import snapshot_metrics
+        from canplug.metrics import metric_name, snapshot_metrics
     except ImportError:  # pragma: no cover - the dev extra has it
         return None
     scopes = {d.name: [k for k, v in d.scope.items() if v != "joint"] for d in oracle.devices}
+    # each interface is a metric of its own (its unit in the name): the name back to the interface
+    joint_units = {"position": "rad", "velocity": "rad/s", "effort": "N·m"}
+    joint_metrics = {metric_name("canplug_joint", local, joint_units.get(local))[0]: local
+                     for od in oracle.devices for local, scope in od.scope.items() if scope == "joint"}
+    device_metrics = {metric_name("canplug_device", local, None)[0]: local
+                      for od in oracle.devices for local, scope in od.scope.items() if scope != "joint"}
     out: dict[tuple[str, ...], float] = {}
     for family in snapshot_metrics(snap, scopes):
         for sample in family.samples:
             labels = sample.labels
-            if family.name == "canplug_joint_state":
-                out[("joint", labels["joint"], labels["interface"])] = sample.value
-            elif family.name == "canplug_device_state":
-                out[("device", labels["device"], labels["interface"])] = sample.value
+            if family.name in joint_metrics and "joint" in labels:
+                out[("joint", labels["joint"], joint_metrics[family.name])] = sample.value
+            elif family.name in device_metrics and "device" in labels:
+                out[("device", labels["device"], device_metrics[family.name])] = sample.value
             elif family.name == "canplug_device_fault_code":
                 out[("fault", labels["device"], labels["signal"])] = sample.value
             elif family.name == "canplug_device_fault_active":
