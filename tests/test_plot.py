@@ -4,6 +4,7 @@ it, one error line naming the extra."""
 
 from __future__ import annotations
 
+import re
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -91,21 +92,114 @@ def test_an_unknown_signal_is_one_line(recorded: tuple[Path, Path], tmp_path: Pa
     assert "j1/command_position" in err[0] and "found 'j9/position'" in err[0]
 
 
-def test_commands_a_plugin_converts_are_plotted_at_signal_level(
+def test_a_linear_conversion_is_inverted_any_other_is_plotted_at_signal_level(
         recorded: tuple[Path, Path], registry: Registry) -> None:
-    """No inverse of a plugin's convert_command to apply honestly: the legend says so."""
+    """A plugin's convert_command that scales one interface (a gear, rad ->
+    turns) is inverted: the command is drawn in its state's unit. One with
+    no honest inverse is drawn as the signal's values, and the legend says so."""
     from canplug.tools.plot import collect
 
     class Geared(DeviceType):
         def convert_command(self, values: Mapping[str, float]) -> Mapping[str, float]:
-            return {k: v * 2 if k == "position" else v for k, v in values.items()}
+            return {k: v * 2 + 0.5 if k == "position" else v for k, v in values.items()}
 
-    types = dict(registry.device_types)
-    types["cubemars_ak80_9"] = Geared(registry.device_types["cubemars_ak80_9"].spec)
+    class Cubed(DeviceType):
+        def convert_command(self, values: Mapping[str, float]) -> Mapping[str, float]:
+            return {k: v ** 3 if k == "position" else v for k, v in values.items()}
+
     log, config = recorded
-    with Replay(log, config, types) as replay:
-        collected = collect(replay, ["j1/command_position"])
-    assert collected.series[0].label == ("j1/command_position (signal level: cubemars_ak80_9 "
-                                         "converts commands; not inverted)")
+    with Replay(log, config, registry.device_types) as replay:
+        plain = collect(replay, ["j1/command_position"]).series[0]
+    for kind, unit in ((Geared, "rad"), (Cubed, None)):
+        types = dict(registry.device_types)
+        types["cubemars_ak80_9"] = kind(registry.device_types["cubemars_ak80_9"].spec)
+        with Replay(log, config, types) as replay:
+            series = collect(replay, ["j1/command_position"]).series[0]
+        assert series.unit == unit
+        if kind is Geared:
+            assert series.inverse == (2.0, 0.5) and series.label == "j1/command_position (as sent)"
+        else:
+            assert series.inverse is None
+            assert series.label == ("j1/command_position (signal level: cubemars_ak80_9 converts "
+                                    "commands; not inverted)")
     with Replay(log, config, types) as replay, pytest.raises(ConfigError, match="at least one"):
         collect(replay, [])
+    assert plain.unit == "rad" and plain.inverse is None
+
+
+def _axes(collected: object) -> list[object]:
+    figure = collected.figure  # type: ignore[attr-defined]
+    figure.canvas.draw()  # the layout done: the legends' and axes' places known
+    return list(figure.axes)
+
+
+def test_one_panel_per_unit_with_units_legends_beside_and_the_sources_in_the_title(
+        recorded: tuple[Path, Path], tmp_path: Path, registry: Registry) -> None:
+    """Read through matplotlib's own objects: every y label says its unit,
+    the x label its time base, each legend is beside its axes (never over
+    the curves), the title names the devices and their streams."""
+    pytest.importorskip("matplotlib")
+    from canplug.tools.plot import plot_log
+
+    log, config = recorded
+    out = tmp_path / "units.png"
+    collected = plot_log(log, config, registry.device_types, SIGNALS.split(","), out)
+    axes = _axes(collected)
+    assert [ax.get_ylabel() for ax in axes] == ["position (rad)", "temperature (°C)"]  # type: ignore[attr-defined]
+    assert re.fullmatch(r"time since the log's first frame \(s, t = 0 at "  # the instant, in UTC
+                        r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{6}Z\)",
+                        axes[-1].get_xlabel())  # type: ignore[attr-defined]
+    position = axes[0]
+    labels = [line.get_label() for line in position.get_lines()]  # type: ignore[attr-defined]
+    assert labels == ["j2/position [m2: reply]", "j2/command_position (as sent) [m2: command mit]",
+                      "j1/position [m1: reply]"]
+    for ax in axes:
+        legend = ax.get_legend()  # type: ignore[attr-defined]
+        assert legend.get_window_extent().x0 >= ax.get_window_extent().x1  # type: ignore[attr-defined]
+        texts = [t.get_text() for t in legend.get_texts()]
+        assert "m2 stale" in texts and "m2 lost" in texts
+    title = collected.figure._suptitle.get_text()  # type: ignore[attr-defined]
+    assert "faults.blf (faults.yaml)" in title
+    assert "m2 (reply, command mit)" in title and "m1 (reply)" in title
+    # no signals given: each joint's position, velocity and effort, a panel each
+    collected = plot_log(log, config, registry.device_types, None, tmp_path / "default.png")
+    assert [s.name for s in collected.series] == [
+        "j1/position", "j1/velocity", "j1/effort", "j2/position", "j2/velocity", "j2/effort"]
+    assert [ax.get_ylabel() for ax in _axes(collected)] == [  # type: ignore[attr-defined]
+        "position (rad)", "velocity (rad/s)", "effort (N·m)"]
+
+
+def test_an_odrive_command_is_plotted_in_rad_beside_its_position(
+        tmp_path: Path, channel: str, registry: Registry) -> None:
+    """The ODrive's setpoints are turns on the wire; the plot shows them in
+    rad, on the position's axis, where the position follows them."""
+    pytest.importorskip("matplotlib")
+    from canplug.tools.plot import plot_log
+
+    text = (EXAMPLES / "odrive2.yaml").read_text(encoding="utf-8")
+    config = tmp_path / "odrive2.yaml"
+    config.write_text(text.replace("canplug-odrive", channel), encoding="utf-8")
+    clock = FakeClock()
+    app = build_app(config, registry, clock=clock)
+    log = tmp_path / "odrive.blf"
+    recorder = Recorder(log, ["odrive"], stamp=lambda: clock.now_ns() / 1e9)
+    try:
+        app.open()
+        recorder.attach(app.system.buses.values())
+        app.activate()
+        app.loop.run(duration_s=2.0)
+    finally:
+        app.stop()
+        recorder.close()
+    collected = plot_log(log, config, registry.device_types,
+                         ["hip/position", "hip/command_position", "axis0/bus_voltage"],
+                         tmp_path / "odrive.png")
+    series = {s.name: s for s in collected.series}
+    command, position = series["hip/command_position"], series["hip/position"]
+    assert command.unit == position.unit == "rad"
+    assert command.inverse is not None and abs(command.inverse[0] - 1 / (2 * 3.141592653589793)) < 1e-12
+    assert max(abs(v) for v in command.v) > 0.9  # the sine's 1 rad, not its 0.16 turns
+    assert max(abs(v) for v in command.v) == pytest.approx(max(abs(v) for v in position.v), abs=0.1)
+    axes = _axes(collected)
+    assert [ax.get_ylabel() for ax in axes] == ["position (rad)", "bus_voltage (V)"]  # type: ignore[attr-defined]
+    assert len(axes[0].get_lines()) == 2  # type: ignore[attr-defined]

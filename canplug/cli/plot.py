@@ -34,14 +34,17 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
         help="plot state and command interfaces of a recorded log (extra: plot)",
         description=plain(
             "Replay LOG with CONFIG (as ``canplug replay``) and plot the interfaces given\n"
-            "with --signals: state interfaces (j1/position) from the replay, command\n"
-            "interfaces as PREFIX/command_NAME (j1/command_position) from the command\n"
-            "frames the log says were sent; one panel per device, its stale (yellow) and\n"
-            "lost (red) stretches shaded. Needs matplotlib: pip install \"canplug[plot]\"."))
+            "with --signals (default: each joint's position, velocity and effort): state\n"
+            "interfaces (j1/position) from the replay, command interfaces as\n"
+            "PREFIX/command_NAME (j1/command_position) from the command frames the log says\n"
+            "were sent, in their state's unit; one panel per unit (rad, rad/s, N·m, V, A,\n"
+            "°C), the devices' stale (yellow) and lost (red) stretches shaded, the legend\n"
+            "beside the data. Needs matplotlib: pip install \"canplug[plot]\"."))
     parser.add_argument("log", type=Path)
     parser.add_argument("config", type=Path)
-    parser.add_argument("--signals", type=_names, required=True, metavar="NAME,...",
-                        help="interfaces to plot, e.g. j1/position,j1/command_position")
+    parser.add_argument("--signals", type=_names, default=None, metavar="NAME,...",
+                        help="interfaces to plot, e.g. j1/position,j1/command_position (default: "
+                             "each joint's position, velocity and effort)")
     parser.add_argument("--out", type=Path, required=True, metavar="FILE.png",
                         help="the image to write (PNG; or any format matplotlib writes)")
     parser.add_argument("--rate", type=rate, default=None, metavar="HZ",
