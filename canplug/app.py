@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from canplug.clock import Clock, MonotonicClock
 from canplug.errors import ConfigError
 from canplug.budget import BusBudget
-from canplug.config import LoadedSystem, load_system
+from canplug.config import BusOverride, LoadedSystem, load_system
 from canplug.demo_controller import DemoController
 from canplug.loop import ControlLoop, period_ns
 from canplug.plugins import Registry
@@ -152,7 +152,8 @@ def check_loop_rate(rate_hz: float) -> None:
 
 
 def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None = None,
-                 clock: Clock | None = None, bus_factory: BusFactory | None = None) -> LoadedSystem:
+                 clock: Clock | None = None, bus_factory: BusFactory | None = None,
+                 bus_override: BusOverride | None = None) -> LoadedSystem:
     """Every check ``canplug run`` makes before it opens a bus, as ``canplug
     check`` runs them: the configuration, the device types, the bus budget,
     and with ``simulate: true`` the simulated side of every device (built,
@@ -164,7 +165,7 @@ def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None 
             sim_devices(system, registry.sim_models)
 
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
-                       bus_factory=bus_factory, checks=[simulator])
+                       bus_factory=bus_factory, checks=[simulator], bus_override=bus_override)
 
 
 def build_app(
@@ -175,6 +176,7 @@ def build_app(
     clock: Clock | None = None,
     bus_factory: BusFactory | None = None,
     sim_threaded: bool = False,
+    bus_override: BusOverride | None = None,
 ) -> App:
     """Load the config at ``path`` and build everything without opening a bus.
 
@@ -182,13 +184,15 @@ def build_app(
     thread polls, sends and simulates in turn, so no thread competes with the
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
+    ``bus_override`` replaces a bus's transport (``--interface``, ...).
     """
     if rate_hz is not None:
         try:
             check_loop_rate(rate_hz)
         except ValueError as exc:
             raise ConfigError(f"--rate: {exc}") from None
-    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory)
+    loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory,
+                          bus_override=bus_override)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
     sim: Simulation | None = None

@@ -357,6 +357,12 @@ class CanBus:
             raise ValueError(f"bus {self.name}: wire id 0x{arbitration_id:X} already has an observer")
         self._observers[key] = (handler, coalesce, flush)
 
+    def remove_observer(self, arbitration_id: int, extended: bool) -> None:
+        """Forget the observer of a wire id (its frames are unknown again);
+        nothing if it has none. Not for the hot path: a scan of one device
+        type after another on one bus."""
+        self._observers.pop(route_key(arbitration_id, extended), None)
+
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
         whichever comes first, without waiting for new frames. Returns the count.

@@ -37,11 +37,12 @@ from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import DeviceTypeSpec
-from canplug.config_model import LocatedValueError, SystemSpec
+from canplug.config_model import BusSpec, LocatedValueError, SystemSpec
 from canplug.config_files import UnreadableFile, read_regular_file
 from canplug.system import BusFactory, CanSystem
 
 __all__ = [
+    "BusOverride",
     "LoadedSystem",
     "MAX_YAML_DEPTH",
     "MAX_ALIAS_NODES",
@@ -586,17 +587,78 @@ SystemCheck = Callable[[CanSystem], object]
 :class:`ConfigError` with a key path that :func:`load_system` locates."""
 
 
+@dataclass(frozen=True)
+class BusOverride:
+    """The command line's replacement of a configuration's bus transport
+    (``--interface``, ``--channel``, ``--bitrate``, as moteus_tool's
+    ``--can-iface`` and ``--can-chan``): each given value replaces the one
+    of bus ``bus`` (``None``: the configuration's only bus)."""
+
+    interface: str | None = None
+    channel: str | int | None = None
+    bitrate: int | None = None
+    bus: str | None = None
+
+    @property
+    def empty(self) -> bool:
+        """Whether it replaces nothing."""
+        return self.interface is None and self.channel is None and self.bitrate is None
+
+    def apply(self, spec: SystemSpec) -> SystemSpec:
+        """``spec`` with the bus's transport replaced, checked as the file's
+        would be; :class:`ConfigError` naming the option otherwise."""
+        if self.empty:
+            return spec
+        given = " ".join(f"--{k} {v}" for k, v in (("interface", self.interface),
+                                                    ("channel", self.channel),
+                                                    ("bitrate", self.bitrate)) if v is not None)
+        buses = spec.bus_specs
+        names = [b.name for b in buses]
+        if self.bus is None and len(buses) != 1:
+            raise ConfigError(f"{given}: the configuration has {len(buses)} buses ({', '.join(names)}); "
+                              f"expected one, or the bus to replace named (--bus NAME)")
+        name = self.bus if self.bus is not None else names[0]
+        if name not in names:
+            raise ConfigError(f"{given}: expected a bus of the configuration ({', '.join(names)}), "
+                              f"found {name!r}")
+        target = next(b for b in buses if b.name == name)
+        changes: dict[str, Any] = {k: v for k, v in (("interface", self.interface),
+                                                     ("channel", self.channel),
+                                                     ("bitrate", self.bitrate)) if v is not None}
+        if "interface" in changes and "channel" not in changes and target.interface != changes["interface"]:
+            changes.setdefault("options", {})  # another transport's options do not carry over
+        try:
+            replaced = BusSpec.model_validate({**target.model_dump(exclude_unset=True), **changes})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "bus"
+            raise ConfigError(f"{given}: {where}: "
+                              f"{str(first['msg']).removeprefix('Value error, ')}") from None
+        if spec.buses:
+            update: dict[str, Any] = {"buses": [replaced if b.name == name else b for b in spec.buses]}
+        else:
+            update = {"bus": replaced}
+        try:  # checked whole again: two buses on one channel, a simulator's transport, ...
+            return SystemSpec.model_validate({**dict(spec), **update})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise ConfigError(f"{given}: {str(first['msg']).removeprefix('Value error, ')}") from None
+
+
 def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                 rate_hz: float | None = None, clock: Clock | None = None,
                 bus_factory: BusFactory | None = None,
-                checks: Sequence[SystemCheck] = ()) -> LoadedSystem:
+                checks: Sequence[SystemCheck] = (),
+                bus_override: BusOverride | None = None) -> LoadedSystem:
     """Every check of ``canplug check``: read the file once and compose it
     once, validate it, build the system against ``device_types``, run the
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
-    composed tree)."""
+    composed tree). ``bus_override`` replaces a bus's transport first."""
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
+    if bus_override is not None:
+        spec = bus_override.apply(spec)
     locate = _locator(tree)
     types = dict(device_types)
     for index, name in enumerate(spec.device_types):

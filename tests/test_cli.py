@@ -184,7 +184,7 @@ def test_run_table(tmp_path: Path, channel: str) -> None:
     assert "Traceback" not in result.stderr
     assert "error:" not in result.stderr
     assert "canplug" in result.stdout
-    assert "bus arm:" in result.stdout
+    assert " | bus arm " in result.stdout  # not a terminal: the plain lines
     assert "loop " in result.stdout
 
 

@@ -213,3 +213,85 @@ def test_nodes_are_probed_only_on_their_own_ids(tmp_path: Path, registry: Regist
     devices = probe_devices(registry.device_types["odrive_position"], [0, 1], _bus(channel))
     frames, _ = probe_frames(devices[1])
     assert {f.arbitration_id >> 5 for f in frames} == {1}
+
+
+def test_without_a_type_every_probeable_type_is_tried_and_named(
+        rig: Simulation, channel: str, clock: FakeClock, registry: Registry,
+        listener_bus: can.BusABC) -> None:
+    """No --type: every installed type that can be probed, one after the
+    other on one bus; the answer says which answered (the ODrive types at 3
+    and 7, the power board at 1, the IMU at 2), which did not, and which
+    cannot be probed. No probe is any type's command or action frame."""
+    from canplug.tools.scan import scan_types
+
+    types = [registry.device_types[name] for name in sorted(registry.device_types)]
+    results = scan_types(types, _bus(channel), parse_nodes("0-7"), timeout_s=0.05, clock=clock,
+                         idle=rig.pump)
+    found = {r.device_type: [n.node_id for n in r.found] for r in results if r.found}
+    assert found["canplug_power_board"] == [1] and found["canplug_imu"] == [2]
+    for mode in ("position", "velocity", "torque"):  # one protocol: each ODrive type answers
+        assert found[f"odrive_{mode}"] == [3, 7]
+    not_scanned = {r.device_type: r.not_scanned for r in results if r.not_scanned}
+    assert "nothing to probe" in not_scanned["cubemars_ak80_9"]
+    writes: set[int] = set()
+    for device_type in types:
+        for node in range(8):
+            try:
+                devices = probe_devices(device_type, [node], _bus(channel))
+            except ConfigError:
+                continue
+            for device in devices:
+                writes |= {c.route.key for c in device.command_messages}
+                writes |= {a.route.key for a in device.actions.values()}
+    seen = drain(listener_bus)
+    assert seen and not [m for m in seen if route_key(m.arbitration_id, m.is_extended_id) in writes]
+    assert all(rig.device(n).setpoints_received == 0 for n in ("left", "right"))  # type: ignore[attr-defined]
+
+
+def test_the_cli_without_a_type_says_which_answered(
+        rig: Simulation, channel: str, clock: FakeClock, capsys: pytest.CaptureFixture[str],
+        tmp_path: Path) -> None:
+    import threading
+    import time
+
+    stop = threading.Event()
+    origin, start = clock.now_ns(), time.monotonic_ns()
+
+    def pump() -> None:  # the CLI runs on real time: the simulator's clock follows it
+        while not stop.wait(0.0005):
+            clock.set_ns(origin + time.monotonic_ns() - start)
+            rig.pump()
+
+    thread = threading.Thread(target=pump, name="test-pump")
+    thread.start()
+    try:
+        status = main(["scan", "--bus", f"virtual:{channel}", "--nodes", "0-3", "--timeout-ms", "40",
+                       "--record", str(tmp_path / "scan.log")])
+    finally:
+        stop.set()
+        thread.join()
+    out = capsys.readouterr().out.splitlines()
+    assert status == 0
+    assert "canplug_power_board node 1: answered" in "\n".join(out)
+    summary = next(line for line in out if line.startswith("answered on virtual:"))
+    assert "canplug_power_board (node 1)" in summary and "canplug_imu (node 2)" in summary
+    assert any(line.startswith("not scanned: cubemars_ak80_9: device type 'cubemars_ak80_9' has "
+                               "nothing to probe") for line in out)
+    # --record: python-can reads back what went out and what came
+    with can.LogReader(tmp_path / "scan.log") as reader:
+        frames = list(reader)
+    assert any(not m.is_rx for m in frames) and any(m.is_rx for m in frames)
+
+
+def test_bus_takes_python_can_options() -> None:
+    spec = parse_bus("udp_multicast:ff11:7079:7468:6f6e:6465:6d6f:6d63:6173,port=43219")
+    assert (spec.interface, spec.channel) == ("udp_multicast", "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173")
+    assert spec.options == {"port": 43219}
+    spec = parse_bus("socketcan:can0,bitrate=500000,receive_own_messages=false")
+    assert (spec.channel, spec.bitrate, spec.options) == ("can0", 500000, {"receive_own_messages": False})
+    assert parse_bus("virtual:x@250000").bitrate == 250000
+    for bad, why in (("socketcan:can0,port", "expected options as KEY=VALUE"),
+                     ("socketcan:can0@500000,bitrate=250000", "expected one bitrate"),
+                     ("socketcan:can0,channel=can1", "expected the channel before the options")):
+        with pytest.raises(ValueError, match=why):
+            parse_bus(bad)

@@ -119,7 +119,8 @@ def test_canplug_sim_answers_a_host_in_another_process(tmp_path: Path, registry:
     config.write_text(_udp_config(port), encoding="utf-8")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     sim = subprocess.Popen([sys.executable, "-m", "canplug", "sim", str(config), "--json",
-                            "--status-interval", "0.2", "--duration", "60"],
+                            "--status-interval", "0.2", "--duration", "60",
+                            "--record", str(tmp_path / "sim.log")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert sim.stdout is not None
@@ -152,3 +153,8 @@ def test_canplug_sim_answers_a_host_in_another_process(tmp_path: Path, registry:
     final = json.loads(out.strip().splitlines()[-1])
     assert final["final"] is True and final["buses"]["arm"]["frames_sent"] >= 40
     assert err == ""
+    # --record, the simulator's side: what it sent (tx) and took in (rx), read by python-can
+    with can.LogReader(tmp_path / "sim.log") as reader:
+        frames = list(reader)
+    assert sum(not m.is_rx for m in frames) == final["buses"]["arm"]["frames_sent"]
+    assert any(m.is_rx for m in frames)

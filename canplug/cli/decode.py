@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 from canplug.cli.output import EXIT_OK, escape
 from canplug.cli.signals import Signals
-from canplug.cli.values import bounded, plain, whole
+from canplug.cli.record import add_record_argument
+from canplug.cli.values import add_bus_override, bounded, bus_override, plain, whole
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     import can
@@ -22,6 +23,7 @@ if TYPE_CHECKING:  # imported when a command runs: a signal during the imports e
     from canplug.config_model import BusSpec
     from canplug.tools.wire_map import Decoded, LogFrame, WireMap
     from canplug.plugins import Registry
+    from canplug.recording import Recorder
 
 __all__ = ["NAME", "configure", "run"]
 
@@ -53,6 +55,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--count", type=_count, default=None, metavar="N",
                         help="stop after N frames")
     parser.add_argument("--json", action="store_true", help="one JSON object per frame")
+    add_bus_override(parser)
+    add_record_argument(parser)
     return parser
 
 
@@ -68,10 +72,19 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         raise ConfigError(f"canplug decode: expected {expected}, found "
                           f"{' '.join(map(str, args.paths))}")
     config = args.paths[-1]
-    loaded = load_system(config, registry.device_types)  # built, never configured: no bus opens
+    # built, never configured: no bus opens
+    loaded = load_system(config, registry.device_types, bus_override=bus_override(args))
+    if args.record is not None and not args.follow:
+        raise ConfigError("--record: expected --follow (a log is a recording already)")
     wire = WireMap(loaded.system.devices)
     buses = loaded.spec.bus_specs
-    frames = _follow(buses, wire, signals) if args.follow else read_log(args.paths[0], buses, wire)
+    recorder = None
+    if args.follow:
+        from canplug.cli.record import open_recorder
+
+        recorder = open_recorder(args.record, [b.name for b in buses])
+    frames = (_follow(buses, wire, signals, recorder) if args.follow
+              else read_log(args.paths[0], buses, wire))
     first: float | None = None
     try:
         for count, frame in enumerate(frames, start=1):
@@ -84,14 +97,20 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.count is not None and count >= args.count:
                 break
     finally:
-        frames.close()  # the log, or the buses of --follow
+        try:
+            frames.close()  # the log, or the buses of --follow
+        finally:
+            from canplug.cli.record import close_recorder
+
+            close_recorder(recorder)
     return EXIT_OK
 
 
-def _follow(buses: list[BusSpec], wire: WireMap, signals: Signals
+def _follow(buses: list[BusSpec], wire: WireMap, signals: Signals, recorder: Recorder | None = None
             ) -> Generator[LogFrame, None, None]:
     """Frames as the configuration's buses receive them (opened as ``canplug
-    run`` opens them; nothing is sent), their direction inferred."""
+    run`` opens them; nothing is sent), their direction inferred; each also
+    to ``recorder`` (``--record``), as received."""
     from canplug.bus_open import open_python_can_bus
     from canplug.tools.wire_map import LogFrame
 
@@ -103,10 +122,14 @@ def _follow(buses: list[BusSpec], wire: WireMap, signals: Signals
                 interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate,
                 options=dict(spec.options), fd=spec.fd, data_bitrate=spec.data_bitrate)))
         wait = 0.1 if len(opened) == 1 else 0.01
+        taps = {name: recorder.tap_for(name) for name, _ in opened} if recorder is not None else {}
         while True:
             for name, bus in opened:
                 msg = bus.recv(timeout=wait)
                 if msg is not None:
+                    tap = taps.get(name)
+                    if tap is not None:
+                        tap(msg, False)
                     yield LogFrame(float(msg.timestamp), name, wire.infer_sent(name, msg), True, msg)
     finally:
         for _, bus in opened:

@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING, Any, TextIO
 from canplug.cli.check import warn_budget
 from canplug.cli.output import EXIT_OK, line, warn
 from canplug.cli.signals import Signals
-from canplug.cli.values import bounded, duration, interval, plain, rate, whole
+from canplug.cli.values import (add_bus_override, bounded, bus_override, duration, interval, plain,
+                                rate, whole)
 
 if TYPE_CHECKING:  # imported when a command runs: a signal during the imports ends quietly
     from canplug.app import App
@@ -76,6 +77,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "device's signals and every frame to Foxglove on "
                              "ws://127.0.0.1:PORT (default 8765; 0: a free port, printed); "
                              'needs pip install "canplug[foxglove]"')
+    add_bus_override(parser)
     parser.add_argument("--record", type=Path, default=None, metavar="FILE",
                         help="write every frame received and sent, with its time, direction "
                              "and bus, to FILE through python-can's writers; the format is "
@@ -105,7 +107,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
 
         require_foxglove()
     with _log_file(args.log_file, args.log_level):
-        app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread)
+        app = build_app(args.config, registry, rate_hz=args.rate, sim_threaded=args.sim_thread,
+                        bus_override=bus_override(args, getattr(args, "bus", None)))
         metrics: MetricsServer | None = None
         printer: StatusPrinter | None = None
         recorder: Recorder | None = None

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from canplug.cli.output import EXIT_OK, EXIT_RUNTIME, error, escape
+from canplug.cli.record import add_record_argument, close_recorder, open_recorder
 from canplug.cli.signals import Signals
 from canplug.cli.values import duration, interval, plain
 
@@ -48,6 +49,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "refresh (the first says ready, the last is final)")
     parser.add_argument("--status-interval", type=interval, default=1.0, metavar="S",
                         help="seconds between status lines with --json (default 1)")
+    add_record_argument(parser, "frame the simulator takes in and sends (tx: sent by the simulated "
+                                "devices)")
     return parser
 
 
@@ -63,7 +66,11 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     loaded = load_system(args.config, registry.device_types, checks=[simulator])
     spec = loaded.spec
     signals.check()
+    recorder = open_recorder(args.record, [b.name for b in spec.bus_specs])
     sim = open_simulation(spec, _types(loaded.system), models=registry.sim_models)
+    if recorder is not None:  # the simulator's side: what it takes in, what it sends
+        for network, bus in zip(sim.networks, spec.bus_specs):
+            network.tap = recorder.tap_for(bus.name)
     stop = threading.Event()
     try:
         signals.defer(stop.set)
@@ -87,7 +94,10 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.json and not stop.is_set():
                 _json({"ready": True, "buses": sim.stats()})
     finally:
-        sim.close()
+        try:
+            sim.close()
+        finally:
+            close_recorder(recorder)
     if args.json:
         _json({"final": True, "buses": sim.stats()})
     if failed is not None:

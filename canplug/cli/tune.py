@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 from canplug.cli.output import EXIT_BAD_INPUT, EXIT_OK, EXIT_RUNTIME, error, escape, warn
 from canplug.cli.signals import Signals
-from canplug.cli.values import bounded, interval, plain, rate, whole
+from canplug.cli.record import add_record_argument, close_recorder, open_recorder
+from canplug.cli.values import add_bus_override, bus_override, bounded, interval, plain, rate, whole
 
 if TYPE_CHECKING:  # imported when the command runs: a signal during the imports ends quietly
     from canplug.plugins import Registry
@@ -92,6 +93,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object (settings, every step, the "
                              "recommendation) instead of the table")
+    add_bus_override(parser)
+    add_record_argument(parser, "frame of every step")
     parser.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                         help='draw the explored grid and the stable region; needs '
                              'pip install "canplug[plot]"')
@@ -129,14 +132,23 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         error(f"canplug tune: {exc} (see canplug tune --help)")
         return EXIT_BAD_INPUT
     table = None if args.json else _Table(sys.stdout)
-    with _quiet_health(args.log_level), _Progress(table) as observer:
-        tuner = Tuner(args.config, registry, settings, fake_clock=args.fast, observer=observer)
-        # from here a signal only stops the tuner: the running step's devices get
-        # their exit frames, and no other step begins
-        signals.defer(tuner.stop)
-        started = time.perf_counter()
-        result = tuner.run()
-        wall_s = time.perf_counter() - started
+    from canplug.config import load_config
+
+    recorder = open_recorder(args.record, [b.name for b in load_config(args.config).bus_specs])
+    try:
+        with _quiet_health(args.log_level), _Progress(table) as observer:
+            tuner = Tuner(args.config, registry, settings, fake_clock=args.fast, observer=observer,
+                          bus_override=bus_override(args),
+                          on_open=None if recorder is None
+                          else lambda app: recorder.attach(app.system.buses.values()))
+            # from here a signal only stops the tuner: the running step's devices get
+            # their exit frames, and no other step begins
+            signals.defer(tuner.stop)
+            started = time.perf_counter()
+            result = tuner.run()
+            wall_s = time.perf_counter() - started
+    finally:
+        close_recorder(recorder)
     for warning in result.warnings:
         warn(warning)
     written: list[str] = []

@@ -6,12 +6,15 @@ import argparse
 import math
 import re
 from collections.abc import Callable
-from typing import NoReturn, TypeVar, overload
+from typing import TYPE_CHECKING, NoReturn, TypeVar, overload
 
 from canplug.cli.output import EXIT_BAD_INPUT, LOG_LEVELS, error
 
+if TYPE_CHECKING:
+    from canplug.config import BusOverride
+
 __all__ = ["plain", "number", "whole", "bounded", "duration", "interval", "rate", "Parser",
-           "add_log_level"]
+           "add_log_level", "add_bus_override", "bus_override", "channel", "bitrate"]
 
 _N = TypeVar("_N", int, float)
 
@@ -104,3 +107,37 @@ def add_log_level(parser: argparse.ArgumentParser, default: str) -> None:
     parser.add_argument("--log-level", choices=LOG_LEVELS, default=default,
                         help="show log records of canplug and its libraries from this level "
                              "on, one line each (default warning)")
+
+
+def channel(text: str) -> str | int:
+    """``--channel``: a python-can channel; one of digits only is a number (``kvaser``'s 0)."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a channel, found ''")
+    return int(text) if text.isdigit() else text
+
+
+bitrate = bounded("a bitrate in bit/s, 1 to 8000000", lambda v: 0 < v <= 8_000_000, parse=whole)
+"""``--bitrate``: bit/s."""
+
+
+def add_bus_override(parser: argparse.ArgumentParser) -> None:
+    """``--interface``, ``--channel`` and ``--bitrate``: the transport of the
+    configuration's bus, replaced (as moteus_tool's ``--can-iface`` and
+    ``--can-chan``)."""
+    parser.add_argument("--interface", default=None, metavar="IF",
+                        help="the python-can interface of the bus, replacing the configuration's "
+                             "(socketcan, pcan, udp_multicast, ...)")
+    parser.add_argument("--channel", type=channel, default=None, metavar="CH",
+                        help="the bus's channel, replacing the configuration's (can0, ...)")
+    parser.add_argument("--bitrate", type=bitrate, default=None, metavar="BPS",
+                        help="the bus's bitrate, replacing the configuration's")
+
+
+def bus_override(args: argparse.Namespace, bus: str | None = None) -> BusOverride | None:
+    """The :class:`~canplug.config.BusOverride` of ``args`` for bus ``bus``
+    (``None``: the configuration's only one), or ``None`` when none is given."""
+    from canplug.config import BusOverride
+
+    override = BusOverride(getattr(args, "interface", None), getattr(args, "channel", None),
+                           getattr(args, "bitrate", None), bus)
+    return None if override.empty else override

@@ -172,6 +172,9 @@ class SimNetwork:
         self.errors = 0
         self.thread_error: str | None = None
         """Why the background thread ended, if it ended of an exception."""
+        self.tap: Callable[[can.Message, bool], None] | None = None
+        """Told of every frame the network takes (``False``) and sends
+        (``True``), from the simulator's side (``canplug sim --record``)."""
 
     @property
     def transport(self) -> can.BusABC:
@@ -180,7 +183,15 @@ class SimNetwork:
 
     # ---- receiving and sending ---------------------------------------------
     def _receive(self, timeout_s: float) -> tuple[int, can.Message] | None:
-        """The next host frame and when it arrived, waiting up to ``timeout_s``."""
+        """The next host frame and when it arrived, waiting up to ``timeout_s``
+        (told to :attr:`tap`)."""
+        item = self._take(timeout_s)
+        tap = self.tap
+        if item is not None and tap is not None:
+            tap(item[1], False)
+        return item
+
+    def _take(self, timeout_s: float) -> tuple[int, can.Message] | None:
         if self._arrivals is not None:
             if timeout_s <= 0:  # the pump's poll: the deque itself (atomic; the queue is unbounded,
                 try:            # so no waiting sender needs the queue's notification)
@@ -202,6 +213,10 @@ class SimNetwork:
             self.frames_sent += 1
         except can.CanError:
             self.errors += 1
+            return
+        tap = self.tap
+        if tap is not None:
+            tap(msg, True)
 
     def pump(self) -> int:
         """Do what is due up to now: take every frame that has arrived, send

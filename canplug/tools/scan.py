@@ -46,7 +46,7 @@ from typing import Any
 import can
 from pydantic import ValidationError
 
-from canplug.bus import CanBus, RxHandler
+from canplug.bus import CanBus, RxHandler, route_key
 from canplug.bus_open import check_bus_arguments, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
 from canplug.config_model import BusSpec, DeviceSpec
@@ -57,7 +57,7 @@ from canplug.device_type import DeviceType
 from canplug.errors import ConfigError, TransportError
 
 __all__ = ["NodeReport", "ScanResult", "parse_nodes", "parse_bus", "probe_devices", "probe_frames",
-           "scan", "scan_bus", "firmware_version", "MAX_NODES"]
+           "scan", "scan_bus", "scan_types", "firmware_version", "MAX_NODES"]
 
 MAX_NODES = 4096
 """Most node ids one scan probes (each absent one costs its timeout)."""
@@ -104,13 +104,19 @@ class ScanResult:
     """Node ids heard but not taken, each with why (frames that did not
     decode as that node's: another node's frames on ids its address space
     shares)."""
+    withheld: list[int] = field(default_factory=list)
+    """Node ids some of whose probes were not sent: they are another scanned
+    type's command or action frames (which could move an actuator)."""
+    not_scanned: str | None = None
+    """Why the type was not scanned at all (scanning every type), if it was not."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         return {"type": self.device_type, "nodes_probed": len(self.nodes),
                 "found": [n.as_dict() for n in self.found], "frames_sent": self.frames_sent,
                 "send_failures": self.send_failures, "skipped_queries": self.skipped_queries,
-                "doubtful": [{"node_id": n, "why": why} for n, why in self.doubtful]}
+                "doubtful": [{"node_id": n, "why": why} for n, why in self.doubtful],
+                "withheld": self.withheld, "not_scanned": self.not_scanned}
 
 
 _RANGE = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
@@ -134,31 +140,64 @@ def parse_nodes(text: str) -> list[int]:
     return sorted(nodes)
 
 
+def _option_value(text: str) -> Any:
+    """An option's value as python-can wants it: true/false, a number, else text."""
+    lowered = text.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def parse_bus(text: str) -> BusSpec:
-    """``INTERFACE:CHANNEL[@BITRATE]`` (``socketcan:can0@500000``,
-    ``virtual:test``; bitrate 1 Mbit/s by default) as a bus named ``scan``.
-    A channel of digits only is a number (``kvaser:0``). :class:`ValueError`
-    naming what is wrong otherwise."""
+    """``INTERFACE:CHANNEL[@BITRATE][,KEY=VALUE...]`` (``socketcan:can0@500000``,
+    ``virtual:test``, ``udp_multicast:ff11::1,port=43219``, ``pcan:PCAN_USBBUS1,
+    bitrate=250000``; bitrate 1 Mbit/s by default) as a bus named ``scan``:
+    each ``KEY=VALUE`` a python-can option (``fd``, ``data_bitrate`` and
+    ``bitrate`` its own). A channel of digits only is a number (``kvaser:0``).
+    :class:`ValueError` naming what is wrong otherwise."""
     interface, colon, rest = text.partition(":")
     if not colon or not interface or not rest:
-        raise ValueError(f"expected INTERFACE:CHANNEL[@BITRATE] (e.g. socketcan:can0@1000000), "
-                         f"found {text!r}")
-    channel_text, at, bitrate_text = rest.rpartition("@")
+        raise ValueError(f"expected INTERFACE:CHANNEL[@BITRATE][,KEY=VALUE...] (e.g. "
+                         f"socketcan:can0@1000000), found {text!r}")
+    head, *pairs = rest.split(",")
+    channel_text, at, bitrate_text = head.rpartition("@")
     if not at or not bitrate_text.isdigit():
-        channel_text, bitrate_text = rest, ""
+        channel_text, bitrate_text = head, ""
     if not channel_text:
         raise ValueError(f"expected a channel after {interface + ':'!r}, found {text!r}")
     channel: str | int = int(channel_text) if channel_text.isdigit() else channel_text
     values: dict[str, Any] = {"name": "scan", "interface": interface, "channel": channel}
     if bitrate_text:
         values["bitrate"] = int(bitrate_text)
+    options: dict[str, Any] = {}
+    for pair in pairs:
+        key, equals, value = pair.partition("=")
+        key = key.strip()
+        if not equals or not key:
+            raise ValueError(f"expected options as KEY=VALUE after the channel (port=43219), "
+                             f"found {pair!r} in {text!r}")
+        if key in ("interface", "channel"):
+            raise ValueError(f"expected the {key} before the options, not as {pair!r}")
+        if key in ("bitrate", "fd", "data_bitrate"):
+            if key == "bitrate" and bitrate_text:
+                raise ValueError(f"expected one bitrate, found @{bitrate_text} and {pair!r}")
+            values[key] = _option_value(value.strip())
+        else:
+            options[key] = _option_value(value.strip())
+    values["options"] = options
     try:
         spec = BusSpec.model_validate(values)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "bus"
         raise ValueError(f"{where}: {str(first['msg']).removeprefix('Value error, ')}") from None
-    problem = check_bus_arguments(spec.interface, spec.channel, spec.bitrate, {}, False, None)
+    problem = check_bus_arguments(spec.interface, spec.channel, spec.bitrate, dict(spec.options),
+                                  spec.fd, spec.data_bitrate)
     if problem is not None:
         raise ValueError(problem.message)
     return spec
@@ -265,12 +304,15 @@ def _complete(device: Device) -> bool:
 
 def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Clock,
          idle: Callable[[], object] | None = None,
-         on_found: Callable[[NodeReport], object] | None = None) -> ScanResult:
+         on_found: Callable[[NodeReport], object] | None = None,
+         withhold: frozenset[int] = frozenset()) -> ScanResult:
     """Probe each of ``devices`` (one device type, one per node id) in turn
     on ``bus`` (see the module docstring); ``timeout_ns`` is each node's
     window after its probes went out. ``idle`` runs between drains of the
     receive queue (an inline simulator); ``on_found`` is told of each node
-    found as it is."""
+    found as it is. A probe on a route key of ``withhold`` (another type's
+    command or action id, when several types are scanned) is not sent: it
+    is named in :attr:`ScanResult.withheld`."""
     if not devices:
         return ScanResult("", [])
     result = ScanResult(devices[0].device_type.name, [d.node_id for d in devices])
@@ -281,11 +323,30 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
             keys.setdefault(route.key, route)
     for key, route in keys.items():
         bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
+    try:
+        return _probe_each(bus, devices, result, dispatch, keys, timeout_ns=timeout_ns, clock=clock,
+                           idle=idle, on_found=on_found, withhold=withhold)
+    finally:  # the bus may scan another type next
+        for route in keys.values():
+            bus.remove_observer(route.wire_id, route.extended)
+
+
+def _probe_each(bus: CanBus, devices: Sequence[Device], result: ScanResult, dispatch: _Dispatch,
+                keys: dict[int, Route], *, timeout_ns: int, clock: Clock,
+                idle: Callable[[], object] | None,
+                on_found: Callable[[NodeReport], object] | None,
+                withhold: frozenset[int]) -> ScanResult:
+    """:func:`scan`'s probing, node by node, its observers in place."""
     taken: set[int] = set()  # the wire ids of the nodes found so far: no evidence for another
     for device in devices:
         frames, skipped = probe_frames(device)
         if device is devices[0]:
             result.skipped_queries = skipped
+        if withhold:
+            kept = [f for f in frames if route_key(f.arbitration_id, f.is_extended_id) not in withhold]
+            if len(kept) < len(frames):
+                result.withheld.append(device.node_id)
+            frames = kept
         dispatch.handlers = {key: handler for key, handler in _node_handlers(device).items()
                              if key not in taken or keys[key].shared}
         malformed_before = bus.counters.malformed + bus.counters.dispatch_errors
@@ -329,23 +390,32 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
     return result
 
 
+def _open(bus_spec: BusSpec, clock: Clock) -> CanBus:
+    raw = open_python_can_bus(interface=bus_spec.interface, channel=bus_spec.channel,
+                              bitrate=bus_spec.bitrate, options=dict(bus_spec.options),
+                              fd=bus_spec.fd, data_bitrate=bus_spec.data_bitrate)
+    return CanBus(raw, name=bus_spec.name, clock=clock, bitrate=bus_spec.bitrate)
+
+
 def scan_bus(device_type: DeviceType, bus_spec: BusSpec, nodes: Sequence[int], *,
              timeout_s: float, clock: Clock | None = None,
              idle: Callable[[], object] | None = None,
-             on_found: Callable[[NodeReport], object] | None = None) -> ScanResult:
+             on_found: Callable[[NodeReport], object] | None = None,
+             on_open: Callable[[CanBus], object] | None = None) -> ScanResult:
     """Open ``bus_spec``, :func:`scan` the node ids ``nodes`` of
     ``device_type``, close it. Raises :class:`ConfigError` (nothing to
     probe, a node id out of reach) before anything is opened, and
     :class:`~canplug.errors.TransportError` when the bus cannot open or not
-    one probe went out."""
+    one probe went out. ``on_open`` is given the bus before the first probe
+    (``--record`` taps it)."""
     if not (math.isfinite(timeout_s) and timeout_s > 0):
         raise ConfigError(f"--timeout-ms: expected a timeout > 0, found {timeout_s * 1e3:g} ms")
     devices = probe_devices(device_type, nodes, bus_spec)
     clock = clock if clock is not None else MonotonicClock()
-    raw = open_python_can_bus(interface=bus_spec.interface, channel=bus_spec.channel,
-                              bitrate=bus_spec.bitrate, options=dict(bus_spec.options))
-    bus = CanBus(raw, name=bus_spec.name, clock=clock, bitrate=bus_spec.bitrate)
+    bus = _open(bus_spec, clock)
     try:
+        if on_open is not None:
+            on_open(bus)
         result = scan(bus, devices, timeout_ns=round(timeout_s * 1e9), clock=clock, idle=idle,
                       on_found=on_found)
     finally:
@@ -354,3 +424,66 @@ def scan_bus(device_type: DeviceType, bus_spec: BusSpec, nodes: Sequence[int], *
         raise TransportError(f"bus {bus_spec.interface}:{bus_spec.channel}: no probe frame went "
                              f"out: {result.last_error or 'the bus refused every frame'}")
     return result
+
+
+def scan_types(device_types: Sequence[DeviceType], bus_spec: BusSpec, nodes: Sequence[int], *,
+               timeout_s: float, clock: Clock | None = None,
+               idle: Callable[[], object] | None = None,
+               on_found: Callable[[str, NodeReport], object] | None = None,
+               on_open: Callable[[CanBus], object] | None = None) -> list[ScanResult]:
+    """Scan ``nodes`` for each of ``device_types`` in turn on one bus (what
+    ``canplug scan`` does without ``--type``): a type with nothing to probe,
+    or whose addressing cannot carry the node ids, is not scanned (its
+    result's :attr:`~ScanResult.not_scanned` says why). Never moving
+    anything holds across types: a probe whose id is any other type's
+    command or action id, at any of the node ids, is withheld.
+    :class:`~canplug.errors.TransportError` when the bus cannot open, or
+    no probe of any type went out."""
+    if not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise ConfigError(f"--timeout-ms: expected a timeout > 0, found {timeout_s * 1e3:g} ms")
+    probes: list[tuple[DeviceType, list[Device] | None, str | None]] = []
+    writes: dict[str, set[int]] = {}
+    for device_type in device_types:
+        try:
+            devices = probe_devices(device_type, nodes, bus_spec)
+        except ConfigError as exc:
+            probes.append((device_type, None, exc.message))
+            devices = []
+            for node in nodes:  # its writes still count, where it can be addressed
+                try:
+                    devices.append(build_device(DeviceSpec(name=f"node{node}", type=device_type.name,
+                                                           node_id=node), device_type, bus=bus_spec))
+                except ConfigError:
+                    continue
+        else:
+            probes.append((device_type, devices, None))
+        writes[device_type.name] = {key for d in devices for key in _writes(d)}
+    clock = clock if clock is not None else MonotonicClock()
+    bus = _open(bus_spec, clock)
+    results: list[ScanResult] = []
+    try:
+        if on_open is not None:
+            on_open(bus)
+        for device_type, probed, why in probes:
+            if probed is None:
+                result = ScanResult(device_type.name, list(nodes))
+                result.not_scanned = why
+                results.append(result)
+                continue
+            others = frozenset(k for name, keys in writes.items() if name != device_type.name
+                               for k in keys)
+
+            def found(report: NodeReport, name: str = device_type.name) -> None:
+                if on_found is not None:
+                    on_found(name, report)
+
+            result = scan(bus, probed, timeout_ns=round(timeout_s * 1e9), clock=clock, idle=idle,
+                          on_found=found, withhold=others)
+            results.append(result)
+    finally:
+        bus.close()
+    if not any(r.frames_sent for r in results) and any(r.send_failures for r in results):
+        error = next(r.last_error for r in results if r.send_failures)
+        raise TransportError(f"bus {bus_spec.interface}:{bus_spec.channel}: no probe frame went "
+                             f"out: {error or 'the bus refused every frame'}")
+    return results

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -46,6 +46,7 @@ from canplug.errors import ConfigError
 
 if TYPE_CHECKING:
     from canplug.app import App
+    from canplug.config import BusOverride
     from canplug.config_model import SystemSpec
     from canplug.plugins import Registry
 
@@ -410,8 +411,14 @@ class Tuner:
 
     def __init__(self, config: str | Path, registry: Registry,
                  settings: TuneSettings | None = None, *, fake_clock: bool = False,
-                 observer: TuneObserver | None = None) -> None:
+                 observer: TuneObserver | None = None, bus_override: BusOverride | None = None,
+                 on_open: Callable[[App], object] | None = None) -> None:
         self.config = Path(config)
+        self.bus_override = bus_override
+        """Replaces the bus's transport in every step (``--interface``, ...)."""
+        self.on_open = on_open
+        """Given each step's engine once its buses are open, before its first
+        enable frame (``--record`` taps them)."""
         self.registry = registry
         self.settings = settings if settings is not None else TuneSettings()
         self.fake_clock = fake_clock
@@ -448,7 +455,8 @@ class Tuner:
         # every check canplug run makes, errors located in the file; the bus
         # budget at the starting rate: finding the rate is the tune's business
         start = None if self._target.per_device else self._start_and_max(spec)[0]
-        spec = check_config(self.config, self.registry, rate_hz=start).spec
+        spec = check_config(self.config, self.registry, rate_hz=start,
+                            bus_override=self.bus_override).spec
         if self.fake_clock and not spec.simulate:
             raise ConfigError("simulated time drives simulated devices only: expected simulate: "
                               "true with a fake clock (--fast), found simulate: false",
@@ -704,7 +712,8 @@ class Tuner:
 
         path = self._step_config(step)
         try:
-            app = build_app(path, self.registry, clock=FakeClock() if self.fake_clock else None)
+            app = build_app(path, self.registry, clock=FakeClock() if self.fake_clock else None,
+                            bus_override=self.bus_override)
         except ConfigError as exc:
             if exc.key_path is not None and exc.key_path.endswith("bitrate"):
                 step.failed.append("budget")  # the bus budget refuses the rate outright
@@ -716,6 +725,8 @@ class Tuner:
         try:
             self._app = app
             app.open()
+            if self.on_open is not None:
+                self.on_open(app)
             if self._stop:
                 return
             for warning in app.activate():
