@@ -13,37 +13,41 @@ with its decoded signals:
 =================================== ============================================== ==========
 channel                             schema                                         encoding
 =================================== ============================================== ==========
-``/robot_joint_states``             ``sensor_msgs/msg/JointState``                 cdr
+``/robot_joint_states``             ``sensor_msgs/msg/JointState`` (at most        cdr
+                                    :data:`JOINT_HZ`)
 ``/dynamic_joint_states``           ``control_msgs/msg/DynamicJointState``         cdr
 ``/diagnostics``                    ``diagnostic_msgs/msg/DiagnosticArray``        cdr
-``/from_can_bus``, ``/to_can_bus``  ``can_msgs/msg/Frame`` (per bus, as the bag)   cdr
+``/from_can_bus``, ``/to_can_bus``  ``can_msgs/msg/Frame`` (per bus, as the bag;   cdr
+                                    with ``--foxglove-frames`` only)
 ``/canplug/devices/<device>``       ``canplug.Device.<device>`` (a JSON schema: its json
                                     state interfaces with their units, health,
                                     each stream's age)
 =================================== ============================================== ==========
 
 Off the loop, as the bag: the loop thread packs the states (a few µs) and
-queues them, the frames come through the bus taps; the recorder's writer
-thread hands them to the server, whose own (Rust) threads send them. A
-channel nobody subscribes to costs no encoding.
+queues them; the recorder's writer thread hands them to the server, whose
+own (Rust) threads send them. The frames (8,000 to 16,000 a second on a busy
+bus: what a plot of joints does not need) are served only when asked
+(``--foxglove-frames``), through the bus taps; a frame channel nobody
+subscribes to costs no encoding.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Final
 
 from canplug.errors import ConfigError, TransportError
 from canplug.ros2.config import Ros2Config
 from canplug.ros2.msgdefs import full_definition
 from canplug.ros2.names import resolve_topic
-from canplug.rosbag import BagLayout, LiveSink, TopicSink, bag_layout
+from canplug.rosbag import FD_FRAME_TYPE, FRAME_TYPE, BagLayout, LiveSink, TopicSink, bag_layout
 
 if TYPE_CHECKING:
     from canplug.system import CanSystem
 
-__all__ = ["FOXGLOVE_HINT", "DEFAULT_PORT", "SUBPROTOCOL", "FoxgloveSink", "LiveFoxglove",
+__all__ = ["FOXGLOVE_HINT", "DEFAULT_PORT", "SUBPROTOCOL", "JOINT_HZ", "FoxgloveSink", "LiveFoxglove",
            "device_topics", "device_schema", "require_foxglove"]
 
 FOXGLOVE_HINT: Final = 'pip install "canplug[foxglove]"'
@@ -51,6 +55,9 @@ DEFAULT_PORT: Final = 8765
 """Foxglove's WebSocket port."""
 SUBPROTOCOL: Final = "foxglove.sdk.v1"
 """The WebSocket subprotocol foxglove-sdk's server speaks."""
+JOINT_HZ: Final = 100.0
+"""The most joint states a second Foxglove gets (a bag gets each cycle's):
+more than a display draws, a tenth of a 1 kHz loop's packing."""
 
 
 def require_foxglove(what: str = "--foxglove") -> None:
@@ -94,7 +101,7 @@ class FoxgloveSink(TopicSink):
 
     def __init__(self, layout: BagLayout, devices: Mapping[str, str],
                  schemas: Mapping[str, dict[str, Any]], *, port: int = DEFAULT_PORT,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", frames: bool = False) -> None:
         require_foxglove()
         import foxglove
 
@@ -108,7 +115,11 @@ class FoxgloveSink(TopicSink):
         self.host = host
         self.port: int = int(self.server.port)
         self._channels: dict[str, Any] = {}
+        self.frames = frames
+        """Whether the frames' channels are served (``--foxglove-frames``)."""
         for topic, msgtype in layout.topics():
+            if not frames and msgtype in (FRAME_TYPE, FD_FRAME_TYPE):
+                continue
             schema = foxglove.Schema(name=msgtype, encoding="ros2msg",
                                      data=full_definition(msgtype).encode())
             self._channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="cdr",
@@ -166,9 +177,17 @@ class LiveFoxglove(LiveSink):
     """``canplug run --foxglove``: a :class:`FoxgloveSink` fed live."""
 
     def __init__(self, system: CanSystem, *, port: int = DEFAULT_PORT,
-                 config: Ros2Config | None = None, host: str = "127.0.0.1") -> None:
+                 config: Ros2Config | None = None, host: str = "127.0.0.1",
+                 frames: bool = False) -> None:
         layout = bag_layout(system, config)
         topics = device_topics(system, config)
         schemas = {name: device_schema(system, name) for name in topics}
-        self.foxglove = FoxgloveSink(layout, topics, schemas, port=port, host=host)
-        super().__init__(self.foxglove, system, devices=topics, path=self.foxglove.url)
+        self.foxglove = FoxgloveSink(layout, topics, schemas, port=port, host=host, frames=frames)
+        super().__init__(self.foxglove, system, devices=topics, path=self.foxglove.url,
+                         joint_hz=JOINT_HZ)
+
+    def attach(self, buses: Sequence[Any]) -> None:
+        """Tap the buses for the frames' channels, if they are served (else
+        the frames cost nothing)."""
+        if self.foxglove.frames:
+            super().attach(buses)

@@ -15,9 +15,9 @@ topic                          type                                  written
 ``/dynamic_joint_states``      ``control_msgs/msg/DynamicJointState`` at the bridge's
                                                                      ``dynamic_joint_states_hz``
                                                                      (50 Hz), and at each refresh
-``/diagnostics``               ``diagnostic_msgs/msg/DiagnosticArray`` at each refresh and when a
-                                                                     device's health, fault or bus
-                                                                     health changes
+``/diagnostics``               ``diagnostic_msgs/msg/DiagnosticArray`` at each status refresh
+                                                                     (0.25 s by default), from
+                                                                     its snapshot
 ``/from_can_bus``              ``can_msgs/msg/Frame``                every frame received
 ``/to_can_bus``                ``can_msgs/msg/Frame``                every frame sent
 ============================== ===================================== ===============================
@@ -367,7 +367,7 @@ class StateSampler:
 
     def __init__(self, system: CanSystem, layout: BagLayout,
                  put: Callable[[str, int, bytes | dict[str, Any]], None], *,
-                 devices: Mapping[str, str] | None = None) -> None:
+                 devices: Mapping[str, str] | None = None, joint_hz: float | None = None) -> None:
         self.system = system
         self.layout = layout
         self._put = put
@@ -385,38 +385,41 @@ class StateSampler:
         hz = layout.dynamic_hz
         self._dynamic_period_ns = None if not hz else round(1e9 / hz)
         self._next_dynamic_ns = 0
-        buses = system.buses
-        self._watched: list[tuple[Device, Any]] = [(d, buses.get(d.bus)) for d in system.devices]
-        self._health: list[tuple[object, bool, bool]] | None = None
+        # joint states at most this often (None: each cycle that brought feedback)
+        self._joint_period_ns = None if not joint_hz else round(1e9 / joint_hz)
+        self._next_joint_ns = 0
         self.cycles = 0
 
     # ---- per cycle ---------------------------------------------------------
     def cycle(self, now_ns: int | None = None, wall_offset_ns: int | None = None) -> None:
         """After a ``read()``: a joint state when any joint's feedback is
-        newer than in the last one; a dynamic joint state when due; the
-        diagnostics when a device's health, fault or bus health changed.
+        newer than in the last one (at most every ``joint_hz``'s period, if
+        given); a dynamic joint state (and each device's JSON state) when due.
+        The diagnostics come with each status snapshot (:meth:`refresh`).
         ``now_ns`` is the system clock's time (default: now), and
         ``wall_offset_ns`` turns it into Unix time (default: the wall clock's
         offset now)."""
         now = self.system.clock.now_ns() if now_ns is None else now_ns
         offset = time.time_ns() - now if wall_offset_ns is None else wall_offset_ns
         self.cycles += 1
-        stamps = self._stamps
-        changed = False
-        for index, (_, freshness, _) in enumerate(self._joints):
-            stamp = freshness.stamp_ns
-            if stamp != stamps[index]:
-                stamps[index] = stamp
-                changed = True
-        if changed:
-            self._joint_state(now + offset, offset)
+        joint_period = self._joint_period_ns
+        if joint_period is None or now >= self._next_joint_ns:
+            stamps = self._stamps
+            changed = False
+            for index, (_, freshness, _) in enumerate(self._joints):
+                stamp = freshness.stamp_ns
+                if stamp != stamps[index]:
+                    stamps[index] = stamp
+                    changed = True
+            if changed:
+                if joint_period is not None:
+                    self._next_joint_ns = max(self._next_joint_ns + joint_period, now)
+                self._joint_state(now + offset, offset)
         period = self._dynamic_period_ns
         if period is not None and now >= self._next_dynamic_ns:
             self._next_dynamic_ns = max(self._next_dynamic_ns + period, now)
             self._dynamic_state(now + offset)
             self._device_states(now, now + offset)
-        if self._health_changed():
-            self._diagnostics(self.system.snapshot(), now + offset)
 
     __call__ = cycle
 
@@ -487,15 +490,6 @@ class StateSampler:
         self._put(self.layout.diagnostics, log_ns,
                   diagnostics_cdr(system_snapshot, node=self.layout.node, stamp_ns=log_ns))
 
-    def _health_changed(self) -> bool:
-        """Whether a device's health, fault or bus health changed since the
-        last cycle (O(devices)); the first call only takes note."""
-        keys: list[tuple[object, bool, bool]] = [
-            (d.health_state, d.fault_code != 0, bool(b.healthy) if b is not None else True)
-            for d, b in self._watched]
-        before, self._health = self._health, keys
-        return before is not None and before != keys
-
 
 def then(controller: Callable[[float, float], object] | None,
          after: Callable[[], object]) -> Callable[[float, float], None]:
@@ -521,12 +515,14 @@ class LiveSink:
 
     def __init__(self, sink: TopicSink, system: CanSystem, *,
                  stamp: Callable[[], float] | None = None,
-                 devices: Mapping[str, str] | None = None, path: str | Path = "sink") -> None:
+                 devices: Mapping[str, str] | None = None, path: str | Path = "sink",
+                 joint_hz: float | None = None) -> None:
         from canplug.recording import Recorder
 
         self.sink = sink
         self.layout = sink.layout
-        self.sampler = StateSampler(system, self.layout, sink.put, devices=devices)
+        self.sampler = StateSampler(system, self.layout, sink.put, devices=devices,
+                                    joint_hz=joint_hz)
         try:
             self.recorder = Recorder(path, self.layout.buses, writer=sink, stamp=stamp)
         except BaseException:

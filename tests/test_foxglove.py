@@ -48,10 +48,14 @@ def store() -> Any:
 
 
 def _start(config: Path, *args: str, cwd: Path) -> tuple[subprocess.Popen[str], int]:
-    """``canplug run CONFIG --foxglove 0``, and the port it printed."""
+    """``canplug run CONFIG --foxglove 0``, and the port it printed; its
+    JSON lines go to ``cwd/run.jsonl`` (a pipe nobody reads would fill, and
+    block the run)."""
+    out = (cwd / "run.jsonl").open("w", encoding="utf-8")
     proc = subprocess.Popen([sys.executable, "-m", "canplug", "run", str(config), "--json",
-                             "--foxglove", "0", *args], cwd=cwd, stdout=subprocess.PIPE,
+                             "--foxglove", "0", *args], cwd=cwd, stdout=out,
                             stderr=subprocess.PIPE, text=True)
+    out.close()  # the child has its own
     assert proc.stderr is not None
     for line in proc.stderr:
         if line.startswith("foxglove: serving ws://127.0.0.1:"):
@@ -63,7 +67,8 @@ def _start(config: Path, *args: str, cwd: Path) -> tuple[subprocess.Popen[str], 
 async def _session(port: int, topics: list[str], count: int) -> tuple[str | None, dict[str, Any],
                                                                       dict[str, list[tuple[int, bytes]]]]:
     """Connect, read the advertised channels, subscribe to ``topics``, take
-    ``count`` messages: (subprotocol, channels by topic, messages by topic)."""
+    ``count`` messages and at least one of each: (subprotocol, channels by
+    topic, messages by topic)."""
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
                                   max_size=None) as ws:
         channels: dict[str, Any] = {}
@@ -76,7 +81,10 @@ async def _session(port: int, topics: list[str], count: int) -> tuple[str | None
             {"id": index, "channelId": channels[topic]["id"]}
             for index, topic in subscriptions.items()]}))
         got: dict[str, list[tuple[int, bytes]]] = {topic: [] for topic in topics}
-        for _ in range(count):
+        taken = 0
+        # until each channel has sent something and ``count`` messages came (a bound: 100,000)
+        while (taken < count or not all(got.values())) and taken < 100_000:
+            taken += 1
             data = await asyncio.wait_for(ws.recv(), 10)
             if isinstance(data, str):
                 continue  # a status or a new advertisement
@@ -87,7 +95,8 @@ async def _session(port: int, topics: list[str], count: int) -> tuple[str | None
 
 
 def test_a_websocket_client_subscribes_and_decodes(tmp_path: Path, store: Any) -> None:
-    proc, port = _start(EXAMPLES / "quadruped.yaml", "--duration", "6", cwd=tmp_path)
+    proc, port = _start(EXAMPLES / "quadruped.yaml", "--duration", "60", "--foxglove-frames",
+                        cwd=tmp_path)
     try:
         bridge = resolve_topics(Ros2Config())
         wanted = [bridge["joint_states_topic"], bridge["dynamic_joint_states_topic"],
@@ -96,7 +105,8 @@ def test_a_websocket_client_subscribes_and_decodes(tmp_path: Path, store: Any) -
         protocol, channels, got = asyncio.run(_session(port, wanted, 600))
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=60)
+    out = (tmp_path / "run.jsonl").read_text(encoding="utf-8")
     assert proc.returncode == 130, err
     assert protocol == "foxglove.sdk.v1"
     # the bridge's and the bag's topics and types, CDR with the .msg definitions
@@ -169,3 +179,16 @@ def test_foxglove_without_the_extra_or_on_a_taken_port_is_one_line(tmp_path: Pat
     assert result.stderr.strip().splitlines()[-1] == (
         'error: --foxglove needs foxglove-sdk, which is not installed: pip install '
         '"canplug[foxglove]"')
+
+
+def test_the_frames_are_served_only_when_asked(tmp_path: Path) -> None:
+    proc, port = _start(EXAMPLES / "arm4.yaml", "--duration", "60", cwd=tmp_path)
+    try:
+        protocol, channels, got = asyncio.run(_session(port, ["/robot_joint_states"], 20))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    assert "/from_can_bus" not in channels and "/to_can_bus" not in channels
+    assert {"/robot_joint_states", "/dynamic_joint_states", "/diagnostics",
+            "/canplug/devices/elbow"} <= set(channels)
+    assert len(got["/robot_joint_states"]) >= 15

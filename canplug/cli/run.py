@@ -77,6 +77,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "device's signals and every frame to Foxglove on "
                              "ws://127.0.0.1:PORT (default 8765; 0: a free port, printed); "
                              'needs pip install "canplug[foxglove]"')
+    parser.add_argument("--foxglove-frames", action="store_true",
+                        help="also serve every frame to Foxglove (can_msgs/Frame on "
+                             "/from_can_bus, /to_can_bus, as the bag)")
     add_bus_override(parser)
     parser.add_argument("--record", type=Path, default=None, metavar="FILE",
                         help="write every frame received and sent, with its time, direction "
@@ -124,7 +127,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
             if args.foxglove is not None:
-                foxglove = _serve_foxglove(app, args.foxglove)
+                foxglove = _serve_foxglove(app, args.foxglove, args.foxglove_frames)
             app.open()  # the buses open; nothing is enabled yet, a signal still ends at once
             if recorder is not None:  # before the first enable frame: every frame is in the file
                 recorder.attach(app.system.buses.values())
@@ -214,13 +217,13 @@ def _bag(path: Path, storage: str, app: App) -> LiveBag:
     return LiveBag(path, app.system, storage=storage, config=ros2_config(app.spec))
 
 
-def _serve_foxglove(app: App, port_number: int) -> LiveFoxglove:
+def _serve_foxglove(app: App, port_number: int, frames: bool) -> LiveFoxglove:
     """Start the Foxglove server (see :mod:`canplug.foxglove`); a port that
     cannot be had is a runtime failure."""
     from canplug.foxglove import LiveFoxglove
     from canplug.rosbag import ros2_config
 
-    live = LiveFoxglove(app.system, port=port_number, config=ros2_config(app.spec))
+    live = LiveFoxglove(app.system, port=port_number, config=ros2_config(app.spec), frames=frames)
     line(f"foxglove: serving {live.foxglove.url} (Foxglove: Open connection, Foxglove WebSocket)")
     return live
 
