@@ -59,3 +59,16 @@ def test_cycle_benchmark_measures_both_layouts_and_many(tmp_path: Path) -> None:
     assert many["devices"] == 8
     assert {"hand", "lean", "canplug"} <= set(many)
     assert many["canplug"]["rate_hz"] > 0
+
+
+def test_foxglove_benchmark_compares_on_and_off_with_a_client(tmp_path: Path) -> None:
+    pytest.importorskip("foxglove", reason="foxglove-sdk (the foxglove extra) is not installed")
+    pytest.importorskip("websockets", reason="the websockets package is not installed")
+    _, summary = _run("foxglove.py", "--duration", "0.5", "--repeats", "1", "--configs", "arm4",
+                      cwd=tmp_path)
+    assert summary["benchmark"] == "foxglove"
+    arm = summary["results"]["arm4"]
+    assert arm["rate_off_hz"] > 0 and arm["rate_on_hz"] > 0
+    assert arm["ratio_rate"] == pytest.approx(arm["rate_on_hz"] / arm["rate_off_hz"])
+    run = arm["runs"]["on"][0]
+    assert run["subscribed"] and run["messages"]["/robot_joint_states"] > 0
