@@ -35,8 +35,8 @@ from canplug.freshness import FreshnessCounters, Health
 
 if TYPE_CHECKING:
     from canplug.config_model import DeviceSpec
-    from canplug.device_type_spec import (CommandInterfaceSpec, LifecycleEvent, PolicySpec,
-                                          StateInterfaceSpec)
+    from canplug.device_type_spec import (AddressingSpec, CommandInterfaceSpec, LifecycleEvent,
+                                          PolicySpec, StateInterfaceSpec)
     from canplug.fault_monitor import FaultMonitor
     from canplug.freshness import Freshness
     from canplug.signal_codec import SignalCodec
@@ -84,6 +84,7 @@ class Device:
         faults: list[FaultMonitor],
         claimed: dict[int, str],
         bus: str,
+        addressing: Mapping[str, AddressingSpec] | None = None,
     ) -> None:
         self.name = spec.name
         self.node_id = spec.node_id
@@ -99,6 +100,7 @@ class Device:
         self.claimed_ids = claimed
         """Route key -> DBC message, for every message of the type at this node
         (used or not): the device's address space on its bus."""
+        self._addressing: Mapping[str, AddressingSpec] = dict(addressing or {})
         type_spec = device_type.spec
         self.on_stale = policy.on_stale
         self.health_state = Health.LOST
@@ -152,6 +154,13 @@ class Device:
         self._frames: dict[int, can.Message] = {}  # the reused frame of each command, by id(command)
         self._reject_feedback = policy.feedback_out_of_range == "reject"
 
+    def addressing_of(self, message: str) -> AddressingSpec | None:
+        """How DBC message ``message`` is addressed for this device: the
+        device's own addressing (its configuration's ``message_addressing``),
+        else its type's."""
+        own = self._addressing.get(message)
+        return own if own is not None else self.device_type.spec.addressing_of(message)
+
     # ---- summaries -----------------------------------------------------
     @property
     def health_streams(self) -> list[RxStream]:
@@ -168,8 +177,10 @@ class Device:
 
     @property
     def reply_stream(self) -> RxStream | None:
-        """The first reply stream, if the device has one."""
-        return next((s for s in self.streams if s.kind == "reply"), None)
+        """The reply stream of the first command that owes one, else the first
+        reply stream, if the device has one (an action's echo is no main stream)."""
+        owed = next((c.reply for c in self.command_messages if c.reply is not None), None)
+        return owed or next((s for s in self.streams if s.kind == "reply"), None)
 
     @property
     def freshness(self) -> Freshness:
@@ -297,6 +308,7 @@ class Device:
         simple = len(streams) == 1 and not streams[0].match and streams[0].query is None
         only = streams[0]
         pairs = tuple(only.signals.items())
+        scaled = tuple((local, k, o) for local, (k, o) in only.scales.items())
         freshness = only.freshness
 
         def validate(signals: Mapping[str, float]) -> None:
@@ -358,6 +370,8 @@ class Device:
                     values = {local: signals[signal] for local, signal in pairs}
                 except KeyError:
                     return general(msg, now_ns, signals, skipped)  # a short frame: judged in full
+                for local, k, o in scaled:  # the declared units: signal * scale + offset
+                    values[local] = values[local] * k + o
                 newest = judged(msg, data)
                 if newest is None:
                     return True
@@ -394,7 +408,8 @@ class Device:
                         raise FrameError(
                             f"{self.name}: {codec.name} of {len(data)} bytes lacks signal {signal!r}"
                         )
-                    values[local] = value
+                    scale = stream.scales.get(local)
+                    values[local] = value if scale is None else value * scale[0] + scale[1]
                 taken.append((stream, values))
             newest = judged(msg, data)
             if newest is None:
@@ -612,6 +627,7 @@ class Device:
         try:
             converted = self.device_type.convert_command(local) if local else local
             signals: dict[str, float] = {}
+            scales = command.scales
             for name, value in converted.items():
                 signal = command.interfaces.get(name)
                 if signal is None:
@@ -619,7 +635,9 @@ class Device:
                                      f"{command.name} ({sorted(command.interfaces)})")
                 if not math.isfinite(value):
                     raise ValueError(f"returned {value} for {name!r}, expected a finite number")
-                signals[signal] = value
+                scale = scales.get(name)
+                # the declared units: interface = signal * scale + offset
+                signals[signal] = value if scale is None else (value - scale[1]) / scale[0]
             for signal, (low, high) in command.reject.items():
                 if signal in signals and not low <= signals[signal] <= high:
                     self.rejected += 1

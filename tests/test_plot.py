@@ -171,8 +171,9 @@ def test_one_panel_per_unit_with_units_legends_beside_and_the_sources_in_the_tit
 
 def test_an_odrive_command_is_plotted_in_rad_beside_its_position(
         tmp_path: Path, channel: str, registry: Registry) -> None:
-    """The ODrive's setpoints are turns on the wire; the plot shows them in
-    rad, on the position's axis, where the position follows them."""
+    """The ODrive's setpoints are turns on the wire (its interfaces' scale,
+    2*pi); the plot shows them in rad, on the position's axis, where the
+    position follows them."""
     pytest.importorskip("matplotlib")
     from canplug.tools.plot import plot_log
 
@@ -197,7 +198,7 @@ def test_an_odrive_command_is_plotted_in_rad_beside_its_position(
     series = {s.name: s for s in collected.series}
     command, position = series["hip/command_position"], series["hip/position"]
     assert command.unit == position.unit == "rad"
-    assert command.inverse is not None and abs(command.inverse[0] - 1 / (2 * 3.141592653589793)) < 1e-12
+    assert command.inverse is None  # its turns are the interface's declared scale: data, applied
     assert max(abs(v) for v in command.v) > 0.9  # the sine's 1 rad, not its 0.16 turns
     assert max(abs(v) for v in command.v) == pytest.approx(max(abs(v) for v in position.v), abs=0.1)
     axes = _axes(collected)

@@ -124,6 +124,8 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
             if args.bag is not None:
                 bag = _bag(args.bag, args.bag_storage, app)
             warn_budget(app.budgets)
+            for advice in app.controller.advice():
+                warn(advice)
             if args.metrics_port is not None:
                 metrics = _serve_metrics(app, args.metrics_port)
             if args.foxglove is not None:

@@ -16,13 +16,14 @@ Where the values come from:
   command frames the log says were sent, decoded by the engine's codec
   (:meth:`canplug.tools.wire_map.Decoded.command_values`). A frame holds the
   signals *after* the device type's ``convert_command``, clamped and
-  quantized. When the device type does not override ``convert_command`` (the
-  identity) these are the interface's values as sent. When it does, the
-  conversion is probed (:func:`linear_command`): a linear map of the
-  interface alone (the ODrive's rad -> turns) is inverted, so a command is
-  drawn in its state's unit, rad, never turns; any other has no honest
-  inverse, so the signal-level values are plotted and the legend says
-  ``signal level``.
+  quantized, in the interface's declared unit (its ``scale`` and ``offset``
+  are data, so they are inverted exactly). When the device type does not
+  override ``convert_command`` (the identity) these are the interface's
+  values as sent. When it does, the conversion is probed
+  (:func:`linear_command`): a linear map of the interface alone (a gear, rad
+  -> turns) is inverted, so a command is drawn in its state's unit, rad,
+  never turns; any other has no honest inverse, so the signal-level values
+  are plotted and the legend says ``signal level``.
 
 The figure: one panel per unit (a 24 V bus voltage never flattens the
 joints' curves), each y label the quantities and their unit, time since the

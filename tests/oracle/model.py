@@ -12,7 +12,8 @@ the candidate device's own DBC), decoded by cantools with that device's
 ranges, matched to the device's streams by their ``match`` signals, judged
 as the device-type schema says a frame is judged (a missing non-optional
 signal, a non-finite value, a value outside its range under policy
-``reject``: the frame refreshes nothing), passed through the type's
+``reject``: the frame refreshes nothing), put in each interface's declared
+unit (``signal * scale + offset``), passed through the type's
 ``convert_feedback`` (the plugin's declared conversion), and kept as the
 device's newest state. Fault signals are taken raw (the code the device
 sent) and confirmed after ``confirm`` consecutive frames, as
@@ -93,6 +94,20 @@ def node_range(device_type: DeviceType) -> tuple[int, int]:
     return 0, high
 
 
+def _carries(stream: OStream, signal_name: str) -> bool:
+    """Whether every frame of ``stream`` holds the signal, as cantools lays the
+    message out: a signal of no multiplexer branch always; one of a branch
+    when the stream's ``match`` selects that branch (nested branches each)."""
+    message = stream.message
+    signal = message.get_signal_by_name(signal_name)
+    while signal.multiplexer_signal is not None:
+        selected = stream.match.get(signal.multiplexer_signal)
+        if selected is None or int(selected) not in (signal.multiplexer_ids or ()):
+            return False
+        signal = message.get_signal_by_name(signal.multiplexer_signal)
+    return True
+
+
 # ---- cantools, with the ranges rewritten --------------------------------------------
 
 RangeKey = tuple[tuple[str, float, float], ...]
@@ -111,18 +126,29 @@ def range_key(*given: Mapping[str, SignalRange]) -> RangeKey:
 def load_ranged_db(path: str, ranges: RangeKey) -> Any:
     """The DBC at ``path``, loaded by cantools, each signal of ``ranges``
     rewritten: scale ``(max - min) / (2**n - 1)``, offset ``min``, limits
-    ``[min, max]``. Cached per (file, ranges): never modified after."""
+    ``[min, max]`` (the documented rule, ``SignalRange``), unless the range
+    restates the DBC (the same limits, the DBC's scale and offset the range's
+    rounded to the digits written): then the DBC's own numbers stand.
+    Cached per (file, ranges): never modified after."""
     db = cantools.database.load_file(path, database_format="dbc", strict=True)
     for key, minimum, maximum in ranges:
         message_name, _, signal_name = key.partition(".")
         signal = db.get_message_by_name(message_name).get_signal_by_name(signal_name)
         assert not signal.is_float, key
         span = (1 << signal.length) - 1
-        signal.conversion = BaseConversion.factory(
-            scale=(maximum - minimum) / span, offset=minimum, choices=signal.choices, is_float=False)
+        scale, offset = (maximum - minimum) / span, minimum
+        if not (signal.minimum == minimum and signal.maximum == maximum
+                and _written(scale, signal.scale) and _written(offset, signal.offset)):
+            signal.conversion = BaseConversion.factory(
+                scale=scale, offset=offset, choices=signal.choices, is_float=False)
         signal.minimum = minimum
         signal.maximum = maximum
     return db
+
+
+def _written(exact: float, written: float) -> bool:
+    """``written`` is ``exact`` rounded to some 4 to 17 significant digits."""
+    return written == exact or any(float(f"{exact:.{d}g}") == written for d in range(4, 18))
 
 
 def fault_names(kind: str, value: int, names: Mapping[int, str]) -> list[str]:
@@ -255,6 +281,10 @@ class OracleDevice:
             else:
                 chosen = [s for s in self.streams.values()
                           if iface.signal in {sig.name for sig in s.message.signals}]
+                # of a multiplexed message, the streams whose every frame carries it (the
+                # schema's rule): those whose match selects a branch that has the signal
+                carrying = [s for s in chosen if _carries(s, iface.signal)]
+                chosen = carrying or chosen
             for stream in chosen:
                 stream.interfaces[local] = iface.signal
                 if iface.optional:
@@ -349,7 +379,9 @@ class OracleDevice:
                         continue
                     out.reason, out.count = f"{len(data)} bytes lack {signal!r}", "malformed"
                     return out
-                picked[local] = float(signals[signal])
+                iface = self.type_spec.state_interfaces[local]
+                # the declared units: cantools' value, then the interface's scale and offset
+                picked[local] = float(signals[signal]) * iface.scale + iface.offset
             if picked and self.converts:
                 try:
                     converted = dict(self.device_type.convert_feedback(dict(picked)))
