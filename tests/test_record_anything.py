@@ -223,3 +223,30 @@ def test_tune_records_every_step(tmp_path: Path, channel: str,
     # every step enabled its actuators: more than one enter-motor-mode per device
     enters = [m for m in sent if bytes(m.data) == bytes.fromhex("fffffffffffffffc")]
     assert len(enters) >= 2 * 4
+
+
+def test_act_shows_the_rmdx_set_zero_offset(tmp_path: Path, channel: str,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """RMD-X's 0x64 (write the current position as zero) answers with the
+    encoder offset it wrote: act shows it, decoded, in its unit."""
+    text = (EXAMPLES / "rmdx3.yaml").read_text(encoding="utf-8")
+    config = tmp_path / "rmdx3.yaml"
+    config.write_text(re.sub(r"channel: ([\w-]+)", f"channel: {channel}", text), encoding="utf-8")
+    assert main(["act", str(config), "base", "set_zero", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    reply = record["reply"]
+    assert (reply["stream"], reply["message"]) == ("zero_offset", "RMD_Reply")
+    assert reply["signals"]["command"] == 0x64 and "encoder_offset" in reply["signals"]
+    assert reply["state"] == {"encoder_offset": reply["signals"]["encoder_offset"]}
+
+
+def test_a_bag_without_rosbags_is_one_line_naming_the_extra(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setitem(sys.modules, "rosbags", None)  # as if not installed
+    for argv in (["run", str(EXAMPLES / "arm4.yaml"), "--duration", "0", "--bag", str(tmp_path / "b")],
+                 ["bag", str(tmp_path / "x.blf"), str(EXAMPLES / "arm4.yaml"), str(tmp_path / "c")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].endswith('needs rosbags, which is not installed: '
+                                                 'pip install "canplug[bag]"'), err
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
