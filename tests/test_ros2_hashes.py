@@ -59,6 +59,15 @@ def typestore():  # type: ignore[no-untyped-def]
     extra = {}
     for name in ("control_msgs/msg/InterfaceValue", "control_msgs/msg/DynamicJointState"):
         extra.update(typesys.get_types_from_msg(MESSAGE_DEFINITIONS[name], name))
+    # ros2_socketcan's messages, as their packages have them (ros_canopen's can_msgs/msg/Frame.msg,
+    # ros2_socketcan_msgs/msg/FdFrame.msg): not canplug's copies, so the field check means something
+    for name, text in (("can_msgs/msg/Frame", "std_msgs/Header header\nuint32 id\nbool is_rtr\n"
+                                              "bool is_extended\nbool is_error\nuint8 dlc\n"
+                                              "uint8[8] data\n"),
+                       ("ros2_socketcan_msgs/msg/FdFrame", "std_msgs/Header header\nuint32 id\n"
+                                                           "bool is_extended\nbool is_error\n"
+                                                           "uint8 len\nuint8[<=64] data\n")):
+        extra.update(typesys.get_types_from_msg(text, name))
     store.register(extra)
     return store
 
