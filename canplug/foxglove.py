@@ -10,19 +10,14 @@ the same topics, ROS 2 types, ``.msg`` definitions (schema encoding
 read them as they read a ROS 2 robot's, plus one JSON channel per device
 with its decoded signals:
 
-=================================== ============================================== ==========
-channel                             schema                                         encoding
-=================================== ============================================== ==========
-``/robot_joint_states``             ``sensor_msgs/msg/JointState`` (at most        cdr
-                                    :data:`JOINT_HZ`)
-``/dynamic_joint_states``           ``control_msgs/msg/DynamicJointState``         cdr
-``/diagnostics``                    ``diagnostic_msgs/msg/DiagnosticArray``        cdr
-``/from_can_bus``, ``/to_can_bus``  ``can_msgs/msg/Frame`` (per bus, as the bag;   cdr
-                                    with ``--foxglove-frames`` only)
-``/canplug/devices/<device>``       ``canplug.Device.<device>`` (a JSON schema: its json
-                                    state interfaces with their units, health,
-                                    each stream's age)
-=================================== ============================================== ==========
+- ``/robot_joint_states``: ``sensor_msgs/msg/JointState`` (at most
+  :data:`JOINT_HZ` a second), cdr;
+- ``/dynamic_joint_states``: ``control_msgs/msg/DynamicJointState``, cdr;
+- ``/diagnostics``: ``diagnostic_msgs/msg/DiagnosticArray``, cdr;
+- ``/canplug/devices/<device>``: a JSON schema ``canplug.Device.<device>``
+  (its state interfaces with their units, health, each stream's age), json;
+- ``/from_can_bus``, ``/to_can_bus`` (per bus, as the bag):
+  ``can_msgs/msg/Frame``, cdr, with ``--foxglove-frames`` only.
 
 Off the loop, as the bag: the loop thread packs the states (a few µs) and
 queues them; the recorder's writer thread hands them to the server, whose

@@ -6,21 +6,14 @@ A bag holds what the ROS 2 bridge publishes, under the same topic names,
 types and message definitions (one source: :mod:`canplug.ros2`), so that a
 live run and a bag look the same to a ROS tool:
 
-============================== ===================================== ===============================
-topic                          type                                  written
-============================== ===================================== ===============================
-``/robot_joint_states``        ``sensor_msgs/msg/JointState``        each cycle that brought new
-                                                                     feedback, and at each status
-                                                                     refresh
-``/dynamic_joint_states``      ``control_msgs/msg/DynamicJointState`` at the bridge's
-                                                                     ``dynamic_joint_states_hz``
-                                                                     (50 Hz), and at each refresh
-``/diagnostics``               ``diagnostic_msgs/msg/DiagnosticArray`` at each status refresh
-                                                                     (0.25 s by default), from
-                                                                     its snapshot
-``/from_can_bus``              ``can_msgs/msg/Frame``                every frame received
-``/to_can_bus``                ``can_msgs/msg/Frame``                every frame sent
-============================== ===================================== ===============================
+- ``/robot_joint_states``, ``sensor_msgs/msg/JointState``: each cycle that
+  brought new feedback, and at each status refresh;
+- ``/dynamic_joint_states``, ``control_msgs/msg/DynamicJointState``: at the
+  bridge's ``dynamic_joint_states_hz`` (50 Hz), and at each refresh;
+- ``/diagnostics``, ``diagnostic_msgs/msg/DiagnosticArray``: at each status
+  refresh (0.25 s by default), from its snapshot;
+- ``/from_can_bus``, ``/to_can_bus``, ``can_msgs/msg/Frame``: every frame
+  received, every frame sent.
 
 The frames' topics are ros2_socketcan's: its receiver publishes what it
 receives on ``from_can_bus`` and its sender sends what it takes on
@@ -51,7 +44,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
@@ -70,7 +62,6 @@ from canplug.ros2.plan import dynamic_groups, resolve_topics, state_joints
 if TYPE_CHECKING:
     import can
 
-    from canplug.device import Device
     from canplug.freshness import Freshness
     from canplug.interface_handles import StateHandle
     from canplug.snapshot import SystemSnapshot

@@ -11,7 +11,6 @@ import math
 import subprocess
 import sys
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -276,7 +275,3 @@ def test_a_bag_that_exists_is_one_error_line_before_anything_opens(tmp_path: Pat
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("error: missing.blf: expected a log file")
     assert not (tmp_path / "out").exists()
-
-
-def _iter(path: Path) -> Iterator[Path]:
-    yield from path.iterdir()
