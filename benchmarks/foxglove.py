@@ -12,7 +12,9 @@ advertises and takes every message until the run ends (counted per
 channel). The runs are interleaved (off, on, off, on, ...) so that a machine
 whose load drifts hurts both alike; the status refresh is set to the whole
 run. Per config: the median rate and overruns (per 1,000 cycles) of each
-variant, and the ratio on / off. The last line is a JSON summary.
+variant, the ratio on / off, and the CPU time the run's process used (start-up
+included; a machine's load moves the rate, far less what a run needs). The
+last line is a JSON summary.
 
     python benchmarks/foxglove.py [--duration 3] [--repeats 3] [--configs arm4,quadruped]
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -69,6 +72,7 @@ def run_once(config: Path, duration: float, foxglove: bool) -> dict[str, Any]:
                str(duration), "--status-interval", str(duration)]
     if foxglove:
         command += ["--foxglove", "0"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     counts: Counter[str] = Counter()
     client: threading.Thread | None = None
@@ -87,13 +91,18 @@ def run_once(config: Path, duration: float, foxglove: bool) -> dict[str, Any]:
                                   name="bench-client", daemon=True)
         client.start()
     out, err = proc.communicate(timeout=duration + 120)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the run's process, reaped
     if client is not None:
         client.join(timeout=30)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed ({proc.returncode}): {err.strip()}")
     loop = json.loads(out.splitlines()[-1])["loop"]
     row: dict[str, Any] = {"cycles": loop["cycles"], "overruns": loop["overruns"],
-                           "rate_hz": loop["rate_hz"]}
+                           "rate_hz": loop["rate_hz"],
+                           # what the run's process used, start-up included: a machine's load
+                           # moves the rate, far less the CPU a run needs
+                           "cpu_s": (after.ru_utime + after.ru_stime)
+                           - (before.ru_utime + before.ru_stime)}
     if foxglove:
         row["subscribed"] = subscribed.is_set()
         row["messages"] = dict(counts)
@@ -118,12 +127,12 @@ def main() -> None:
                 results[name][variant].append(row)
                 taken = sum(row.get("messages", {}).values())
                 print(f"  {name:<10} foxglove {variant:<3} #{repeat + 1}: {row['cycles']} cycles, "
-                      f"{row['overruns']} overruns, {row['rate_hz']:.1f} Hz"
+                      f"{row['overruns']} overruns, {row['rate_hz']:.1f} Hz, CPU {row['cpu_s']:.2f} s"
                       + (f", client took {taken} messages on {len(row['messages'])} channels"
                          if variant == "on" else ""), flush=True)
     print(f"\n{args.duration:g} s runs, {args.repeats} repeats each, median")
     print(f"{'config':<10} {'rate off Hz':>12} {'rate on Hz':>11} {'on/off':>8} {'ovr/1k off':>11} "
-          f"{'ovr/1k on':>10} {'msgs/s on':>10}")
+          f"{'ovr/1k on':>10} {'msgs/s on':>10} {'CPU off s':>10} {'CPU on s':>9}")
     summary: dict[str, Any] = {}
     for name in configs:
         off, on = results[name]["off"], results[name]["on"]
@@ -133,12 +142,15 @@ def main() -> None:
         ovr_on = statistics.median(1000 * r["overruns"] / r["cycles"] for r in on)
         per_s = statistics.median(sum(r["messages"].values()) / args.duration for r in on)
         ratio = rate_on / rate_off if rate_off else float("nan")
+        cpu_off = statistics.median(r["cpu_s"] for r in off)
+        cpu_on = statistics.median(r["cpu_s"] for r in on)
         print(f"{name:<10} {rate_off:>12.1f} {rate_on:>11.1f} {ratio:>8.4f} {ovr_off:>11.2f} "
-              f"{ovr_on:>10.2f} {per_s:>10.0f}")
+              f"{ovr_on:>10.2f} {per_s:>10.0f} {cpu_off:>10.2f} {cpu_on:>9.2f}")
         summary[name] = {"rate_off_hz": rate_off, "rate_on_hz": rate_on, "ratio_rate": ratio,
                          "within_1_percent": abs(ratio - 1.0) <= 0.01,
                          "overruns_per_1000_off": ovr_off, "overruns_per_1000_on": ovr_on,
-                         "messages_per_s_on": per_s, "runs": results[name]}
+                         "messages_per_s_on": per_s, "cpu_off_s": cpu_off, "cpu_on_s": cpu_on,
+                         "runs": results[name]}
     print(json.dumps({"benchmark": "foxglove", "duration_s": args.duration,
                       "repeats": args.repeats, "results": summary}))
 
