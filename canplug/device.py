@@ -357,7 +357,8 @@ class Device:
                     continue
                 value = signals.get(monitor.signal)
                 # the coalesced frames carried the same fault bits (a change is never coalesced)
-                if value is not None and monitor.observe(monitor.raw(value), frames):
+                if value is not None and monitor.observe(
+                        int(value) if monitor.unscaled else monitor.raw(value), frames):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
         def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:

@@ -64,6 +64,8 @@ class FaultMonitor:
         self.offset = offset
         """The signal's linear map: a decoded (physical) value is turned back
         into the raw code its value table and ``names`` are keyed by."""
+        self.unscaled = scale == 1.0 and offset == 0.0
+        """Whether the physical value is the raw code (the common case, read per frame)."""
         self.ok_codes = ok_codes if kind == "code" else frozenset({0})
         """The codes that are no fault (``kind: code``): 0, and those a device
         type lists (a state field: 0 disabled, 1 enabled)."""
@@ -83,7 +85,7 @@ class FaultMonitor:
 
     def raw(self, value: float) -> int:
         """The raw code of a decoded (physical) value of the signal."""
-        if self.scale == 1.0 and self.offset == 0.0:
+        if self.unscaled:
             return int(value)
         return round((value - self.offset) / self.scale)
 

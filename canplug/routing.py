@@ -9,7 +9,7 @@ values). :class:`~canplug.system.CanSystem` registers what
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import can
@@ -96,17 +96,17 @@ def _payload_router(route: Route, device_type: DeviceType,
     signal = route.node_signal
     assert signal is not None
     own_lookup = type(device_type).node_id_of is not DeviceType.node_id_of
+    node_of: Callable[[bytes | bytearray], float | None]
     if not own_lookup:
-        extract = codec.extractor(signal)
-
-        def node_of(data: bytes | bytearray) -> int | None:
-            value = extract(data)
-            return None if value is None else int(value)
+        # the node signal's physical value, straight: node 2 is found as 2.0 (an int key
+        # and its equal float hash alike), a value no node has (2.5) finds none
+        node_of = codec.extractor(signal)
     else:
         node_id_of = device_type.node_id_of
 
-        def node_of(data: bytes | bytearray) -> int | None:
+        def node_of(data: bytes | bytearray) -> float | None:
             return node_id_of(bytes(data), codec, signal)
+    lookup: dict[float, FrameHandler] = {float(node): handler for node, handler in by_node.items()}
 
     def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
         data = msg.data
@@ -115,7 +115,7 @@ def _payload_router(route: Route, device_type: DeviceType,
             if len(data) > codec.length:
                 return False  # too long to be the message, and no node to blame
             raise FrameError(f"{codec.name}: {len(data)} bytes do not hold {signal!r}")
-        handler = by_node.get(node)
+        handler = lookup.get(node)
         if handler is None:
             return False
         return handler(msg, now_ns, skipped) if skipped else handler(msg, now_ns)
