@@ -5,7 +5,7 @@ the same engine in-process."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from canplug.clock import Clock, MonotonicClock
 from canplug.errors import ConfigError
 from canplug.budget import BusBudget
-from canplug.config import LoadedSystem, load_system
+from canplug.config import BusOverride, LoadedSystem, load_system
 from canplug.demo_controller import DemoController
 from canplug.loop import ControlLoop, period_ns
 from canplug.plugins import Registry
@@ -49,21 +49,13 @@ class App:
     budgets: list[BusBudget]
     queries: QueryScheduler
     realtime: RealtimeSettings
+    warnings: list[str] = field(default_factory=list)
+    """The whole-configuration checks' warnings (located lines), as ``check``
+    prints them."""
     bridge: Ros2Bridge | None = None
     other_joints: tuple[str, ...] = ()
     """With a bus selected (``--bus``): the joints of the configuration's other buses."""
-    loaded: LoadedSystem | None = None
-    """What :func:`check_config` found (the file's indices of a selected bus's devices)."""
     _stopped: bool = False
-
-    def advice(self) -> list[str]:
-        """What the demo controller cannot do of what the configuration asks
-        (:meth:`DemoController.advice`, key paths the file's), one line each;
-        none with ROS 2 on (the bridge sets the commands)."""
-        if self.controller is None:
-            return []
-        lines = self.controller.advice()
-        return lines if self.loaded is None else [self.loaded.in_file(a) for a in lines]
 
     def start(self) -> list[str]:
         """:meth:`open`, then :meth:`activate`; returns the warnings for settings
@@ -214,15 +206,17 @@ def ros2_section(spec: SystemSpec, ros2: bool | None = None,
 
 def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None = None,
                  clock: Clock | None = None, bus_factory: BusFactory | None = None,
+                 probe: bool = False, bus_override: BusOverride | None = None,
                  ros2: bool | None = None, bus: str | None = None) -> LoadedSystem:
     """Every check ``canplug run`` makes before it opens a bus, as ``canplug
     check`` runs them: the configuration, the device types, the bus budget,
     with ``simulate: true`` the simulated side of every device (built, not
     opened), and with ROS 2 on (see :func:`ros2_section`) the ``ros2``
     section against the devices (:func:`canplug.ros2.build_plan`: no DDS
-    opened, none needed), errors located in the file. ``bus``: the whole file
-    is checked, then that bus alone is built (``--bus``,
-    :func:`canplug.config.load_system`)."""
+    opened, none needed), errors located in the file. ``probe``: see
+    :func:`canplug.config.load_system`; ``bus_override`` replaces a bus's
+    transport (``--interface``, ...); ``bus``: the whole file is checked,
+    then that bus alone is built (``--bus``)."""
     def simulator(system: CanSystem) -> None:
         if system.spec.simulate:
             from canplug.sim import sim_devices  # a configuration on hardware never loads the simulator
@@ -244,7 +238,8 @@ def check_config(path: str | Path, registry: Registry, *, rate_hz: float | None 
                               f"one)", file=str(path), key_path=exc.key_path) from None
 
     return load_system(path, registry.device_types, rate_hz=rate_hz, clock=clock,
-                       bus_factory=bus_factory, checks=[simulator, ros2_plan], bus=bus)
+                       bus_factory=bus_factory, checks=[simulator, ros2_plan], probe=probe,
+                       bus_override=bus_override, bus=bus)
 
 
 def build_app(
@@ -255,6 +250,8 @@ def build_app(
     clock: Clock | None = None,
     bus_factory: BusFactory | None = None,
     sim_threaded: bool = False,
+    probe: bool = False,
+    bus_override: BusOverride | None = None,
     ros2: bool | None = None,
     bus: str | None = None,
 ) -> App:
@@ -264,6 +261,8 @@ def build_app(
     thread polls, sends and simulates in turn, so no thread competes with the
     loop for the GIL, and a run under a :class:`FakeClock` is deterministic.
     ``sim_threaded=True`` answers from a background thread instead.
+    ``probe=True`` builds a probe (a tune step): see :func:`check_config`.
+    ``bus_override`` replaces a bus's transport (``--interface``, ...).
 
     ROS 2 (:func:`ros2_section`: the config's ``ros2`` section, or ``ros2``
     forcing it on or off): the bridge replaces the demo controller; without
@@ -278,7 +277,7 @@ def build_app(
         except ValueError as exc:
             raise ConfigError(f"--rate: {exc}") from None
     loaded = check_config(path, registry, rate_hz=rate_hz, clock=clock, bus_factory=bus_factory,
-                          ros2=ros2, bus=bus)
+                          probe=probe, bus_override=bus_override, ros2=ros2, bus=bus)
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
     rate = rate_hz if rate_hz is not None else spec.loop.rate_hz
     ros2_config = ros2_section(spec, ros2, bus)
@@ -293,7 +292,7 @@ def build_app(
     controller = DemoController(system, spec.controller) if bridge is None else None
     loop = ControlLoop(system, rate, controller if bridge is None else bridge)
     app = App(spec, system, controller, loop, sim, sim_threaded, budgets, QueryScheduler(system),
-              RealtimeSettings(spec.timing), bridge, loaded.other_joints, loaded)
+              RealtimeSettings(spec.timing), list(loaded.warnings), bridge, loaded.other_joints)
     if app.queries.active or (sim is not None and not sim_threaded):
         loop.idle = app.idle
     if sim is not None and not sim_threaded and sim.timed:

@@ -22,7 +22,7 @@ import can
 
 from canplug.bus_errors import describe, is_fatal, is_transient
 from canplug.clock import Clock
-from canplug.errors import FrameError
+from canplug.errors import FrameError, exception_text
 from canplug.frame_timing import wire_bits
 
 __all__ = ["RxHandler", "Tap", "BusCounters", "BusEvent", "CanBus", "Reopen", "CLOCK_STEP_S",
@@ -363,6 +363,12 @@ class CanBus:
             raise ValueError(f"bus {self.name}: wire id 0x{arbitration_id:X} already has an observer")
         self._observers[key] = (handler, coalesce, flush)
 
+    def remove_observer(self, arbitration_id: int, extended: bool) -> None:
+        """Forget the observer of a wire id (its frames are unknown again);
+        nothing if it has none. Not for the hot path: a scan of one device
+        type after another on one bus."""
+        self._observers.pop(route_key(arbitration_id, extended), None)
+
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
         whichever comes first, without waiting for new frames. Returns the count.
@@ -627,7 +633,7 @@ class CanBus:
             return
         except Exception as exc:  # a plugin's conversion bug must not stop the loop
             counters.dispatch_errors += 1
-            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exc}"
+            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exception_text(exc)}"
             return
         if known:
             counters.decoded += 1

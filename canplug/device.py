@@ -30,7 +30,7 @@ from canplug.bus import CLOCK_STEP_S
 from canplug.device_parts import (Action, Command, FrameHandler, Query, Route, RxStream,
                                   owe_replies)
 from canplug.device_type import DeviceType
-from canplug.errors import EncodeError, FrameError, PluginError
+from canplug.errors import EncodeError, FrameError, PluginError, exception_text
 from canplug.freshness import FreshnessCounters, Health
 
 if TYPE_CHECKING:
@@ -113,6 +113,10 @@ class Device:
         self.last_command: dict[str, float] | None = None
         self.zero_command: dict[str, float] = dict(type_spec.zero_command)
         self.query_listener: QueryListener | None = None
+        self.state_units: dict[str, str | None] = {}
+        """Local state interface -> its unit (``rad``, ``°C``; ``None``: not known)."""
+        self.command_units: dict[str, str | None] = {}
+        """Local command interface -> its unit."""
         self.interface_streams: dict[str, RxStream] = {}
         """Local state interface -> the (first) stream feeding it."""
         for stream in streams:
@@ -353,7 +357,8 @@ class Device:
                     continue
                 value = signals.get(monitor.signal)
                 # the coalesced frames carried the same fault bits (a change is never coalesced)
-                if value is not None and monitor.observe(monitor.raw(value), frames):
+                if value is not None and monitor.observe(
+                        int(value) if monitor.unscaled else monitor.raw(value), frames):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
         def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
@@ -452,7 +457,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.feedback_errors += 1
             self.last_error = (f"convert_feedback of {message} failed: {type(exc).__name__}: "
-                               f"{exc}")
+                               f"{exception_text(exc)}")
             raise PluginError(self.last_error) from None
         return out
 
@@ -643,7 +648,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.command_errors += 1
             self._cycle_error = True
-            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exc}"
+            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exception_text(exc)}"
             return None
         self.clamped += clamped
         return route.frame(data)

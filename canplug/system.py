@@ -19,20 +19,21 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import can
 
 from canplug.bus import CanBus
-from canplug.bus_open import check_bus_arguments, open_python_can_bus
+from canplug.bus_open import cannot_open, check_bus_specs, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
-from canplug.device_build import build_device
+from canplug.device_build import build_devices
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError
+from canplug.errors import ConfigError, LifecycleError, TransportError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
@@ -42,7 +43,6 @@ from canplug.routing import rx_observers
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
 from canplug.tx_scheduler import TxScheduler
 from canplug.watchdog import CommandWatchdog
-from canplug.wire_ids import check_wire_ids
 
 if TYPE_CHECKING:
     from canplug.device_type_spec import LifecycleEvent
@@ -78,6 +78,12 @@ _SHUTDOWN_BUDGET_NS = 1_000_000_000
 """How long deactivation may spend sending exit frames, in all: a bus that
 takes every frame's timeout must not hold the others' frames, nor the exit."""
 
+_ACTIVATION_BUDGET_NS = 1_000_000_000
+"""How long activation may spend sending enable frames, in all: whatever
+``tx.frame_timeout_ms`` is, a TX path that stays full cannot hold the start
+(frames that would start later are skipped, counted, and ``activate()``
+returns ``ERROR``)."""
+
 
 def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
     """The real clock with ``timing``'s spin threshold settings: those of the
@@ -94,9 +100,11 @@ def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
 class CanSystem:
     """A set of CAN devices behind ``read()`` / ``write()``.
 
-    Construction validates the configuration against the device types (DBC
-    messages and signals, wire-id collisions, the devices' address spaces)
-    without touching a bus, so it is also the check behind ``canplug check``.
+    Construction builds the devices from the configuration and the device
+    types (:func:`~canplug.device_build.build_devices`: DBC messages and
+    signals, wire-id collisions, the devices' address spaces; the buses'
+    arguments, :func:`~canplug.bus_open.check_bus_specs`) without touching a
+    bus, so it is also the check behind ``canplug check``.
     """
 
     def __init__(
@@ -114,36 +122,22 @@ class CanSystem:
         """The clock of a control loop's wait for its next cycle (same time base)."""
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
-        self._check_bus_arguments()
-        self.devices: list[Device] = []
-        for index, dev_spec in enumerate(spec.devices):
-            device_type = device_types.get(dev_spec.type)
-            if device_type is None:
-                raise ConfigError(
-                    f"unknown device type {dev_spec.type!r}; expected one of "
-                    f"{sorted(device_types)} (see `canplug plugins`)",
-                    key_path=f"devices[{index}].type",
-                )
-            try:
-                bus_spec = next(b for b in spec.bus_specs if b.name == spec.bus_of(dev_spec))
-                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec))
-            except DbcError as exc:
-                raise DbcError(f"device type {dev_spec.type!r}: {exc}",
-                               key_path=f"devices[{index}].type") from None
-            except ConfigError as exc:
-                # device-level key paths are relative to the device's entry
-                path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
-                raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
-        check_wire_ids(self.devices)
+        check_bus_specs(spec)
+        self.devices: list[Device] = build_devices(spec, device_types)
         self.buses: dict[str, CanBus] = {}
         self.executors: dict[str, FrameExecutor] = {}
         self.fault_schedules: dict[str, FaultSchedule] = {}
         self._states: dict[str, float] = {}
         self._commands: dict[str, tuple[Device, str]] = {}
+        self._state_aliases: dict[str, str] = {}  # an old name of a renamed state interface -> its new one
+        self._aliases_warned: set[str] = set()
         # per bus: its devices, each with its state bindings (full name, local), read
         # under the bus's lock
+        on_bus: dict[str, list[Device]] = {b.name: [] for b in spec.bus_specs}
+        for device in self.devices:
+            on_bus[device.bus].append(device)
         self._per_bus: list[tuple[str, list[Device], list[tuple[Device, list[tuple[str, str]]]]]] = [
-            (b.name, [d for d in self.devices if d.bus == b.name], []) for b in spec.bus_specs]
+            (b.name, on_bus[b.name], []) for b in spec.bus_specs]
         self._bind_interfaces()
         self._polled: list[CanBus] = []
         self._behind: dict[str, int] = {}
@@ -181,8 +175,9 @@ class CanSystem:
         """Name every interface; two of one name (a device-scope ``p/position``
         and joint ``p``'s position) would each hide the other."""
         owners: dict[str, tuple[int, str]] = {}
+        bindings_of = {name: bindings for name, _, bindings in self._per_bus}
         for index, device in enumerate(self.devices):
-            per_bus = next(b for b in self._per_bus if b[0] == device.bus)[2]
+            per_bus = bindings_of[device.bus]
             bindings: list[tuple[str, str]] = []
             per_bus.append((device, bindings))
             for kind, specs in (("state", device.state_specs), ("command", device.command_specs)):
@@ -202,18 +197,12 @@ class CanSystem:
                         bindings.append((full, local))
                     else:
                         self._commands[full] = (device, local)
+            for old, new in device.device_type.spec.state_interface_aliases.items():
+                target = device.state_specs[new]
+                self._state_aliases[device.interface_name(old, target)] = \
+                    device.interface_name(new, target)
 
     # ---- validation ----------------------------------------------------
-    def _check_bus_arguments(self) -> None:
-        """What python-can's backend would refuse at open (``socketcand``
-        without host and port, a bad ``can_filters``), refused now."""
-        for index, bus in enumerate(self.spec.bus_specs):
-            problem = check_bus_arguments(bus.interface, bus.channel, bus.bitrate, dict(bus.options),
-                                          bus.fd, bus.data_bitrate)
-            if problem is not None:
-                where = f"buses[{index}]" if self.spec.buses else "bus"
-                raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")
-
     # ---- lifecycle -----------------------------------------------------
     def _require(self, *states: LifecycleState) -> None:
         if self.lifecycle not in states:
@@ -231,7 +220,14 @@ class CanSystem:
             for bus_spec in self.spec.bus_specs:
                 opener = self._opener(bus_spec)
                 first, longest = bus_spec.reopen_backoff_s
-                bus = CanBus(opener(), name=bus_spec.name, clock=self.clock, reopen=opener,
+                try:
+                    opened = opener()
+                except TransportError:
+                    raise
+                except Exception as exc:  # a factory of one's own, an injected down window:
+                    # the same one line as python-can's own failure to open
+                    raise cannot_open(bus_spec.interface, bus_spec.channel, exc) from None
+                bus = CanBus(opened, name=bus_spec.name, clock=self.clock, reopen=opener,
                              backoff_initial_s=first, backoff_max_s=longest,
                              bitrate=bus_spec.bitrate, data_bitrate=bus_spec.data_bitrate,
                              coalesce=self.spec.rx.coalesce)
@@ -323,7 +319,7 @@ class CanSystem:
             if self.lifecycle is LifecycleState.ACTIVE:
                 result = self.deactivate(timeout_s=timeout_s)
         except Exception as exc:  # one fault must not leave the buses open
-            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"deactivate: {type(exc).__name__}: {exception_text(exc)}")
             result = ReturnType.ERROR
         finally:
             self._close_buses()
@@ -342,7 +338,7 @@ class CanSystem:
         try:
             step()
         except Exception as exc:
-            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+            self.shutdown_errors.append(f"{what}: {type(exc).__name__}: {exception_text(exc)}")
             return False
         return True
 
@@ -359,7 +355,7 @@ class CanSystem:
                 out = device.lifecycle_messages(event)
             except Exception as exc:  # one device's fault costs that device's frames only
                 self.shutdown_errors.append(f"{event} frames of {device.name}: "
-                                            f"{type(exc).__name__}: {exc}")
+                                            f"{type(exc).__name__}: {exception_text(exc)}")
                 continue
             if out:
                 frames.setdefault(device.bus, []).extend(out)
@@ -367,7 +363,8 @@ class CanSystem:
 
     def _send_lifecycle(self, event: LifecycleEvent) -> ReturnType:
         with self._tx_lock:
-            return self._execute(self._lifecycle_frames(event))
+            deadline = self.clock.now_ns() + _ACTIVATION_BUDGET_NS
+            return self._execute(self._lifecycle_frames(event), deadline_ns=deadline)
 
     def _plan(self, frames: list[can.Message], deadline_ns: int | None = None,
               owners: Sequence[Device | None] | None = None) -> WritePlan:
@@ -402,7 +399,7 @@ class CanSystem:
                     # submit() sends only what is due now; its later frames are judged by release_tx()
                     result = executor.submit(plan) if scheduled else executor.execute(plan)
                 except Exception as exc:
-                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exc}")
+                    self.shutdown_errors.append(f"send on bus {bus_name}: {type(exc).__name__}: {exception_text(exc)}")
                     ok = False
                     continue
                 self.last_write = result
@@ -416,7 +413,7 @@ class CanSystem:
             results = execute_interleaved([(executor, plan) for _, executor, plan in jobs], self.clock)
         except Exception as exc:
             self.shutdown_errors.append(f"send on buses {[n for n, _, _ in jobs]}: "
-                                        f"{type(exc).__name__}: {exc}")
+                                        f"{type(exc).__name__}: {exception_text(exc)}")
             return ReturnType.ERROR
         for result in results:
             self.last_write = result
@@ -699,12 +696,30 @@ class CanSystem:
         """All command interfaces, ``<joint>/position`` style."""
         return list(self._commands)
 
+    def state_name(self, name: str) -> str:
+        """The state interface ``name`` stands for: itself, or for an old
+        name a device type keeps (``imu/orientation_x``), the new one
+        (``imu/orientation.x``), with a :class:`FutureWarning` the first time
+        each old name is used. :class:`KeyError` for a name neither is."""
+        if name in self._states:
+            return name
+        new = self._state_aliases.get(name)
+        if new is None:
+            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
+        if name not in self._aliases_warned:
+            self._aliases_warned.add(name)
+            warnings.warn(f"state interface {name!r} is now called {new!r}; the old name works "
+                          f"for one more release", FutureWarning, stacklevel=3)
+        return new
+
     def get_state(self, name: str) -> float:
-        """Value of a state interface as of the last ``read()`` (NaN before feedback)."""
+        """Value of a state interface as of the last ``read()`` (NaN before
+        feedback). An old name of a renamed interface works, with a warning
+        (see :meth:`state_name`)."""
         try:
             return self._states[name]
         except KeyError:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}") from None
+            return self._states[self.state_name(name)]
 
     def set_command(self, name: str, value: float) -> None:
         """Set a command interface; NaN clears it (its command is then not sent)."""
@@ -722,9 +737,7 @@ class CanSystem:
     def state_handle(self, name: str) -> StateHandle:
         """A state interface by reference, for a control loop: its ``.value`` is
         :meth:`get_state`'s without the look-up by name."""
-        if name not in self._states:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
-        return StateHandle(name, self._states)
+        return StateHandle(self.state_name(name), self._states)
 
     def command_handle(self, name: str) -> CommandHandle:
         """A command interface by reference, for a control loop: setting its

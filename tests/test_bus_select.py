@@ -171,15 +171,3 @@ def test_sim_with_bus(tmp_path: Path) -> None:
         sim.send_signal(signal.SIGTERM)
         _, err = sim.communicate(timeout=30)
     assert sim.returncode == 128 + signal.SIGTERM, err
-
-
-def test_warnings_name_the_files_device(registry: Registry) -> None:
-    """A warning about a device of the selected bus names it by its index in
-    the file (``devices[7]``), not in the selection (``devices[3]``)."""
-    loaded = load_system(QUADRUPED, registry.device_types, bus="rear")
-    assert loaded.device_indices == (4, 5, 6, 7, 9)
-    assert loaded.in_file("devices[3]: command interface 'x' has no default") == \
-        "devices[7]: command interface 'x' has no default"
-    assert loaded.in_file("controller.rl_hip: ...") == "controller.rl_hip: ..."
-    whole = load_system(QUADRUPED, registry.device_types)
-    assert whole.in_file("devices[3]: x") == "devices[3]: x"

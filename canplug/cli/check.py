@@ -49,7 +49,6 @@ def add_selection_options(parser: argparse.ArgumentParser, *, ros2: bool = True)
                                  'pip install "canplug[ros2]"')
 
 
-
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     """Check ``args.config``; print what it holds and its bus budget (with
     ``--bus``, that bus's part; with ROS 2 on, what the bridge would publish
@@ -69,41 +68,38 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         error(str(exc))
         return EXIT_BAD_INPUT
     spec, system, budgets = loaded.spec, loaded.system, loaded.budgets
-    summary = {
-        "valid": True,
-        "file": str(path),
-        "loop_rate_hz": spec.loop.rate_hz,
-        "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
-                   "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
-                  for b in spec.bus_specs],
-        "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
-                "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
-        "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
-                     "joint": d.joint} for d in system.devices],
-        "simulate": spec.simulate,
-        "budget": [b.as_dict() for b in budgets],
-        "ros2": (ros := _ros2_summary(loaded, ros2_section(spec, ros2, bus))),
-    }
-    if bus is not None:
-        summary["other_joints"] = list(loaded.other_joints)
+    ros = _ros2_summary(loaded, ros2_section(spec, ros2, bus))
     verbose: bool = getattr(args, "verbose", False)
     codecs = codec_report(system.devices) if verbose else []
-    if verbose:
-        summary["codecs"] = codecs
     warn_budget(budgets)
-    from canplug.demo_controller import DemoController
-
-    # the demo controller's, off with ROS 2 on (the bridge sets every command interface then)
-    advice = ([] if ros is not None else
-              [loaded.in_file(a) for a in DemoController(system, spec.controller).advice()])
-    for line in advice:
-        warn(line)
-    summary["warnings"] = advice
-    if as_json:
+    for warning in loaded.warnings:  # holds only in part, or has no effect: one line each
+        warn(warning)
+    if as_json:  # built only when asked: 10,000 devices' entries are not free
+        summary: dict[str, Any] = {
+            "valid": True,
+            "file": str(path),
+            "loop_rate_hz": spec.loop.rate_hz,
+            "buses": [{"name": b.name, "interface": b.interface, "channel": b.channel,
+                       "bitrate": b.bitrate, "fd": b.fd, "data_bitrate": b.data_bitrate}
+                      for b in spec.bus_specs],
+            "bus": {"name": spec.bus_specs[0].name, "interface": spec.bus_specs[0].interface,
+                    "channel": spec.bus_specs[0].channel, "bitrate": spec.bus_specs[0].bitrate},
+            "devices": [{"name": d.name, "type": d.device_type.name, "node_id": d.node_id,
+                         "joint": d.joint} for d in system.devices],
+            "simulate": spec.simulate,
+            "budget": [b.as_dict() for b in budgets],
+            "warnings": [*(w for b in budgets for w in b.warnings), *loaded.warnings],
+            "ros2": ros,
+        }
+        if bus is not None:
+            summary["other_joints"] = list(loaded.other_joints)
+        if verbose:
+            summary["codecs"] = codecs
         print(json.dumps(summary))
     else:
         buses = ", ".join(
-            f"{b.name} ({b.interface}, {b.bitrate} bit/s"
+            # the channel beside the name: a bus left unnamed is "can0" whatever its channel
+            f"{b.name} ({b.interface} channel {b.channel!r}, {b.bitrate} bit/s"
             + (f", CAN FD{f' data {b.data_bitrate} bit/s' if b.data_bitrate else ''}" if b.fd else "")
             + ")" for b in spec.bus_specs)
         print(escape(f"{path}: valid: {len(system.devices)} device(s) on "

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from canplug.cli.check import add_selection_options
 from canplug.cli.output import EXIT_OK, EXIT_RUNTIME, error, escape
+from canplug.cli.record import add_record_argument, close_recorder, open_recorder
 from canplug.cli.signals import Signals
 from canplug.cli.values import duration, interval, plain
 
@@ -26,6 +27,10 @@ if TYPE_CHECKING:  # imported when a command runs: a signal during the imports e
 __all__ = ["NAME", "configure", "run"]
 
 NAME = "sim"
+
+_WATCH_S = 0.1
+"""How often the simulator threads are looked at: one that ended is reported
+within this, not at the next status line."""
 
 
 def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
@@ -50,6 +55,8 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
     parser.add_argument("--status-interval", type=interval, default=1.0, metavar="S",
                         help="seconds between status lines with --json (default 1)")
     add_selection_options(parser, ros2=False)
+    add_record_argument(parser, "frame the simulator takes in and sends (tx: sent by the simulated "
+                                "devices)")
     return parser
 
 
@@ -65,7 +72,11 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     loaded = load_system(args.config, registry.device_types, checks=[simulator], bus=args.bus)
     spec = loaded.spec
     signals.check()
+    recorder = open_recorder(args.record, [b.name for b in spec.bus_specs])
     sim = open_simulation(spec, _types(loaded.system), models=registry.sim_models)
+    if recorder is not None:  # the simulator's side: what it takes in, what it sends
+        for network, bus in zip(sim.networks, spec.bus_specs):
+            network.tap = recorder.tap_for(bus.name)
     stop = threading.Event()
     try:
         signals.defer(stop.set)
@@ -78,18 +89,29 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                   flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         failed: str | None = None
+        next_status = time.monotonic() + args.status_interval
         while not stop.is_set():
-            left = None if deadline is None else deadline - time.monotonic()
+            now = time.monotonic()
+            left = None if deadline is None else deadline - now
             if left is not None and left <= 0:
                 break
-            stop.wait(args.status_interval if left is None else min(left, args.status_interval))
-            failed = next((n.thread_error for n in sim.networks if n.thread_error), None)
+            # a simulator thread that ended (its model raised) is noticed within
+            # _WATCH_S, whatever the status interval
+            wait = min(_WATCH_S, max(0.0, next_status - now))
+            stop.wait(wait if left is None else min(left, wait))
+            failed = next((n.thread_error or "its thread ended" for n in sim.networks
+                           if n.thread_error or not n.running), None)
             if failed is not None:
                 break
-            if args.json and not stop.is_set():
-                _json({"ready": True, "buses": sim.stats()})
+            if time.monotonic() >= next_status:
+                next_status += args.status_interval
+                if args.json and not stop.is_set():
+                    _json({"ready": True, "buses": sim.stats()})
     finally:
-        sim.close()
+        try:
+            sim.close()
+        finally:
+            close_recorder(recorder)
     if args.json:
         _json({"final": True, "buses": sim.stats()})
     if failed is not None:
@@ -103,5 +125,6 @@ def _types(system: Any) -> dict[str, Any]:
 
 
 def _json(record: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(record) + "\n")
+    """One JSON line, stamped with the wall-clock ``unix_s`` as snapshots are."""
+    sys.stdout.write(json.dumps({"unix_s": time.time(), **record}) + "\n")
     sys.stdout.flush()

@@ -32,6 +32,7 @@ import can.interfaces.virtual as virtual
 from canplug.bus import route_key
 from canplug.clock import Clock
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
+from canplug.errors import exception_text
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]
@@ -98,6 +99,7 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
         stamp = msg.timestamp if preserve else now()
         payload: bytes | bytearray = msg.data
         data = payload if type(payload) is bytes else bytes(payload)
+        full = 0
         for bus_queue in queues:
             if bus_queue is own and not echo:
                 continue
@@ -108,7 +110,16 @@ def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
                           bitrate_switch=msg.bitrate_switch,
                           error_state_indicator=msg.error_state_indicator, check=False)
             out.data = data  # type: ignore[assignment]  # not through the constructor: it makes a bytearray
-            bus_queue.put(out)  # python-can's virtual queues are unbounded: never full
+            try:
+                # never blocks: a receiver opened with a bounded queue (python-can's
+                # rx_queue_size) that is full loses the frame, as a driver's full ring
+                # does; waiting would hang the inline simulator, the host's own thread
+                bus_queue.put_nowait(out)
+            except queue.Full:
+                full += 1
+        if full:
+            raise can.CanOperationError(f"frame 0x{msg.arbitration_id:X} dropped: the receive queue "
+                                        f"of {full} bus(es) on the channel is full")
     return send
 
 
@@ -172,6 +183,9 @@ class SimNetwork:
         self.errors = 0
         self.thread_error: str | None = None
         """Why the background thread ended, if it ended of an exception."""
+        self.tap: Callable[[can.Message, bool], None] | None = None
+        """Told of every frame the network takes (``False``) and sends
+        (``True``), from the simulator's side (``canplug sim --record``)."""
 
     @property
     def transport(self) -> can.BusABC:
@@ -180,7 +194,15 @@ class SimNetwork:
 
     # ---- receiving and sending ---------------------------------------------
     def _receive(self, timeout_s: float) -> tuple[int, can.Message] | None:
-        """The next host frame and when it arrived, waiting up to ``timeout_s``."""
+        """The next host frame and when it arrived, waiting up to ``timeout_s``
+        (told to :attr:`tap`)."""
+        item = self._take(timeout_s)
+        tap = self.tap
+        if item is not None and tap is not None:
+            tap(item[1], False)
+        return item
+
+    def _take(self, timeout_s: float) -> tuple[int, can.Message] | None:
         if self._arrivals is not None:
             if timeout_s <= 0:  # the pump's poll: the deque itself (atomic; the queue is unbounded,
                 try:            # so no waiting sender needs the queue's notification)
@@ -202,6 +224,10 @@ class SimNetwork:
             self.frames_sent += 1
         except can.CanError:
             self.errors += 1
+            return
+        tap = self.tap
+        if tap is not None:
+            tap(msg, True)
 
     def pump(self) -> int:
         """Do what is due up to now: take every frame that has arrived, send
@@ -270,8 +296,10 @@ class SimNetwork:
                         self.model.host_frame(item[0], item[1])
                     item = self._receive(0.0)
                 self.model.run_until(self._clock.now_ns())
-        except Exception as exc:  # the simulated devices fall silent; say why
-            self.thread_error = f"{type(exc).__name__}: {exc}"
+        except BaseException as exc:  # noqa: BLE001 - the simulated devices fall silent; say why
+            # (a plugin's model raising SystemExit or KeyboardInterrupt in this
+            # thread too: the thread ends, and whoever watches it must be told)
+            self.thread_error = f"{type(exc).__name__}: {exception_text(exc) or '(no message)'}"
 
     def stop(self) -> None:
         """Stop the background thread, if any."""
