@@ -36,7 +36,6 @@ from pydantic_core import ErrorDetails
 from canplug.budget import BusBudget, analyse
 from canplug.feasibility import check_system
 from canplug.clock import Clock
-from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import DeviceTypeSpec
@@ -506,22 +505,26 @@ def load_device_type_file(path: str | Path) -> DeviceType:
     return types[0]
 
 
-def load_device_types_file(path: str | Path) -> list[DeviceType]:
+def load_device_types_file(path: str | Path, *, check_now: bool = True) -> list[DeviceType]:
     """The device types of a YAML file: one (a mapping, as
     :func:`load_device_type_file` reads it) or several (a list of them, which
     may share parts through YAML anchors and merge keys: models that differ
     only in their signal ranges). Errors name the file, line and key path
-    (``[1].signal_ranges...`` for the second)."""
+    (``[1].signal_ranges...`` for the second). ``check_now=False`` validates
+    the schema now and leaves each type's check against its DBC for its first
+    use (:attr:`~canplug.device_type.DeviceType.pending_check`, as located):
+    what loading a plugin's types needs, when most of them go unused."""
     file = Path(path)
-    return _device_types_from_text(_decode(_read(file, "a device-type file"), str(file)), file)
+    return _device_types_from_text(_decode(_read(file, "a device-type file"), str(file)), file,
+                                   check_now=check_now)
 
 
-def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
+def _device_types_from_text(text: str, file: Path, *, check_now: bool = True) -> list[DeviceType]:
     tree, data = _parse_yaml(text, str(file))
     if tree is None or data is None:
         raise ConfigError("expected a device type mapping, found an empty file", file=str(file))
     if isinstance(data, dict):
-        return [_device_type_of(data, tree, file, ())]
+        return [_device_type_of(data, tree, file, (), check_now=check_now)]
     if not isinstance(data, list) or not data:
         found = "an empty list" if isinstance(data, list) else type(data).__name__
         raise ConfigError(f"expected a device type (a mapping) or a list of them, found {found}",
@@ -532,7 +535,7 @@ def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
             path, line = _locate(tree, (index,), missing=False)
             raise ConfigError(f"expected a device type (a mapping), found {type(item).__name__}",
                               file=str(file), line=line, key_path=format_key_path(path))
-        device_type = _device_type_of(item, tree, file, (index,))
+        device_type = _device_type_of(item, tree, file, (index,), check_now=check_now)
         if any(t.name == device_type.name for t in types):
             path, line = _locate(tree, (index, "name"), missing=False)
             raise ConfigError(f"device type {device_type.name!r} twice in one file; expected "
@@ -542,18 +545,28 @@ def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
     return types
 
 
-def _device_type_of(data: Any, tree: yaml.Node, file: Path, prefix: Loc) -> DeviceType:
+def _device_type_of(data: Any, tree: yaml.Node, file: Path, prefix: Loc, *,
+                    check_now: bool = True) -> DeviceType:
     spec = _validated(DeviceTypeSpec, data, tree, str(file), prefix=prefix)
     dbc = spec.dbc if spec.dbc.is_absolute() else (file.parent / spec.dbc).resolve()
     device_type = DeviceType(spec.model_copy(update={"dbc": dbc}))
-    try:
-        check_device_type(device_type)  # against its DBC: the mistake is in this file
-    except DeviceTypeError as exc:
-        loc = prefix + (_parse_key_path(exc.key_path) if exc.key_path else ())
-        raise DeviceTypeError(exc.message + ("" if exc.file is None else f" (in {exc.file})"),
-                              file=str(file),
-                              line=_locator(tree)(loc) if loc else None,
-                              key_path=format_key_path(loc) if loc else None) from None
+
+    def check() -> None:
+        from canplug.device_build import check_device_type  # build time: a codec per message
+
+        try:
+            check_device_type(device_type)  # against its DBC: the mistake is in this file
+        except DeviceTypeError as exc:
+            loc = prefix + (_parse_key_path(exc.key_path) if exc.key_path else ())
+            raise DeviceTypeError(exc.message + ("" if exc.file is None else f" (in {exc.file})"),
+                                  file=str(file),
+                                  line=_locator(tree)(loc) if loc else None,
+                                  key_path=format_key_path(loc) if loc else None) from None
+
+    if check_now:
+        check()
+    else:
+        device_type.pending_check = check
     return device_type
 
 

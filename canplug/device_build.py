@@ -501,6 +501,7 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     the wire ids' own limits (a scan asks every id the wire can carry, and
     tells what answers apart itself).
     """
+    device_type.run_pending_check()  # a plugin's YAML type: its own file's error first
     type_spec = device_type.spec
     bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
     comp = _Compiler(spec, device_type, bus_spec, cache)
@@ -638,6 +639,10 @@ def build_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> l
     collisions, address spaces). Errors are located at the device
     (``devices[i]...``): an unknown device type, what its type or its entry
     says wrong, a wire id two devices would share."""
+    for dev_spec in spec.devices:  # a plugin's YAML type is checked, located in its file, first
+        used = device_types.get(dev_spec.type)
+        if used is not None:
+            used.run_pending_check()
     devices: list[Device] = []
     buses_by_name = {b.name: b for b in spec.bus_specs}
     cache: dict[object, object] = {}  # what devices of one type share while built

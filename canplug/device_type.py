@@ -12,7 +12,7 @@ first asked for.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
@@ -42,6 +42,17 @@ class DeviceType:
 
     def __init__(self, spec: DeviceTypeSpec) -> None:
         self.spec = spec
+        self.pending_check: Callable[[], None] | None = None
+        """A check of the type against its DBC still to run before its first
+        device is built (a YAML-only plugin's types are checked when used, so
+        that loading plugins compiles no codec): raises the error located in
+        the type's own file. Run by :meth:`run_pending_check`."""
+
+    def run_pending_check(self) -> None:
+        """Run :attr:`pending_check` once, if there is one."""
+        check, self.pending_check = self.pending_check, None
+        if check is not None:
+            check()
 
     @property
     def name(self) -> str:

@@ -36,7 +36,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, TypeVar
 
@@ -47,7 +47,7 @@ import pluggy
 
 from canplug import hookspecs
 from canplug.device_type import DeviceType
-from canplug.errors import CanplugError, PluginError, exception_text
+from canplug.errors import CanplugError, ConfigError, PluginError, exception_text
 
 __all__ = ["ENTRY_POINT_GROUP", "PLUGINS_VARIABLE", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo",
            "PluginFailure", "Registry", "load_plugins", "data_package"]
@@ -146,6 +146,26 @@ class Registry:
     plugins: list[PluginInfo] = field(default_factory=list)
     failures: list[PluginFailure] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+
+    def check_pending(self) -> None:
+        """Run every device type's check still pending (a YAML-only plugin's
+        types are checked against their DBCs when first used, so that loading
+        plugins compiles nothing): a type that fails is dropped, its plugin's
+        failure recorded with the located line, the plugin's other types kept.
+        What ``canplug plugins`` and ``load_plugins(strict=True)`` do."""
+        for info in list(self.plugins):
+            kept = []
+            for name in info.device_types:
+                try:
+                    self.device_types[name].run_pending_check()
+                except ConfigError as exc:
+                    del self.device_types[name]
+                    self.failures.append(PluginFailure(info.plugin, info.distribution,
+                                                       f"device type {name!r}: {exc}"))
+                else:
+                    kept.append(name)
+            if len(kept) != len(info.device_types):
+                self.plugins[self.plugins.index(info)] = replace(info, device_types=tuple(kept))
 
 
 class _Interrupted(KeyboardInterrupt):
@@ -254,8 +274,10 @@ def load_plugins(
                 error = _register(manager, registry, name, dist, obj)
             if error is not None:
                 registry.failures.append(PluginFailure(name, dist, error))
-    if strict and registry.failures:
-        raise PluginError("; ".join(str(f) for f in registry.failures))
+    if strict:
+        registry.check_pending()  # every type now: strict means none may fail later
+        if registry.failures:
+            raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
 
 
@@ -312,7 +334,7 @@ def _load_yaml_plugin(registry: Registry, name: str, dist: str, folders: Sequenc
     found: list[DeviceType] = []
     for path in files:
         try:
-            loaded = load_device_types_file(path)
+            loaded = load_device_types_file(path, check_now=False)  # checked when used
         except CanplugError as exc:  # one located line: file, line, key path
             registry.failures.append(PluginFailure(name, dist, f"device-type file {exc}"))
             continue

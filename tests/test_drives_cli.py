@@ -53,7 +53,11 @@ def test_check_run_record_decode_and_export(tmp_path: Path, name: str) -> None:
     log = tmp_path / "run.blf"
     ran = _cli("run", config, "--duration", "1.5", "--json", "--record", log, cwd=tmp_path)
     assert ran.returncode == 0, ran.stderr
-    assert "Traceback" not in ran.stderr and "warning" not in ran.stderr, ran.stderr
+    # a stream's health may waver on a loaded machine (a host stall of 20 ms); any
+    # other warning is the configuration's or the run's, and there must be none
+    other = [line for line in ran.stderr.splitlines() if not line.startswith("warning: canplug.health:")]
+    assert "Traceback" not in ran.stderr and not [line for line in other if "warning" in line], \
+        ran.stderr
     snapshots = [json.loads(line) for line in ran.stdout.splitlines()]
     final = snapshots[-1]
     assert sorted(final["devices"]) == sorted(case["devices"])

@@ -76,9 +76,13 @@ def test_one_bad_file_costs_its_own_types_with_a_located_line(package: Path) -> 
     (package / "more.yaml").write_text(SECOND.replace("signal: position}}\n- <<",
                                                       "signal: positoin}}\n- <<"), encoding="utf-8")
     registry = load_plugins(discovered=[_entry(package)])
+    # loading compiles nothing: each type is checked against its DBC when first used
+    assert registry.failures == []
+    registry.check_pending()  # what `canplug plugins` does, and load_plugins(strict=True)
+    # both types of the file merge the bad interface; the other file's type is kept
     assert registry.plugins[0].device_types == ("acme_servo",)
-    failure, = registry.failures
-    assert failure.plugin == "yamlonly"
+    assert [f.plugin for f in registry.failures] == ["yamlonly", "yamlonly"]
+    failure = registry.failures[0]
     assert f"{package / 'more.yaml'}:8: [0].command_interfaces.position.signal:" in failure.error
     assert "positoin" in failure.error and "\n" not in failure.error
     with pytest.raises(PluginError, match="more.yaml:8"):

@@ -27,7 +27,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
 
 
 def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
-    """List ``registry``'s plugins, as a table or ``--json``."""
+    """List ``registry``'s plugins, as a table or ``--json``: every device type
+    checked against its DBC first (a broken one is a failure of its plugin)."""
+    registry.check_pending()
     rows = [{"plugin": p.plugin, "distribution": p.distribution, "device_types": list(p.device_types),
              **({"sim_models": list(p.sim_models)} if p.sim_models else {})}
             for p in registry.plugins]
