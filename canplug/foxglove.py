@@ -34,9 +34,9 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Final
 
 from canplug.errors import ConfigError, TransportError
-from canplug.ros2.config import Ros2Config
+from canplug.ros2_spec import Ros2Config
 from canplug.ros2.msgdefs import full_definition
-from canplug.ros2.names import resolve_topic
+from canplug.ros2_spec import resolve_topic
 from canplug.rosbag import FD_FRAME_TYPE, FRAME_TYPE, BagLayout, LiveSink, TopicSink, bag_layout
 
 if TYPE_CHECKING:

@@ -53,10 +53,10 @@ from typing import TYPE_CHECKING, Any, Final
 
 from canplug.errors import ConfigError
 from canplug.ros2.cdr import DynamicJointStateEncoder, FrameEncoder, JointStateEncoder
-from canplug.ros2.config import Ros2Config
+from canplug.ros2_spec import Ros2Config
 from canplug.ros2.diagnostics import diagnostics_cdr
 from canplug.ros2.msgdefs import full_definition, type_hash
-from canplug.ros2.names import check_namespace, resolve_topic
+from canplug.ros2_spec import check_namespace, resolve_topic
 from canplug.ros2.plan import dynamic_groups, resolve_topics, state_joints
 
 if TYPE_CHECKING:

@@ -233,6 +233,31 @@ def test_the_plain_line_escapes_and_names_faults(
     assert "unhealthy: gone\\r\\n" in line
 
 
+def test_the_ros2_bridge_has_a_line(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> None:
+    """With ROS 2 on, the plain line (short, within its bound) and the table
+    say the bridge's node, its traffic and why it holds the watchdog (escaped)."""
+    _, snapshot = quadruped
+    snapshot = copy.deepcopy(snapshot)
+    snapshot["ros2"] = {"node": "/canplug_front", "domain_id": 7, "held": None,
+                        "command_messages": 14, "command_publishers": 1,
+                        "states_published": 2500, "state_subscribers": 1, "unknown_joints": 0,
+                        "refused": 0, "malformed": 0, "publish_errors": 0}
+    line = status_line(snapshot)
+    assert " | ros2 /canplug_front cmd 14 (1 pub) states 2500 (1 sub) | pos " in line, line
+    assert len(line) <= PLAIN_LINE_MAX
+    snapshot["ros2"].update(held="the last command publisher of /robot_joint_commands went\naway",
+                            unknown_joints=3)
+    line = status_line(snapshot)
+    assert ("ros2 /canplug_front cmd 14 (1 pub) states 2500 (1 sub), unknown joints 3; "
+            "watchdog held: the last command publisher of /robot_joi...") in line, line
+    assert len(line) <= PLAIN_LINE_MAX
+    console = Console(file=io.StringIO(), width=300, color_system=None)
+    console.print(StatusTable(snapshot))
+    assert ("ros2 /canplug_front domain 7: commands 14 from 1 publisher(s), states 2500 to 1 "
+            "subscriber(s), unknown joints 3; watchdog held: the last command publisher of "
+            "/robot_joint_commands went\\naway") in console.file.getvalue()
+
+
 # ---- the feed ----------------------------------------------------------------------
 
 @pytest.fixture

@@ -23,7 +23,7 @@ websockets = pytest.importorskip("websockets", reason="the websockets package is
 typesys = pytest.importorskip("rosbags.typesys", reason="rosbags (its CDR deserializer) is not "
                                                         "installed")
 
-from canplug.ros2.config import Ros2Config  # noqa: E402
+from canplug.ros2_spec import Ros2Config  # noqa: E402
 from canplug.ros2.plan import resolve_topics  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -23,7 +23,7 @@ mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap package is not
 from rosbags.rosbag2 import Reader  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
-from canplug.ros2.config import Ros2Config  # noqa: E402
+from canplug.ros2_spec import Ros2Config  # noqa: E402
 from canplug.ros2.plan import resolve_topics  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -179,6 +179,31 @@ def _listed(items: Sequence[str], room: int, sep: str = " ") -> str:
     return sep.join(out)
 
 
+def _ros2_text(ros2: Mapping[str, Any], *, short: bool = False) -> str:
+    """The ROS 2 bridge's line: ``ros2 /canplug domain 7: commands 14 from 1
+    publisher(s), states 2500 to 1 subscriber(s)``, what went wrong, and why
+    it holds the watchdog when it does; ``short`` (the plain line): ``ros2
+    /canplug cmd 14 (1 pub) states 2500 (1 sub)``, the reason cut short."""
+    if short:
+        text = (f"ros2 {escape(str(ros2.get('node')))} cmd {ros2.get('command_messages', 0)} "
+                f"({ros2.get('command_publishers', 0)} pub) states "
+                f"{ros2.get('states_published', 0)} ({ros2.get('state_subscribers', 0)} sub)")
+    else:
+        text = (f"ros2 {escape(str(ros2.get('node')))} domain {ros2.get('domain_id')}: commands "
+                f"{ros2.get('command_messages', 0)} from {ros2.get('command_publishers', 0)} "
+                f"publisher(s), states {ros2.get('states_published', 0)} to "
+                f"{ros2.get('state_subscribers', 0)} subscriber(s)")
+    for key in ("unknown_joints", "refused", "malformed", "publish_errors"):
+        if ros2.get(key):
+            text += f", {key.replace('_', ' ')} {ros2[key]}"
+    if ros2.get("held"):
+        held = escape(str(ros2["held"]))
+        if short and len(held) > _NAMES_MAX:
+            held = held[:_NAMES_MAX] + "..."
+        text += f"; watchdog held: {held}"
+    return text
+
+
 def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None = None,
                 *, dropped: int = 0) -> str:
     """One plain line for ``snapshot`` (no table, no escape code, no line
@@ -233,6 +258,8 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
             text += f" unhealthy: {error if len(error) <= _NAMES_MAX else error[:_NAMES_MAX] + '...'}"
         (troubled if errors or not bus.get("healthy", True) else buses).append(text)
     parts = [head, ", ".join(health), *troubled]  # a bus in trouble before the positions
+    if snapshot.get("ros2"):
+        parts.append(_ros2_text(snapshot["ros2"], short=True))
     dropped_text = f"display dropped {dropped}" if dropped else ""
     used = sum(len(p) + 3 for p in parts) + (len(dropped_text) + 3 if dropped else 0)
     positions = [f"{escape(joint)} {_fmt(entry.get('position'), '+.3f')}"
@@ -442,6 +469,10 @@ class StatusTable:
             if not bus.get("healthy", True):
                 text.append(f" unhealthy: {escape(str(bus.get('last_error')))}", style="red")
             yield text
+        ros2 = snapshot.get("ros2")
+        if ros2:
+            yield Text(_ros2_text(ros2), overflow="fold",
+                       style="yellow" if ros2.get("held") else "")
         if self.dropped:
             yield Text(f"display: {self.dropped} refreshes dropped (the display was behind)",
                        style="yellow", overflow="fold")

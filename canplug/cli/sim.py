@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from canplug.cli.check import add_selection_options
 from canplug.cli.output import EXIT_OK, EXIT_RUNTIME, error, escape
 from canplug.cli.record import add_record_argument, close_recorder, open_recorder
 from canplug.cli.signals import Signals
@@ -53,6 +54,7 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "refresh (the first says ready, the last is final)")
     parser.add_argument("--status-interval", type=interval, default=1.0, metavar="S",
                         help="seconds between status lines with --json (default 1)")
+    add_selection_options(parser, ros2=False)
     add_record_argument(parser, "frame the simulator takes in and sends (tx: sent by the simulated "
                                 "devices)")
     return parser
@@ -67,7 +69,7 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         check_transport(system.spec)
         build_sim_devices(system.spec, _types(system), registry.sim_models)
 
-    loaded = load_system(args.config, registry.device_types, checks=[simulator])
+    loaded = load_system(args.config, registry.device_types, checks=[simulator], bus=args.bus)
     spec = loaded.spec
     signals.check()
     recorder = open_recorder(args.record, [b.name for b in spec.bus_specs])
