@@ -26,7 +26,7 @@ from canplug.errors import FrameError
 from canplug.frame_timing import wire_bits
 
 __all__ = ["RxHandler", "Tap", "BusCounters", "BusEvent", "CanBus", "Reopen", "CLOCK_STEP_S",
-           "CoalesceKey", "FlushKey", "route_key"]
+           "CoalesceKey", "FlushKey", "FrameKey", "route_key"]
 
 Tap = Callable[[can.Message, bool], None]
 """Told of each frame a :class:`CanBus` received (``False``) or sent (``True``)."""
@@ -72,6 +72,14 @@ FlushKey = Callable[[bytes | bytearray], Hashable]
 it differs between a frame a coalescing drain keeps and a newer frame of the
 same kind, makes the drain hand the kept frame over first rather than drop
 it: a fault that came and went within one drain is still seen."""
+
+
+FrameKey = Callable[[can.Message], Hashable]
+"""A coalescing or flush key of a masked observer (see
+:meth:`CanBus.add_masked_observer`): a function of the whole frame, whose
+id carries data too."""
+
+_Masked = tuple[RxHandler, "FrameKey | bool", "FrameKey | None"]
 
 
 def route_key(arbitration_id: int, extended: bool) -> int:
@@ -224,6 +232,9 @@ class CanBus:
         self._reads_only = _reads_frames_only(bus)
         self._clock = clock
         self._observers: dict[int, tuple[RxHandler, CoalesceKey | bool, FlushKey | None]] = {}
+        self._masked: list[tuple[int, dict[int, _Masked]]] = []
+        """Per key mask, the masked observers by their masked route key: looked
+        at only for a frame no exact observer takes."""
         self.coalesce = coalesce
         """Whether :meth:`poll_rx` keeps only the newest frame per wire id (and
         per node on a payload-routed id) of one drain; see :meth:`add_observer`."""
@@ -362,6 +373,29 @@ class CanBus:
         if key in self._observers:
             raise ValueError(f"bus {self.name}: wire id 0x{arbitration_id:X} already has an observer")
         self._observers[key] = (handler, coalesce, flush)
+
+    def add_masked_observer(self, arbitration_id: int, extended: bool, mask: int,
+                            handler: RxHandler, *, coalesce: FrameKey | bool = True,
+                            flush: FrameKey | None = None) -> None:
+        """Route frames whose id, with only the bits of ``mask`` kept, is
+        ``arbitration_id`` to ``handler``: a message whose other id bits
+        carry data (a mode, fault bits, a torque). Looked at only when no
+        exact observer (:meth:`add_observer`) takes the frame's id, so those
+        cost nothing more. ``coalesce`` and ``flush`` are those of
+        :meth:`add_observer`, functions of the frame (its id carries data):
+        with ``True`` the frames of one masked id are kept one per drain."""
+        key_mask = (mask & 0x1FFF_FFFF) | _EXTENDED_FLAG
+        key = route_key(arbitration_id, extended) & key_mask
+        for known, table in self._masked:
+            if known == key_mask:
+                break
+        else:
+            table = {}
+            self._masked.append((key_mask, table))
+        if key in table:
+            raise ValueError(f"bus {self.name}: wire id 0x{arbitration_id:X} under mask "
+                             f"0x{mask:X} already has an observer")
+        table[key] = (handler, coalesce, flush)
 
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
@@ -526,7 +560,10 @@ class CanBus:
             return
         route = self._observers.get(key)
         if route is None:
-            counters.unknown_id += 1
+            if self._masked:
+                self._take_masked(msg, key, pending)
+            else:
+                counters.unknown_id += 1
             return
         handler, by, flush = route
         if pending is None or by is False:
@@ -555,6 +592,48 @@ class CanBus:
         if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
             # reordered on its way in: the one kept is the newer
             pending[slot] = (handler, kept[1], token, kept[3] + 1)
+            return
+        pending[slot] = (handler, msg, token, kept[3] + 1)
+
+    def _take_masked(self, msg: can.Message, key: int, pending: _Pending | None) -> None:
+        """:meth:`_take` of a frame no exact observer takes: to the masked
+        observer whose mask and id it matches, if any (first by mask, in the
+        order the masks came; configurations whose masked ids overlap are
+        refused before they run)."""
+        for key_mask, table in self._masked:
+            masked = key & key_mask
+            entry = table.get(masked)
+            if entry is not None:
+                break
+        else:
+            self.counters.unknown_id += 1
+            return
+        handler, by, flush = entry
+        if pending is None or by is False:
+            self._dispatch(handler, msg, self._clock.now_ns())
+            return
+        slot: Hashable = (key_mask, masked)
+        token: Hashable = None
+        try:
+            if by is not True:
+                slot = (key_mask, masked, by(msg))
+            if flush is not None:
+                token = flush(msg)
+        except Exception:  # a frame the kind cannot be told of: dispatched, judged there
+            self._dispatch(handler, msg, self._clock.now_ns())
+            return
+        kept = pending.get(slot)
+        if kept is None:
+            pending[slot] = (handler, msg, token, 0)
+            return
+        if kept[2] != token:  # its fault bits differ: the kept frame is seen first, in order
+            self._dispatch(kept[0], kept[1], self._clock.now_ns(), kept[3])
+            pending[slot] = (handler, msg, token, 0)
+            return
+        self.counters.coalesced += 1
+        stamp, before = msg.timestamp, kept[1].timestamp
+        if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
+            pending[slot] = (handler, kept[1], token, kept[3] + 1)  # the one kept is the newer
             return
         pending[slot] = (handler, msg, token, kept[3] + 1)
 

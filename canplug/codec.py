@@ -32,6 +32,7 @@ from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from typing import Any
 
 from cantools.database.can import Database, Message, Signal
+from cantools.database.conversion import BaseConversion
 
 from canplug.codegen import (
     Decoder,
@@ -47,14 +48,14 @@ from canplug.codegen import (
     mux_key,
     mux_value_fits,
 )
-from canplug.device_type_spec import SignalRange
+from canplug.device_type_spec import IdFieldSpec, SignalRange
 from canplug.dbc import message_flaw
 from canplug.errors import DbcError, EncodeError, FrameError
 from canplug.frame_timing import CAN_FD_LENGTHS
-from canplug.signal_codec import (FLOAT_FORMATS, FLOAT_MAX, SignalCodec, range_mapping)
+from canplug.signal_codec import (FLOAT_FORMATS, FLOAT_MAX, ID_BYTES, SignalCodec, range_mapping)
 
 __all__ = ["CAN_FD_LENGTHS", "SignalCodec", "MessageCodec", "compile_message", "closest_names",
-           "range_mapping"]
+           "range_mapping", "ID_BYTES"]
 
 
 _MAX_CACHED_ENCODERS = 32  # encode() generates one per set of names; past this, the loop
@@ -78,6 +79,17 @@ class MessageCodec:
     frame. A value of a signal's value table beyond its limits is sent as it
     is (as cantools' strict encode does); any other value beyond them is
     clamped and counted.
+
+    A message with **id fields** (bits of its arbitration id that carry data,
+    :class:`~canplug.device_type_spec.IdFieldSpec`) is compiled as one frame
+    of :data:`ID_BYTES` more: the 29 id bits (little-endian, bit ``k`` of the
+    id bit ``k`` of the frame), then the payload. Its id fields are signals
+    of that frame like the payload's (``signals``, ranges, value tables,
+    multiplexed payloads, keys): ``decode`` takes the id's bytes then the
+    payload (:meth:`canplug.device_parts.Route.codec_bytes`), ``encode``
+    gives them (:meth:`~canplug.device_parts.Route.frame` puts them on the
+    wire). ``length`` stays the payload's; ``id_bytes`` is 4 (0 without id
+    fields).
     """
 
     decode: Decoder
@@ -88,11 +100,19 @@ class MessageCodec:
     frame. It is the generated function itself (:attr:`decoder`), not a
     method calling it: a frame's decode is one call."""
 
-    def __init__(self, message: Message, ranges: Mapping[str, SignalRange]) -> None:
+    def __init__(self, message: Message, ranges: Mapping[str, SignalRange],
+                 id_fields: Mapping[str, IdFieldSpec] | None = None) -> None:
         self.name: str = message.name
         self.frame_id: int = message.frame_id
         self.is_extended: bool = bool(message.is_extended_frame)
         self.length: int = message.length
+        """The payload's length (bytes)."""
+        self.id_bytes: int = ID_BYTES if id_fields else 0
+        """The bytes of the arbitration id before the payload in what
+        ``decode`` takes and ``encode`` gives (0: the payload alone)."""
+        self.id_fields: tuple[str, ...] = tuple(id_fields or ())
+        """The signals that are fields of the id."""
+        self._span = self.length + self.id_bytes  # what the generated code reads and writes
         self.is_fd: bool = bool(message.is_fd) or message.length > 8
         """Whether the message travels as a CAN FD frame: its DBC ``VFrameFormat``
         says ``StandardCAN_FD`` / ``ExtendedCAN_FD``, or it is longer than 8 bytes."""
@@ -101,6 +121,8 @@ class MessageCodec:
             raise DbcError(f"message {self.name}: expected a CAN FD payload size (0..8, {sizes} "
                            f"bytes), found {self.length}")
         self.cycle_time_ms: float | None = float(message.cycle_time) if message.cycle_time else None
+        if id_fields:
+            message = _with_id_fields(message, id_fields)
         unknown = set(ranges) - {s.name for s in message.signals}
         if unknown:
             raise DbcError(
@@ -130,10 +152,10 @@ class MessageCodec:
         if not self._fast:
             self.decoder = self._decode_generic
         elif self.is_multiplexed:
-            self.decoder = make_mux_decoder(self.name, self.length, self.signals, self._tree,
+            self.decoder = make_mux_decoder(self.name, self._span, self.signals, self._tree,
                                             self._decode_generic)
         else:
-            self.decoder = make_decoder(self.name, self.length,
+            self.decoder = make_decoder(self.name, self._span,
                                         tuple(self.signals[n] for n in self._tree.signals),
                                         self._decode_generic)
         self.decode = self.decoder
@@ -149,10 +171,10 @@ class MessageCodec:
         if not self._fast or not all(s.encodable for s in self.signals.values()):
             return lambda values: None
         if self.is_multiplexed:
-            whole = make_mux_encoder(self.name, self.length, self.signals, self._tree, names,
+            whole = make_mux_encoder(self.name, self._span, self.signals, self._tree, names,
                                      keys=names, exact=True)
         else:
-            whole = make_encoder(self.name, self.length, self.signals, names, keys=names, exact=True)
+            whole = make_encoder(self.name, self._span, self.signals, names, keys=names, exact=True)
         return whole
 
     def encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None = None,
@@ -183,8 +205,8 @@ class MessageCodec:
         if not self._fast:
             return self._generic_encoder(names, fixed, keys)
         if self.is_multiplexed:
-            return make_mux_encoder(self.name, self.length, signals, self._tree, names, fixed, keys)
-        return make_encoder(self.name, self.length, signals, names, fixed, keys)
+            return make_mux_encoder(self.name, self._span, signals, self._tree, names, fixed, keys)
+        return make_encoder(self.name, self._span, signals, names, fixed, keys)
 
     def _generic_encoder(self, names: Sequence[str], fixed: Mapping[str, float] | None,
                          keys: Sequence[str] | None) -> Encoder:
@@ -300,7 +322,7 @@ class MessageCodec:
                 motorola |= raw << sig.shift
             else:
                 intel |= raw << sig.shift
-        n = self.length
+        n = self._span
         if motorola:
             intel |= int.from_bytes(motorola.to_bytes(n, "big"), "little")
         return intel.to_bytes(n, "little"), clamped
@@ -308,9 +330,9 @@ class MessageCodec:
     def _decode_generic(self, data: bytes | bytearray) -> dict[str, float]:
         """:meth:`decode` for any length, signal by signal (short frames)."""
         n = len(data)
-        if n > self.length:
-            raise FrameError(f"{self.name}: expected at most {self.length} bytes, got {n}")
-        padded = bytes(data) + bytes(self.length - n) if n < self.length else bytes(data)
+        if n > self._span:
+            raise FrameError(f"{self.name}: expected at most {self._span} bytes, got {n}")
+        padded = bytes(data) + bytes(self._span - n) if n < self._span else bytes(data)
         intel = int.from_bytes(padded, "little")
         motorola = int.from_bytes(padded, "big")
         signals = self.signals
@@ -344,7 +366,7 @@ class MessageCodec:
         sig = self.signals[name]
         if name not in self._everywhere:
             return lambda data: self.extract(data, name)
-        return make_extractor(self.name, self.length, sig)
+        return make_extractor(self.name, self._span, sig)
 
     def raw_key(self, name: str) -> Callable[[bytes | bytearray], Hashable]:
         """A function of a frame's bytes that is equal for two frames exactly
@@ -358,11 +380,11 @@ class MessageCodec:
             extract = self.extractor(name)
 
             def key(data: bytes | bytearray) -> Hashable:
-                if len(data) != self.length:
-                    raise LookupError(self.length)
+                if len(data) != self._span:
+                    raise LookupError(self._span)
                 return extract(data)
             return key
-        return make_raw_key(self.name, self.length, sig)
+        return make_raw_key(self.name, self._span, sig)
 
     @property
     def multiplexers(self) -> tuple[str, ...]:
@@ -423,8 +445,8 @@ class MessageCodec:
         if sig.last_byte >= len(data):
             return None
         if name not in self._everywhere:
-            return self._decode_generic(bytes(data[: self.length])).get(name)
-        padded = bytes(data[: self.length]).ljust(self.length, b"\0")
+            return self._decode_generic(bytes(data[: self._span])).get(name)
+        padded = bytes(data[: self._span]).ljust(self._span, b"\0")
         word = int.from_bytes(padded, "big") if sig.big_endian else int.from_bytes(padded, "little")
         return sig.from_raw((word >> sig.shift) & sig.mask)
 
@@ -470,6 +492,36 @@ def _mux_tree(message: Message) -> MuxNode:
         return MuxNode(tuple(names), tuple(muxes))
 
     return node(None, None)
+
+
+def _with_id_fields(message: Message, id_fields: Mapping[str, IdFieldSpec]) -> Message:
+    """``message`` as an id-field codec reads it: the id's :data:`ID_BYTES`
+    (its fields little-endian signals at their bits), then the payload (every
+    signal moved :data:`ID_BYTES` bytes on: a Motorola start bit in cantools'
+    sawtooth numbering moves by whole bytes alike)."""
+    clash = sorted(set(id_fields) & {s.name for s in message.signals})
+    if clash:
+        raise DbcError(f"message {message.name}: id field {clash[0]!r} has the name of a signal of "
+                       f"its payload; expected names of their own")
+    signals: list[Signal] = []
+    for name, spec in id_fields.items():
+        choices: Any = dict(spec.names) or None
+        signals.append(Signal(
+            name, start=spec.lsb, length=spec.width, byte_order="little_endian",
+            is_signed=spec.signed, conversion=BaseConversion.factory(
+                scale=spec.scale, offset=spec.offset, choices=choices),
+            minimum=spec.minimum, maximum=spec.maximum, unit=spec.unit or None))
+    for signal in message.signals:
+        moved = Signal(
+            signal.name, start=signal.start + 8 * ID_BYTES, length=signal.length,
+            byte_order=signal.byte_order, is_signed=signal.is_signed,
+            conversion=signal.conversion, minimum=signal.minimum, maximum=signal.maximum,
+            unit=signal.unit, is_multiplexer=signal.is_multiplexer,
+            multiplexer_ids=signal.multiplexer_ids, multiplexer_signal=signal.multiplexer_signal)
+        signals.append(moved)
+    return Message(message.frame_id, message.name, message.length + ID_BYTES, signals,
+                   is_extended_frame=message.is_extended_frame, is_fd=message.is_fd,
+                   cycle_time=message.cycle_time, strict=False)
 
 
 def _finite(message: Message, signal: Signal, what: str, value: float) -> float:
@@ -577,9 +629,11 @@ def closest_names(name: str, known: Iterable[str]) -> str:
 
 
 def compile_message(
-    db: Database, name: str, ranges: Mapping[str, SignalRange] | None = None, *, source: str = ""
+    db: Database, name: str, ranges: Mapping[str, SignalRange] | None = None, *, source: str = "",
+    id_fields: Mapping[str, IdFieldSpec] | None = None,
 ) -> MessageCodec:
-    """Compile DBC message ``name``; raise :class:`DbcError` if it is absent."""
+    """Compile DBC message ``name`` (with the fields of its id, if any: see
+    :class:`MessageCodec`); raise :class:`DbcError` if it is absent."""
     try:
         message = db.get_message_by_name(name)
     except KeyError:
@@ -592,6 +646,6 @@ def compile_message(
                        f"own inside the message, found: {flaw} (the DBC's other messages are "
                        f"usable)", file=source or None)
     try:
-        return MessageCodec(message, ranges or {})
+        return MessageCodec(message, ranges or {}, id_fields)
     except DbcError as exc:
         raise exc.located(file=source or None) from None

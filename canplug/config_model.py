@@ -284,6 +284,10 @@ class BusSpec(_Strict):
     inject: FaultInjectionSpec | None = None
     sim: BusSimSpec = BusSimSpec()
     """The simulated side's model of this bus (see :class:`BusSimSpec`)."""
+    parameters: dict[str, _Magnitude] = Field(default_factory=dict)
+    """Device parameters for every device of this bus whose type declares
+    them (the host's CAN id, a J1939 source address: ``{host_id: 0xFD}``);
+    a device's own ``parameters`` come first."""
 
     @field_validator("name")
     @classmethod
@@ -531,6 +535,9 @@ class DeviceSpec(_Strict):
     """DBC message -> this device's own addressing of it, over the device
     type's: a setting of the device itself, such as the master id a Damiao
     motor answers on (``{DM_Feedback: {scheme: fixed, wire_id: 0x11}}``)."""
+    parameters: dict[str, _Magnitude] = Field(default_factory=dict)
+    """This device's values of its type's device parameters (``{host_id:
+    0xFD}``), over its bus's ``parameters`` and the type's defaults."""
     sim: SimSpec = SimSpec()
 
     @field_validator("name")

@@ -32,6 +32,7 @@ from canplug.device_parts import (Action, Command, FrameHandler, Query, Route, R
 from canplug.device_type import DeviceType
 from canplug.errors import EncodeError, FrameError, PluginError
 from canplug.freshness import FreshnessCounters, Health
+from canplug.signal_codec import ID_BYTES
 
 if TYPE_CHECKING:
     from canplug.config_model import DeviceSpec
@@ -85,6 +86,8 @@ class Device:
         claimed: dict[int, str],
         bus: str,
         addressing: Mapping[str, AddressingSpec] | None = None,
+        claimed_masked: Sequence[tuple[int, int, str]] = (),
+        parameters: Mapping[str, float] | None = None,
     ) -> None:
         self.name = spec.name
         self.node_id = spec.node_id
@@ -100,6 +103,12 @@ class Device:
         self.claimed_ids = claimed
         """Route key -> DBC message, for every message of the type at this node
         (used or not): the device's address space on its bus."""
+        self.claimed_masked = list(claimed_masked)
+        """(route key, key mask, DBC message) of its messages with data in
+        their id: the rest of its address space (a frame whose key, masked,
+        is the key)."""
+        self.parameters: dict[str, float] = dict(parameters or {})
+        """The device's parameter values (see :class:`~canplug.device_type_spec.ParameterSpec`)."""
         self._addressing: Mapping[str, AddressingSpec] = dict(addressing or {})
         type_spec = device_type.spec
         self.on_stale = policy.on_stale
@@ -115,9 +124,12 @@ class Device:
         self.query_listener: QueryListener | None = None
         self.interface_streams: dict[str, RxStream] = {}
         """Local state interface -> the (first) stream feeding it."""
+        self.interface_sources: dict[str, list[RxStream]] = {}
+        """Local state interface -> every stream feeding it (the newest frame wins)."""
         for stream in streams:
             for local in stream.signals:
                 self.interface_streams.setdefault(local, stream)
+                self.interface_sources.setdefault(local, []).append(stream)
         self.rx = 0
         self.dirty = False
         """Set when a frame changed :attr:`state` (the system clears it when it
@@ -141,14 +153,24 @@ class Device:
         # this cycle's frames: id(frame) -> (frame, kind, reply stream or None, action name)
         self._cycle: dict[int, tuple[can.Message, str, RxStream | None, str | None]] = {}
         self._owed: dict[RxStream, int] = {}
-        self.reuse_frames = False
+        self._reuse = False
+        # a command with data in its id changes its frame's id each time: a new frame
+        self._fixed_ids = not any(c.route.codec.id_bytes for c in command_messages)
+        self._frames: dict[int, can.Message] = {}  # the reused frame of each command, by id(command)
+        self._reject_feedback = policy.feedback_out_of_range == "reject"
+
+    @property
+    def reuse_frames(self) -> bool:
         """Whether :meth:`frames_for_cycle` may hand out the same frame object
         for a command cycle after cycle, its payload replaced: only when every
         frame is sent before ``write()`` returns, by a backend that only reads
-        it (see :attr:`~canplug.bus.CanBus.reads_frames_only`). Set by
-        :class:`~canplug.system.CanSystem`."""
-        self._frames: dict[int, can.Message] = {}  # the reused frame of each command, by id(command)
-        self._reject_feedback = policy.feedback_out_of_range == "reject"
+        it (see :attr:`~canplug.bus.CanBus.reads_frames_only`), and no command
+        carries data in its id. Set by :class:`~canplug.system.CanSystem`."""
+        return self._reuse
+
+    @reuse_frames.setter
+    def reuse_frames(self, value: bool) -> None:
+        self._reuse = value and self._fixed_ids
 
     def addressing_of(self, message: str) -> AddressingSpec | None:
         """How DBC message ``message`` is addressed for this device: the
@@ -356,8 +378,12 @@ class Device:
                 if value is not None and monitor.observe(monitor.raw(value), frames):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
+        prefixed = bool(codec.id_bytes)  # id fields: the codec reads the id, then the payload
+
         def handle(msg: can.Message, now_ns: int, skipped: int = 0, /) -> bool:
-            data = msg.data
+            data: bytes | bytearray = msg.data
+            if prefixed:
+                data = msg.arbitration_id.to_bytes(ID_BYTES, "little") + data
             signals = decode(data)
             if checks:
                 validate(signals)
@@ -365,7 +391,7 @@ class Device:
                 try:
                     values = {local: signals[signal] for local, signal in pairs}
                 except KeyError:
-                    return general(msg, now_ns, signals, skipped)  # a short frame: judged in full
+                    return general(msg, data, now_ns, signals, skipped)  # a short frame: judged in full
                 for local, k, o in scaled:  # the declared units: signal * scale + offset
                     values[local] = values[local] * k + o
                 newest = judged(msg, data)
@@ -385,11 +411,10 @@ class Device:
                 if monitors:
                     observe_faults(signals, streams, 1 + skipped)
                 return True
-            return general(msg, now_ns, signals, skipped)
+            return general(msg, data, now_ns, signals, skipped)
 
-        def general(msg: can.Message, now_ns: int, signals: Mapping[str, float],
-                    skipped: int = 0) -> bool:
-            data = msg.data
+        def general(msg: can.Message, data: bytes | bytearray, now_ns: int,
+                    signals: Mapping[str, float], skipped: int = 0) -> bool:
             taken: list[tuple[RxStream, dict[str, float]]] = []
             for stream in streams:
                 if stream.match and any(signals.get(k) != v for k, v in stream.match.items()):
@@ -402,8 +427,8 @@ class Device:
                             continue  # optional in short frames: keep the previous value
                         self.malformed += 1
                         raise FrameError(
-                            f"{self.name}: {codec.name} of {len(data)} bytes lacks signal {signal!r}"
-                        )
+                            f"{self.name}: {codec.name} of {len(msg.data)} bytes lacks signal "
+                            f"{signal!r}")
                     scale = stream.scales.get(local)
                     values[local] = value if scale is None else value * scale[0] + scale[1]
                 taken.append((stream, values))
@@ -552,10 +577,10 @@ class Device:
                 else:
                     if clamped:
                         self.clamped += clamped
-                    msg = reused.get(id(command)) if self.reuse_frames else None
+                    msg = reused.get(id(command)) if self._reuse else None
                     if msg is None:
                         msg = command.route.frame(data)
-                        if self.reuse_frames:
+                        if self._reuse:
                             reused[id(command)] = msg
                     else:
                         msg.data = data  # type: ignore[assignment]  # bytes: see Route.frame
@@ -716,10 +741,7 @@ class Device:
             return can.Message(arbitration_id=response.wire_id, is_extended_id=response.extended,
                                is_remote_frame=True, dlc=response.codec.length)
         route = query.request
-        values = dict(query.spec.payload)
-        if route.node_signal is not None:
-            values[route.node_signal] = float(self.node_id)
-        data, _ = route.codec.encode(values)
+        data, _ = route.codec.encode(query.payload)
         return route.frame(data)
 
 

@@ -7,21 +7,22 @@ a system is built (and for ``canplug check``), never per frame."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 from pydantic import ValidationError
 
-from canplug.addressing import is_shared, wire_id
+from canplug.addressing import is_shared, node_bits, wire_id
 from canplug.bus import route_key
-from canplug.codec import MessageCodec, closest_names, compile_message
+from canplug.codec import ID_BYTES, MessageCodec, closest_names, compile_message
 from canplug.config_model import BusSpec, DeviceSpec
 from canplug.dbc import load_dbc
 from canplug.device import Device
-from canplug.device_parts import Action, Command, Query, Route, RxStream
+from canplug.device_parts import ROUTE_KEY_BITS, Action, Command, FieldRoute, Query, Route, RxStream
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfaceSpec,
-                                      DeviceTypeSpec, PolicySpec,
+                                      DeviceTypeSpec, IdFieldSpec, ParameterRef, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
 from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
 from canplug.fault_monitor import FaultMonitor
@@ -31,6 +32,29 @@ __all__ = ["build_device", "check_device_type"]
 
 
 _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
+
+# J1939 (a DBC message of VFrameFormat J1939PG): the priority is data of the id, the
+# DBC's value sent by default, any value received (J1939 receivers ignore it)
+_J1939_PRIORITY = IdFieldSpec(lsb=26, width=3)
+
+
+class _Layout:
+    """How one message's frames carry their id in one direction: the
+    addressing, the id fields, and from them the wire id (every address bit)
+    and the bits of data."""
+
+    __slots__ = ("addressing", "fields", "wire", "free_mask", "defaults", "key")
+
+    def __init__(self, addressing: AddressingSpec, fields: dict[str, IdFieldSpec], wire: int,
+                 free_mask: int, defaults: tuple[tuple[str, float], ...]) -> None:
+        self.addressing = addressing
+        self.fields = fields
+        self.wire = wire
+        self.free_mask = free_mask
+        self.defaults = defaults
+        # what two directions share a route by: the same id, the same fields
+        self.key = (addressing.model_dump_json(),
+                    tuple((n, f.model_dump_json()) for n, f in fields.items()))
 
 
 class _Compiler:
@@ -76,12 +100,109 @@ class _Compiler:
                                   f"uses ({sorted(used)}), found {message!r}",
                                   key_path=f"message_addressing.{message}")
             self.addressing[message] = own
-        self.routes: dict[str, Route] = {}
+        self.routes: dict[tuple[str, bool], Route] = {}
+        self._by_layout: dict[tuple[str, object], Route] = {}
+        self.parameters = _parameters(type_spec, spec, bus)
+        """The device's parameter values: its own, its bus's, its type's defaults."""
+        self.parameters_given = set(spec.parameters) | (set(bus.parameters) & set(self.parameters))
+        """The parameters the configuration sets (an error in their value is its)."""
 
-    def addressing_of(self, message: str) -> AddressingSpec | None:
-        """The addressing of ``message`` for this device: its own, else the type's."""
+    def addressing_of(self, message: str, received: bool = False) -> AddressingSpec | None:
+        """The addressing of ``message`` for this device: its own, else the
+        type's (for frames the device sends, ``received``, the type's own of
+        those first)."""
         own = self.addressing.get(message)
-        return own if own is not None else self.type_spec.addressing_of(message)
+        return own if own is not None else self.type_spec.addressing_of(message, received=received)
+
+    def parameter(self, name: str, where: str) -> float:
+        """The value of device parameter ``name`` (``where`` names the key
+        that uses it); :class:`ConfigError` when nothing gives it one."""
+        value = self.parameters.get(name)
+        if value is None:
+            raise ConfigError(f"device parameter {name!r} of device type {self.type_name!r} has no "
+                              f"value (used by {where}): expected it in the device's parameters, "
+                              f"its bus's parameters, or a default of the type",
+                              key_path=f"parameters.{name}")
+        return value
+
+    def resolved(self, values: Mapping[str, float | ParameterRef], where: str) -> dict[str, float]:
+        """Signal values with each ``{parameter: name}`` replaced by its value."""
+        return {signal: self.parameter(value.parameter, f"{where}.{signal}")
+                if isinstance(value, ParameterRef) else float(value)
+                for signal, value in values.items()}
+
+    def id_fields_of(self, message: Any, received: bool) -> dict[str, IdFieldSpec]:
+        """The id fields of DBC message ``message`` in that direction: the
+        type's, and what the DBC says (a J1939 message's priority)."""
+        fields = dict(self.type_spec.id_fields_of(message.name, received=received))
+        if message.protocol == "j1939" and message.is_extended_frame and not any(
+                f.mask & _J1939_PRIORITY.mask for f in fields.values()):
+            fields = {"priority": _J1939_PRIORITY, **fields}
+        return fields
+
+    def layout(self, message: Any, received: bool, where: str) -> _Layout:
+        """The id layout of DBC message ``message`` for this device: its wire
+        id (the DBC id with the node id, constants and parameters in their
+        fields) and its data bits. :class:`ConfigError` (at the key at
+        fault) for an id that cannot be made."""
+        name = message.name
+        addressing = self.addressing_of(name, received)
+        if addressing is None:
+            raise DeviceTypeError(f"message {name} has no addressing; expected 'addressing' "
+                                  f"(every message) or 'message_addressing.{name}'",
+                                  key_path=where)
+        extended = bool(message.is_extended_frame)
+        try:
+            wire = wire_id(addressing, message.frame_id, self.node_id, extended=extended)
+        except ConfigError as exc:
+            raise exc.located(key_path="node_id") from None
+        fields = self.id_fields_of(message, received)
+        if not fields:
+            return _Layout(addressing, fields, wire, 0, ())
+        own_fields = received and name in self.type_spec.received and \
+            self.type_spec.received[name].id_fields is not None
+        base = f"received.{name}.id_fields" if own_fields else f"id_fields.{name}"
+        bits = 29 if extended else 11
+        node = node_bits(addressing, extended=extended)
+        node_mask = 0 if node is None else ((1 << node[1]) - 1) << node[0]
+        free = 0
+        defaults: list[tuple[str, float]] = []
+        for field_name, spec in fields.items():
+            at = f"{base}.{field_name}"
+            if spec.lsb + spec.width > bits:
+                raise DeviceTypeError(f"id field {field_name!r} (bits {spec.lsb + spec.width - 1}.."
+                                      f"{spec.lsb}) does not fit the {bits}-bit id of {name}",
+                                      key_path=f"{at}.width")
+            if spec.mask & node_mask:
+                assert node is not None
+                raise DeviceTypeError(
+                    f"id field {field_name!r} (bits {spec.lsb + spec.width - 1}..{spec.lsb}) "
+                    f"overlaps the node id's bits {node[0] + node[1] - 1}..{node[0]} of {name} "
+                    f"(addressing {addressing.scheme!r}); expected each bit of the id in one "
+                    f"field", key_path=f"{at}.lsb")
+            if spec.fixed:
+                if spec.parameter is not None:
+                    value = self.parameter(spec.parameter, at)
+                    origin = f"parameter {spec.parameter!r}"
+                else:
+                    assert spec.value is not None
+                    value, origin = spec.value, "value"
+                raw = _field_raw(spec, value)
+                if raw is None:
+                    holds = _field_values(spec)
+                    message_text = (f"id field {field_name!r} of {name} cannot carry {origin} "
+                                    f"{value:g} exactly; expected {holds}")
+                    if spec.parameter is not None and spec.parameter in self.parameters_given:
+                        raise ConfigError(message_text, key_path=f"parameters.{spec.parameter}")
+                    raise DeviceTypeError(message_text, key_path=f"{at}.{'parameter' if spec.parameter else 'value'}")
+                wire = (wire & ~spec.mask) | (raw << spec.lsb)
+            else:
+                dbc_bits = (message.frame_id & spec.mask) >> spec.lsb
+                if dbc_bits:
+                    defaults.append((field_name, _field_physical(spec, dbc_bits)))
+                wire &= ~spec.mask
+                free |= spec.mask
+        return _Layout(addressing, fields, wire, free, tuple(defaults))
 
     def _message(self, name: str) -> Any:
         try:
@@ -90,40 +211,56 @@ class _Compiler:
             raise DeviceTypeError(_unknown_message(name, (m.name for m in self.db.messages)),
                                   file=self.source) from None
 
-    def route(self, name: str, where: str) -> Route:
-        """The route of DBC message ``name`` (``where`` says which key names it)."""
-        if name not in self.routes:
-            try:
-                codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source)
-            except DbcError as exc:
-                raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
-                                      key_path=where) from None
-            if codec.is_fd and not self.bus.fd:
-                raise ConfigError(
-                    f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
-                    f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
-                    f"{self.bus.name!r} with fd: false", key_path="type")
-            addressing = self.addressing_of(name)
-            if addressing is None:
-                raise DeviceTypeError(f"message {name} has no addressing; expected 'addressing' "
-                                      f"(every message) or 'message_addressing.{name}'",
-                                      key_path=where)
-            try:
-                wire = wire_id(addressing, codec.frame_id, self.node_id, extended=codec.is_extended)
-            except ConfigError as exc:
-                raise exc.located(key_path="node_id") from None
-            node_signal = addressing.signal if is_shared(addressing) else None
-            own = name in self.addressing
-            if node_signal is not None and node_signal not in codec.signals:
-                key = (f"message_addressing.{name}" if own or name in self.type_spec.message_addressing
-                       else "addressing")
-                error = ConfigError if own else DeviceTypeError
-                raise error(f"addressing signal {node_signal!r} is not a signal of "
-                            f"{codec.name} in {self.source}", key_path=f"{key}.signal")
-            self.routes[name] = Route(codec=codec, wire_id=wire, extended=codec.is_extended,
-                                      node_signal=node_signal, fd=codec.is_fd,
-                                      bitrate_switch=codec.is_fd and self.bus.bitrate_switch)
-        return self.routes[name]
+    def route(self, name: str, where: str, *, received: bool = False) -> Route:
+        """The route of DBC message ``name`` (``where`` says which key names
+        it), for the frames the host sends or, ``received``, those the device
+        sends: one route when both are laid out alike."""
+        cached = self.routes.get((name, received))
+        if cached is not None:
+            return cached
+        try:
+            message = self._message(name)
+        except DeviceTypeError as exc:
+            raise exc.located(key_path=where) from None
+        layout = self.layout(message, received, where)
+        shared = self._by_layout.get((name, layout.key))
+        if shared is not None:
+            self.routes[(name, received)] = shared
+            return shared
+        try:
+            codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source,
+                                    id_fields=layout.fields or None)
+        except DbcError as exc:
+            key = where if not layout.fields else f"id_fields.{name}"
+            raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
+                                  key_path=key) from None
+        if codec.is_fd and not self.bus.fd:
+            raise ConfigError(
+                f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
+                f"({codec.length} bytes, {self.source}); expected a bus with fd: true, found bus "
+                f"{self.bus.name!r} with fd: false", key_path="type")
+        addressing = layout.addressing
+        node_signal = addressing.signal if is_shared(addressing) else None
+        own = name in self.addressing
+        if node_signal is not None and node_signal not in codec.signals:
+            key = (f"message_addressing.{name}" if own or name in self.type_spec.message_addressing
+                   else "addressing")
+            error = ConfigError if own else DeviceTypeError
+            raise error(f"addressing signal {node_signal!r} is not a signal of "
+                        f"{codec.name} in {self.source}", key_path=f"{key}.signal")
+        if node_signal is not None and layout.free_mask:
+            raise DeviceTypeError(f"message {name} is payload-addressed (one wire id for every "
+                                  f"device) and has data in its id: expected one or the other "
+                                  f"(a node id field of its id instead: scheme 'field')",
+                                  key_path=f"id_fields.{name}")
+        kind = FieldRoute if codec.id_bytes else Route
+        route = kind(codec=codec, wire_id=layout.wire, extended=codec.is_extended,
+                     node_signal=node_signal, fd=codec.is_fd,
+                     bitrate_switch=codec.is_fd and self.bus.bitrate_switch,
+                     free_mask=layout.free_mask, defaults=layout.defaults)
+        self.routes[(name, received)] = route
+        self._by_layout[(name, layout.key)] = route
+        return route
 
     def check_node_signals(self) -> None:
         """Every payload-routed message can name this device (see
@@ -159,21 +296,97 @@ class _Compiler:
                                   f"no raw value gives a chosen physical one; expected a non-zero "
                                   f"scale", key_path=where)
 
-    def claimed(self) -> dict[int, str]:
-        """Route key -> message, for every DBC message of the type at this node
-        under the type's addressing (messages it cannot address are left out)."""
-        out: dict[int, str] = {}
+    def claimed(self) -> tuple[dict[int, str], list[tuple[int, int, str]]]:
+        """The device's address space: for every DBC message of the type at
+        this node under the type's addressing (messages it cannot address are
+        left out), route key -> message, and (route key, key mask, message)
+        of those with data in their id (each direction the type lays out)."""
+        exact: dict[int, str] = {}
+        masked: list[tuple[int, int, str]] = []
         for message in self.db.messages:
-            addressing = self.addressing_of(message.name)
-            if addressing is None:
-                continue
-            try:
-                wire = wire_id(addressing, message.frame_id, self.node_id,
-                               extended=bool(message.is_extended_frame))
-            except ConfigError:
-                continue  # an id this addressing cannot carry: never on the wire
-            out.setdefault(route_key(wire, bool(message.is_extended_frame)), message.name)
-        return out
+            for received in (False, True):
+                if received and message.name not in self.type_spec.received:
+                    continue
+                try:
+                    layout = self.layout(message, received, "")
+                except ConfigError:
+                    continue  # an id this addressing cannot carry: never on the wire
+                key = route_key(layout.wire, bool(message.is_extended_frame))
+                if layout.free_mask:
+                    masked.append((key, ROUTE_KEY_BITS & ~layout.free_mask, message.name))
+                else:
+                    exact.setdefault(key, message.name)
+        return exact, masked
+
+
+def _parameters(type_spec: DeviceTypeSpec, spec: DeviceSpec, bus: BusSpec) -> dict[str, float]:
+    """A device's parameter values: its own over its bus's over its type's
+    defaults (a bus's parameter its type does not declare is not its own).
+    :class:`ConfigError` for a value of the device's that the type does not
+    declare or that is out of the parameter's range."""
+    declared = type_spec.parameters
+    for name in spec.parameters:
+        if name not in declared:
+            raise ConfigError(f"expected a parameter of device type {type_spec.name!r} "
+                              f"({sorted(declared) or 'none declared'}), found {name!r}",
+                              key_path=f"parameters.{name}")
+    values: dict[str, float] = {}
+    for name, param in declared.items():
+        value: float | None
+        if name in spec.parameters:
+            value, where = spec.parameters[name], f"parameters.{name}"
+        elif name in bus.parameters:
+            value, where = bus.parameters[name], f"bus {bus.name!r} parameters.{name}"
+        else:
+            value, where = param.default, ""
+        if value is None:
+            continue
+        low = -math.inf if param.minimum is None else param.minimum
+        high = math.inf if param.maximum is None else param.maximum
+        if not low <= value <= high:
+            raise ConfigError(f"expected parameter {name!r} of device type {type_spec.name!r} within "
+                              f"{param.minimum}..{param.maximum}, found {value:g}"
+                              + (f" ({where})" if where.startswith("bus") else ""),
+                              key_path=f"parameters.{name}")
+        values[name] = float(value)
+    return values
+
+
+def _field_raw(spec: IdFieldSpec, value: float) -> int | None:
+    """The raw bits of an id field carrying ``value`` exactly, or ``None``
+    (between two steps of its scale, or beyond its bits or its range)."""
+    if spec.minimum is not None and value < spec.minimum or \
+            spec.maximum is not None and value > spec.maximum:
+        return None
+    raw_float = (value - spec.offset) / spec.scale
+    raw = round(raw_float)
+    if abs(raw - raw_float) > 1e-9 * max(1.0, abs(raw_float)):
+        return None
+    low, high = ((-(1 << (spec.width - 1)), (1 << (spec.width - 1)) - 1) if spec.signed
+                 else (0, (1 << spec.width) - 1))
+    if not low <= raw <= high:
+        return None
+    return raw & ((1 << spec.width) - 1)
+
+
+def _field_physical(spec: IdFieldSpec, bits: int) -> float:
+    """The physical value of an id field's raw ``bits``."""
+    if spec.signed and bits >> (spec.width - 1):
+        bits -= 1 << spec.width
+    return bits * spec.scale + spec.offset
+
+
+def _field_values(spec: IdFieldSpec) -> str:
+    """What an id field can carry, for an error."""
+    low, high = ((-(1 << (spec.width - 1)), (1 << (spec.width - 1)) - 1) if spec.signed
+                 else (0, (1 << spec.width) - 1))
+    ends = sorted((low * spec.scale + spec.offset, high * spec.scale + spec.offset))
+    if spec.minimum is not None:
+        ends[0] = max(ends[0], spec.minimum)
+    if spec.maximum is not None:
+        ends[1] = min(ends[1], spec.maximum)
+    step = "" if (spec.scale, spec.offset) == (1, 0) else f" in steps of {abs(spec.scale):g}"
+    return f"a value {ends[0]:g}..{ends[1]:g}{step} ({spec.width} bits)"
 
 
 def _unknown_message(name: str, known: Iterable[str]) -> str:
@@ -208,22 +421,29 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
     queries: list[Query] = []
     for name, fb in type_spec.feedback.items():
         where = f"feedback.{name}"
-        route = comp.route(fb.message, f"{where}.message")
+        route = comp.route(fb.message, f"{where}.message", received=True)
         for signal in fb.match:
             comp.signal(route, signal, f"{where}.match.{signal}")
+        match = comp.resolved(fb.match, f"{where}.match")
         health = type_spec.stream_counts_for_health(name)
-        if fb.kind == "reply" and type_spec.owed_by_actions_only(name):
+        if fb.kind == "event":
+            # never expected: ok from the start and while quiet, never stale or lost
+            freshness = Freshness(stale_timeout_ns=_NEVER_NS, lost_timeout_ns=_NEVER_NS,
+                                  max_missed=None, recover_after=1,
+                                  name=f"device {comp.device_name}, stream {name}", owed_only=True)
+            streams.append(RxStream(name, "event", route, freshness, False, match=match))
+        elif fb.kind == "reply" and type_spec.owed_by_actions_only(name):
             # an action's answer: owed only when the action goes out, never late for being quiet
             freshness = Freshness(stale_timeout_ns=_NEVER_NS, lost_timeout_ns=_NEVER_NS,
                                   max_missed=policy.max_missed, recover_after=1,
                                   name=f"device {comp.device_name}, stream {name}", owed_only=True)
-            streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
+            streams.append(RxStream(name, "reply", route, freshness, health, match=match))
         elif fb.kind == "reply":
             stale = round(fb.stale_timeout_ms * 1e6) if fb.stale_timeout_ms is not None else stale_ns
             freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, stale),
                                   max_missed=policy.max_missed, recover_after=policy.recover_after,
                                   name=f"device {comp.device_name}, stream {name}")
-            streams.append(RxStream(name, "reply", route, freshness, health, match=dict(fb.match)))
+            streams.append(RxStream(name, "reply", route, freshness, health, match=match))
         elif fb.kind == "broadcast":
             period_ms = fb.period_ms if fb.period_ms is not None else route.codec.cycle_time_ms
             if fb.stale_timeout_ms is not None:
@@ -235,7 +455,7 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
             freshness = Freshness(stale_timeout_ns=stale, lost_timeout_ns=max(lost_ns, 5 * stale),
                                   max_missed=None, recover_after=policy.recover_after,
                                   name=f"device {comp.device_name}, stream {name}")
-            streams.append(RxStream(name, "broadcast", route, freshness, health, match=dict(fb.match),
+            streams.append(RxStream(name, "broadcast", route, freshness, health, match=match,
                                     period_ns=None if period_ms is None else round(period_ms * 1e6)))
         else:
             request = comp.route(fb.request, f"{where}.request") if fb.request is not None else None
@@ -243,10 +463,14 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
                 raise DeviceTypeError(f"query {name!r}: expected a request message, found remote: "
                                       f"true for {route.codec.name}, a CAN FD frame (CAN FD has no "
                                       f"remote frames) in {comp.source}", key_path=f"{where}.remote")
+            payload: dict[str, float] = {}
             if request is not None:
                 for signal in fb.payload:
                     comp.signal(request, signal, f"{where}.payload.{signal}", encode=True)
-                _check_sendable(request, dict(fb.payload), comp.node_id, f"{where}.payload",
+                payload = {**dict(request.defaults), **comp.resolved(fb.payload, f"{where}.payload")}
+                if request.node_signal is not None:
+                    payload[request.node_signal] = float(comp.node_id)
+                _check_sendable(request, payload, comp.node_id, f"{where}.payload",
                                 f"query {name!r}")
             if fb.rate_hz is None:
                 stale, lost = _NEVER_NS, _NEVER_NS
@@ -258,9 +482,9 @@ def _streams(comp: _Compiler, policy: PolicySpec) -> tuple[list[RxStream], list[
             stream = RxStream(name, "query", route, Freshness(
                 stale_timeout_ns=stale, lost_timeout_ns=lost, max_missed=policy.max_missed,
                 recover_after=1, name=f"device {comp.device_name}, stream {name}"), health,
-                match=dict(fb.match), query=name)
+                match=match, query=name)
             streams.append(stream)
-            queries.append(Query(name, fb, request, stream))
+            queries.append(Query(name, fb, request, stream, payload))
     return streams, queries
 
 
@@ -270,9 +494,10 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
     commands: dict[str, Command] = {}
     for name, cmd in type_spec.commands.items():
         route = comp.route(cmd.message, f"commands.{name}.message")
-        fixed = dict(cmd.signals)
-        for signal in fixed:
+        for signal in cmd.signals:
             comp.signal(route, signal, f"commands.{name}.signals.{signal}", encode=True)
+        # the data id fields no interface sets keep the DBC's bits (added once they are known)
+        fixed = comp.resolved(cmd.signals, f"commands.{name}.signals")
         if route.node_signal is not None:
             fixed[route.node_signal] = float(spec.node_id)
         commands[name] = Command(name, route, {}, fixed,
@@ -306,6 +531,9 @@ def _commands(comp: _Compiler, spec: DeviceSpec, streams: list[RxStream]) -> lis
                     command.reject[rejected] = (codec_signal.minimum, codec_signal.maximum)
     identity = type(comp.device_type).convert_command is DeviceType.convert_command
     for command in commands.values():
+        for id_field, value in command.route.defaults:
+            if id_field not in command.fixed and id_field not in command.interfaces.values():
+                command.fixed[id_field] = value
         _check_sendable(command.route, command.fixed, spec.node_id,
                         f"commands.{command.name}.signals", f"command {command.name!r}")
         if identity and not command.reject and not command.scales:
@@ -336,7 +564,7 @@ def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
     for name, action in device_type.spec.actions.items():
         where = f"actions.{name}"
         route = comp.route(action.message, f"{where}.message")
-        default = _action_payload(comp, route, action, node_id, where)
+        ident, default = _action_frame(comp, route, action, node_id, where)
         try:
             payload = bytes(device_type.action_payload(name, node_id, default))
         except Exception as exc:  # the plugin's code, run once here: its error is the type's
@@ -347,22 +575,34 @@ def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
             raise DeviceTypeError(f"expected at most {limit} bytes for {route.codec.name}, "
                                   f"found {len(payload)}", key_path=where)
         out[name] = Action(name, route, payload,
-                           by_name[action.reply] if action.reply is not None else None)
+                           by_name[action.reply] if action.reply is not None else None,
+                           wire_id=ident if route.codec.id_bytes else None)
     return out
 
 
-def _action_payload(comp: _Compiler, route: Route, action: ActionSpec, node_id: int,
-                    where: str) -> bytes:
+def _action_frame(comp: _Compiler, route: Route, action: ActionSpec, node_id: int,
+                  where: str) -> tuple[int, bytes]:
+    """The wire id and payload of an action: its signals (id fields among
+    them) encoded, or its raw payload on the route's id (with the DBC's bits
+    in the data id fields)."""
     raw = action.raw_bytes()
     if raw is not None:
-        return raw
-    values = dict(action.signals)
-    for signal in values:
+        if not route.codec.id_bytes:
+            return route.wire_id, raw
+        bits = 0
+        for field_name, value in route.defaults:
+            sig = route.codec.signals[field_name]
+            bits |= (sig.to_raw(value)[0] & sig.mask) << sig.shift
+        frame = route.frame(bits.to_bytes(ID_BYTES, "little") + raw)
+        return frame.arbitration_id, bytes(frame.data)
+    for signal in action.signals:
         comp.signal(route, signal, f"{where}.signals.{signal}", encode=True)
+    values = {**dict(route.defaults), **comp.resolved(action.signals, f"{where}.signals")}
     if route.node_signal is not None:
         values[route.node_signal] = float(node_id)
     data, _ = route.codec.encode(values)
-    return data
+    frame = route.frame(data)
+    return frame.arbitration_id, bytes(frame.data)
 
 
 def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
@@ -432,10 +672,12 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
             raise ConfigError(f"expected command interfaces of {type_spec.name} "
                               f"({sorted(type_spec.command_interfaces)}), found {name!r}",
                               key_path=f"{key}.{name}")
+    claimed, claimed_masked = comp.claimed()
     return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
                   queries=queries, command_messages=command_messages, actions=actions,
-                  faults=faults, claimed=comp.claimed(), bus=bus_spec.name,
-                  addressing=comp.addressing)
+                  faults=faults, claimed=claimed, bus=bus_spec.name,
+                  addressing=comp.addressing, claimed_masked=claimed_masked,
+                  parameters=comp.parameters)
 
 
 def check_device_type(device_type: DeviceType) -> None:
@@ -465,8 +707,8 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
     """Attach every state interface to the stream(s) whose frames feed it."""
     for name, iface in interfaces.items():
         where = f"state_interfaces.{name}"
-        if iface.stream is not None:
-            chosen = [s for s in streams if s.name == iface.stream]
+        if iface.streams:
+            chosen = [s for s in streams if s.name in iface.streams]
         else:
             chosen = [s for s in streams if iface.signal in s.route.codec.signals]
             messages = {s.route.codec.name for s in chosen}
@@ -485,8 +727,8 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
         for stream in chosen:
             comp.signal(stream.route, iface.signal, f"{where}.signal")
             if not iface.optional and not stream.route.codec.carries(iface.signal, stream.match):
-                raise DeviceTypeError(_branch_only(iface.signal, stream, streams, iface.stream),
-                                      key_path=f"{where}.stream" if iface.stream else where)
+                raise DeviceTypeError(_branch_only(iface.signal, stream, streams, bool(iface.streams)),
+                                      key_path=f"{where}.stream" if iface.streams else where)
             stream.signals[name] = iface.signal
             scale = _scale_of(name, iface, comp.spec)
             if scale != (1.0, 0.0):
@@ -495,7 +737,7 @@ def _assign_interfaces(interfaces: Mapping[str, StateInterfaceSpec], streams: li
                 stream.optional = stream.optional | {name}
 
 
-def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: str | None) -> str:
+def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: bool) -> str:
     """Why ``stream`` cannot feed ``signal`` (some of its frames lack it), and
     the way out: the streams whose frames all hold it, or the ``match`` that
     would take only those frames."""

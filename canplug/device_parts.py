@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import can
 
 from canplug.bus import RxHandler, route_key
+from canplug.signal_codec import ID_BYTES
 
 if TYPE_CHECKING:
     from canplug.codec import MessageCodec
@@ -20,7 +21,11 @@ if TYPE_CHECKING:
     from canplug.device_type import FeedbackSpec, StreamKind
     from canplug.freshness import Freshness
 
-__all__ = ["FrameHandler", "Route", "RxStream", "Query", "Command", "Action", "owe_replies"]
+__all__ = ["FrameHandler", "Route", "FieldRoute", "RxStream", "Query", "Command", "Action",
+           "owe_replies", "ROUTE_KEY_BITS"]
+
+ROUTE_KEY_BITS = (1 << 30) - 1
+"""Every bit of a route key: the 29 id bits and the extended flag."""
 
 
 FrameHandler = RxHandler
@@ -33,7 +38,12 @@ class Route:
     """Where a device's message travels: its codec, wire id, whether the
     wire id is shared by every device of the type (payload addressing), and
     its frame format: CAN FD (``fd``, the DBC message's), switching to the
-    bus's data bitrate (``bitrate_switch``) or not."""
+    bus's data bitrate (``bitrate_switch``) or not.
+
+    A message with data in its id (id fields that are not a constant or a
+    parameter) is a :class:`FieldRoute`: ``free_mask`` holds those bits, and
+    a received frame is the route's when its other bits equal ``wire_id``'s
+    (masked routing); 0 for every other route, received by exact id."""
 
     codec: MessageCodec
     wire_id: int
@@ -41,6 +51,11 @@ class Route:
     node_signal: str | None
     fd: bool = False
     bitrate_switch: bool = False
+    free_mask: int = 0
+    """The bits of the id that carry data (0: none, the id is the address)."""
+    defaults: tuple[tuple[str, float], ...] = ()
+    """(id field, value) of the data id fields a frame sets none of: the
+    DBC id's bits in them (a J1939 message's priority)."""
 
     @property
     def shared(self) -> bool:
@@ -52,9 +67,25 @@ class Route:
         """The wire id as a dictionary key (see :func:`~canplug.bus.route_key`)."""
         return route_key(self.wire_id, self.extended)
 
+    @property
+    def key_mask(self) -> int:
+        """The bits of a route key that say a frame is this route's: all but
+        the data of its id (see :attr:`free_mask`)."""
+        return ROUTE_KEY_BITS & ~self.free_mask
+
+    def codec_bytes(self, msg: can.Message) -> bytes | bytearray:
+        """What :attr:`codec` decodes of a frame of this route: its payload
+        (a :class:`FieldRoute`: its id's bytes, then the payload)."""
+        return msg.data
+
+    def decode(self, msg: can.Message) -> dict[str, float]:
+        """The signals of a received frame of this route (id fields too)."""
+        return self.codec.decode(self.codec_bytes(msg))
+
     def frame(self, data: bytes) -> can.Message:
-        """A data frame of this route carrying ``data``, in the route's frame
-        format (classic, or CAN FD with or without a bitrate switch)."""
+        """A data frame of this route carrying ``data`` (what :attr:`codec`
+        encodes), in the route's frame format (classic, or CAN FD with or
+        without a bitrate switch)."""
         msg = can.Message(arbitration_id=self.wire_id, is_extended_id=self.extended, dlc=len(data),
                           is_fd=self.fd, bitrate_switch=self.bitrate_switch, check=False)
         # The payload stays immutable bytes (python-can would copy it into a
@@ -62,6 +93,30 @@ class Route:
         # and CanBus.send hands a bytearray to the backends that want one.
         msg.data = data  # type: ignore[assignment]
         return msg
+
+    def frame_on(self, arbitration_id: int, data: bytes) -> can.Message:
+        """A data frame of this route's format with this id and payload."""
+        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=self.extended,
+                          dlc=len(data), is_fd=self.fd, bitrate_switch=self.bitrate_switch,
+                          check=False)
+        msg.data = data  # type: ignore[assignment]  # bytes: see frame
+        return msg
+
+
+@dataclass(frozen=True, slots=True)
+class FieldRoute(Route):
+    """A route whose message has id fields: its codec reads and writes the
+    id's :data:`~canplug.signal_codec.ID_BYTES` bytes before the payload."""
+
+    def codec_bytes(self, msg: can.Message) -> bytes | bytearray:
+        """The frame's id (little-endian), then its payload."""
+        return msg.arbitration_id.to_bytes(ID_BYTES, "little") + msg.data
+
+    def frame(self, data: bytes) -> can.Message:
+        """A frame of what :attr:`codec` encodes: the id's data bits from its
+        first bytes, the rest of the id the route's, then the payload."""
+        bits = int.from_bytes(data[:ID_BYTES], "little") & self.free_mask
+        return self.frame_on(self.wire_id | bits, data[ID_BYTES:])
 
 
 @dataclass(eq=False)
@@ -104,6 +159,9 @@ class Query:
     spec: FeedbackSpec
     request: Route | None
     stream: RxStream
+    payload: dict[str, float] = field(default_factory=dict)
+    """The request's signal values: the spec's ``payload`` with its
+    parameters' values, the node signal, the DBC's data id bits."""
 
 
 @dataclass(eq=False)
@@ -131,18 +189,28 @@ class Command:
 
 @dataclass(frozen=True, eq=False)
 class Action:
-    """A compiled action: its payload on its message's route, and the stream
-    the device answers it on (``None``: no answer)."""
+    """A compiled action: its payload on its message's route (on ``wire_id``
+    when given: a message with id fields, their values the action's), and
+    the stream the device answers it on (``None``: no answer)."""
 
     name: str
     route: Route
     payload: bytes
     reply: RxStream | None
+    wire_id: int | None = None
+
+    @property
+    def key(self) -> int:
+        """The route key of the id the action goes out on."""
+        return route_key(self.route.wire_id if self.wire_id is None else self.wire_id,
+                         self.route.extended)
 
     def frame(self) -> can.Message:
         """A new frame of the action (one object per use: the executor tells
         the device which frames did not go out by identity)."""
-        return self.route.frame(self.payload)
+        if self.wire_id is None:
+            return self.route.frame(self.payload)
+        return self.route.frame_on(self.wire_id, self.payload)
 
 
 def owe_replies(streams: Iterable[RxStream]) -> None:

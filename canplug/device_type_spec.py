@@ -45,6 +45,10 @@ __all__ = [
     "LifecycleEvent",
     "FaultKind",
     "AddressingSpec",
+    "IdFieldSpec",
+    "ReceivedSpec",
+    "ParameterSpec",
+    "ParameterRef",
     "FeedbackSpec",
     "CommandSpec",
     "ActionSpec",
@@ -63,9 +67,11 @@ __all__ = [
     "LocatedValueError",
 ]
 
-StreamKind = Literal["reply", "broadcast", "query"]
+StreamKind = Literal["reply", "broadcast", "query", "event"]
 """How a feedback stream comes: a ``reply`` to a command, a ``broadcast`` on
-the device's own timer, or the answer to a host's ``query``."""
+the device's own timer, the answer to a host's ``query``, or an ``event``
+the device sends when something happens (a fault report): no period, never
+expected."""
 
 Scope = Literal["joint", "device"]
 """Whether an interface is named ``<joint>/x`` or ``<device>/x``."""
@@ -120,16 +126,24 @@ class AddressingSpec(_Strict):
       of the type shares it, so it only suits single-instance messages.
     - ``offset``: wire id = (``base`` if given, else the DBC id) + node id.
     - ``shift``: wire id = (node id << ``shift``) | DBC id (ODrive style; with
-      shift 5, node 3 and DBC id 0x0C give 0x6C).
+      shift 5, node 3 and DBC id 0x0C give 0x6C); the DBC id must fit below
+      bit ``shift``.
+    - ``field``: the node id in a bit field of the id, anywhere: wire id =
+      DBC id | (node id << ``lsb``), the node id below ``2**width`` and the
+      DBC id's bits ``lsb .. lsb + width - 1`` zero (CyberGear: the motor id
+      in bits 7..0 of a command, 15..8 of a reply; J1939: the source address
+      in bits 7..0). ``shift`` is the field above the DBC id.
     - ``payload``: wire id = ``wire_id`` if given, else the DBC id, shared by all
       devices; the node id is the value of the DBC signal named ``signal``.
     """
 
-    scheme: Literal["fixed", "offset", "shift", "payload"]
+    scheme: Literal["fixed", "offset", "shift", "field", "payload"]
     shift: int | None = Field(default=None, ge=1, le=28)
     base: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
     wire_id: int | None = Field(default=None, ge=0, le=0x1FFFFFFF)
     signal: str | None = None
+    lsb: int | None = Field(default=None, ge=0, le=28)
+    width: int | None = Field(default=None, ge=1, le=29)
 
     @model_validator(mode="after")
     def _check_params(self) -> AddressingSpec:
@@ -145,7 +159,124 @@ class AddressingSpec(_Strict):
             raise ValueError("scheme 'shift' needs 'shift' (bits), and only it takes one")
         if self.scheme == "shift" and self.wire_id is not None:
             raise ValueError("scheme 'shift' takes 'shift', not 'wire_id'")
+        is_field = self.scheme == "field"
+        if is_field != (self.lsb is not None) or is_field != (self.width is not None):
+            raise ValueError("scheme 'field' needs 'lsb' and 'width' (the node id's bits), and "
+                             "only it takes them")
+        if is_field and self.wire_id is not None:
+            raise ValueError("scheme 'field' takes 'lsb' and 'width', not 'wire_id'")
+        if self.lsb is not None and self.width is not None and self.lsb + self.width > 29:
+            raise LocatedValueError(f"expected lsb + width <= 29 (an id has 29 bits at most), "
+                                    f"found {self.lsb} + {self.width}", ("width",))
         return self
+
+
+class ParameterSpec(_Strict):
+    """A device parameter: a number each device of the type has, set in its
+    configuration (``devices[].parameters``) or for every device of a bus
+    (``buses[].parameters``), else ``default``; used in ids (an id field's
+    ``parameter``) and payloads (``{parameter: name}`` as a signal's value).
+    The host's own CAN id on a bus of CyberGears, a J1939 source address."""
+
+    default: SignalValue | None = None
+    minimum: SignalValue | None = None
+    maximum: SignalValue | None = None
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ParameterSpec:
+        low = -math.inf if self.minimum is None else self.minimum
+        high = math.inf if self.maximum is None else self.maximum
+        if low > high:
+            raise LocatedValueError(f"expected minimum <= maximum, found {self.minimum} > "
+                                    f"{self.maximum}", ("maximum",))
+        if self.default is not None and not low <= self.default <= high:
+            raise LocatedValueError(f"expected a default within {self.minimum}..{self.maximum}, "
+                                    f"found {self.default}", ("default",))
+        return self
+
+
+class ParameterRef(_Strict):
+    """A signal's value taken from a device parameter: ``{parameter: host_id}``."""
+
+    parameter: str
+
+    @field_validator("parameter")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return _identifier(value, "parameter")
+
+
+class IdFieldSpec(_Strict):
+    """A field of a message's arbitration id: bits ``lsb .. lsb + width - 1``
+    of the 29-bit (or 11-bit) id, a signal of the frame like a payload one:
+    its physical value is ``raw * scale + offset`` (raw ``signed`` or not),
+    within ``minimum .. maximum`` (default: what the bits hold), named by
+    ``names`` (a value table, as a DBC's ``VAL_``: a code's name, or of a
+    bit mask each bit's), in ``unit``.
+
+    Where its value comes from:
+
+    - ``value`` (a constant) or ``parameter`` (a device parameter): the same
+      in every frame of the device; part of the message's address, so a
+      received frame must carry it to be the device's (a reply to another
+      host is another's);
+    - neither: data. Sent, it takes its value like a payload signal: from a
+      command interface naming it, a command's or action's ``signals``, a
+      query's ``payload`` (else 0 raw); received, it is masked out of the
+      address (a fault bit or a mode does not make the frame unknown) and
+      decoded with the payload, usable in interfaces, faults and ``match``.
+    """
+
+    lsb: int = Field(ge=0, le=28)
+    width: int = Field(ge=1, le=29)
+    signed: bool = False
+    scale: Scale = 1.0
+    offset: Offset = 0.0
+    minimum: SignalValue | None = None
+    maximum: SignalValue | None = None
+    unit: str = ""
+    names: dict[int, str] = Field(default_factory=dict)
+    value: SignalValue | None = None
+    parameter: str | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> IdFieldSpec:
+        if self.lsb + self.width > 29:
+            raise LocatedValueError(f"expected lsb + width <= 29 (an id has 29 bits at most), "
+                                    f"found {self.lsb} + {self.width}", ("width",))
+        if self.value is not None and self.parameter is not None:
+            raise LocatedValueError("an id field is a constant 'value' or a 'parameter', not both",
+                                    ("parameter",))
+        if self.parameter is not None:
+            _identifier(self.parameter, "parameter")
+        if (self.minimum is not None and self.maximum is not None
+                and self.minimum > self.maximum):
+            raise LocatedValueError(f"expected minimum <= maximum, found {self.minimum} > "
+                                    f"{self.maximum}", ("maximum",))
+        return self
+
+    @property
+    def fixed(self) -> bool:
+        """Whether the field's value is the same in every frame of a device
+        (a constant or a parameter): part of the address, not data."""
+        return self.value is not None or self.parameter is not None
+
+    @property
+    def mask(self) -> int:
+        """The field's bits in the id."""
+        return ((1 << self.width) - 1) << self.lsb
+
+
+class ReceivedSpec(_Strict):
+    """How the frames of a DBC message that the device sends are laid out,
+    when not as those the host sends on it (one message for a request and
+    its reply whose ids differ in their fields: the CyberGear's parameter
+    read carries the motor id in bits 7..0 going out, 15..8 coming back).
+    Each key given replaces the message's own for received frames."""
+
+    addressing: AddressingSpec | None = None
+    id_fields: dict[str, IdFieldSpec] | None = None
 
 
 _BROADCAST_KEYS = ("period_ms", "stale_after_cycles")
@@ -177,7 +308,7 @@ class FeedbackSpec(_Strict):
 
     message: str
     kind: StreamKind
-    match: dict[str, SignalValue] = Field(default_factory=dict)
+    match: dict[str, SignalValue | ParameterRef] = Field(default_factory=dict)
     health: bool | None = None
     stale_timeout_ms: Ms | None = None
     # broadcast
@@ -186,7 +317,7 @@ class FeedbackSpec(_Strict):
     # query
     request: str | None = None
     remote: bool = False
-    payload: dict[str, SignalValue] = Field(default_factory=dict)
+    payload: dict[str, SignalValue | ParameterRef] = Field(default_factory=dict)
     rate_hz: Hz | None = None
     timeout_ms: Ms = 50.0
     retries: int = Field(default=2, ge=0, le=100)
@@ -198,6 +329,7 @@ class FeedbackSpec(_Strict):
             "reply": (*_BROADCAST_KEYS, *_QUERY_KEYS),
             "broadcast": _QUERY_KEYS,
             "query": (*_BROADCAST_KEYS, "stale_timeout_ms"),
+            "event": (*_BROADCAST_KEYS, *_QUERY_KEYS, "stale_timeout_ms"),
         }[self.kind]
         wrong = sorted(k for k in foreign if k in given)
         if wrong:
@@ -210,13 +342,18 @@ class FeedbackSpec(_Strict):
                                         "neither", ("remote" if "remote" in given else "request",))
             if self.remote and self.payload:
                 raise LocatedValueError("a remote query carries no payload", ("payload",))
+        if self.kind == "event" and self.health:
+            raise LocatedValueError("an event stream is never expected, so its freshness cannot "
+                                    "count for health (a 'reply' or 'broadcast' stream can)",
+                                    ("health",))
         return self
 
     @property
     def counts_for_health_default(self) -> bool:
         """Whether the kind counts in the device's health when ``health`` is unset
-        (queries: decided by the device type, see the class docstring)."""
-        return self.kind != "query"
+        (queries: decided by the device type, see the class docstring; events
+        never)."""
+        return self.kind not in ("query", "event")
 
 
 class CommandSpec(_Strict):
@@ -225,12 +362,13 @@ class CommandSpec(_Strict):
     for other ``signals``, the ``reply`` stream it expects (a ``reply``
     feedback stream) or ``None`` (fire and forget: nothing is owed), and
     ``rate_hz``, the most it is sent (a divider of the loop rate; ``None``:
-    every cycle the device commands)."""
+    every cycle the device commands). A signal's value may be a device
+    parameter's (``{parameter: host_id}``); a signal may be an id field."""
 
     message: str
     reply: str | None = None
     rate_hz: Hz | None = None
-    signals: dict[str, SignalValue] = Field(default_factory=dict)
+    signals: dict[str, SignalValue | ParameterRef] = Field(default_factory=dict)
 
 
 class ActionSpec(_Strict):
@@ -238,10 +376,11 @@ class ActionSpec(_Strict):
     0 raw; on a payload-addressed message the node signal is the node id), or
     a ``raw`` payload (hex, up to 8 bytes, or 64 on a CAN FD message) on that
     message's wire id. ``reply`` names the stream the device answers it on, if
-    it does (so a missed answer counts)."""
+    it does (so a missed answer counts). A signal may be an id field, its
+    value a device parameter's (``{parameter: host_id}``)."""
 
     message: str
-    signals: dict[str, SignalValue] = Field(default_factory=dict)
+    signals: dict[str, SignalValue | ParameterRef] = Field(default_factory=dict)
     raw: str | None = None
     reply: str | None = None
 
@@ -320,9 +459,13 @@ class InterfaceScale(_Strict):
 class StateInterfaceSpec(_Strict):
     """A state interface backed by one DBC signal of a feedback stream.
 
-    ``stream`` names the stream (default: the only stream whose message has
-    ``signal``). ``optional``: the signal may be missing from short frames
-    (some firmware omits trailing bytes); the previous value is kept then.
+    ``stream`` names the stream (default: the streams of the only message
+    that has ``signal``), or a list of streams (of one message or several,
+    each with ``signal``): the interface is then fed by each, the newest
+    frame winning (a motor's running and reset feedback; a position in the
+    reply and in a register read). ``optional``: the signal may be missing
+    from short frames (some firmware omits trailing bytes); the previous
+    value is kept then. The signal may be an id field.
 
     ``scale`` and ``offset`` turn the signal's physical value (the DBC's, in
     the DBC's unit) into the interface's: ``interface = signal * scale +
@@ -333,9 +476,26 @@ class StateInterfaceSpec(_Strict):
     signal: str
     scope: Scope = "joint"
     optional: bool = False
-    stream: str | None = None
+    stream: str | tuple[str, ...] | None = None
     scale: Scale = 1.0
     offset: Offset = 0.0
+
+    @field_validator("stream")
+    @classmethod
+    def _streams_given(cls, value: str | tuple[str, ...] | None) -> str | tuple[str, ...] | None:
+        if isinstance(value, tuple):
+            if not value:
+                raise ValueError("expected one stream or a list of streams, found an empty list")
+            if len(set(value)) != len(value):
+                raise ValueError(f"expected each stream once, found {list(value)}")
+        return value
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        """The streams named by ``stream`` (empty: the default)."""
+        if self.stream is None:
+            return ()
+        return (self.stream,) if isinstance(self.stream, str) else self.stream
 
     @property
     def scaled(self) -> bool:
@@ -439,6 +599,10 @@ class SimStatusSpec(_Strict):
 JointQuantity = Literal["position", "velocity", "effort", "temperature"]
 """What a simulated joint reports."""
 
+EventTrigger = Literal["fault", "status"]
+"""When the generic simulator sends an event stream: its fault code changes,
+or it is enabled or disabled."""
+
 
 class TypeSimSpec(_Strict):
     """What the generic simulator cannot derive from a device type's roles:
@@ -461,8 +625,12 @@ class TypeSimSpec(_Strict):
     ``temperature`` (in their declared units).
 
     ``status``: a signal that reports the lifecycle (see
-    :class:`SimStatusSpec`). ``fault``: the fault (a key of ``faults``)
-    the device's ``sim.fault`` schedule sets (default: the first).
+    :class:`SimStatusSpec`). ``fault``: the fault (a key of ``faults``), or
+    the list of faults, the device's ``sim.fault`` schedule sets (default:
+    the first fault); an id field's fault bits like a payload's.
+    ``events``: event stream -> its trigger, when the model sends it:
+    ``fault`` (the schedule's fault code changes), ``status`` (the device
+    is enabled or disabled).
     ``zero``: actions that make the current position the zero. ``values``:
     constant values of state interfaces the model cannot know (a supply
     voltage, a firmware version), in their units. ``states``: other state
@@ -481,7 +649,8 @@ class TypeSimSpec(_Strict):
     kp: str | None = None
     kd: str | None = None
     status: SimStatusSpec | None = None
-    fault: str | None = None
+    fault: str | tuple[str, ...] | None = None
+    events: dict[str, EventTrigger] = Field(default_factory=dict)
     zero: tuple[str, ...] = ()
     values: dict[str, SignalValue] = Field(default_factory=dict)
     states: dict[str, JointQuantity] = Field(default_factory=dict)
@@ -492,6 +661,13 @@ class TypeSimSpec(_Strict):
             raise LocatedValueError("the MIT law takes both gains: 'kp' and 'kd', or neither",
                                     ("kd" if self.kd is None else "kp",))
         return self
+
+    @property
+    def faults(self) -> tuple[str, ...]:
+        """The faults named by ``fault`` (empty: the default)."""
+        if self.fault is None:
+            return ()
+        return (self.fault,) if isinstance(self.fault, str) else self.fault
 
     @property
     def law(self) -> Literal["mit", "position", "velocity", "effort"] | None:
@@ -591,6 +767,13 @@ class DeviceTypeSpec(_Strict):
     dbc_encoding: str | None = None
     addressing: AddressingSpec | None = None
     message_addressing: dict[str, AddressingSpec] = Field(default_factory=dict)
+    id_fields: dict[str, dict[str, IdFieldSpec]] = Field(default_factory=dict)
+    """DBC message -> the fields of its arbitration id (see :class:`IdFieldSpec`)."""
+    received: dict[str, ReceivedSpec] = Field(default_factory=dict)
+    """DBC message -> the addressing and id fields of the frames of it the
+    device sends, where they differ from the host's (see :class:`ReceivedSpec`)."""
+    parameters: dict[str, ParameterSpec] = Field(default_factory=dict)
+    """Device parameters (see :class:`ParameterSpec`): name -> default and range."""
     feedback: dict[str, FeedbackSpec] = Field(default_factory=dict)
     commands: dict[str, CommandSpec] = Field(default_factory=dict)
     actions: dict[str, ActionSpec] = Field(default_factory=dict)
@@ -638,7 +821,7 @@ class DeviceTypeSpec(_Strict):
         for group, names in (("feedback", self.feedback), ("commands", self.commands),
                              ("actions", self.actions), ("state_interfaces", self.state_interfaces),
                              ("command_interfaces", self.command_interfaces),
-                             ("faults", self.faults)):
+                             ("faults", self.faults), ("parameters", self.parameters)):
             for name in names:
                 if not _NAME.match(name):
                     raise LocatedValueError(f"{group} name: expected an identifier "
@@ -661,9 +844,13 @@ class DeviceTypeSpec(_Strict):
                                             f"({replies or 'none declared'}), found {found}",
                                             (group, name, "reply"))
         for name, iface in self.state_interfaces.items():
-            if iface.stream is not None and iface.stream not in self.feedback:
-                raise LocatedValueError(f"expected a feedback stream ({sorted(self.feedback)}), "
-                                        f"got {iface.stream!r}", ("state_interfaces", name, "stream"))
+            for index, stream_name in enumerate(iface.streams):
+                if stream_name not in self.feedback:
+                    where: tuple[str | int, ...] = ("state_interfaces", name, "stream")
+                    if isinstance(iface.stream, tuple):
+                        where = (*where, index)
+                    raise LocatedValueError(f"expected a feedback stream ({sorted(self.feedback)}), "
+                                            f"got {stream_name!r}", where)
         for name, ciface in self.command_interfaces.items():
             if ciface.command is not None and ciface.command not in self.commands:
                 raise LocatedValueError(f"expected a command ({sorted(self.commands)}), got "
@@ -684,7 +871,55 @@ class DeviceTypeSpec(_Strict):
                                     f"got {unknown}", ("zero_command", unknown[0]))
         if self.sim is not None:
             self._check_sim(self.sim)
+        self._check_id_fields()
+        self._check_parameter_refs()
         return self
+
+    def _check_id_fields(self) -> None:
+        """Id fields have identifier names, lie in distinct bits, and name
+        declared parameters; ``received`` names messages of a stream."""
+        layouts: list[tuple[tuple[str | int, ...], dict[str, IdFieldSpec]]] = [
+            (("id_fields", message), fields) for message, fields in self.id_fields.items()]
+        layouts += [(("received", message, "id_fields"), own.id_fields)
+                    for message, own in self.received.items() if own.id_fields is not None]
+        for where, fields in layouts:
+            taken: dict[str, int] = {}
+            for name, spec in fields.items():
+                if not _NAME.match(name):
+                    raise LocatedValueError(f"id field name: expected an identifier "
+                                            f"([A-Za-z_][A-Za-z0-9_]*), got {name!r}", (*where, name))
+                for other, bits in taken.items():
+                    if bits & spec.mask:
+                        raise LocatedValueError(
+                            f"id field {name!r} (bits {spec.lsb + spec.width - 1}..{spec.lsb}) "
+                            f"overlaps id field {other!r}; expected each bit of the id in one "
+                            f"field", (*where, name, "lsb"))
+                taken[name] = spec.mask
+                if spec.parameter is not None and spec.parameter not in self.parameters:
+                    raise LocatedValueError(f"expected a parameter of the type "
+                                            f"({sorted(self.parameters) or 'none declared'}), got "
+                                            f"{spec.parameter!r}", (*where, name, "parameter"))
+        received = {s.message for s in self.feedback.values()}
+        for message in self.received:
+            if message not in received:
+                raise LocatedValueError(f"expected a message a feedback stream receives "
+                                        f"({sorted(received) or 'none'}), found {message!r}",
+                                        ("received", message))
+
+    def _check_parameter_refs(self) -> None:
+        """Every ``{parameter: name}`` signal value names a declared parameter."""
+        places: list[tuple[tuple[str | int, ...], Mapping[str, float | ParameterRef]]] = []
+        places += [(("commands", n, "signals"), c.signals) for n, c in self.commands.items()]
+        places += [(("actions", n, "signals"), a.signals) for n, a in self.actions.items()]
+        for name, stream in self.feedback.items():
+            places += [(("feedback", name, "payload"), stream.payload),
+                       (("feedback", name, "match"), stream.match)]
+        for where, values in places:
+            for signal, value in values.items():
+                if isinstance(value, ParameterRef) and value.parameter not in self.parameters:
+                    raise LocatedValueError(f"expected a parameter of the type "
+                                            f"({sorted(self.parameters) or 'none declared'}), got "
+                                            f"{value.parameter!r}", (*where, signal, "parameter"))
 
     def _check_sim(self, sim: TypeSimSpec) -> None:
         """Every name of the ``sim:`` section is one of the type's."""
@@ -693,9 +928,16 @@ class DeviceTypeSpec(_Strict):
                 raise LocatedValueError(f"expected a command interface of the type "
                                         f"({sorted(self.command_interfaces)}), got {name!r}",
                                         ("sim", role))
-        if sim.fault is not None and sim.fault not in self.faults:
-            raise LocatedValueError(f"expected a fault of the type ({sorted(self.faults)}), got "
-                                    f"{sim.fault!r}", ("sim", "fault"))
+        for index, fault in enumerate(sim.faults):
+            if fault not in self.faults:
+                raise LocatedValueError(f"expected a fault of the type ({sorted(self.faults)}), got "
+                                        f"{fault!r}", ("sim", "fault") if isinstance(sim.fault, str)
+                                        else ("sim", "fault", index))
+        for stream in sim.events:
+            events = sorted(n for n, s in self.feedback.items() if s.kind == "event")
+            if self.feedback.get(stream) is None or self.feedback[stream].kind != "event":
+                raise LocatedValueError(f"expected an event stream of the type ({events or 'none'}), "
+                                        f"got {stream!r}", ("sim", "events", stream))
         for index, action in enumerate(sim.zero):
             if action not in self.actions:
                 raise LocatedValueError(f"expected an action of the type ({sorted(self.actions)}), "
@@ -731,9 +973,23 @@ class DeviceTypeSpec(_Strict):
         names: tuple[str, ...] = getattr(self, f"on_{event}")
         return names
 
-    def addressing_of(self, message: str) -> AddressingSpec | None:
-        """The addressing of DBC message ``message``: its own, else the type's."""
+    def addressing_of(self, message: str, *, received: bool = False) -> AddressingSpec | None:
+        """The addressing of DBC message ``message``: its own, else the type's
+        (of the frames the device sends, ``received``: their own first)."""
+        if received:
+            own = self.received.get(message)
+            if own is not None and own.addressing is not None:
+                return own.addressing
         return self.message_addressing.get(message, self.addressing)
+
+    def id_fields_of(self, message: str, *, received: bool = False) -> dict[str, IdFieldSpec]:
+        """The id fields of DBC message ``message`` (of the frames the device
+        sends, ``received``: their own, when given)."""
+        if received:
+            own = self.received.get(message)
+            if own is not None and own.id_fields is not None:
+                return own.id_fields
+        return self.id_fields.get(message, {})
 
     def messages_used(self) -> set[str]:
         """Every DBC message the type names, in any role."""
@@ -749,13 +1005,15 @@ class DeviceTypeSpec(_Strict):
         actions alone (an echo) and queries do not, unless the device has
         nothing else."""
         stream = self.feedback[name]
+        if stream.kind == "event":
+            return False  # never expected (its spec refuses health: true)
         if stream.health is not None:
             return stream.health
         if self.owed_by_actions_only(name):
             return False
         if stream.kind != "query":
             return True
-        return all(s.kind == "query" for s in self.feedback.values())
+        return all(s.kind in ("query", "event") for s in self.feedback.values())
 
     def owed_by_actions_only(self, name: str) -> bool:
         """Whether reply stream ``name`` answers actions and no command: it is

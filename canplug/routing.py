@@ -4,8 +4,12 @@ to that device's handler; a wire id shared by several devices (payload
 addressing: the node id in a signal) goes through a router that reads the
 node id from the bytes and hands the frame to that node's device, whose own
 codec decodes it (devices of different models on one id each get their own
-values). :class:`~canplug.system.CanSystem` registers what
-:func:`rx_observers` gives on its buses when it configures them."""
+values). A message whose id carries data (id fields: a mode, fault bits) is
+routed by its other bits, the data masked out (:func:`masked_observers`),
+which the bus looks at only for a frame no exact id takes: exact-id devices
+keep their dictionary look-up and pay nothing for it.
+:class:`~canplug.system.CanSystem` registers what :func:`rx_observers` and
+:func:`masked_observers` give on its buses when it configures them."""
 
 from __future__ import annotations
 
@@ -14,13 +18,13 @@ from dataclasses import dataclass, field
 
 import can
 
-from canplug.bus import CoalesceKey, FlushKey
+from canplug.bus import CoalesceKey, FlushKey, FrameKey
 from canplug.device import Device
 from canplug.device_parts import FrameHandler, Route
 from canplug.device_type import DeviceType
 from canplug.errors import FrameError
 
-__all__ = ["Observer", "rx_observers"]
+__all__ = ["Observer", "MaskedObserver", "rx_observers", "masked_observers"]
 
 Observer = tuple[str, Route, FrameHandler, CoalesceKey | bool, FlushKey | None]
 """One receive observer: the bus's name, the route (its wire id), the frame
@@ -28,15 +32,25 @@ handler, the coalescing key (``True``: by wire id alone; ``False``: never)
 and the flush key (see :class:`~canplug.bus.CanBus.add_observer`)."""
 
 
+MaskedObserver = tuple[str, Route, FrameHandler, FrameKey | bool, FrameKey | None]
+"""One masked observer: the bus's name, the route (its wire id, and its
+``key_mask``: the bits that are not data), the handler, and the coalescing
+and flush keys as functions of the frame (see
+:meth:`~canplug.bus.CanBus.add_masked_observer`)."""
+
+
 def rx_observers(devices: Sequence[Device]) -> Iterator[Observer]:
     """Per bus and wire id: its route, its handler, how a coalescing drain
     tells its frames apart (``False``: never coalesced, a device type wants
     every frame), and what makes it hand a kept frame over rather than
-    drop it (see :meth:`Device.coalesce_signals`)."""
+    drop it (see :meth:`Device.coalesce_signals`). The routes with data in
+    their id are :func:`masked_observers`'."""
     shared: dict[tuple[str, int], _SharedRoute] = {}
     for device in devices:
         every = device.device_type.spec.every_frame
         for route, handler in device.rx_routes():
+            if route.free_mask:
+                continue
             kinds, faults = device.coalesce_signals(route)
             if not route.shared:
                 coalesce: CoalesceKey | bool = (
@@ -63,6 +77,30 @@ def rx_observers(devices: Sequence[Device]) -> Iterator[Observer]:
             coalesce = node_key
         yield (bus_name, entry.route, handler, coalesce,
                codec.raw_keys(entry.faults) if entry.faults else None)
+
+
+def masked_observers(devices: Sequence[Device]) -> Iterator[MaskedObserver]:
+    """Per bus, each route with data in its id (one device's: a shared one is
+    refused when the device is built): its handler and keys, read from the
+    id and the payload as its codec reads them."""
+    for device in devices:
+        every = device.device_type.spec.every_frame
+        for route, handler in device.rx_routes():
+            if not route.free_mask:
+                continue
+            kinds, faults = device.coalesce_signals(route)
+            coalesce: FrameKey | bool = (False if every else _frame_key(route, kinds) if kinds
+                                         else True)
+            yield (device.bus, route, handler, coalesce,
+                   _frame_key(route, faults) if faults else None)
+
+
+def _frame_key(route: Route, names: Sequence[str]) -> FrameKey:
+    """:meth:`~canplug.codec.MessageCodec.raw_keys` of ``names`` as a
+    function of a frame of ``route`` (its id and its payload)."""
+    key = route.codec.raw_keys(names)
+    codec_bytes = route.codec_bytes
+    return lambda msg: key(codec_bytes(msg))
 
 
 @dataclass(eq=False)

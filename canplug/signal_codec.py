@@ -14,7 +14,13 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from canplug.device_type_spec import SignalRange
 
-__all__ = ["SignalCodec", "range_mapping", "exact_int", "exact_raw", "FLOAT_FORMATS", "FLOAT_MAX"]
+__all__ = ["SignalCodec", "range_mapping", "exact_int", "exact_raw", "FLOAT_FORMATS", "FLOAT_MAX",
+           "ID_BYTES"]
+
+ID_BYTES = 4
+"""The bytes of the arbitration id (little-endian) before the payload in
+what the codec of a message with id fields reads and writes (see
+:class:`canplug.codec.MessageCodec`)."""
 
 
 _EXACT_INT_BITS = 53  # beyond, a float cannot hold every integer

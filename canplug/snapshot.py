@@ -47,7 +47,7 @@ __all__ = ["AppSnapshot", "BusEventSnapshot", "BusSnapshot", "DeviceSnapshot", "
 class StreamSnapshot(TypedDict):
     """One feedback stream of a device."""
 
-    kind: Literal["reply", "broadcast", "query"]
+    kind: Literal["reply", "broadcast", "query", "event"]
     health: Literal["ok", "stale", "lost"]
     counts_for_health: bool
     age_s: float | None
@@ -237,6 +237,12 @@ class AppSnapshot(SystemSnapshot):
 
 # ---- JSON --------------------------------------------------------------------
 
+def _newest(streams: Mapping[str, Any], names: Sequence[str]) -> float | None:
+    """The age of the newest frame of the named streams (``None``: none yet)."""
+    ages = [age for name in names if (age := streams[name]["age_s"]) is not None]
+    return min(ages) if ages else None
+
+
 def finite(value: Any) -> Any:
     """``value`` with every non-finite float in it (NaN, the infinities) made
     ``None``, through dicts, lists and tuples."""
@@ -291,8 +297,9 @@ class _DevicePlan:
         self.device_states = [local for local, spec in scope.items() if spec.scope != "joint"]
         self.joint_commands = [(local, f"command_{local}")
                                for local, spec in device.command_specs.items() if spec.scope == "joint"]
-        self.joint_ages = [(local, stream.name) for local, stream in device.interface_streams.items()
-                           if scope[local].scope == "joint"]
+        # each joint interface's streams: its age is the newest frame's of any of them
+        self.joint_ages = [(local, tuple(s.name for s in device.interface_sources[local]))
+                           for local in device.interface_streams if scope[local].scope == "joint"]
 
 
 class SnapshotSource(Protocol):
@@ -456,7 +463,7 @@ class SnapshotBuilder:
                 entry[local] = value if isfinite(value) else None
             if plan.joint is not None:
                 joint = cast(dict[str, Any], joints.setdefault(plan.joint, {}))
-                ages = {local: streams[name]["age_s"] for local, name in plan.joint_ages}
+                ages = {local: _newest(streams, names) for local, names in plan.joint_ages}
                 joint["ages_s"] = ages
                 if "position" in ages:
                     joint["age_s"] = ages["position"]

@@ -38,7 +38,7 @@ from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
 from canplug.interface_handles import CommandHandle, StateHandle
 from canplug.lifecycle import LifecycleState, ReturnType
-from canplug.routing import rx_observers
+from canplug.routing import masked_observers, rx_observers
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
 from canplug.tx_scheduler import TxScheduler
 from canplug.watchdog import CommandWatchdog
@@ -245,6 +245,10 @@ class CanSystem:
         for bus_name, route, handler, coalesce, flush in rx_observers(self.devices):
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler,
                                               coalesce=coalesce, flush=flush)
+        for bus_name, route, handler, by, flush_by in masked_observers(self.devices):
+            self.buses[bus_name].add_masked_observer(route.wire_id, route.extended,
+                                                     route.key_mask, handler, coalesce=by,
+                                                     flush=flush_by)
         if self.spec.rx.mode == "thread":
             interval = self.spec.rx.switch_interval_us
             if interval is not None:

@@ -110,7 +110,7 @@ def test_same_id_fits_when_extended() -> None:
         ({"scheme": "shift", "shift": 29}, "less than or equal to 28"),
         ({"scheme": "offset", "base": -1}, "greater than or equal to 0"),
         ({"scheme": "fixed", "wire_id": 0x2000_0000}, "less than or equal to 536870911"),
-        ({"scheme": "broadcast"}, "Input should be 'fixed', 'offset', 'shift' or 'payload'"),
+        ({"scheme": "broadcast"}, "Input should be 'fixed', 'offset', 'shift', 'field' or 'payload'"),
         ({"scheme": "fixed", "bogus": 1}, "Extra inputs are not permitted"),
     ],
 )
