@@ -37,7 +37,11 @@ from canplug.sim.scripted import fault_code_at, silent_at
 
 __all__ = ["ActuatorPhysics", "SimActuator", "REQUIRED_COMMANDS"]
 
-REQUIRED_COMMANDS = ("position", "velocity", "kp", "kd", "effort")
+REQUIRED_COMMANDS = ("position", "velocity", "kp", "kd")
+"""The command interfaces the actuator model needs (the MIT law's); an
+``effort`` (feed-forward torque) is optional: 0 without one."""
+
+_NO_TORQUE_LIMIT = 1e6  # N m: neither an effort command nor an effort state to clamp to
 _QUANTITIES = ("position", "velocity", "effort", "temperature", "error_code")
 """What the simulated actuator reports, as state interfaces of these names."""
 _MAX_STEP_S = 0.25e-3
@@ -116,12 +120,9 @@ class SimActuator:
         self._zeroing = set(type_spec.sim_hints().zero)
         first = device.command_messages[0]  # the command on the command route, as compiled
         self._command_scales = {n: first.scales.get(n, (1.0, 0.0)) for n in device.command_specs}
-        torque_signal = command.codec.signals[self._command_signals["effort"]]
-        torque_scale, torque_offset = self._command_scales["effort"]
         self.physics = ActuatorPhysics(
             inertia=sim.inertia, damping=sim.damping,
-            torque_limit=max(abs(torque_signal.minimum * torque_scale + torque_offset),
-                             abs(torque_signal.maximum * torque_scale + torque_offset)),
+            torque_limit=self._torque_limit(device),
             ambient_c=sim.ambient_temperature_c, position=sim.initial_position,
             temperature_c=sim.ambient_temperature_c,
         )
@@ -153,6 +154,21 @@ class SimActuator:
         self._last_ns: int | None = None
         self._replies = 0
 
+    def _torque_limit(self, device: Device) -> float:
+        """What the law clamps its torque to, in N m: the effort command's
+        range, else the effort state's (a drive without feed-forward torque)."""
+        command = device.command_messages[0]
+        if "effort" in self._command_signals:
+            sig = command.route.codec.signals[self._command_signals["effort"]]
+            scale, offset = self._command_scales["effort"]
+        elif "effort" in self._state_signals and device.reply_stream is not None:
+            stream = device.reply_stream
+            sig = stream.route.codec.signals[self._state_signals["effort"]]
+            scale, offset = stream.scales.get("effort", (1.0, 0.0))
+        else:
+            return _NO_TORQUE_LIMIT
+        return max(abs(sig.minimum * scale + offset), abs(sig.maximum * scale + offset))
+
     def fault_code(self, t_s: float) -> int:
         """The fault code the schedule reports at ``t_s`` (0: none)."""
         return fault_code_at(self._faults, t_s)
@@ -163,7 +179,12 @@ class SimActuator:
 
     def listen_keys(self) -> list[int]:
         """Route keys of the frames this device answers."""
-        return [route_key(self.wire_id, self.extended)]
+        return [] if self._command.free_mask else [route_key(self.wire_id, self.extended)]
+
+    def listen_masks(self) -> list[tuple[int, int]]:
+        """The command's (route key, key mask) when its id carries data."""
+        route = self._command
+        return [(route.key, route.key_mask)] if route.free_mask else []
 
     def tick(self, now_ns: int) -> list[can.Message]:
         """An actuator sends nothing on its own."""
@@ -197,10 +218,11 @@ class SimActuator:
         else:
             if len(data) != self._command.codec.length:
                 return None  # firmware ignores frames of the wrong length
-            signals = self._command.codec.decode(data)
+            signals = self._command.decode(msg)
             scales = self._command_scales
-            self.command = {n: signals[s] * scales[n][0] + scales[n][1]
-                            for n, s in self._command_signals.items()}
+            self.command = {"effort": 0.0}  # no feed-forward interface: none
+            self.command.update({n: signals[s] * scales[n][0] + scales[n][1]
+                                 for n, s in self._command_signals.items()})
             self.command["position"] += self.zero_offset
             self.commands_received += 1
         self._replies += 1

@@ -8,9 +8,10 @@ decoded once per codec and taken for the role whose fixed values it
 carries, the most specific first (a status request ``command=0x9A`` is not
 the position command ``command=0xA4``, and a command with no fixed values
 takes what no other role claims). A remote frame is a remote query on the
-stream's own id. :meth:`FrameRoles.problems` says which of the type's own
-frames would be taken for another role: a device the simulator cannot
-serve.
+stream's own id. A message with data in its id (a torque in a command's
+id) is heard by its id's other bits, and its id fields decoded with its
+payload. :meth:`FrameRoles.problems` says which of the type's own frames
+would be taken for another role: a device the simulator cannot serve.
 """
 
 from __future__ import annotations
@@ -49,31 +50,38 @@ class FrameRoles:
 
     def __init__(self, device: Device) -> None:
         self.device = device
-        self._payloads: dict[int, dict[bytes, Role]] = {}
+        self._payloads: dict[int, dict[bytes, Role]] = {}  # by the action's exact id
         self._decoded: dict[int, list[Role]] = {}
+        self._masked: dict[tuple[int, int], list[Role]] = {}  # (key mask, key): data in the id
         self._remote: dict[int, Role] = {}
         for action in device.actions.values():
             role = Role("action", action.name, action, action.route)
-            self._payloads.setdefault(action.route.key, {}).setdefault(action.payload, role)
+            self._payloads.setdefault(action.key, {}).setdefault(action.payload, role)
         for command in device.command_messages:
-            self._decoded.setdefault(command.route.key, []).append(
+            self._roles_of(command.route).append(
                 Role("command", command.name, command, command.route, dict(command.fixed)))
         for query in device.queries:
             if query.request is None:
                 self._remote.setdefault(query.stream.route.key,
                                         Role("query", query.name, query, query.stream.route))
                 continue
-            fixed = dict(query.spec.payload)
-            if query.request.node_signal is not None:
-                fixed[query.request.node_signal] = float(device.node_id)
-            self._decoded.setdefault(query.request.key, []).append(
-                Role("query", query.name, query, query.request, fixed))
-        for roles in self._decoded.values():  # the most specific first; declared order kept
-            roles.sort(key=lambda r: -len(r.fixed))
+            self._roles_of(query.request).append(
+                Role("query", query.name, query, query.request, dict(query.payload)))
+        for roles in (*self._decoded.values(), *self._masked.values()):
+            roles.sort(key=lambda r: -len(r.fixed))  # the most specific first; declared order kept
+
+    def _roles_of(self, route: Route) -> list[Role]:
+        if route.free_mask:
+            return self._masked.setdefault((route.key_mask, route.key), [])
+        return self._decoded.setdefault(route.key, [])
 
     def keys(self) -> set[int]:
-        """Every wire id (route key) a role's frames come on."""
+        """Every exact wire id (route key) a role's frames come on."""
         return {*self._payloads, *self._decoded, *self._remote}
+
+    def masks(self) -> list[tuple[int, int]]:
+        """(route key, key mask) of the routes with data in their id."""
+        return [(key, mask) for mask, key in self._masked]
 
     def classify(self, msg: can.Message) -> tuple[Role, dict[str, float]] | None:
         """The role ``msg`` plays, with its decoded signals (empty for an
@@ -86,15 +94,19 @@ class FrameRoles:
         action = self._payloads.get(key, {}).get(data)
         if action is not None:
             return action, {}
+        roles = self._decoded.get(key, [])
+        for mask, masked in self._masked:
+            if key & mask == masked:
+                roles = [*roles, *self._masked[(mask, masked)]]
         decoded: dict[int, dict[str, float] | None] = {}
-        for role in self._decoded.get(key, ()):
+        for role in roles:
             codec = role.route.codec
             if len(data) != codec.length:
                 continue  # firmware ignores a frame of the wrong length
             values = decoded.get(id(codec), {})
             if id(codec) not in decoded:
                 try:
-                    values = codec.decode(data)
+                    values = role.route.decode(msg)
                 except FrameError:
                     values = None  # no frame of the message (a multiplexer value it lacks)
                 decoded[id(codec)] = values
@@ -107,11 +119,11 @@ class FrameRoles:
         (or for none): why the simulator cannot serve the device."""
         out: list[str] = []
         for action in self.device.actions.values():
-            first = self._payloads[action.route.key][action.payload]
+            first = self._payloads[action.key][action.payload]
             if first.part is not action:
                 out.append(f"actions {first.name!r} and {action.name!r} send the same frame "
-                           f"({action.payload.hex()}) on wire id 0x{action.route.wire_id:X}: it "
-                           f"cannot tell them apart")
+                           f"({action.payload.hex()}) on wire id 0x{action.frame().arbitration_id:X}: "
+                           f"it cannot tell them apart")
         for query in self.device.queries:
             if query.request is not None:
                 self._expect(self.device.query_message(query), "query", query.name, out)
@@ -141,7 +153,7 @@ class FrameRoles:
                    f"{taken}: give the {kind} signal values that tell it apart")
 
     def _role(self, kind: str, name: str) -> Role:
-        for roles in self._decoded.values():
+        for roles in (*self._decoded.values(), *self._masked.values()):
             for role in roles:
                 if role.kind == kind and role.name == name:
                     return role

@@ -27,11 +27,19 @@ its actions:
 - every other signal stays neutral (0, or the bound of its range nearest
   0), a ``sim.values`` constant where the type gives one; a stream's
   ``match`` signals and the node-id signal of payload addressing carry their
-  values; the ``sim.status`` signal says enabled or disabled; the fault the
-  type's ``sim.fault`` names (default: its first) carries the device's
-  ``sim.fault`` schedule, code or bit mask, in every frame that has it (a
+  values; the ``sim.status`` signal says enabled or disabled; the faults the
+  type's ``sim.fault`` names (default: its first) carry the device's
+  ``sim.fault`` schedule, code or bit mask, in every frame that has them (a
   stream whose ``match`` leaves a multiplexer open sends the branch that
-  carries the fault: its selector is set too).
+  carries the fault: its selector is set too);
+- id fields are signals like the payload's: a command's torque in its id
+  is read as its interface says, a reply's mode or fault bits in its id
+  are written as the status and the fault schedule say; the frames it hears
+  on a message with data in its id are those whose other id bits are the
+  message's (``listen_masks``);
+- an ``event`` stream is sent when its ``sim.events`` trigger happens: the
+  schedule's fault code changes (``fault``), or the device is enabled or
+  disabled (``status``), at the next tick.
 
 ``silent`` windows and ``drop_every`` of ``sim:`` apply as for the other
 models. A device the model cannot serve (frames of two roles it cannot
@@ -134,10 +142,16 @@ class GenericSim:
         self._zeroing = set(hints.zero)
         self._status = hints.status
         fault_names = list(type_spec.faults)
-        fault = hints.fault if hints.fault is not None else (fault_names[0] if fault_names else None)
-        self._fault_signal = None if fault is None else type_spec.faults[fault].signal
+        faults = hints.faults or tuple(fault_names[:1])
+        self._fault_signals = list(dict.fromkeys(type_spec.faults[f].signal for f in faults))
         self._fault_selectors = {id(s): sel for s in device.streams
                                  if (sel := self._fault_selector(s)) is not None}
+        by_name = {s.name: s for s in device.streams}
+        self._events = [(by_name[name], trigger) for name, trigger in hints.events.items()]
+        self._pending_events: list[RxStream] = []
+        self._last_code = 0
+        self._last_enabled = False
+        self._checked_ns = 0  # triggers judged up to here
         self._broadcasts = [s for s in device.streams if s.kind == "broadcast" and s.period_ns]
         self._due: list[int | None] = [None] * len(self._broadcasts)
         self.commands_received = 0
@@ -162,21 +176,21 @@ class GenericSim:
         self.joint = SimJoint.of(hints, physics, tau_ns)
 
     def _fault_selector(self, stream: RxStream) -> dict[str, int] | None:
-        """The multiplexer values that put the fault's signal in ``stream``'s
+        """The multiplexer values that put a fault's signal in ``stream``'s
         frames, when its ``match`` leaves them open and the signal is in one
         branch only (a status page among a broadcast's pages): ``None`` when
-        the frames carry it anyway, or no branch keeps the stream's own
+        the frames carry them anyway, or no branch keeps the stream's own
         signals."""
-        signal = self._fault_signal
         codec = stream.route.codec
-        if signal is None or signal not in codec.signals or codec.carries(signal, stream.match):
-            return None
-        for selector in codec.selectors(signal):
-            if any(k in stream.match and stream.match[k] != v for k, v in selector.items()):
+        for signal in self._fault_signals:
+            if signal not in codec.signals or codec.carries(signal, stream.match):
                 continue
-            chosen = {**selector, **stream.match}
-            if all(codec.carries(sig, chosen) for sig in stream.signals.values()):
-                return selector
+            for selector in codec.selectors(signal):
+                if any(k in stream.match and stream.match[k] != v for k, v in selector.items()):
+                    continue
+                chosen = {**selector, **stream.match}
+                if all(codec.carries(sig, chosen) for sig in stream.signals.values()):
+                    return selector
         return None
 
     @staticmethod
@@ -218,6 +232,11 @@ class GenericSim:
         query) comes on."""
         return sorted(self._roles.keys())
 
+    def listen_masks(self) -> list[tuple[int, int]]:
+        """(route key, key mask) of the messages with data in their id that
+        commands and query requests come on (see :mod:`canplug.sim.listen`)."""
+        return self._roles.masks()
+
     def is_silent(self, t_s: float) -> bool:
         """Whether ``t_s`` falls in a ``silent`` window (as if unplugged)."""
         return silent_at(self._silent, t_s)
@@ -234,14 +253,26 @@ class GenericSim:
         return 0.0 if lagged is None else lagged.at(now_ns)
 
     def next_tick_ns(self) -> int | None:
-        """The earliest next broadcast."""
+        """The earliest next broadcast, or event (one due now; the schedule's
+        next fault code change, for a ``fault`` event)."""
         dues = [d if d is not None else self.origin_ns for d in self._due]
+        if self._pending_events:
+            dues.append(self.origin_ns)
+        if any(trigger == "fault" for _, trigger in self._events):
+            changes = [self.origin_ns + round(t * 1e9) for t, _ in self._faults]
+            dues.extend(c for c in changes if c > self._checked_ns)
         return min(dues) if dues else None
 
     def tick(self, now_ns: int) -> list[can.Message]:
-        """The broadcasts whose period has come round."""
+        """The broadcasts whose period has come round, and the event frames
+        whose trigger happened."""
         out: list[can.Message] = []
         silent = self.is_silent((now_ns - self.origin_ns) / 1e9)
+        if self._events:
+            self._trigger(now_ns)
+            events, self._pending_events = self._pending_events, []
+            if not silent:
+                out.extend(self._frame(stream, now_ns) for stream in events)
         for index, stream in enumerate(self._broadcasts):
             due = self._due[index]
             if due is None:
@@ -279,6 +310,18 @@ class GenericSim:
             reply = part.stream
         return None if reply is None else self._answer(reply, now_ns)
 
+    def _trigger(self, now_ns: int) -> None:
+        """Queue the event streams whose trigger happened by ``now_ns``."""
+        self._checked_ns = max(self._checked_ns, now_ns)
+        code = self.fault_code((now_ns - self.origin_ns) / 1e9)
+        enabled = self.joint is not None and self.joint.enabled
+        for stream, trigger in self._events:
+            fired = code != self._last_code if trigger == "fault" else enabled != self._last_enabled
+            if fired and stream not in self._pending_events:
+                self._pending_events.append(stream)
+        self._last_code = code
+        self._last_enabled = enabled
+
     # ---- what the frames do ----------------------------------------------------
     def _act(self, name: str, now_ns: int) -> None:
         joint = self.joint
@@ -290,6 +333,8 @@ class GenericSim:
             joint.enable(True, now_ns)
         if name in self._zeroing:
             joint.set_zero(now_ns)
+        if self._events:
+            self._trigger(now_ns)  # a status event: sent at the next tick
 
     def _command(self, command: Command, values: dict[str, float], now_ns: int) -> None:
         self.commands_received += 1
@@ -309,6 +354,8 @@ class GenericSim:
         if joint is not None:
             if not self._enabling and not joint.enabled:
                 joint.enable(True, now_ns)  # no enabling action: its commands start its loop
+                if self._events:
+                    self._trigger(now_ns)
             joint.command(targets, now_ns)
 
     # ---- frames --------------------------------------------------------------
@@ -328,6 +375,7 @@ class GenericSim:
         route = stream.route
         codec = route.codec
         signals = {name: 0.0 for name, sig in codec.signals.items() if sig.encodable}
+        signals.update(route.defaults)
         for local, signal in stream.signals.items():
             if signal in signals:
                 value = self.state(local, now_ns)
@@ -337,10 +385,11 @@ class GenericSim:
         if status is not None and status.signal in signals:
             enabled = self.joint is not None and self.joint.enabled
             signals[status.signal] = status.enabled if enabled else status.disabled
-        if self._fault_signal is not None and self._fault_signal in signals:
-            code = self.fault_code((now_ns - self.origin_ns) / 1e9)
-            if code or not (status is not None and status.signal == self._fault_signal):
-                signals[self._fault_signal] = float(code)
+        code = self.fault_code((now_ns - self.origin_ns) / 1e9)
+        for fault_signal in self._fault_signals:
+            if fault_signal in signals and (
+                    code or not (status is not None and status.signal == fault_signal)):
+                signals[fault_signal] = float(code)
         selector = self._fault_selectors.get(id(stream))
         if selector is not None:
             signals.update(selector)  # the branch that carries the fault

@@ -32,6 +32,7 @@ import can.interfaces.virtual as virtual
 from canplug.bus import route_key
 from canplug.clock import Clock
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
+from canplug.sim.listen import Listeners, listen_masks
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]
@@ -46,7 +47,10 @@ class SimDevice(Protocol):
     origin_ns: int
 
     def listen_keys(self) -> list[int]:
-        """Route keys (see :func:`canplug.bus.route_key`) of the frames it answers."""
+        """Route keys (see :func:`canplug.bus.route_key`) of the frames it answers.
+        A model whose frames carry data in their id also says which ids it
+        hears by their other bits with ``listen_masks() -> list[tuple[int,
+        int]]`` (route key, key mask; optional, see :mod:`canplug.sim.listen`)."""
         ...
 
     def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
@@ -143,10 +147,8 @@ class SimNetwork:
         self.devices = list(devices)
         self.specs = list(specs) if specs is not None else [SimSpec() for _ in self.devices]
         self.bus_spec = bus_spec if bus_spec is not None else BusSpec(channel=channel)
-        self._by_id: dict[int, list[SimDevice]] = {}
-        for device in self.devices:
-            for key in device.listen_keys():
-                self._by_id.setdefault(key, []).append(device)
+        self._by_id: Listeners[SimDevice] = Listeners.of(
+            (device, device.listen_keys(), listen_masks(device)) for device in self.devices)
         self._clock = clock
         origin = clock.now_ns()
         for device in self.devices:
@@ -232,7 +234,7 @@ class SimNetwork:
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             return
-        for device in self._by_id.get(route_key(msg.arbitration_id, msg.is_extended_id), ()):
+        for device in self._by_id.get(route_key(msg.arbitration_id, msg.is_extended_id)):
             reply = device.handle(msg, self._clock.now_ns())
             self.frames_handled += 1
             if reply is not None:

@@ -172,7 +172,7 @@ class SimPowerBoard(_SimBoard):
             for query in self._data.get(key, []):
                 assert query.request is not None
                 payload = query.request.codec.decode(bytes(msg.data))
-                if all(payload.get(k) == v for k, v in query.spec.payload.items()):
+                if all(payload.get(k) == v for k, v in query.payload.items()):
                     candidates.append(query)
         if not candidates:
             return None

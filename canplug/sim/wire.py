@@ -46,6 +46,7 @@ from canplug.frame_timing import frame_time_ns, fd_length
 from canplug.bus import route_key
 from canplug.config_model import BusSimSpec, SimSpec
 from canplug.sim.firmware import Firmware
+from canplug.sim.listen import Listeners, listen_masks
 
 __all__ = ["BusModel", "BusModelCounters", "ConverterCounters", "ModelDevice", "arbitration_key",
            "wire_time_ns"]
@@ -170,13 +171,12 @@ class BusModel:
         self._origin = origin_ns
         self.now_ns = origin_ns
         """The model's time: everything up to it has happened."""
-        self._listeners: dict[int, list[int]] = {}
-        self._own: list[frozenset[int]] = [frozenset(d.listen_keys()) for d in self.devices]
+        self._own: list[Listeners[int]] = [
+            Listeners.of([(i, d.listen_keys(), listen_masks(d))]) for i, d in enumerate(self.devices)]
         self._accept_all = [i for i, f in enumerate(self.firmware) if f.accept_all]
-        for index, device in enumerate(self.devices):
-            if not self.firmware[index].accept_all:
-                for key in self._own[index]:
-                    self._listeners.setdefault(key, []).append(index)
+        self._listeners: Listeners[int] = Listeners.of(
+            (index, device.listen_keys(), listen_masks(device))
+            for index, device in enumerate(self.devices) if not self.firmware[index].accept_all)
         self._events: list[tuple[int, int, int, int, int, Any]] = []
         self._seq = 0
         # per node, the TX queue (FIFO; arbitration keys beside the frames)
@@ -341,7 +341,7 @@ class BusModel:
     def _arrive(self, t: int, msg: can.Message, sender: int) -> None:
         """``msg`` is complete on the bus at ``t``: every other node sees it."""
         key = route_key(msg.arbitration_id, msg.is_extended_id)
-        receivers = self._listeners.get(key, ())
+        receivers: Sequence[int] = self._listeners.get(key)
         if self._accept_all:
             receivers = sorted({*receivers, *self._accept_all})
         for index in receivers:
@@ -368,7 +368,7 @@ class BusModel:
         firmware = self.firmware[index]
         msg = firmware.finish_parse()
         reply = None
-        if route_key(msg.arbitration_id, msg.is_extended_id) in self._own[index]:
+        if self._own[index].hears(route_key(msg.arbitration_id, msg.is_extended_id)):
             self._note("parse", t, msg)
             reply = self.devices[index].handle(msg, t)
         if reply is not None:
