@@ -28,7 +28,11 @@ objects:
   action on it with its payload bytes and the lifecycle events that send it;
   ``GenMsgCycleTime`` on broadcasts;
 - the sender of each message a node (``BU_``): ``Host`` (canplug) or the
-  device.
+  device;
+- a message whose id carries data (id fields: a torque, a mode, fault bits)
+  on its wire id with those bits 0, its id fields named in its comment (a
+  DBC id is one number: a tool matching ids exactly decodes only the frames
+  whose data bits are 0, which a warning says).
 
 A DBC holds one frame id once, so a configuration of several buses (where one
 wire id may be used on each) gives one database per bus.
@@ -55,7 +59,7 @@ from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import Route
 from canplug.device_type import DeviceType
-from canplug.device_type_spec import FeedbackSpec, LifecycleEvent
+from canplug.device_type_spec import FeedbackSpec, LifecycleEvent, ParameterRef
 from canplug.errors import ConfigError
 from canplug.system import CanSystem
 
@@ -270,6 +274,8 @@ def _device_message(device: Device, route: Route, host: str, builder: _Builder) 
     senders, receivers = _directions(device, route, host)
     signals = []
     for name, codec in route.codec.signals.items():
+        if name in route.codec.id_fields:
+            continue  # in the id: said in the comment
         source = original.get_signal_by_name(name)  # its own multiplexing, if any, is kept
         signals.append(_signal(source, codec, name=name, receivers=receivers,
                                is_multiplexer=source.is_multiplexer,
@@ -278,6 +284,14 @@ def _device_message(device: Device, route: Route, host: str, builder: _Builder) 
     roles = _roles(device, route)
     comment = (f"{device.name} ({device.device_type.name}, node id {device.node_id}), "
                f"{route.codec.name} of its DBC on wire id 0x{route.wire_id:X}: {'; '.join(roles)}.")
+    if route.codec.id_fields:
+        comment += f" Id fields: {_id_fields(route)}."
+    if route.free_mask:
+        builder.warnings.append(
+            f"device {device.name!r}: {route.codec.name} carries data in its id (bits "
+            f"0x{route.free_mask:X}: {', '.join(n for n in route.codec.id_fields)}); the DBC gives "
+            f"it on wire id 0x{route.wire_id:X}, those bits 0, so a tool matching ids exactly "
+            f"decodes only its frames whose data bits are 0")
     return Message(
         frame_id=route.wire_id,
         name=builder.name(f"{device.name}_{route.codec.name}", route.wire_id),
@@ -369,8 +383,26 @@ def _number(value: float) -> str:
     return f"{value:g}"
 
 
-def _values(values: Mapping[str, float]) -> str:
-    return ", ".join(f"{k}={_number(v)}" for k, v in values.items())
+def _values(values: Mapping[str, float | ParameterRef]) -> str:
+    return ", ".join(f"{k}={v.parameter} (parameter)" if isinstance(v, ParameterRef)
+                     else f"{k}={_number(v)}" for k, v in values.items())
+
+
+def _id_fields(route: Route) -> str:
+    """The id fields of a route, for its comment: bits, scaling, and the
+    value of each fixed one (the route's wire id has it)."""
+    out = []
+    for name in route.codec.id_fields:
+        sig = route.codec.signals[name]
+        top, low = sig.shift + sig.length - 1, sig.shift
+        mask = ((1 << sig.length) - 1) << low
+        if mask & route.free_mask:
+            scaling = "" if (sig.scale, sig.offset) == (1, 0) else \
+                f", scale {_number(sig.scale)}, offset {_number(sig.offset)}"
+            out.append(f"{name} bits {top}..{low} (data{scaling})")
+        else:
+            out.append(f"{name} bits {top}..{low} = {(route.wire_id & mask) >> low}")
+    return "; ".join(out)
 
 
 def _hex(payload: bytes) -> str:
@@ -399,6 +431,8 @@ def _stream_role(device: Device, name: str, spec: FeedbackSpec, period_ns: int |
     if spec.kind == "broadcast":
         period = (f"every {period_ns / 1e6:g} ms" if period_ns else "on its own timer")
         return f"feedback stream {name} (kind broadcast: sent by the device {period}){match}{health}"
+    if spec.kind == "event":
+        return f"feedback stream {name} (kind event: sent by the device when it happens){match}"
     how = ("by a remote (RTR) frame on this id" if spec.remote else
            f"by a {spec.request} frame ({_values(spec.payload) or 'no values'})")
     rate = _rate(spec.rate_hz, "once, at activation")
@@ -421,7 +455,7 @@ def _roles(device: Device, route: Route) -> list[str]:
                                       stream.period_ns))
     for query in device.queries:
         if query.request is route:
-            roles.append(f"request of query {query.name} ({_values(query.spec.payload) or 'no values'}"
+            roles.append(f"request of query {query.name} ({_values(query.payload) or 'no values'}"
                          f"), answered by {query.stream.route.codec.name}")
     for command in device.command_messages:
         if command.route is route:

@@ -137,6 +137,7 @@ class WireMap:
     def __init__(self, devices: Sequence[Device]) -> None:
         self.devices = list(devices)
         self._roles: dict[tuple[str, int], list[Role]] = {}
+        self._masked: dict[str, list[tuple[int, int, Role]]] = {}  # data in the id
         for device in self.devices:
             for stream in device.streams:
                 self._add(Role(device, "stream", stream.name, stream.route, stream=stream))
@@ -152,11 +153,25 @@ class WireMap:
                                    remote=True))
 
     def _add(self, role: Role) -> None:
-        self._roles.setdefault((role.device.bus, role.route.key), []).append(role)
+        route = role.route
+        if role.action is not None and role.action.wire_id is not None:
+            # an action's id fields are its own: it is known by its whole id
+            self._roles.setdefault((role.device.bus, role.action.key), []).append(role)
+        elif route.free_mask:
+            self._masked.setdefault(role.device.bus, []).append((route.key_mask, route.key, role))
+        else:
+            self._roles.setdefault((role.device.bus, route.key), []).append(role)
 
     def roles(self, bus: str, msg: can.Message) -> list[Role]:
-        """Every role of ``msg``'s wire id on ``bus`` (empty: unknown)."""
-        return self._roles.get((bus, route_key(msg.arbitration_id, msg.is_extended_id)), [])
+        """Every role of ``msg``'s wire id on ``bus`` (empty: unknown): those
+        of its exact id, and of the messages with data in their id whose
+        other bits it has."""
+        key = route_key(msg.arbitration_id, msg.is_extended_id)
+        found = self._roles.get((bus, key), [])
+        masked = self._masked.get(bus)
+        if masked:
+            found = [*found, *(role for mask, k, role in masked if key & mask == k)]
+        return found
 
     def infer_sent(self, bus: str, msg: can.Message) -> bool:
         """Whether the host sent ``msg``, judged by its wire id alone: a remote
@@ -195,17 +210,18 @@ class WireMap:
         # an action is known by its exact payload; then commands, query requests, streams
         for role in roles:
             if role.action is not None and role.action.payload == data:
-                return self._action(role, data)
+                return self._action(role, msg)
         order = {"command": 0, "query": 1, "stream": 2, "action": 3}
         roles = sorted(roles, key=lambda r: order[r.kind])
         codec = roles[0].route.codec
         try:
-            signals = codec.decode(data)
+            signals = roles[0].route.decode(msg)
         except FrameError as exc:
             return Decoded("malformed", roles[0], reason=str(exc))
         problem = _finite_problem(signals, codec.name)
         if problem is not None:
             return Decoded("malformed", roles[0], signals, problem)
+        roles = [r for r in roles if r.route.codec is codec]  # of the message it was decoded as
         role = _sent_role(roles, signals, codec) or roles[0]
         if role.kind == "stream":
             matching = [r for r in roles if r.stream is not None
@@ -242,12 +258,12 @@ class WireMap:
         return [r for r in roles if not r.route.shared or r.device.node_id == node], None
 
     @staticmethod
-    def _action(role: Role, data: bytes) -> Decoded:
+    def _action(role: Role, msg: can.Message) -> Decoded:
         spec = role.device.device_type.spec.actions.get(role.name)
         if spec is not None and spec.raw_bytes() is not None:
             return Decoded("ok", role)  # a raw payload: its signals mean nothing
         try:
-            signals = role.route.codec.decode(data)
+            signals = role.route.decode(msg)
         except FrameError as exc:
             return Decoded("malformed", role, reason=str(exc))
         return Decoded("ok", role, signals)
@@ -266,7 +282,7 @@ def _sent_role(roles: Sequence[Role], signals: Mapping[str, float],
         if role.command is not None:
             fixed: Mapping[str, float] = role.command.fixed
         elif role.query is not None and not role.remote:
-            fixed = role.query.spec.payload
+            fixed = role.query.payload
         else:
             continue
         if all(_carries(codec, signals, name, value) for name, value in fixed.items()):
