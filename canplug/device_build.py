@@ -167,8 +167,12 @@ class _Compiler:
         node_mask = 0 if node is None else ((1 << node[1]) - 1) << node[0]
         free = 0
         defaults: list[tuple[str, float]] = []
+        payload = {s.name for s in message.signals}
         for field_name, spec in fields.items():
             at = f"{base}.{field_name}"
+            if field_name in payload:
+                raise DeviceTypeError(f"id field {field_name!r} of {name} has the name of a signal of "
+                                      f"its payload; expected a name of its own", key_path=at)
             if spec.lsb + spec.width > bits:
                 raise DeviceTypeError(f"id field {field_name!r} (bits {spec.lsb + spec.width - 1}.."
                                       f"{spec.lsb}) does not fit the {bits}-bit id of {name}",

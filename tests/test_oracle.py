@@ -92,7 +92,7 @@ def _assert_coverage(seen: Sequence[Scenario]) -> None:
     types = {d.type for s in seen for d in s.devices}
     assert types == set(TYPE_NAMES), f"types never drawn: {set(TYPE_NAMES) - types}"
     schemes = set().union(*(schemes_of(catalog.device_types()[t]) for t in types))
-    assert {"offset", "shift", "payload"} <= schemes, schemes
+    assert {"offset", "shift", "payload", "field"} <= schemes, schemes
     mixed = [s for s in seen if any(len({d.type for d in s.devices if d.bus == b and
                                          d.type.startswith(AK)}) >= 2 for b in range(s.buses))]
     assert len(mixed) >= 3, "mixed CubeMars models on one reply id: too few examples"

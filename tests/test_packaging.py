@@ -42,7 +42,7 @@ def test_a_yaml_only_plugin_ships_its_files_and_its_entry_point() -> None:
     entry_points = project["project"]["entry-points"]["canplug"]
     yaml_only = [name for name, where in dirs.items()
                  if not (ROOT / where / "__init__.py").exists()]
-    assert sorted(yaml_only) == ["canplug_damiao", "canplug_myactuator"]
+    assert sorted(yaml_only) == ["canplug_cybergear", "canplug_damiao", "canplug_myactuator"]
     for name in yaml_only:
         assert name in entry_points.values(), name
         assert {"*.dbc", "*.yaml"} <= set(data[name]), data[name]

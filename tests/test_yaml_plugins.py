@@ -19,7 +19,8 @@ from canplug.plugins import data_package
 ROOT = Path(__file__).resolve().parent.parent
 ACME = ROOT / "docs" / "tutorial" / "canplug-acme" / "canplug_acme"
 BUNDLED_YAML = {"myactuator": ("canplug_myactuator", ["rmdx_position", "rmdx_velocity", "rmdx_torque"]),
-                "damiao": ("canplug_damiao", ["damiao_dm_j4310", "damiao_dm_j4340", "damiao_dm_j8009"])}
+                "damiao": ("canplug_damiao", ["damiao_dm_j4310", "damiao_dm_j4340", "damiao_dm_j8009"]),
+                "cybergear": ("canplug_cybergear", ["cybergear"])}
 
 SECOND = """\
 - &base

@@ -30,8 +30,8 @@ _TUTORIAL_MODULE = "_oracle_tutorial_canplug_acme"
 BUNDLED = ("cubemars_ak80_9", "cubemars_ak60_6", "cubemars_ak10_9", "cubemars_ak70_10",
            "odrive_position", "odrive_velocity", "odrive_torque", "canplug_imu",
            "canplug_power_board", "rmdx_position", "rmdx_velocity", "rmdx_torque",
-           "damiao_dm_j4310", "damiao_dm_j4340", "damiao_dm_j8009")
-YAML_PLUGINS = ("canplug_myactuator", "canplug_damiao")
+           "damiao_dm_j4310", "damiao_dm_j4340", "damiao_dm_j8009", "cybergear")
+YAML_PLUGINS = ("canplug_myactuator", "canplug_damiao", "canplug_cybergear")
 """The bundled plugins that are YAML files alone (read from their folders)."""
 TUTORIAL = ("acme_servo", "acme_servo_geared")
 

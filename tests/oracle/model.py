@@ -19,6 +19,14 @@ device's newest state. Fault signals are taken raw (the code the device
 sent) and confirmed after ``confirm`` consecutive frames, as
 :class:`~canplug.device_type.FaultSpec` says.
 
+Id fields (bits of the arbitration id that carry a value, issue 22) are
+read with the oracle's own shifts and masks from the declaration
+(``id_fields``, ``received``, J1939's priority), their value ``raw * scale
++ offset``; a frame is a device's when the id's bits that are no data field
+equal the address the oracle computes (the node id in its ``field``, each
+constant and device parameter in its own; the parameters from the device,
+its bus, the type's default).
+
 Nothing here imports canplug's codec, router, device or fault monitor; it
 reads only the declarations (``DeviceTypeSpec``, the configuration) and
 calls the plugin's ``convert_feedback``.
@@ -36,8 +44,9 @@ import cantools
 from cantools.database.conversion import BaseConversion
 
 from canplug import DeviceType
-from canplug.config_model import DeviceSpec, SystemSpec
-from canplug.device_type_spec import AddressingSpec, FaultSpec, SignalRange
+from canplug.config_model import BusSpec, DeviceSpec, SystemSpec
+from canplug.device_type_spec import (AddressingSpec, FaultSpec, IdFieldSpec, ParameterRef,
+                                      SignalRange)
 
 __all__ = ["Frame", "OracleDevice", "Oracle", "Taken", "Judged", "wire_id_of", "node_range",
            "load_ranged_db", "fault_names"]
@@ -61,13 +70,65 @@ class Frame:
 def wire_id_of(addressing: AddressingSpec, dbc_id: int, node_id: int) -> int:
     """The wire id of DBC message ``dbc_id`` at ``node_id``, as the schema
     defines each scheme (``fixed`` and ``payload``: the declared or DBC id,
-    ``offset``: base or DBC id plus the node, ``shift``: node << k | id)."""
+    ``offset``: base or DBC id plus the node, ``shift``: node << k | id,
+    ``field``: the DBC id with the node id in bits lsb..lsb+width-1)."""
     if addressing.scheme == "offset":
         return (dbc_id if addressing.base is None else addressing.base) + node_id
     if addressing.scheme == "shift":
         assert addressing.shift is not None
         return (node_id << addressing.shift) | dbc_id
+    if addressing.scheme == "field":
+        assert addressing.lsb is not None and addressing.width is not None
+        bits = ((1 << addressing.width) - 1) << addressing.lsb
+        return (dbc_id & ~bits) | (node_id << addressing.lsb)
     return dbc_id if addressing.wire_id is None else addressing.wire_id
+
+
+_J1939_PRIORITY = (26, 3)  # bits 28..26 of a J1939 message's id: data, any value received
+
+
+def id_fields_of(device_type: DeviceType, message: Any, received: bool) -> dict[str, IdFieldSpec]:
+    """The id fields of a DBC message in one direction, as the schema says:
+    the type's (``received`` first for frames the device sends), J1939's
+    priority for a message of VFrameFormat J1939PG that has none there."""
+    spec = device_type.spec
+    fields: dict[str, IdFieldSpec] = dict(spec.id_fields.get(message.name, {}))
+    own = spec.received.get(message.name) if received else None
+    if own is not None and own.id_fields is not None:
+        fields = dict(own.id_fields)
+    lsb, width = _J1939_PRIORITY
+    if message.protocol == "j1939" and not any(
+            (f.lsb < lsb + width and lsb < f.lsb + f.width) for f in fields.values()):
+        fields = {"priority": IdFieldSpec(lsb=lsb, width=width), **fields}
+    return fields
+
+
+def addressing_of(device_type: DeviceType, spec: DeviceSpec, message: str,
+                  received: bool) -> AddressingSpec:
+    """A message's addressing for a device: the device's own, the type's
+    ``received`` one for frames it sends, the message's, the type's."""
+    own = spec.message_addressing.get(message)
+    if own is not None:
+        return own
+    tspec = device_type.spec
+    back = tspec.received.get(message) if received else None
+    if back is not None and back.addressing is not None:
+        return back.addressing
+    addressing = tspec.message_addressing.get(message, tspec.addressing)
+    assert addressing is not None, (tspec.name, message)
+    return addressing
+
+
+def field_value(spec: IdFieldSpec, arbitration_id: int) -> tuple[int, float]:
+    """An id field's raw bits and physical value in an id."""
+    raw = (arbitration_id >> spec.lsb) & ((1 << spec.width) - 1)
+    value = raw - (1 << spec.width) if spec.signed and raw >> (spec.width - 1) else raw
+    return raw, value * spec.scale + spec.offset
+
+
+def _raw_of(spec: IdFieldSpec, value: float) -> int:
+    """The raw bits of a fixed field's value (the declaration is checked by canplug)."""
+    return round((value - spec.offset) / spec.scale) & ((1 << spec.width) - 1)
 
 
 def node_range(device_type: DeviceType) -> tuple[int, int]:
@@ -91,6 +152,9 @@ def node_range(device_type: DeviceType) -> tuple[int, int]:
             assert addressing.signal is not None
             signal = message.get_signal_by_name(addressing.signal)
             high = min(high, (1 << signal.length) - 1)
+        elif addressing.scheme == "field":
+            assert addressing.width is not None
+            high = min(high, (1 << addressing.width) - 1)
     return 0, high
 
 
@@ -99,6 +163,8 @@ def _carries(stream: OStream, signal_name: str) -> bool:
     message out: a signal of no multiplexer branch always; one of a branch
     when the stream's ``match`` selects that branch (nested branches each)."""
     message = stream.message
+    if signal_name in stream.id_fields:
+        return True  # in every frame's id
     signal = message.get_signal_by_name(signal_name)
     while signal.multiplexer_signal is not None:
         selected = stream.match.get(signal.multiplexer_signal)
@@ -146,6 +212,16 @@ def load_ranged_db(path: str, ranges: RangeKey) -> Any:
     return db
 
 
+def _field_limits(spec: IdFieldSpec) -> tuple[float, float]:
+    """An id field's physical limits: its ``minimum`` and ``maximum``, else
+    what its bits hold."""
+    low, high = ((-(1 << (spec.width - 1)), (1 << (spec.width - 1)) - 1) if spec.signed
+                 else (0, (1 << spec.width) - 1))
+    ends = sorted((low * spec.scale + spec.offset, high * spec.scale + spec.offset))
+    return (ends[0] if spec.minimum is None else spec.minimum,
+            ends[1] if spec.maximum is None else spec.maximum)
+
+
 def _written(exact: float, written: float) -> bool:
     """``written`` is ``exact`` rounded to some 4 to 17 significant digits."""
     return written == exact or any(float(f"{exact:.{d}g}") == written for d in range(4, 18))
@@ -171,6 +247,7 @@ class OStream:
     name: str
     message: Any  # cantools Message
     match: dict[str, float]
+    id_fields: dict[str, IdFieldSpec] = field(default_factory=dict)  # of the frames it sends
     interfaces: dict[str, str] = field(default_factory=dict)  # local -> signal
     optional: set[str] = field(default_factory=set)
     stamp_ns: int | None = None
@@ -246,15 +323,22 @@ class Taken:
 class OracleDevice:
     """One device of the configuration, decoded by cantools with its own ranges."""
 
-    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: str) -> None:
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
         tspec = device_type.spec
         self.name = spec.name
         self.joint = spec.joint_name
         self.node_id = spec.node_id
-        self.bus = bus
+        self.spec = spec
+        self.bus = bus.name
         self.device_type = device_type
         self.type_spec = tspec
         self.db = load_ranged_db(str(tspec.dbc), range_key(tspec.signal_ranges, spec.signal_ranges))
+        # device parameters: the device's own, its bus's, the type's default
+        self.parameters: dict[str, float] = {}
+        for pname, param in tspec.parameters.items():
+            value = spec.parameters.get(pname, bus.parameters.get(pname, param.default))
+            if value is not None:
+                self.parameters[pname] = float(value)
         policy = tspec.policy.feedback_out_of_range
         override = getattr(spec.policy, "feedback_out_of_range", None)  # if a config may set it
         if override is not None:
@@ -267,7 +351,8 @@ class OracleDevice:
         self.by_message: dict[str, list[OStream]] = {}
         for name, fb in tspec.feedback.items():
             message = self.db.get_message_by_name(fb.message)
-            stream = OStream(name, message, dict(fb.match))
+            stream = OStream(name, message, self.values(fb.match),
+                             id_fields_of(device_type, message, received=True))
             self.streams[name] = stream
             self.by_message.setdefault(fb.message, []).append(stream)
         self.scope: dict[str, str] = {}
@@ -276,11 +361,11 @@ class OracleDevice:
         for local, iface in tspec.state_interfaces.items():
             self.scope[local] = iface.scope
             self.state[local] = _NAN
-            if iface.stream is not None:
-                chosen = [self.streams[iface.stream]]
+            if iface.streams:
+                chosen = [self.streams[name] for name in iface.streams]
             else:
                 chosen = [s for s in self.streams.values()
-                          if iface.signal in {sig.name for sig in s.message.signals}]
+                          if iface.signal in {sig.name for sig in s.message.signals} | set(s.id_fields)]
                 # of a multiplexed message, the streams whose every frame carries it (the
                 # schema's rule): those whose match selects a branch that has the signal
                 carrying = [s for s in chosen if _carries(s, iface.signal)]
@@ -293,11 +378,18 @@ class OracleDevice:
         for name, fspec in tspec.faults.items():
             if fspec.stream is not None:
                 message = tspec.feedback[fspec.stream].message
+                id_fields = self.streams[fspec.stream].id_fields
             else:
-                message = next(s.message.name for s in self.streams.values()
-                               if fspec.signal in {sig.name for sig in s.message.signals})
-            signal = self.db.get_message_by_name(message).get_signal_by_name(fspec.signal)
-            names = dict(fspec.names) or {int(k): str(v) for k, v in (signal.choices or {}).items()}
+                carrier = next(s for s in self.streams.values()
+                               if fspec.signal in {sig.name for sig in s.message.signals}
+                               | set(s.id_fields))
+                message, id_fields = carrier.message.name, carrier.id_fields
+            if fspec.signal in id_fields:
+                choices: Mapping[int, str] = id_fields[fspec.signal].names
+            else:
+                signal = self.db.get_message_by_name(message).get_signal_by_name(fspec.signal)
+                choices = {int(k): str(v) for k, v in (signal.choices or {}).items()}
+            names = dict(fspec.names) or dict(choices)
             self.faults.append(OFault(name, fspec, message, names))
         self.rx = 0
         self.unmatched = 0
@@ -305,16 +397,38 @@ class OracleDevice:
         self.out_of_range = 0
         self.feedback_errors = 0
 
+    def values(self, given: Mapping[str, float | ParameterRef]) -> dict[str, float]:
+        """Signal values with each ``{parameter: name}`` its parameter's value."""
+        return {k: self.parameters[v.parameter] if isinstance(v, ParameterRef) else float(v)
+                for k, v in given.items()}
+
     # ---- routing ------------------------------------------------------------
-    def routes(self) -> Iterable[tuple[int, bool, str, str | None]]:
-        """(wire id, extended, message, node signal or None) of each feedback message."""
+    def layout(self, message_name: str, received: bool) -> tuple[int, int | None, str | None]:
+        """(address, key mask or ``None`` for an exact id, node signal) of a
+        message in one direction: the addressing's id, each fixed id field's
+        value in its bits, the data fields' bits out of the mask."""
+        message = self.db.get_message_by_name(message_name)
+        addressing = addressing_of(self.device_type, self.spec, message_name, received)
+        wire = wire_id_of(addressing, message.frame_id, self.node_id)
+        data = 0
+        for spec in id_fields_of(self.device_type, message, received).values():
+            bits = ((1 << spec.width) - 1) << spec.lsb
+            if spec.value is not None or spec.parameter is not None:
+                value = spec.value if spec.value is not None else self.parameters[str(spec.parameter)]
+                wire = (wire & ~bits) | (_raw_of(spec, value) << spec.lsb)
+            else:
+                wire &= ~bits
+                data |= bits
+        node_signal = addressing.signal if addressing.scheme == "payload" else None
+        return wire, (0x1FFF_FFFF & ~data) if data else None, node_signal
+
+    def routes(self) -> Iterable[tuple[int, int | None, bool, str, str | None]]:
+        """(wire id, mask of its address bits or ``None``: exact, extended,
+        message, node signal or None) of each feedback message."""
         for message_name in self.by_message:
             message = self.db.get_message_by_name(message_name)
-            addressing = self.type_spec.addressing_of(message_name)
-            assert addressing is not None
-            node_signal = addressing.signal if addressing.scheme == "payload" else None
-            yield (wire_id_of(addressing, message.frame_id, self.node_id),
-                   bool(message.is_extended_frame), message_name, node_signal)
+            wire, mask, node_signal = self.layout(message_name, received=True)
+            yield wire, mask, bool(message.is_extended_frame), message_name, node_signal
 
     def claims(self, message_name: str, node_signal: str | None, data: bytes) -> bool:
         """Whether a frame on this device's wire id for ``message_name`` is its own."""
@@ -339,10 +453,13 @@ class OracleDevice:
         used.update(f.spec.signal for f in self.faults if f.message == message_name)
         return used
 
-    def judge(self, message_name: str, data: bytes) -> Judged:
-        """What a frame of this device's ``message_name`` says, judged as the
-        schema says (counters untouched, nothing kept)."""
+    def judge(self, message_name: str, data: bytes, arbitration_id: int = 0) -> Judged:
+        """What a frame of this device's ``message_name`` (on ``arbitration_id``:
+        its id fields) says, judged as the schema says (counters untouched,
+        nothing kept)."""
         message = self.db.get_message_by_name(message_name)
+        streams = self.by_message.get(message_name, ())
+        id_fields = streams[0].id_fields if streams else {}
         out = Judged()
         if len(data) > message.length:
             out.reason, out.count = f"{len(data)} bytes, longer than {message.length}", "malformed"
@@ -355,6 +472,9 @@ class OracleDevice:
             return out
         out.signals = {k: float(v) for k, v in signals.items()}
         out.raw = {k: int(v) for k, v in raw.items() if not message.get_signal_by_name(k).is_float}
+        for name, spec in id_fields.items():  # the id's bits, by the oracle's own shifts
+            out.raw[name], out.signals[name] = field_value(spec, arbitration_id)
+        signals = {**signals, **{k: out.signals[k] for k in id_fields}}
         for name in sorted(self._used_signals(message_name)):
             if name not in signals:
                 continue
@@ -362,9 +482,12 @@ class OracleDevice:
             if not math.isfinite(value):
                 out.reason, out.count = f"{name} is {value}", "malformed"
                 return out
-            sig = message.get_signal_by_name(name)
-            if sig.minimum is not None and sig.maximum is not None \
-                    and not sig.minimum <= value <= sig.maximum:
+            if name in id_fields:
+                low, high = _field_limits(id_fields[name])
+            else:
+                sig = message.get_signal_by_name(name)
+                low, high = sig.minimum, sig.maximum
+            if low is not None and high is not None and not low <= value <= high:
                 out.out_of_range = True
         if out.out_of_range and self.reject_out_of_range:
             out.reason, out.count = "out of range (policy reject)", "malformed"
@@ -399,7 +522,7 @@ class OracleDevice:
 
     def take(self, message_name: str, frame: Frame, now_ns: int) -> Taken:
         """Take one frame of this device's ``message_name``, drained at ``now_ns``."""
-        judged = self.judge(message_name, frame.data)
+        judged = self.judge(message_name, frame.data, frame.arbitration_id)
         taken = Taken(self, message_name, frame, now_ns, judged.accepted, judged.reason,
                       [s.name for s, _ in judged.values], judged.signals)
         if judged.out_of_range:
@@ -431,10 +554,11 @@ class OracleDevice:
         return taken
 
     # ---- what the host sends ------------------------------------------------
-    def host_roles(self) -> Iterable[tuple[str, str, str, int, bool, bool]]:
-        """(kind, name, message, wire id, extended, remote) of every frame the
-        host may send this device: commands, actions, query requests (a
-        remote query: a remote frame on its stream's id)."""
+    def host_roles(self) -> Iterable[tuple[str, str, str, int, int | None, bool, bool]]:
+        """(kind, name, message, wire id, mask of its address bits or
+        ``None``, extended, remote) of every frame the host may send this
+        device: commands, actions, query requests (a remote query: a remote
+        frame on its stream's id)."""
         spec = self.type_spec
         items: list[tuple[str, str, str, bool]] = []
         items += [("command", n, c.message, False) for n, c in spec.commands.items()]
@@ -444,12 +568,11 @@ class OracleDevice:
                 items.append(("query", n, fb.message if fb.remote else str(fb.request), fb.remote))
         for kind, name, message_name, remote in items:
             message = self.db.get_message_by_name(message_name)
-            addressing = spec.addressing_of(message_name)
-            assert addressing is not None
-            yield (kind, name, message_name, wire_id_of(addressing, message.frame_id, self.node_id),
-                   bool(message.is_extended_frame), remote)
+            wire, mask, _ = self.layout(message_name, received=remote)
+            yield (kind, name, message_name, wire, mask, bool(message.is_extended_frame), remote)
 
-    def sent_role(self, kind: str, name: str, message_name: str, data: bytes) -> bool:
+    def sent_role(self, kind: str, name: str, message_name: str, data: bytes,
+                  arbitration_id: int = 0) -> bool:
         """Whether ``data`` on the role's wire id is that role's frame: an
         action's raw payload exactly, or every signal the role fixes (an
         action's, a command's ``signals``, a query's ``payload``, the node id
@@ -459,20 +582,23 @@ class OracleDevice:
             raw = spec.actions[name].raw_bytes()
             if raw is not None:
                 return data == raw
-            fixed = dict(spec.actions[name].signals)
+            fixed = self.values(spec.actions[name].signals)
         elif kind == "command":
-            fixed = dict(spec.commands[name].signals)
+            fixed = self.values(spec.commands[name].signals)
         else:
-            fixed = dict(spec.feedback[name].payload)
+            fixed = self.values(spec.feedback[name].payload)
         addressing = spec.addressing_of(message_name)
         if addressing is not None and addressing.scheme == "payload" and addressing.signal:
             fixed[addressing.signal] = float(self.node_id)
+        message = self.db.get_message_by_name(message_name)
         try:
-            signals = self.db.get_message_by_name(message_name).decode(
-                data, decode_choices=False, scaling=True, allow_truncated=True)
+            signals = message.decode(data, decode_choices=False, scaling=True, allow_truncated=True)
         except Exception:
             return False
-        return all(k in signals and signals[k] == v for k, v in fixed.items())
+        for field_name, field_spec in id_fields_of(self.device_type, message, False).items():
+            signals[field_name] = field_value(field_spec, arbitration_id)[1]
+        return all(k in signals and math.isclose(signals[k], v, rel_tol=1e-12, abs_tol=1e-12)
+                   for k, v in fixed.items())
 
     def interface_name(self, local: str) -> str:
         """``<joint>/x`` or ``<device>/x``."""
@@ -483,10 +609,16 @@ class Oracle:
     """Every device of a configuration, and the routing table of its buses."""
 
     def __init__(self, spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> None:
-        self.devices = [OracleDevice(d, device_types[d.type], spec.bus_of(d)) for d in spec.devices]
+        buses = {b.name: b for b in spec.bus_specs}
+        self.devices = [OracleDevice(d, device_types[d.type], buses[spec.bus_of(d)])
+                        for d in spec.devices]
         self.routes: dict[tuple[str, int, bool], list[tuple[OracleDevice, str, str | None]]] = {}
+        self.masked: list[tuple[str, int, int, bool, OracleDevice, str]] = []
         for device in self.devices:
-            for wire, extended, message, node_signal in device.routes():
+            for wire, mask, extended, message, node_signal in device.routes():
+                if mask is not None:
+                    self.masked.append((device.bus, wire, mask, extended, device, message))
+                    continue
                 self.routes.setdefault((device.bus, wire, extended), []).append(
                     (device, message, node_signal))
         self.unknown = 0
@@ -501,12 +633,14 @@ class Oracle:
         for device in self.devices:
             if device.bus != bus:
                 continue
-            for kind, name, message, wire, extended, remote in device.host_roles():
-                if (wire, extended) != (frame.arbitration_id, frame.extended):
+            for kind, name, message, wire, mask, extended, remote in device.host_roles():
+                ident = frame.arbitration_id if mask is None else frame.arbitration_id & mask
+                if (wire, extended) != (ident, frame.extended):
                     continue
                 if frame.remote != remote:
                     continue
-                if remote or device.sent_role(kind, name, message, frame.data):
+                if remote or device.sent_role(kind, name, message, frame.data,
+                                              frame.arbitration_id):
                     found.append((order[kind], device, kind, name))
         found.sort(key=lambda item: item[0])
         return [(device, kind, name) for rank, device, kind, name in found if rank == found[0][0]]
@@ -519,10 +653,14 @@ class Oracle:
         """The devices (and their message) whose frame ``frame`` is."""
         if frame.remote:
             return []
-        return [(device, message)
-                for device, message, node_signal in self.routes.get((bus, frame.arbitration_id,
-                                                                     frame.extended), ())
-                if device.claims(message, node_signal, frame.data)]
+        owners = [(device, message)
+                  for device, message, node_signal in self.routes.get((bus, frame.arbitration_id,
+                                                                       frame.extended), ())
+                  if device.claims(message, node_signal, frame.data)]
+        owners += [(device, message) for on, wire, mask, extended, device, message in self.masked
+                   if on == bus and extended == frame.extended
+                   and frame.arbitration_id & mask == wire]
+        return owners
 
     def feed(self, bus: str, frames: Sequence[Frame], now_ns: int) -> list[Taken]:
         """The frames devices sent on ``bus``, all drained at ``now_ns``, in order."""

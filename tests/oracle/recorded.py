@@ -53,7 +53,7 @@ def check_decode(run: Run, log: Path, device_types: Mapping[str, DeviceType]) ->
                                 f"the oracle knows no device of it")
             continue
         device, message = owners[0]
-        judged = device.judge(message, raw.data)
+        judged = device.judge(message, raw.data, raw.arbitration_id)
         compared += 1
         if (decoded.device, decoded.message) != (device.name, message):
             problems.append(f"{where}: decode says device {decoded.device} message "

@@ -95,7 +95,10 @@ def device_draws(draw: st.DrawFn, buses: int, duration_ms: int, types: tuple[str
         ranges = tuple(drawn)
     faults: tuple[tuple[float, int], ...] = ()
     model = device_type.spec.sim_model
-    if device_type.spec.faults and model in _FAULT_MODELS:
+    # the generic model reports a schedule on the faults its type's sim: section names
+    scheduled = model in _FAULT_MODELS or (
+        model is None and device_type.spec.sim is not None and bool(device_type.spec.sim.faults))
+    if device_type.spec.faults and scheduled:
         kind = next(iter(device_type.spec.faults.values())).kind
         faults = tuple(sorted(draw(st.lists(
             st.tuples(st.integers(0, duration_ms).map(lambda ms: ms / 1000),
