@@ -632,7 +632,8 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
                                   f"integer fault code or bit mask", key_path=f"{where}.signal")
         names = fault.names or codec_signal.choices
         monitors.append(FaultMonitor(name, signal=fault.signal, kind=fault.kind, names=names,
-                                     confirm=fault.confirm,
+                                     confirm=fault.confirm_for(
+                                         all(s.kind == "event" for s in carriers)),
                                      streams=frozenset({fault.stream}) if fault.stream else None,
                                      device=f"device {comp.device_name}",
                                      scale=codec_signal.scale, offset=codec_signal.offset,

@@ -551,17 +551,27 @@ class FaultSpec(_Strict):
     kind: FaultKind = "code"
     names: dict[int, str] = Field(default_factory=dict)
     stream: str | None = None
-    confirm: int = Field(default=2, ge=1, le=1000)
+    confirm: int | None = Field(default=None, ge=1, le=1000)
+    """Frames in a row that confirm a value: by default 2, and 1 on an event
+    stream (sent once per event: a second frame may never come)."""
     ok_codes: tuple[int, ...] = (0,)
     """``kind: code``: the codes that are no fault (a state field's 0 disabled
     and 1 enabled, say); every other code is one. By default only 0."""
 
     @model_validator(mode="after")
-    def _ok_codes_of_codes(self) -> FaultSpec:
+    def _ok_codes_of_codes(self) -> FaultSpec:  # (and the default of confirm: see confirm_for)
         if "ok_codes" in self.model_fields_set and self.kind != "code":
             raise LocatedValueError("'ok_codes' is only for kind: code (a bit mask's 0 is its "
                                     "only no-fault value)", ("ok_codes",))
         return self
+
+
+    def confirm_for(self, event: bool) -> int:
+        """``confirm``, or its default for a fault carried by an event stream
+        (``event``: 1) or by any other (2)."""
+        if self.confirm is not None:
+            return self.confirm
+        return 1 if event else 2
 
 
 class SignalRange(_Strict):

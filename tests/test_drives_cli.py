@@ -1,6 +1,7 @@
 """``check``, ``run``, ``record``, ``decode`` and ``export-dbc`` on the bundled
-YAML-only drives' examples (issue 21): examples/rmdx3.yaml and
-examples/damiao3.yaml, each three simulated motors, as a user runs them."""
+YAML-only drives' examples (issues 21 and 22): examples/rmdx3.yaml,
+examples/damiao3.yaml and examples/cybergear3.yaml (29-bit ids with data in
+them), each three simulated motors, as a user runs them."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ import can
 import cantools
 import pytest
 
+from canplug import CanSystem, load_plugins
+from canplug.config import load_system
+
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 CASES = {
     "rmdx3": {"devices": ["base", "wheel", "arm"], "roles": {
@@ -21,6 +25,13 @@ CASES = {
         "action motor_off"}},
     "damiao3": {"devices": ["hip", "knee", "ankle"], "roles": {
         "command mit", "stream feedback", "action enable", "action disable"}},
+    "cybergear3": {"devices": ["hip", "knee", "ankle"], "roles": {
+        "command mit", "stream feedback", "stream fault_report", "action enable",
+        "action operation_mode", "action stop", "query mech_pos", "query vbus", "stream mech_pos",
+        "stream vbus", "query device_id", "stream device_id"},
+        # the knee's simulated fault from 0.5 s to 1 s: two faults confirmed, then cleared
+        "fault_lines": ["device knee: fault motor: over_current", "device knee: fault report: "
+                        "driver_chip_fault"]},
 }
 
 
@@ -53,7 +64,11 @@ def test_check_run_record_decode_and_export(tmp_path: Path, name: str) -> None:
     log = tmp_path / "run.blf"
     ran = _cli("run", config, "--duration", "1.5", "--json", "--record", log, cwd=tmp_path)
     assert ran.returncode == 0, ran.stderr
-    assert "Traceback" not in ran.stderr and "warning" not in ran.stderr, ran.stderr
+    expected = case.get("fault_lines", [])
+    warnings = [line for line in ran.stderr.splitlines() if "warning" in line]
+    assert "Traceback" not in ran.stderr, ran.stderr
+    assert len(warnings) == len(expected) and all(
+        any(e in line for line in warnings) for e in expected), ran.stderr
     snapshots = [json.loads(line) for line in ran.stdout.splitlines()]
     final = snapshots[-1]
     assert sorted(final["devices"]) == sorted(case["devices"])
@@ -76,7 +91,19 @@ def test_check_run_record_decode_and_export(tmp_path: Path, name: str) -> None:
     db = cantools.database.load_file(str(out))
     frames = [msg for msg in can.BLFReader(str(log)) if not msg.is_error_frame]
     known = {m.frame_id for m in db.messages}
-    on_wire = {msg.arbitration_id for msg in frames}
+    # a message with data in its id is in the DBC on its id with the data bits 0
+    # (export-dbc warns of it): its frames are found there once those bits are masked
+    system = CanSystem(load_system(config, load_plugins(strict=True).device_types).spec,
+                       load_plugins(strict=True).device_types)
+    masked = [(r.free_mask, r.wire_id) for d in system.devices for r in d.routes() if r.free_mask]
+    if masked:
+        assert "carries data in its id" in exported.stderr, exported.stderr
+
+    def dbc_id(ident: int) -> int:
+        return next((wire for data, wire in masked if ident & ~data == wire), ident)
+
+    on_wire = {dbc_id(msg.arbitration_id) for msg in frames}
     assert on_wire <= known, sorted(hex(i) for i in on_wire - known)
+    by_id = {m.frame_id: m for m in db.messages}  # (cantools keys an extended id with bit 31)
     for msg in frames[:200]:  # every frame decodes with the exported DBC
-        db.decode_message(msg.arbitration_id, bytes(msg.data))
+        by_id[dbc_id(msg.arbitration_id)].decode(bytes(msg.data))

@@ -287,9 +287,10 @@ def _device_message(device: Device, route: Route, host: str, builder: _Builder) 
     if route.codec.id_fields:
         comment += f" Id fields: {_id_fields(route)}."
     if route.free_mask:
+        data = [n for n in route.codec.id_fields if _field_mask(route, n) & route.free_mask]
         builder.warnings.append(
             f"device {device.name!r}: {route.codec.name} carries data in its id (bits "
-            f"0x{route.free_mask:X}: {', '.join(n for n in route.codec.id_fields)}); the DBC gives "
+            f"0x{route.free_mask:X}: {', '.join(data)}); the DBC gives "
             f"it on wire id 0x{route.wire_id:X}, those bits 0, so a tool matching ids exactly "
             f"decodes only its frames whose data bits are 0")
     return Message(
@@ -388,6 +389,12 @@ def _values(values: Mapping[str, float | ParameterRef]) -> str:
                      else f"{k}={_number(v)}" for k, v in values.items())
 
 
+def _field_mask(route: Route, name: str) -> int:
+    """The bits of id field ``name`` of ``route`` in its id."""
+    sig = route.codec.signals[name]
+    return ((1 << sig.length) - 1) << sig.shift
+
+
 def _id_fields(route: Route) -> str:
     """The id fields of a route, for its comment: bits, scaling, and the
     value of each fixed one (the route's wire id has it)."""
@@ -395,7 +402,7 @@ def _id_fields(route: Route) -> str:
     for name in route.codec.id_fields:
         sig = route.codec.signals[name]
         top, low = sig.shift + sig.length - 1, sig.shift
-        mask = ((1 << sig.length) - 1) << low
+        mask = _field_mask(route, name)
         if mask & route.free_mask:
             scaling = "" if (sig.scale, sig.offset) == (1, 0) else \
                 f", scale {_number(sig.scale)}, offset {_number(sig.offset)}"

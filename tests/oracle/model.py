@@ -267,6 +267,13 @@ class OFault:
     events: int = 0
     last: int | None = None
     run: int = 0
+    event: bool = False
+    """Whether every stream carrying it is an event stream."""
+
+    @property
+    def confirm(self) -> int:
+        """FaultSpec's ``confirm``: as given, else 1 on an event stream, 2 on any other."""
+        return self.spec.confirm if self.spec.confirm is not None else 1 if self.event else 2
 
     def observe(self, raw: int) -> None:
         """One frame's raw value: ``confirm`` consecutive frames of one value
@@ -276,7 +283,7 @@ class OFault:
             self.run += 1
         else:
             self.last, self.run = raw, 1
-        if self.run >= self.spec.confirm and raw != self.value:
+        if self.run >= self.confirm and raw != self.value:
             self.value = raw
             if raw not in self._ok:
                 self.events += 1
@@ -390,7 +397,9 @@ class OracleDevice:
                 signal = self.db.get_message_by_name(message).get_signal_by_name(fspec.signal)
                 choices = {int(k): str(v) for k, v in (signal.choices or {}).items()}
             names = dict(fspec.names) or dict(choices)
-            self.faults.append(OFault(name, fspec, message, names))
+            kinds = ({tspec.feedback[fspec.stream].kind} if fspec.stream is not None else
+                     {tspec.feedback[s.name].kind for s in self.by_message.get(message, ())})
+            self.faults.append(OFault(name, fspec, message, names, event=kinds == {"event"}))
         self.rx = 0
         self.unmatched = 0
         self.malformed = 0
