@@ -252,6 +252,11 @@ class GenericSim:
         lagged = self._lagged.get(local)
         return 0.0 if lagged is None else lagged.at(now_ns)
 
+    def _knows(self, local: str) -> bool:
+        """Whether the model has a value of its own for state interface ``local``."""
+        return local in self._values or local in self._lagged or (
+            self.joint is not None and local in self._joint_states)
+
     def next_tick_ns(self) -> int | None:
         """The earliest next broadcast, or event (one due now; the schedule's
         next fault code change, for a ``fault`` event)."""
@@ -375,8 +380,11 @@ class GenericSim:
         route = stream.route
         codec = route.codec
         signals = {name: 0.0 for name, sig in codec.signals.items() if sig.encodable}
-        signals.update(route.defaults)
+        defaults = dict(route.defaults)
+        signals.update(defaults)
         for local, signal in stream.signals.items():
+            if signal in defaults and not self._knows(local):
+                continue  # the DBC's bits in a data id field (J1939's priority)
             if signal in signals:
                 value = self.state(local, now_ns)
                 scale, offset = stream.scales.get(local, (1.0, 0.0))
