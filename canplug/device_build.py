@@ -338,20 +338,19 @@ def _parameters(type_spec: DeviceTypeSpec, spec: DeviceSpec, bus: BusSpec) -> di
     for name, param in declared.items():
         value: float | None
         if name in spec.parameters:
-            value, where = spec.parameters[name], f"parameters.{name}"
+            value = spec.parameters[name]
         elif name in bus.parameters:
-            value, where = bus.parameters[name], f"bus {bus.name!r} parameters.{name}"
+            value = bus.parameters[name]
         else:
-            value, where = param.default, ""
+            value = param.default
         if value is None:
             continue
         low = -math.inf if param.minimum is None else param.minimum
         high = math.inf if param.maximum is None else param.maximum
-        if not low <= value <= high:
+        if not low <= value <= high:  # (a bus's value is judged at the bus's key before)
+            span = f"{low:g}..{high:g}"
             raise ConfigError(f"expected parameter {name!r} of device type {type_spec.name!r} within "
-                              f"{param.minimum}..{param.maximum}, found {value:g}"
-                              + (f" ({where})" if where.startswith("bus") else ""),
-                              key_path=f"parameters.{name}")
+                              f"{span}, found {value:g}", key_path=f"parameters.{name}")
         values[name] = float(value)
     return values
 

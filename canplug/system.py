@@ -17,6 +17,7 @@ bus.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 from collections.abc import Callable, Mapping, Sequence
@@ -115,6 +116,7 @@ class CanSystem:
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
         self._check_bus_arguments()
+        self._check_bus_parameters(device_types)
         self.devices: list[Device] = []
         for index, dev_spec in enumerate(spec.devices):
             device_type = device_types.get(dev_spec.type)
@@ -176,6 +178,36 @@ class CanSystem:
         self.watchdog = CommandWatchdog(None if timeout is None else round(timeout * 1e6))
         self._watchdog_thread = watchdog_thread
         self._saved_switch_interval: float | None = None
+
+    def _check_bus_parameters(self, device_types: Mapping[str, DeviceType]) -> None:
+        """A bus's device parameter that no device type of the bus declares
+        would do nothing (a misspelt ``host_id`` must not go unseen), and one
+        outside a declaring type's range is wrong for every device: refused
+        at the bus's key."""
+        for index, bus in enumerate(self.spec.bus_specs):
+            types = [t for d in self.spec.devices if self.spec.bus_of(d) == bus.name
+                     and (t := device_types.get(d.type)) is not None]
+            declared = {name for t in types for name in t.spec.parameters}
+            where = f"buses[{index}]" if self.spec.buses else "bus"
+            for name, value in bus.parameters.items():
+                if name not in declared:
+                    raise ConfigError(f"expected a parameter a device type on bus {bus.name!r} "
+                                      f"declares ({sorted(declared) or 'none'}), found {name!r}",
+                                      key_path=f"{where}.parameters.{name}")
+                for device_type in types:
+                    param = device_type.spec.parameters.get(name)
+                    if param is None:
+                        continue
+                    low = -math.inf if param.minimum is None else param.minimum
+                    high = math.inf if param.maximum is None else param.maximum
+                    if not low <= value <= high:
+                        raise ConfigError(
+                            f"expected parameter {name!r} of device type {device_type.name!r} "
+                            f"within {param.minimum:g}..{param.maximum:g}, found {value:g}"
+                            if param.minimum is not None and param.maximum is not None else
+                            f"expected parameter {name!r} of device type {device_type.name!r} "
+                            f"within its range, found {value:g}",
+                            key_path=f"{where}.parameters.{name}")
 
     def _bind_interfaces(self) -> None:
         """Name every interface; two of one name (a device-scope ``p/position``

@@ -393,7 +393,7 @@ def test_device_parameters_come_from_the_device_the_bus_or_the_type(
      "expected a parameter of device type 'idf_drive' \\(\\['host_id'\\]\\), found 'guest_id'",
      "devices[0].parameters.guest_id"),
     ("  - {name: a, type: idf_drive, node_id: 1, parameters: {host_id: 300}}\n",
-     "expected parameter 'host_id' of device type 'idf_drive' within 0.0..255.0, found 300",
+     "expected parameter .host_id. of device type .idf_drive. within 0..255, found 300",
      "devices[0].parameters.host_id"),
     ("  - {name: a, type: idf_drive, node_id: 1, parameters: {host_id: 2.5}}\n",
      "id field 'host' of [A-Za-z]+ cannot carry parameter 'host_id' 2.5 exactly",
@@ -549,3 +549,13 @@ def test_the_generic_simulator_reads_the_id_and_answers_with_mode_flags_and_even
         system.shutdown()
         sim.close()
         listener.shutdown()
+
+
+def test_a_bus_parameter_no_device_type_of_the_bus_declares_is_refused(tmp_path: Path) -> None:
+    types = _types(tmp_path)
+    (tmp_path / "c.yaml").write_text(_config("unused", "  - {name: a, type: idf_drive, node_id: 1}\n",
+                                             ", parameters: {hots_id: 0x10}"), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"expected a parameter a device type on bus 'can0' "
+                                          r"declares \(\['host_id'\]\), found 'hots_id'") as info:
+        load_system(tmp_path / "c.yaml", types)  # type: ignore[arg-type]
+    assert info.value.key_path == "bus.parameters.hots_id" and info.value.line == 1
