@@ -6,7 +6,7 @@
 # mode and six fault bits in the reply's id. At activation each motor is put in operation
 # control mode (parameter 0x7005 = 0) and enabled; at every exit and from the watchdog it is
 # stopped. The multi-turn position (0x7019) and the bus voltage (0x701C) are read by query;
-# fault reports (type 21) are events. From t = 0.5 s to 1 s the second motor reports a
+# fault reports (type 21) are events. From t = 1.5 s to 2 s the second motor reports a
 # fault, in its id's fault bits (raw 2: bit 17, over-current) and in a fault report (the
 # simulator puts the same raw code in both: the word's bit 1, driver chip fault). Device type from
 # plugins/canplug_cybergear/cybergear.yaml (no Python); see docs/devices/cybergear.md.
@@ -18,7 +18,7 @@ tx: {command_timeout_ms: 100}   # the watchdog: zero torque and stop when writes
 devices:
   - {name: hip, type: cybergear, node_id: 1, joint: hip}
   - {name: knee, type: cybergear, node_id: 2, joint: knee,
-     sim: {fault: [[0.5, 2], [1.0, 0]]}}      # raw 2 in each fault field, then none
+     sim: {fault: [[1.5, 2], [2.0, 0]]}}      # raw 2 in each fault field, then none
   - {name: ankle, type: cybergear, node_id: 127, joint: ankle}
 controller:
   hip:   {kind: sine, amplitude: 0.8, frequency_hz: 0.5, kp: 40, kd: 1.5}

@@ -59,3 +59,13 @@ def test_cycle_benchmark_measures_both_layouts_and_many(tmp_path: Path) -> None:
     assert many["devices"] == 8
     assert {"hand", "lean", "canplug"} <= set(many)
     assert many["canplug"]["rate_hz"] > 0
+
+
+def test_masked_benchmark_measures_the_three_routings(tmp_path: Path) -> None:
+    # masked.py itself asserts every queued frame was decoded by its motor
+    _, summary = _run("masked.py", "--frames", "800", "--repeat", "1", cwd=tmp_path)
+    assert summary["benchmark"] == "masked" and summary["frames"] == 800
+    for key in ("plain_fps", "fixed_fps", "masked_fps", "take_plain_us", "take_fixed_us",
+                "take_masked_us"):
+        assert summary[key] > 0, key
+    assert summary["id_fields_us"] == summary["take_fixed_us"] - summary["take_plain_us"]

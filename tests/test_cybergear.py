@@ -217,3 +217,29 @@ def test_act_sends_each_action_on_its_29_bit_id(tmp_path: Path) -> None:
     unknown = _cli("act", config, "knee", "fly", cwd=tmp_path)
     assert unknown.returncode == 2 and "known:" in unknown.stderr
     assert len(unknown.stderr.strip().splitlines()) == 1 and "Traceback" not in unknown.stderr
+
+
+def test_scan_finds_the_motors_by_their_parameter_reads(channel: str, clock: FakeClock,
+                                                        registry: Registry) -> None:
+    """``canplug scan`` hears the replies whose ids carry data (masked), and
+    sends nothing that could move a motor (queries only: types 17 and 0)."""
+    from canplug import CanSystem, load_config_text
+    from canplug.config_model import BusSpec
+    from canplug.sim import simulate_system
+    from canplug.tools.scan import parse_nodes, scan_bus
+
+    system = CanSystem(load_config_text(cg_yaml(channel, motors=(1, 5))), registry.device_types,
+                       clock=clock, watchdog_thread=False)
+    sim = simulate_system(system, clock=clock)
+    listener = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        result = scan_bus(registry.device_types["cybergear"],
+                          BusSpec(name="scan", interface="virtual", channel=channel),
+                          parse_nodes("0-7"), timeout_s=0.05, clock=clock, idle=sim.pump)
+        assert [n.node_id for n in result.found] == [1, 5]
+        assert sorted(result.found[0].answered) == ["device_id", "mech_pos", "run_mode", "vbus"]
+        assert result.found[0].state["bus_voltage"] == 24.0
+        assert {kind(m) for m in drain(listener) if m.arbitration_id & 0xFF != HOST} <= {0, 17}
+    finally:
+        sim.close()
+        listener.shutdown()

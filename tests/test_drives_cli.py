@@ -29,8 +29,8 @@ CASES = {
         "command mit", "stream feedback", "stream fault_report", "action enable",
         "action operation_mode", "action stop", "query mech_pos", "query vbus", "stream mech_pos",
         "stream vbus", "query device_id", "stream device_id"},
-        # the knee's simulated fault from 0.5 s to 1 s: two faults confirmed, then cleared
-        "fault_lines": ["device knee: fault motor: over_current", "device knee: fault report: "
+        # the knee's simulated fault from 1.5 s to 2 s: two faults confirmed, then cleared
+        "duration": "3", "fault_lines": ["device knee: fault motor: over_current", "device knee: fault report: "
                         "driver_chip_fault"]},
 }
 
@@ -62,7 +62,8 @@ def test_check_run_record_decode_and_export(tmp_path: Path, name: str) -> None:
     assert [d["name"] for d in summary["devices"]] == case["devices"]
 
     log = tmp_path / "run.blf"
-    ran = _cli("run", config, "--duration", "1.5", "--json", "--record", log, cwd=tmp_path)
+    ran = _cli("run", config, "--duration", str(case.get("duration", "1.5")), "--json", "--record",
+               log, cwd=tmp_path)
     assert ran.returncode == 0, ran.stderr
     expected = case.get("fault_lines", [])
     warnings = [line for line in ran.stderr.splitlines() if "warning" in line]

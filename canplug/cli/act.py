@@ -52,7 +52,9 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
     finally:
         app.stop()
     route = action.route
-    where = f"wire id 0x{route.wire_id:X} ({route.codec.name}), payload {action.payload.hex() or '-'}"
+    frame = action.frame()  # its own id: an action's id fields are its (a CyberGear's host id)
+    where = (f"wire id 0x{frame.arbitration_id:X} ({route.codec.name}), payload "
+             f"{bytes(frame.data).hex() or '-'}")
     if result.sent:
         print(escape(f"{args.device}: sent {args.action} on {where}"))
         return EXIT_OK

@@ -280,7 +280,11 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
         for route, _ in device.rx_routes():
             keys.setdefault(route.key, route)
     for key, route in keys.items():
-        bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
+        if route.free_mask:  # data in its id: heard by its address bits
+            bus.add_masked_observer(route.wire_id, route.extended, route.key_mask,
+                                    dispatch.observer(key))
+        else:
+            bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
     taken: set[int] = set()  # the wire ids of the nodes found so far: no evidence for another
     for device in devices:
         frames, skipped = probe_frames(device)
