@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from typing import Any
 
 from canplug.frame_timing import (
@@ -71,13 +72,13 @@ class Flow:
     bitrate: int | None = None
     data_bitrate: int | None = None
 
-    @property
+    @cached_property
     def bits_nominal(self) -> float:
         """Bits per frame without stuffing (nominal bit times)."""
         return frame_bit_times(self.data_bytes, extended=self.extended, fd=self.fd,
                                bitrate=self.bitrate, data_bitrate=self.data_bitrate)
 
-    @property
+    @cached_property
     def bits_worst(self) -> float:
         """Bits per frame with worst-case stuffing (nominal bit times)."""
         return frame_bit_times(self.data_bytes, extended=self.extended, worst_case=True, fd=self.fd,
@@ -247,15 +248,16 @@ def _judge(budget: BusBudget) -> None:
             f"{buses} buses, or fewer frames per cycle"
         )
         return
+    # One warning per bus: one cycle's wire time (worst case) is the worst-case
+    # load times the period, so "longer than the period" is the same fact as a
+    # worst-case load above 100 %, said once, with both figures.
     if worst > 100.0:
-        budget.warnings.append(f"{head}: may not fit with worst-case bit stuffing")
+        budget.warnings.append(
+            f"{head}: may not fit with worst-case bit stuffing (one cycle's frames take up to "
+            f"{budget.cycle_wire_time_us:,.0f} µs on the wire, in a {budget.period_us:,.0f} µs "
+            f"period)")
     elif nominal > budget.warn_load_percent:
         budget.warnings.append(
             f"{head}: above the {budget.warn_load_percent:g} % warning threshold; little room "
             "for retransmissions and diagnostics"
-        )
-    if budget.cycle_wire_time_us > budget.period_us:
-        budget.warnings.append(
-            f"bus {budget.bus}: one cycle's frames take {budget.cycle_wire_time_us:.0f} µs on the "
-            f"wire (worst case), longer than the {budget.period_us:.0f} µs period"
         )

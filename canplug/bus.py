@@ -22,7 +22,7 @@ import can
 
 from canplug.bus_errors import describe, is_fatal, is_transient
 from canplug.clock import Clock
-from canplug.errors import FrameError
+from canplug.errors import FrameError, exception_text
 from canplug.frame_timing import wire_bits
 
 __all__ = ["RxHandler", "Tap", "BusCounters", "BusEvent", "CanBus", "Reopen", "CLOCK_STEP_S",
@@ -397,6 +397,21 @@ class CanBus:
                              f"0x{mask:X} already has an observer")
         table[key] = (handler, coalesce, flush)
 
+    def remove_observer(self, arbitration_id: int, extended: bool) -> None:
+        """Forget the observer of a wire id (its frames are unknown again);
+        nothing if it has none. Not for the hot path: a scan of one device
+        type after another on one bus."""
+        self._observers.pop(route_key(arbitration_id, extended), None)
+
+    def remove_masked_observer(self, arbitration_id: int, extended: bool, mask: int) -> None:
+        """Forget a masked observer (see :meth:`remove_observer`); nothing if
+        there is none."""
+        key_mask = (mask & 0x1FFF_FFFF) | _EXTENDED_FLAG
+        for known, table in self._masked:
+            if known == key_mask:
+                table.pop(route_key(arbitration_id, extended) & key_mask, None)
+        self._masked = [(known, table) for known, table in self._masked if table]
+
     def poll_rx(self, max_frames: int, time_budget_ns: int) -> int:
         """Drain up to ``max_frames`` frames or until ``time_budget_ns`` has passed,
         whichever comes first, without waiting for new frames. Returns the count.
@@ -706,7 +721,7 @@ class CanBus:
             return
         except Exception as exc:  # a plugin's conversion bug must not stop the loop
             counters.dispatch_errors += 1
-            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exc}"
+            self.last_error = f"handler for 0x{msg.arbitration_id:X} raised {type(exc).__name__}: {exception_text(exc)}"
             return
         if known:
             counters.decoded += 1

@@ -13,11 +13,13 @@ duplicate keys are found on that tree by their loaded values (``1`` and
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import re
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +34,18 @@ from pydantic import BaseModel, ValidationError
 from pydantic_core import ErrorDetails
 
 from canplug.budget import BusBudget, analyse
+from canplug.feasibility import check_system
 from canplug.clock import Clock
 from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import DeviceTypeSpec
-from canplug.config_model import LocatedValueError, SystemSpec
+from canplug.config_model import BusSpec, LocatedValueError, SystemSpec
 from canplug.config_files import UnreadableFile, read_regular_file
 from canplug.system import BusFactory, CanSystem
 
 __all__ = [
+    "BusOverride",
     "LoadedSystem",
     "MAX_YAML_DEPTH",
     "MAX_ALIAS_NODES",
@@ -620,11 +624,14 @@ def _check_budget(system: CanSystem, file: str | None, locate: _Locate,
 
 @dataclass(frozen=True)
 class LoadedSystem:
-    """A validated configuration: its spec, the (unconfigured) system, the bus budgets."""
+    """A validated configuration: its spec, the (unconfigured) system, the bus
+    budgets, and the warnings of the whole-configuration checks (one located
+    line each: what holds only in part, keys that have no effect)."""
 
     spec: SystemSpec
     system: CanSystem
     budgets: list[BusBudget]
+    warnings: list[str] = field(default_factory=list)
 
 
 SystemCheck = Callable[[CanSystem], object]
@@ -632,19 +639,109 @@ SystemCheck = Callable[[CanSystem], object]
 :class:`ConfigError` with a key path that :func:`load_system` locates."""
 
 
+@dataclass(frozen=True)
+class BusOverride:
+    """The command line's replacement of a configuration's bus transport
+    (``--interface``, ``--channel``, ``--bitrate``, as moteus_tool's
+    ``--can-iface`` and ``--can-chan``): each given value replaces the one
+    of bus ``bus`` (``None``: the configuration's only bus)."""
+
+    interface: str | None = None
+    channel: str | int | None = None
+    bitrate: int | None = None
+    bus: str | None = None
+
+    @property
+    def empty(self) -> bool:
+        """Whether it replaces nothing."""
+        return self.interface is None and self.channel is None and self.bitrate is None
+
+    def apply(self, spec: SystemSpec) -> SystemSpec:
+        """``spec`` with the bus's transport replaced, checked as the file's
+        would be; :class:`ConfigError` naming the option otherwise."""
+        if self.empty:
+            return spec
+        given = " ".join(f"--{k} {v}" for k, v in (("interface", self.interface),
+                                                    ("channel", self.channel),
+                                                    ("bitrate", self.bitrate)) if v is not None)
+        buses = spec.bus_specs
+        names = [b.name for b in buses]
+        if self.bus is None and len(buses) != 1:
+            raise ConfigError(f"{given}: the configuration has {len(buses)} buses ({', '.join(names)}); "
+                              f"expected one, or the bus to replace named (--bus NAME)")
+        name = self.bus if self.bus is not None else names[0]
+        if name not in names:
+            raise ConfigError(f"{given}: expected a bus of the configuration ({', '.join(names)}), "
+                              f"found {name!r}")
+        target = next(b for b in buses if b.name == name)
+        changes: dict[str, Any] = {k: v for k, v in (("interface", self.interface),
+                                                     ("channel", self.channel),
+                                                     ("bitrate", self.bitrate)) if v is not None}
+        if "interface" in changes and "channel" not in changes and target.interface != changes["interface"]:
+            changes.setdefault("options", {})  # another transport's options do not carry over
+        try:
+            replaced = BusSpec.model_validate({**target.model_dump(exclude_unset=True), **changes})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "bus"
+            raise ConfigError(f"{given}: {where}: "
+                              f"{str(first['msg']).removeprefix('Value error, ')}") from None
+        if spec.buses:
+            update: dict[str, Any] = {"buses": [replaced if b.name == name else b for b in spec.buses]}
+        else:
+            update = {"bus": replaced}
+        try:  # checked whole again: two buses on one channel, a simulator's transport, ...
+            return SystemSpec.model_validate({**dict(spec), **update})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise ConfigError(f"{given}: {str(first['msg']).removeprefix('Value error, ')}") from None
+
+
 def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                 rate_hz: float | None = None, clock: Clock | None = None,
                 bus_factory: BusFactory | None = None,
-                checks: Sequence[SystemCheck] = ()) -> LoadedSystem:
+                checks: Sequence[SystemCheck] = (), probe: bool = False,
+                bus_override: BusOverride | None = None) -> LoadedSystem:
     """Every check of ``canplug check``: read the file once and compose it
     once, validate it, build the system against ``device_types``, run the
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
-    composed tree)."""
+    composed tree). ``bus_override`` replaces a bus's transport first.
+
+    ``probe``: the configuration is a probe (a step of ``canplug tune``, run to
+    see how it fails), not one to run: what the whole-configuration checks
+    (:mod:`canplug.feasibility`) refuse is only a warning."""
+    with _collector_paused():
+        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks, probe,
+                            bus_override)
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection while a configuration is built: building
+    10,000 devices makes millions of objects that all live on, and the
+    collector walked them again and again (a third of ``canplug check``'s
+    time). Nothing built here is garbage in a cycle worth collecting early."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_hz: float | None,
+                 clock: Clock | None, bus_factory: BusFactory | None,
+                 checks: Sequence[SystemCheck], probe: bool,
+                 bus_override: BusOverride | None) -> LoadedSystem:
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
+    if bus_override is not None:
+        spec = bus_override.apply(spec)
     locate = _locator(tree)
     types = dict(device_types)
+    loaded_types: dict[int, list[str]] = {}
     for index, name in enumerate(spec.device_types):
         type_file = Path(name) if Path(name).is_absolute() else Path(path).parent / name
         where: dict[str, Any] = {"file": file, "line": locate(("device_types", index)),
@@ -661,6 +758,7 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                     f"device type {device_type.name!r} of {type_file} is already provided "
                     "(by a plugin or an earlier file); expected a new name", **where)
             types[device_type.name] = device_type
+            loaded_types.setdefault(index, []).append(device_type.name)
     system = _validate_system(spec, types, file, locate, clock, bus_factory)
     for check in checks:
         try:
@@ -671,7 +769,22 @@ def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
             line = locate(_parse_key_path(exc.key_path)) if exc.key_path else None
             raise exc.located(file=file, line=line) from None
     budgets = _check_budget(system, file, locate, rate_hz)
-    return LoadedSystem(spec, system, budgets)
+    warnings: list[str] = []
+    for finding in check_system(system, rate_hz=rate_hz):
+        loc = _parse_key_path(finding.key_path)
+        error = ConfigError(finding.message, file=file, line=locate(loc), key_path=finding.key_path)
+        if finding.refused and not probe:
+            raise error
+        warnings.append(str(error))
+    used = {d.type for d in spec.devices}
+    for index, name in enumerate(spec.device_types):
+        unused = [t for t in loaded_types.get(index, ()) if t not in used]
+        if unused and len(unused) == len(loaded_types.get(index, ())):
+            warnings.append(str(ConfigError(
+                f"device type {unused[0]!r} of this file is used by no device: the entry has no "
+                f"effect", file=file, line=locate(("device_types", index)),
+                key_path=f"device_types[{index}]")))
+    return LoadedSystem(spec, system, budgets, warnings)
 
 
 def _parse_key_path(path: str) -> Loc:

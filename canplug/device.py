@@ -30,7 +30,7 @@ from canplug.bus import CLOCK_STEP_S
 from canplug.device_parts import (Action, Command, FrameHandler, Query, Route, RxStream,
                                   owe_replies)
 from canplug.device_type import DeviceType
-from canplug.errors import EncodeError, FrameError, PluginError
+from canplug.errors import EncodeError, FrameError, PluginError, exception_text
 from canplug.freshness import FreshnessCounters, Health
 from canplug.signal_codec import ID_BYTES
 
@@ -122,6 +122,10 @@ class Device:
         self.last_command: dict[str, float] | None = None
         self.zero_command: dict[str, float] = dict(type_spec.zero_command)
         self.query_listener: QueryListener | None = None
+        self.state_units: dict[str, str | None] = {}
+        """Local state interface -> its unit (``rad``, ``°C``; ``None``: not known)."""
+        self.command_units: dict[str, str | None] = {}
+        """Local command interface -> its unit."""
         self.interface_streams: dict[str, RxStream] = {}
         """Local state interface -> the (first) stream feeding it."""
         self.interface_sources: dict[str, list[RxStream]] = {}
@@ -477,7 +481,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.feedback_errors += 1
             self.last_error = (f"convert_feedback of {message} failed: {type(exc).__name__}: "
-                               f"{exc}")
+                               f"{exception_text(exc)}")
             raise PluginError(self.last_error) from None
         return out
 
@@ -668,7 +672,7 @@ class Device:
         except Exception as exc:  # a plugin's bug costs this device this frame
             self.command_errors += 1
             self._cycle_error = True
-            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exc}"
+            self.last_error = f"command {command.name} failed: {type(exc).__name__}: {exception_text(exc)}"
             return None
         self.clamped += clamped
         return route.frame(data)

@@ -13,10 +13,11 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from canplug.addressing import is_shared, node_bits, wire_id
+from canplug.addressing import (NodeIdField, PayloadSignal, is_shared, node_bits,
+                                node_id_field, wire_id)
 from canplug.bus import route_key
 from canplug.codec import ID_BYTES, MessageCodec, closest_names, compile_message
-from canplug.config_model import BusSpec, DeviceSpec
+from canplug.config_model import BusSpec, DeviceSpec, SystemSpec
 from canplug.dbc import load_dbc
 from canplug.device import Device
 from canplug.device_parts import ROUTE_KEY_BITS, Action, Command, FieldRoute, Query, Route, RxStream
@@ -24,11 +25,47 @@ from canplug.device_type import DeviceType
 from canplug.device_type_spec import (ActionSpec, AddressingSpec, CommandInterfaceSpec,
                                       DeviceTypeSpec, IdFieldSpec, ParameterRef, PolicySpec,
                                       SignalRange, StateInterfaceSpec)
-from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError
+from canplug.errors import ConfigError, DbcError, DeviceTypeError, EncodeError, exception_text
 from canplug.fault_monitor import FaultMonitor
 from canplug.freshness import Freshness
+from canplug.wire_ids import check_wire_ids
 
-__all__ = ["build_device", "check_device_type"]
+__all__ = ["build_device", "build_devices", "check_device_type", "interface_unit", "normal_unit",
+           "JOINT_UNITS"]
+
+JOINT_UNITS: dict[str, str] = {"position": "rad", "velocity": "rad/s", "effort": "N·m"}
+"""The units of a joint's position, velocity and effort interfaces, as
+ros2_control and canplug's interface contract have them."""
+
+_UNIT_SPELLINGS = {"degc": "°C", "deg c": "°C", "c": "°C", "°c": "°C", "celsius": "°C",
+                   "n.m": "N·m", "nm": "N·m", "n*m": "N·m", "n m": "N·m", "n-m": "N·m",
+                   "m/s2": "m/s²", "m/s^2": "m/s²", "rad/s2": "rad/s²", "rad/s^2": "rad/s²",
+                   "n.m/rad": "N·m/rad", "nm/rad": "N·m/rad", "n.m.s/rad": "N·m·s/rad",
+                   "nms/rad": "N·m·s/rad", "n.m*s/rad": "N·m·s/rad", "volt": "V", "v": "V",
+                   "amp": "A", "a": "A", "pct": "%", "percent": "%"}
+
+
+def normal_unit(unit: str | None) -> str | None:
+    """A DBC unit as people write it: ``degC`` -> ``°C``, ``N.m`` -> ``N·m``,
+    ``m/s2`` -> ``m/s²``; an empty one is ``None``."""
+    if unit is None or not unit.strip():
+        return None
+    text = unit.strip()
+    return _UNIT_SPELLINGS.get(text.lower(), text)
+
+
+def interface_unit(local: str, declared: str | None, scope: str, signal_unit: str | None, *,
+                   scaled: bool = False) -> str | None:
+    """An interface's unit: the one its device type declares, else ``rad``,
+    ``rad/s``, ``N·m`` for a joint's position, velocity, effort (canplug's
+    contract, whatever the DBC's signal is in: an ODrive's turns are
+    converted), else the DBC signal's unit, unless the interface scales it
+    (then it is not known)."""
+    if declared is not None:
+        return normal_unit(declared)
+    if scope == "joint" and local in JOINT_UNITS:
+        return JOINT_UNITS[local]
+    return None if scaled else normal_unit(signal_unit)
 
 
 _NEVER_NS = 1 << 62  # a timeout that never expires (a query asked once stays fresh)
@@ -46,54 +83,55 @@ class _Layout:
     __slots__ = ("addressing", "fields", "wire", "free_mask", "defaults", "key")
 
     def __init__(self, addressing: AddressingSpec, fields: dict[str, IdFieldSpec], wire: int,
-                 free_mask: int, defaults: tuple[tuple[str, float], ...]) -> None:
+                 free_mask: int, defaults: tuple[tuple[str, float], ...], key: object) -> None:
         self.addressing = addressing
         self.fields = fields
         self.wire = wire
         self.free_mask = free_mask
         self.defaults = defaults
-        # what two directions share a route by: the same id, the same fields
-        self.key = (addressing.model_dump_json(),
-                    tuple((n, f.model_dump_json()) for n, f in fields.items()))
+        self.key = key
+        """What two directions share a route by, and devices a codec: the same
+        addressing, the same fields (by value)."""
 
 
 class _Compiler:
     """Compiles one device's messages once each, with their signal ranges."""
 
-    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec) -> None:
+    def __init__(self, spec: DeviceSpec, device_type: DeviceType, bus: BusSpec,
+                 cache: dict[object, object] | None = None) -> None:
         type_spec = device_type.spec
         self.type_spec = type_spec
         self.device_type = device_type
         self.bus = bus
         self.type_name = type_spec.name
-        self.db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)
+        dbc_key = ("dbc", str(type_spec.dbc), type_spec.dbc_encoding)
+        db = None if cache is None else cache.get(dbc_key)
+        if db is None:
+            db = load_dbc(type_spec.dbc, encoding=type_spec.dbc_encoding)  # resolves the path: stat calls
+            if cache is not None:
+                cache[dbc_key] = db
+        self.db: Any = db
+        self.cache = cache
+        self.own_ranges = bool(spec.signal_ranges)
         self.source = str(type_spec.dbc)
         self.node_id = spec.node_id
         self.spec = spec
         self.device_name = spec.name  # names its streams and faults in the log
         self.ranges: dict[str, dict[str, SignalRange]] = {}
-        used = type_spec.messages_used()
         # the device type's ranges are the plugin's business; the config's are the user's,
         # and their errors carry the key path of the config
-        for origin, given in (("type", type_spec.signal_ranges), ("config", spec.signal_ranges)):
-            for key, rng in given.items():
-                path = f"signal_ranges.{key}"
-                error = ConfigError if origin == "config" else DeviceTypeError
-                message, _, signal = key.partition(".")
-                if not signal:
-                    raise error(f"signal range key: expected 'Message.signal', found {key!r}",
-                                key_path=path)
-                if message not in used:
-                    raise error(f"signal range for message {message!r}: expected a message the "
-                                f"device type uses ({sorted(used)}), found {message!r}",
-                                key_path=path)
-                signals = sorted(s.name for s in self._message(message).signals)
-                if signal not in signals:
-                    raise error(f"expected a signal of {message} (one of {signals}), "
-                                f"found {signal!r}", key_path=path)
-                self.ranges.setdefault(message, {})[signal] = rng
+        type_key = ("type ranges", id(device_type))
+        known = None if cache is None else cache.get(type_key)
+        if isinstance(known, dict):  # the type's own: checked with its first device
+            self.ranges = {message: dict(ranges) for message, ranges in known.items()}
+        else:
+            self._take_ranges("type", type_spec.signal_ranges)
+            if cache is not None:
+                cache[type_key] = {message: dict(ranges) for message, ranges in self.ranges.items()}
+        self._take_ranges("config", spec.signal_ranges)
         self.addressing: dict[str, AddressingSpec] = {}
         """The device's own addressing of a message, over the type's."""
+        used = type_spec.messages_used() if spec.message_addressing else set()
         for message, own in spec.message_addressing.items():
             if message not in used:
                 raise ConfigError(f"message_addressing: expected a message the device type "
@@ -102,10 +140,34 @@ class _Compiler:
             self.addressing[message] = own
         self.routes: dict[tuple[str, bool], Route] = {}
         self._by_layout: dict[tuple[str, object], Route] = {}
+        self._texts: dict[object, object] = {}
         self.parameters = _parameters(type_spec, spec, bus)
         """The device's parameter values: its own, its bus's, its type's defaults."""
         self.parameters_given = set(spec.parameters) | (set(bus.parameters) & set(self.parameters))
         """The parameters the configuration sets (an error in their value is its)."""
+
+    def _take_ranges(self, origin: str, given: Mapping[str, SignalRange]) -> None:
+        """Check and keep the signal ranges of the type (``origin`` "type") or
+        of the configuration's entry ("config")."""
+        if not given:
+            return
+        used = self.type_spec.messages_used()
+        for key, rng in given.items():
+            path = f"signal_ranges.{key}"
+            error = ConfigError if origin == "config" else DeviceTypeError
+            message, _, signal = key.partition(".")
+            if not signal:
+                raise error(f"signal range key: expected 'Message.signal', found {key!r}",
+                            key_path=path)
+            if message not in used:
+                raise error(f"signal range for message {message!r}: expected a message the "
+                            f"device type uses ({sorted(used)}), found {message!r}",
+                            key_path=path)
+            signals = sorted(s.name for s in self._message(message).signals)
+            if signal not in signals:
+                raise error(f"expected a signal of {message} (one of {signals}), "
+                            f"found {signal!r}", key_path=path)
+            self.ranges.setdefault(message, {})[signal] = rng
 
     def addressing_of(self, message: str, received: bool = False) -> AddressingSpec | None:
         """The addressing of ``message`` for this device: its own, else the
@@ -157,8 +219,9 @@ class _Compiler:
         except ConfigError as exc:
             raise exc.located(key_path="node_id") from None
         fields = self.id_fields_of(message, received)
+        key = (self._text(addressing), tuple((n, self._text(f)) for n, f in fields.items()))
         if not fields:
-            return _Layout(addressing, fields, wire, 0, ())
+            return _Layout(addressing, fields, wire, 0, (), key)
         own_fields = received and name in self.type_spec.received and \
             self.type_spec.received[name].id_fields is not None
         base = f"received.{name}.id_fields" if own_fields else f"id_fields.{name}"
@@ -206,7 +269,18 @@ class _Compiler:
                     defaults.append((field_name, _field_physical(spec, dbc_bits)))
                 wire &= ~spec.mask
                 free |= spec.mask
-        return _Layout(addressing, fields, wire, free, tuple(defaults))
+        return _Layout(addressing, fields, wire, free, tuple(defaults), key)
+
+    def _text(self, spec: AddressingSpec | IdFieldSpec) -> str:
+        """A spec's value as text, worked out once per spec object (devices of
+        one type share their type's: 10,000 devices, a few dumps)."""
+        memo = self.cache if self.cache is not None else self._texts
+        key = ("text", id(spec))
+        text = memo.get(key)
+        if not isinstance(text, str):
+            text = spec.model_dump_json()
+            memo[key] = text
+        return text
 
     def _message(self, name: str) -> Any:
         try:
@@ -231,13 +305,22 @@ class _Compiler:
         if shared is not None:
             self.routes[(name, received)] = shared
             return shared
-        try:
-            codec = compile_message(self.db, name, self.ranges.get(name, {}), source=self.source,
-                                    id_fields=layout.fields or None)
-        except DbcError as exc:
-            key = where if not layout.fields else f"id_fields.{name}"
-            raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
-                                  key_path=key) from None
+        # devices of one type without signal ranges of their own share its codecs:
+        # looked up by the type and the id layout, not by the ranges' values (10,000 devices)
+        shared_key = (("codec", id(self.device_type), name, layout.key) if not self.own_ranges
+                      else None)
+        codec = None if shared_key is None or self.cache is None else self.cache.get(shared_key)
+        if codec is None:
+            try:
+                codec = compile_message(self.db, name, self.ranges.get(name, {}),
+                                        source=self.source, id_fields=layout.fields or None)
+            except DbcError as exc:
+                key = where if not layout.fields else f"id_fields.{name}"
+                raise DeviceTypeError(exc.message, file=exc.file, line=exc.line,
+                                      key_path=key) from None
+            if shared_key is not None and self.cache is not None:
+                self.cache[shared_key] = codec
+        assert isinstance(codec, MessageCodec)
         if codec.is_fd and not self.bus.fd:
             raise ConfigError(
                 f"message {codec.name} of device type {self.type_name!r} is a CAN FD frame "
@@ -266,28 +349,43 @@ class _Compiler:
         self._by_layout[(name, layout.key)] = route
         return route
 
-    def check_node_signals(self) -> None:
-        """Every payload-routed message can name this device (see
-        :meth:`_node_fits`): judged once every route is compiled, after the
-        wire ids' own checks."""
-        for route in self.routes.values():
-            if route.node_signal is not None:
-                self._node_fits(route.codec, route.node_signal)
+    def check_node_fields(self) -> None:
+        """Every message the device sends and receives can carry its node id,
+        in the field its addressing scheme reports
+        (:func:`~canplug.addressing.node_id_field`): else its frames would name
+        another node (or none), or land on another message's id, and the
+        device would stay lost, silently. Judged once every route is compiled,
+        after the wire ids' own checks."""
+        for (name, received), route in self.routes.items():
+            addressing = self.addressing_of(name, received)
+            if addressing is not None:
+                self._node_fits(route.codec, addressing, route.node_signal, received)
 
-    def _node_fits(self, codec: MessageCodec, node_signal: str) -> None:
-        """A payload-routed message names its device by a signal's value: the
-        node id must be one the signal can carry, else its frames would name
-        another node (or none) and the device would stay lost, silently. Judged
-        for an integer signal of scale 1, offset 0 (a node id as it is)."""
-        sig = codec.signals[node_signal]
-        if sig.is_float or sig.scale != 1 or sig.offset != 0:
+    def _node_fits(self, codec: MessageCodec, addressing: AddressingSpec,
+                   node_signal: str | None, received: bool = False) -> None:
+        # the same for every device of the type with no addressing or ranges of its own
+        shared = self.cache is not None and not self.addressing and not self.own_ranges
+        key = ("node field", id(self.device_type), codec.name, received)
+        field = self.cache.get(key) if shared and self.cache is not None else None
+        if field is None:
+            payload = None
+            if node_signal is not None:
+                sig = codec.signals[node_signal]
+                payload = PayloadSignal(node_signal, sig.length, sig.signed, sig.is_float,
+                                        sig.scale, sig.offset, sig.minimum, sig.maximum)
+            field = node_id_field(addressing, codec.frame_id, extended=codec.is_extended,
+                                  signal=payload)
+            if shared and self.cache is not None:
+                self.cache[key] = field if field is not None else False
+        if field is False:
             return
-        low, high = max(sig.raw_low, sig.minimum), min(sig.raw_high, sig.maximum)
-        if not low <= self.node_id <= high:
+        assert field is None or isinstance(field, NodeIdField)
+        if field is not None and not field.carries(self.node_id):
             raise ConfigError(
-                f"expected a node id {low:g} to {high:g}, found {self.node_id}: {codec.name} "
-                f"names its device by {node_signal!r}, which holds no more (or give the device "
-                f"its own addressing of {codec.name} with message_addressing)", key_path="node_id")
+                f"expected a node id {field.values}, found {self.node_id}: message {codec.name} "
+                f"of device type {self.type_name!r} carries the node id in {field.where}, which "
+                f"holds no more (or give the device its own addressing of {codec.name} with "
+                f"message_addressing)", key_path="node_id")
 
     def signal(self, route: Route, signal: str, where: str, *, encode: bool = False) -> None:
         """Check that ``signal`` is a signal of ``route``'s message (and that it
@@ -572,7 +670,7 @@ def _actions(comp: _Compiler, device_type: DeviceType, node_id: int,
             payload = bytes(device_type.action_payload(name, node_id, default))
         except Exception as exc:  # the plugin's code, run once here: its error is the type's
             raise DeviceTypeError(f"action_payload({name!r}, {node_id}) raised "
-                                  f"{type(exc).__name__}: {exc}", key_path=where) from None
+                                  f"{type(exc).__name__}: {exception_text(exc)}", key_path=where) from None
         limit = 64 if route.fd else 8
         if len(payload) > limit:
             raise DeviceTypeError(f"expected at most {limit} bytes for {route.codec.name}, "
@@ -640,7 +738,8 @@ def _faults(comp: _Compiler, streams: list[RxStream]) -> list[FaultMonitor]:
     return monitors
 
 
-def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0") -> Device:
+def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpec = "can0",
+                 cache: dict[object, object] | None = None, probing: bool = False) -> Device:
     """Compile a device's codecs, routes, streams, commands, actions and fault
     monitors from its device type and config.
 
@@ -652,17 +751,25 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
     Raises :class:`ConfigError` (a :class:`~canplug.errors.DbcError` for DBC
     faults) naming what is missing and which key of the device type names it,
     or a CAN FD message on a classic bus (key path ``type``).
+
+    ``cache`` (an empty dict, passed to each device of one system) keeps what
+    devices of one type share while they are built (their loaded DBC, their
+    codecs). ``probing``: the device is built to probe its node id
+    (``canplug scan``), not to run: its node-id fields are not judged, only
+    the wire ids' own limits (a scan asks every id the wire can carry, and
+    tells what answers apart itself).
     """
     type_spec = device_type.spec
     bus_spec = BusSpec(name=bus) if isinstance(bus, str) else bus
-    comp = _Compiler(spec, device_type, bus_spec)
+    comp = _Compiler(spec, device_type, bus_spec, cache)
     policy = _merged_policy(type_spec, spec)
     streams, queries = _streams(comp, policy)
     _assign_interfaces(type_spec.state_interfaces, streams, comp)
     command_messages = _commands(comp, spec, streams)
     actions = _actions(comp, device_type, spec.node_id, streams)
     faults = _faults(comp, streams)
-    comp.check_node_signals()
+    if not probing:
+        comp.check_node_fields()
     unknown_scales = sorted(set(spec.interface_scales) - set(type_spec.state_interfaces)
                             - set(type_spec.command_interfaces))
     if unknown_scales:
@@ -677,11 +784,44 @@ def build_device(spec: DeviceSpec, device_type: DeviceType, *, bus: str | BusSpe
                               f"({sorted(type_spec.command_interfaces)}), found {name!r}",
                               key_path=f"{key}.{name}")
     claimed, claimed_masked = comp.claimed()
-    return Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
-                  queries=queries, command_messages=command_messages, actions=actions,
-                  faults=faults, claimed=claimed, bus=bus_spec.name,
-                  addressing=comp.addressing, claimed_masked=claimed_masked,
-                  parameters=comp.parameters)
+    device = Device(spec=spec, device_type=device_type, policy=policy, streams=streams,
+                    queries=queries, command_messages=command_messages, actions=actions,
+                    faults=faults, claimed=claimed, bus=bus_spec.name,
+                    addressing=comp.addressing, claimed_masked=claimed_masked,
+                    parameters=comp.parameters)
+    device.state_units, device.command_units = _units(comp, streams, command_messages)
+    return device
+
+
+def _units(comp: _Compiler, streams: list[RxStream],
+           commands: list[Command]) -> tuple[dict[str, str | None], dict[str, str | None]]:
+    """Each state and command interface's unit (see :func:`interface_unit`),
+    from the DBC signal that feeds it."""
+    def signal_unit(message: str, signal: str) -> str | None:
+        for received in (True, False):  # an id field: its own unit
+            field = spec.id_fields_of(message, received=received).get(signal)
+            if field is not None:
+                return field.unit or None
+        try:
+            unit = comp.db.get_message_by_name(message).get_signal_by_name(signal).unit
+        except KeyError:
+            return None
+        return str(unit) if unit else None
+
+    spec = comp.type_spec
+    states: dict[str, str | None] = {}
+    for local, iface in spec.state_interfaces.items():
+        stream = next((s for s in streams if local in s.signals), None)
+        dbc_unit = None if stream is None else signal_unit(stream.route.codec.name, iface.signal)
+        states[local] = interface_unit(local, iface.unit, iface.scope, dbc_unit,
+                                       scaled=bool(getattr(iface, "scaled", False)))
+    out: dict[str, str | None] = {}
+    for local, ciface in spec.command_interfaces.items():
+        command = next((c for c in commands if local in c.interfaces), None)
+        dbc_unit = None if command is None else signal_unit(command.route.codec.name, ciface.signal)
+        out[local] = interface_unit(local, ciface.unit, ciface.scope, dbc_unit,
+                                    scaled=bool(getattr(ciface, "scaled", False)))
+    return states, out
 
 
 def check_device_type(device_type: DeviceType) -> None:
@@ -754,3 +894,61 @@ def _branch_only(signal: str, stream: RxStream, streams: list[RxStream], named: 
     return (f"signal {signal!r} is only in the frames of {codec.name} where {branches}, and "
             f"stream {stream.name!r} ({chosen}) takes others too: each of them would be "
             f"malformed; {way}, or 'optional: true' to keep the last value")
+
+
+def _check_bus_parameters(spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> None:
+    """A bus's device parameter that no device type of the bus declares
+    would do nothing (a misspelt ``host_id`` must not go unseen), and one
+    outside a declaring type's range is wrong for every device: refused at
+    the bus's key."""
+    for index, bus in enumerate(spec.bus_specs):
+        if not bus.parameters:
+            continue
+        types = {t.name: t for d in spec.devices if spec.bus_of(d) == bus.name
+                 and (t := device_types.get(d.type)) is not None}
+        declared = {name for t in types.values() for name in t.spec.parameters}
+        where = f"buses[{index}]" if spec.buses else "bus"
+        for name, value in bus.parameters.items():
+            if name not in declared:
+                raise ConfigError(f"expected a parameter a device type on bus {bus.name!r} "
+                                  f"declares ({sorted(declared) or 'none'}), found {name!r}",
+                                  key_path=f"{where}.parameters.{name}")
+            for device_type in types.values():
+                param = device_type.spec.parameters.get(name)
+                if param is None:
+                    continue
+                low = -math.inf if param.minimum is None else param.minimum
+                high = math.inf if param.maximum is None else param.maximum
+                if not low <= value <= high:
+                    raise ConfigError(f"expected parameter {name!r} of device type "
+                                      f"{device_type.name!r} within {low:g}..{high:g}, found "
+                                      f"{value:g}", key_path=f"{where}.parameters.{name}")
+
+
+def build_devices(spec: SystemSpec, device_types: Mapping[str, DeviceType]) -> list[Device]:
+    """Every device of configuration ``spec``, built (:func:`build_device`)
+    and checked together (:func:`~canplug.wire_ids.check_wire_ids`: wire-id
+    collisions, address spaces). Errors are located at the device
+    (``devices[i]...``): an unknown device type, what its type or its entry
+    says wrong, a wire id two devices would share."""
+    _check_bus_parameters(spec, device_types)
+    devices: list[Device] = []
+    buses_by_name = {b.name: b for b in spec.bus_specs}
+    cache: dict[object, object] = {}  # what devices of one type share while built
+    for index, dev_spec in enumerate(spec.devices):
+        device_type = device_types.get(dev_spec.type)
+        if device_type is None:
+            raise ConfigError(f"unknown device type {dev_spec.type!r}; expected one of "
+                              f"{sorted(device_types)} (see `canplug plugins`)",
+                              key_path=f"devices[{index}].type")
+        try:
+            devices.append(build_device(dev_spec, device_type, bus=buses_by_name[spec.bus_of(dev_spec)],
+                                        cache=cache))
+        except DbcError as exc:
+            raise DbcError(f"device type {dev_spec.type!r}: {exc}",
+                           key_path=f"devices[{index}].type") from None
+        except ConfigError as exc:  # device-level key paths are relative to the device's entry
+            path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
+            raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
+    check_wire_ids(devices)
+    return devices

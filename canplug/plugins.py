@@ -29,8 +29,11 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
+import logging
+import os
 import re
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -44,12 +47,20 @@ import pluggy
 
 from canplug import hookspecs
 from canplug.device_type import DeviceType
-from canplug.errors import CanplugError, PluginError
+from canplug.errors import CanplugError, PluginError, exception_text
 
-__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo", "PluginFailure", "Registry",
-           "load_plugins", "data_package"]
+__all__ = ["ENTRY_POINT_GROUP", "PLUGINS_VARIABLE", "BUILTIN_SIM_MODELS", "LazyFactory", "PluginInfo",
+           "PluginFailure", "Registry", "load_plugins", "data_package"]
 
 ENTRY_POINT_GROUP = "canplug"
+
+_log = logging.getLogger("canplug.plugins")
+
+PLUGINS_VARIABLE = "CANPLUG_PLUGINS"
+"""The environment variable that pins which installed plugins load: their
+entry-point names, separated by commas or spaces (``cubemars,boards``; empty:
+none). Unset, every installed plugin loads. A test suite, a robot's service
+or a CI job sets it so that what else is installed cannot change what runs."""
 
 BUILTIN_SIM_MODELS = frozenset({"actuator", "imu", "power_board"})
 """Simulator models canplug itself provides (:mod:`canplug.sim`)."""
@@ -75,11 +86,22 @@ class LazyFactory:
     def resolve(self) -> Callable[..., Any]:
         """The factory itself."""
         module, _, attribute = self.target.partition(":")
+        out = io.StringIO()
         try:
-            factory = getattr(importlib.import_module(module), attribute)
-        except Exception as exc:  # the plugin's code: its fault is named, never a traceback
+            with contextlib.redirect_stdout(out), _no_stdin():
+                factory = getattr(importlib.import_module(module), attribute)
+        except BaseException as exc:  # the plugin's code: its fault is named, never a traceback
+            if isinstance(exc, KeyboardInterrupt) and type(exc) is not KeyboardInterrupt:
+                raise  # raised by a signal handler: a real interrupt
+            # SystemExit or KeyboardInterrupt of its own included: a broken plugin,
+            # not the end of the command
             raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} cannot be "
-                              f"imported: {type(exc).__name__}: {exc}") from None
+                              f"imported: {type(exc).__name__}: "
+                              f"{_one_line(exc) or '(no message)'}") from None
+        finally:
+            for line in out.getvalue().splitlines():  # never onto stdout, which may carry JSON
+                if line.strip():
+                    _log.warning("plugin %r printed: %s", self.plugin, line.strip())
         if not callable(factory):
             raise PluginError(f"plugin {self.plugin!r}: simulator model {self.target!r} is a "
                               f"{type(factory).__name__}, expected a factory")
@@ -158,6 +180,19 @@ def _distribution(ep: EntryPoint) -> str:
     return f"{dist.metadata['Name']} {dist.version}"
 
 
+@contextlib.contextmanager
+def _no_stdin() -> Iterator[None]:
+    """An empty standard input while a plugin's code runs: one that asks for
+    input (``input()``, a vendor SDK's licence prompt) fails at once, with an
+    EOFError, instead of waiting for ever for a line nobody types."""
+    saved = sys.stdin
+    sys.stdin = io.StringIO()
+    try:
+        yield
+    finally:
+        sys.stdin = saved
+
+
 def _isolated(name: str, registry: Registry, call: Callable[[], _T]) -> tuple[_T | None, str | None]:
     """Run a plugin's code: its result, or what it raised as text; what it
     printed becomes warnings."""
@@ -165,7 +200,7 @@ def _isolated(name: str, registry: Registry, call: Callable[[], _T]) -> tuple[_T
     result: _T | None = None
     error: str | None = None
     try:
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(out), _no_stdin():
             result = call()
     except KeyboardInterrupt as exc:
         if type(exc) is not KeyboardInterrupt:
@@ -193,7 +228,13 @@ def load_plugins(
     with _real_interrupts():
         # (name, distribution, the plugin object or a YAML-only package's folders, error)
         candidates: list[tuple[str, str, object | None, str | None]] = []
-        eps = discovered if discovered is not None else entry_points(group=ENTRY_POINT_GROUP)
+        eps: Iterable[EntryPoint]
+        if discovered is not None:
+            eps = discovered
+        else:
+            eps, missing = _pinned(entry_points(group=ENTRY_POINT_GROUP))
+            candidates.extend((name, "not installed", None, f"named by {PLUGINS_VARIABLE} but no "
+                               f"installed plugin has this entry-point name") for name in missing)
         for ep in sorted(eps, key=lambda e: e.name):
             reference = ep.value
             folders, error = _isolated(ep.name, registry, lambda: data_package(reference))
@@ -216,6 +257,18 @@ def load_plugins(
     if strict and registry.failures:
         raise PluginError("; ".join(str(f) for f in registry.failures))
     return registry
+
+
+def _pinned(eps: Iterable[EntryPoint]) -> tuple[list[EntryPoint], list[str]]:
+    """``eps`` kept to those :data:`PLUGINS_VARIABLE` names (all when it is
+    unset), and the names it gives that no entry point has."""
+    found = list(eps)
+    value = os.environ.get(PLUGINS_VARIABLE)
+    if value is None:
+        return found, []
+    wanted = [name for name in re.split(r"[\s,]+", value) if name]
+    return ([ep for ep in found if ep.name in wanted],
+            sorted(set(wanted) - {ep.name for ep in found}))
 
 
 @dataclass(frozen=True)
@@ -279,8 +332,9 @@ def _load_yaml_plugin(registry: Registry, name: str, dist: str, folders: Sequenc
 
 
 def _one_line(exc: BaseException) -> str:
-    """An exception's text on one line (pydantic's span several)."""
-    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+    """An exception's text on one line (pydantic's span several), whatever
+    its ``__str__`` does."""
+    return "; ".join(line.strip() for line in exception_text(exc).splitlines() if line.strip())
 
 
 def _hook_results(manager: pluggy.PluginManager, registry: Registry, hook: str,

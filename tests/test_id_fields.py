@@ -559,3 +559,25 @@ def test_a_bus_parameter_no_device_type_of_the_bus_declares_is_refused(tmp_path:
                                           r"declares \(\['host_id'\]\), found 'hots_id'") as info:
         load_system(tmp_path / "c.yaml", types)  # type: ignore[arg-type]
     assert info.value.key_path == "bus.parameters.hots_id" and info.value.line == 1
+
+
+def test_can_filters_must_pass_every_value_of_a_replys_data_bits(tmp_path: Path) -> None:
+    """A python-can filter on a reply whose id carries data (mode, flags)
+    must ignore those bits: one that pins them drops the motor's frames."""
+    types = _types(tmp_path)
+
+    def config(mask: int) -> Path:
+        path = tmp_path / f"c{mask:x}.yaml"
+        path.write_text(_config("unused", "  - {name: a, type: idf_drive, node_id: 1}\n",
+                                f", options: {{can_filters: [{{can_id: 0x020001FD, can_mask: "
+                                f"{mask:#x}, extended: true}}, {{can_id: 0, can_mask: 0x00FFFF00, "
+                                f"extended: true}}]}}"), encoding="utf-8")
+        return path
+
+    from canplug.feasibility import check_system
+    ok = load_system(config(0x1F00FFFF), types)  # type: ignore[arg-type]
+    assert not [f for f in check_system(ok.system) if "(Fb)" in f.message]
+    pinned = load_system(config(0x1FFFFFFF), types)  # type: ignore[arg-type]
+    refused = [f for f in check_system(pinned.system) if f.refused and "(Fb)" in f.message]
+    assert refused and "whatever its data bits 0xFF0000" in refused[0].message
+    assert "can_mask: 0x1F00FFFF" in refused[0].message

@@ -322,6 +322,9 @@ def test_a_message_left_on_another_addressing_is_refused(registry: Registry) -> 
     assert "wire id 0xD of device 'axis1' (message Set_Input_Pos)" in message
     assert "device 'axis0''s message Set_Input_Vel at its node id 0" in message
     assert info.value.key_path == "devices[1].node_id"
+    # alone on its bus, the same device at node 1 is heard: its ids are its own
+    CanSystem(load_config_text("devices:\n  - {name: axis1, type: odrive_mixed, node_id: 1}\n"),
+              {"odrive_mixed": mixed})
 
 
 def test_an_unused_message_of_the_dbc_counts_in_the_address_space(registry: Registry,
