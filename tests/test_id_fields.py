@@ -577,7 +577,7 @@ def test_can_filters_must_pass_every_value_of_a_replys_data_bits(tmp_path: Path)
     from canplug.feasibility import check_system
     ok = load_system(config(0x1F00FFFF), types)  # type: ignore[arg-type]
     assert not [f for f in check_system(ok.system) if "(Fb)" in f.message]
-    pinned = load_system(config(0x1FFFFFFF), types)  # type: ignore[arg-type]
-    refused = [f for f in check_system(pinned.system) if f.refused and "(Fb)" in f.message]
-    assert refused and "whatever its data bits 0xFF0000" in refused[0].message
-    assert "can_mask: 0x1F00FFFF" in refused[0].message
+    with pytest.raises(ConfigError, match=r"no filter lets wire id 0x20001FD \(whatever its data "
+                                          r"bits 0xFF0000\) through.*can_mask: 0x1F00FFFF") as info:
+        load_system(config(0x1FFFFFFF), types)  # type: ignore[arg-type]
+    assert info.value.key_path == "bus.options.can_filters"
