@@ -377,3 +377,40 @@ def test_an_inline_simulation_with_latency_answers_within_the_cycle(
     snapshot = app.snapshot()
     assert snapshot["loop"]["cycles"] == 200
     assert all(d["missed"] == 0 and d["rx"] >= 199 for d in snapshot["devices"].values())
+
+
+def test_the_actuator_model_takes_a_type_without_an_effort_command(
+        channel: str, clock: FakeClock, registry: Registry) -> None:
+    """Issue 22: the actuator model needed an ``effort`` command interface; a
+    drive with no feed-forward torque has none: the law's is then 0, its
+    torque limit the effort state's range."""
+    from canplug import DeviceType
+
+    base = registry.device_types["cubemars_ak80_9"].spec
+    no_effort = DeviceType(base.model_copy(update={
+        "name": "ak_no_feedforward",
+        "command_interfaces": {k: v for k, v in base.command_interfaces.items() if k != "effort"},
+        "zero_command": {k: v for k, v in base.zero_command.items() if k != "effort"}}))
+    text = (f"bus: {{interface: virtual, channel: {channel}}}\nloop: {{rate_hz: 500}}\n"
+            "devices:\n  - {name: m, type: ak_no_feedforward, node_id: 1, joint: j}\nsimulate: true\n")
+    types = {**registry.device_types, "ak_no_feedforward": no_effort}
+    system = CanSystem(load_config_text(text), types, clock=clock, watchdog_thread=False)
+    sim = simulate_system(system)
+    try:
+        assert isinstance(sim.devices[0], SimActuator)
+        system.configure()
+        system.activate()
+        for _ in range(500):
+            clock.advance(0.002)
+            sim.pump()
+            system.read()
+            for name, value in (("j/position", 0.7), ("j/velocity", 0.0), ("j/kp", 20.0),
+                                ("j/kd", 1.0)):
+                system.set_command(name, value)
+            system.write()
+            sim.pump()
+        assert system.get_state("j/position") == pytest.approx(0.7, abs=0.02)
+        assert system.snapshot()["devices"]["m"]["health"] == "ok"
+    finally:
+        system.shutdown()
+        sim.close()
