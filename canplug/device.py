@@ -379,7 +379,8 @@ class Device:
                     continue
                 value = signals.get(monitor.signal)
                 # the coalesced frames carried the same fault bits (a change is never coalesced)
-                if value is not None and monitor.observe(monitor.raw(value), frames):
+                if value is not None and monitor.observe(
+                        int(value) if monitor.unscaled else monitor.raw(value), frames):
                     self._pending_actions.extend(self.device_type.spec.on_fault)
 
         prefixed = bool(codec.id_bytes)  # id fields: the codec reads the id, then the payload
