@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from canplug.config_model import SystemSpec
 
 __all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open",
-           "filters_pass", "KNOWN_OPTION_TYPES"]
+           "filters_pass", "filters_pass_every", "KNOWN_OPTION_TYPES"]
 
 
 _PYTHON_CAN_LOGGERS: Final = ("can", "seeedbus")
@@ -344,6 +344,23 @@ def filters_pass(filters: Sequence[Mapping[str, Any]] | None, arbitration_id: in
         if "extended" in entry and bool(entry["extended"]) != extended:
             continue
         if (entry["can_id"] ^ arbitration_id) & entry["can_mask"] == 0:
+            return True
+    return False
+
+
+def filters_pass_every(filters: Sequence[Mapping[str, Any]] | None, arbitration_id: int,
+                       extended: bool, data_mask: int) -> bool:
+    """Whether ``can_filters`` let through every frame of an id whose bits
+    ``data_mask`` carry data (any value): one entry matching the other bits
+    and ignoring those (judged entry by entry: an id range that only several
+    entries cover together is not taken to)."""
+    if not filters:
+        return True
+    for entry in filters:
+        if "extended" in entry and bool(entry["extended"]) != extended:
+            continue
+        mask = entry["can_mask"]
+        if mask & data_mask == 0 and (entry["can_id"] ^ arbitration_id) & mask == 0:
             return True
     return False
 

@@ -93,14 +93,16 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         finally:
             close_recorder(recorder)
     route = action.route
-    where = f"wire id 0x{route.wire_id:X} ({route.codec.name}), payload {action.payload.hex() or '-'}"
+    frame = action.frame()  # its own id: an action's id fields are its (a CyberGear's host id)
+    payload = bytes(frame.data).hex()
+    where = f"wire id 0x{frame.arbitration_id:X} ({route.codec.name}), payload {payload or '-'}"
     if not result.sent:
         error(f"{args.device}: {args.action} was not sent on {where}: "
               f"{app.system.buses[device.bus].last_error or 'the bus refused it'}")
         return EXIT_RUNTIME
     record: dict[str, Any] = {"unix_s": time.time(), "device": args.device, "action": args.action,
-                              "sent": True, "wire_id": route.wire_id, "message": route.codec.name,
-                              "payload": action.payload.hex(), "reply": None}
+                              "sent": True, "wire_id": frame.arbitration_id,
+                              "message": route.codec.name, "payload": payload, "reply": None}
     text = f"{args.device}: sent {args.action} on {where}"
     status = EXIT_OK
     if action.reply is not None:
@@ -152,6 +154,7 @@ class _Reply:
     the first frame of the reply stream decoded with the device's codec."""
 
     def __init__(self, app: App, device: Device, action: Action) -> None:
+        from canplug.bus import route_key
         from canplug.recording import Stamped, add_tap
 
         self.app = app
@@ -166,8 +169,10 @@ class _Reply:
             node_of = device.device_type.node_id_of
 
             def watch(msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
-                if sent or self.frame is not None or msg.arbitration_id != route.wire_id \
-                        or msg.is_extended_id != route.extended or msg.is_remote_frame:
+                # the reply's id: its address bits (a reply's id may carry data: masked)
+                key = route_key(msg.arbitration_id, msg.is_extended_id)
+                if sent or self.frame is not None or key & route.key_mask != route.key \
+                        or msg.is_remote_frame:
                     return
                 if route.node_signal is not None and node_of(bytes(msg.data), route.codec,
                                                              route.node_signal) != device.node_id:
@@ -198,7 +203,7 @@ class _Reply:
         signals: dict[str, float] = {}
         if self.frame is not None:
             try:
-                signals = dict(stream.route.codec.decode(bytes(self.frame.data)))
+                signals = dict(stream.route.decode(self.frame))  # id fields too
             except Exception:  # the device took it; its raw decode is only shown
                 signals = {}
         return signals, state

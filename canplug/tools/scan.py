@@ -322,13 +322,20 @@ def scan(bus: CanBus, devices: Sequence[Device], *, timeout_ns: int, clock: Cloc
         for route, _ in device.rx_routes():
             keys.setdefault(route.key, route)
     for key, route in keys.items():
-        bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
+        if route.free_mask:  # data in its id: heard by its address bits
+            bus.add_masked_observer(route.wire_id, route.extended, route.key_mask,
+                                    dispatch.observer(key))
+        else:
+            bus.add_observer(route.wire_id, route.extended, dispatch.observer(key))
     try:
         return _probe_each(bus, devices, result, dispatch, keys, timeout_ns=timeout_ns, clock=clock,
                            idle=idle, on_found=on_found, withhold=withhold)
     finally:  # the bus may scan another type next
         for route in keys.values():
-            bus.remove_observer(route.wire_id, route.extended)
+            if route.free_mask:
+                bus.remove_masked_observer(route.wire_id, route.extended, route.key_mask)
+            else:
+                bus.remove_observer(route.wire_id, route.extended)
 
 
 def _probe_each(bus: CanBus, devices: Sequence[Device], result: ScanResult, dispatch: _Dispatch,
