@@ -135,8 +135,16 @@ def _table(length: int, signed: bool, scale: str, offset: str) -> tuple[float, .
     sig = SignalCodec("table", False, 0, length, signed, float.fromhex(scale), float.fromhex(offset),
                       0.0, 0.0, 0)
     half = 1 << (length - 1)
-    return tuple(_physical(bits - (bits & half) * 2 if signed else bits, sig)
-                 for bits in range(1 << length))
+    raws = [bits - (bits & half) * 2 for bits in range(1 << length)] if signed \
+        else range(1 << length)
+    # _physical's cases decided once for the table, not per value (a 12-bit
+    # field has 4,096: start-up time); a tabled field is never an exact int
+    factor, shift = sig.scale, sig.offset
+    if _is_identity(sig):
+        return tuple([raw * 1.0 for raw in raws])
+    if shift == 0.0 and math.copysign(1.0, shift) > 0 and factor > 0:
+        return tuple([raw * factor for raw in raws])
+    return tuple([raw * factor + shift for raw in raws])
 
 
 def _tabled(sig: SignalCodec) -> bool:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import math
 import random
+import struct
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -717,3 +718,26 @@ def test_a_multiplexer_value_off_its_grid_or_range_selects_no_frame(
     frame_signal = {"Rng": "e", "Sc": "c"}[message_name]
     good = {"M": on_grid["M"], frame_signal: 5}
     assert codec.encode(good) == (bytes(db.get_message_by_name(message_name).encode(good)), 0)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+@pytest.mark.parametrize("scale,offset", [
+    (1.0, 0.0), (0.5, 0.0), (0.5, -0.0), (-0.25, 0.0), (24 / 4095, -12.0), (1.0, 3.0),
+    (0.1, 0.1), (-1.0, -0.0), (1e-9, 1e9), (3.0, 0.0)])
+def test_a_fields_table_holds_what_its_expression_computes(signed: bool, scale: float,
+                                                           offset: float) -> None:
+    """A narrow field decodes by its table, built with the scaling's case
+    decided once: each entry is what the field's expression gives for its raw
+    value, bit for bit (a -0.0 offset, a negative scale, a signed raw)."""
+    from canplug.codegen import _physical, _table
+    from canplug.signal_codec import SignalCodec
+
+    length = 7
+    sig = SignalCodec("table", False, 0, length, signed, scale, offset, 0.0, 0.0, 0)
+    table = _table(length, signed, scale.hex(), offset.hex())
+    half = 1 << (length - 1)
+    for bits in range(1 << length):
+        raw = bits - (bits & half) * 2 if signed else bits
+        want = _physical(raw, sig)
+        got = table[bits]
+        assert struct.pack("<d", got) == struct.pack("<d", want), (bits, got, want)
