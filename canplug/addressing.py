@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from canplug.errors import ConfigError
 from canplug.device_type_spec import AddressingSpec
 
-__all__ = ["wire_id", "is_shared", "MAX_STANDARD_ID", "MAX_EXTENDED_ID", "NodeIdField",
-           "PayloadSignal", "node_id_field"]
+__all__ = ["wire_id", "is_shared", "node_bits", "MAX_STANDARD_ID", "MAX_EXTENDED_ID",
+           "NodeIdField", "PayloadSignal", "node_id_field"]
 
 MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFF_FFFF
@@ -38,6 +38,17 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
                 f"bits (expected at most 0x{(1 << spec.shift) - 1:X}); node ids would alias"
             )
         result = (node_id << spec.shift) | dbc_id
+    elif spec.scheme == "field":
+        assert spec.lsb is not None and spec.width is not None  # guaranteed by AddressingSpec
+        top = spec.lsb + spec.width - 1
+        field = ((1 << spec.width) - 1) << spec.lsb
+        if node_id >> spec.width:
+            raise ConfigError(
+                f"addressing 'field': node id {node_id} does not fit the {spec.width}-bit node "
+                f"id field (bits {top}..{spec.lsb}); expected 0..{(1 << spec.width) - 1}")
+        # the DBC's bits there are a placeholder (J1939 DBCs write a source address)
+        dbc_id &= ~field
+        result = dbc_id | (node_id << spec.lsb)
     else:  # fixed and payload: one wire id for every device of the type
         result = dbc_id if spec.wire_id is None else spec.wire_id
     limit = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
@@ -45,7 +56,7 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
         width = "29" if extended else "11"
         raise ConfigError(
             f"addressing {spec.scheme!r}: node id {node_id} gives wire id 0x{result:X}, "
-            f"expected at most 0x{limit:X} for a {width}-bit id"
+            f"expected at most 0x{limit:X} for {'an' if width == '11' else 'a'} {width}-bit id"
         )
     return result
 
@@ -53,6 +64,20 @@ def wire_id(spec: AddressingSpec, dbc_id: int, node_id: int, *, extended: bool) 
 def is_shared(spec: AddressingSpec) -> bool:
     """Whether all devices of a type receive on one wire id (routed by payload)."""
     return spec.scheme == "payload"
+
+
+def node_bits(spec: AddressingSpec, *, extended: bool) -> tuple[int, int] | None:
+    """The bits of the wire id that carry the node id, as ``(lsb, width)``:
+    ``field``'s own, ``shift``'s bits above the DBC id (up to the id's 11 or
+    29 bits); ``None`` for the schemes that put it in no bit field of its
+    own (``offset`` adds it, ``fixed`` and ``payload`` keep the id)."""
+    if spec.scheme == "field":
+        assert spec.lsb is not None and spec.width is not None
+        return spec.lsb, spec.width
+    if spec.scheme == "shift":
+        assert spec.shift is not None
+        return spec.shift, max(0, (29 if extended else 11) - spec.shift)
+    return None
 
 
 @dataclass(frozen=True)
@@ -122,28 +147,24 @@ class PayloadSignal:
     maximum: float | None = None
 
 
-def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id: int | None = None,
+def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool,
                   signal: PayloadSignal | None = None) -> NodeIdField | None:
     """The field that carries the node id of DBC message ``dbc_id`` under
     ``spec``, or ``None`` when the scheme carries none (``fixed``: one wire id
     for one device).
 
-    - ``offset``: the node ids from ``base`` up to the next message of the
-      device type on the wire (``next_id``: the lowest wire id of its other
-      messages above ``base``, at node 0), else up to the id width's limit: a
-      node id past that puts this message on the other's id, where node
-      ``id - base`` of the other message answers;
+    - ``offset``: the node ids from ``base`` up to the id width's limit. A
+      node id past the type's next message on the wire is carried too: on a
+      bus with one such device its ids are its own; two devices whose ids
+      overlap that way are refused by the wire-id checks, which know both;
     - ``shift``: the id bits above the ``shift`` low bits (11 or 29 in all);
+    - ``field``: its ``width`` bits from ``lsb`` (within the id's width);
     - ``payload``: the value range of ``signal``, the DBC signal holding the
       node id (its width, sign, scale and offset)."""
     limit = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
     width = 29 if extended else 11
     if spec.scheme == "offset":
         base = dbc_id if spec.base is None else spec.base
-        if next_id is not None and base < next_id <= limit:
-            return NodeIdField(0, next_id - base - 1, f"the room offset addressing from "
-                               f"0x{base:X} leaves below the type's next message on the wire "
-                               f"(0x{next_id:X})")
         return NodeIdField(0, max(0, limit - base), f"the room offset addressing from 0x{base:X} "
                            f"leaves below the {width}-bit id limit 0x{limit:X}")
     if spec.scheme == "shift":
@@ -151,6 +172,11 @@ def node_id_field(spec: AddressingSpec, dbc_id: int, *, extended: bool, next_id:
         bits = max(0, width - spec.shift)
         return NodeIdField(0, (1 << bits) - 1, f"the {bits} id bits above bit {spec.shift - 1} "
                            f"of the {width}-bit id")
+    if spec.scheme == "field":
+        assert spec.lsb is not None and spec.width is not None  # guaranteed by AddressingSpec
+        bits = max(0, min(spec.width, width - spec.lsb))
+        return NodeIdField(0, (1 << bits) - 1, f"the {bits}-bit node id field (bits "
+                           f"{spec.lsb + bits - 1}..{spec.lsb}) of the {width}-bit id")
     if spec.scheme == "payload" and signal is not None:
         if signal.is_float:
             exact = 1 << (24 if signal.length == 32 else 53)  # whole numbers a float holds exactly

@@ -15,16 +15,19 @@ import threading
 import types
 import typing
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, Final, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import can
 
 from canplug.bus_errors import describe
-from canplug.errors import TransportError
+from canplug.errors import ConfigError, TransportError
 from canplug.own_echoes import ECHOING_INTERFACES, DropOwnEchoes
 
+if TYPE_CHECKING:
+    from canplug.config_model import SystemSpec
+
 __all__ = ["BusArgumentProblem", "check_bus_arguments", "open_python_can_bus", "cannot_open",
-           "filters_pass", "KNOWN_OPTION_TYPES"]
+           "filters_pass", "filters_pass_every", "KNOWN_OPTION_TYPES"]
 
 
 _PYTHON_CAN_LOGGERS: Final = ("can", "seeedbus")
@@ -345,6 +348,23 @@ def filters_pass(filters: Sequence[Mapping[str, Any]] | None, arbitration_id: in
     return False
 
 
+def filters_pass_every(filters: Sequence[Mapping[str, Any]] | None, arbitration_id: int,
+                       extended: bool, data_mask: int) -> bool:
+    """Whether ``can_filters`` let through every frame of an id whose bits
+    ``data_mask`` carry data (any value): one entry matching the other bits
+    and ignoring those (judged entry by entry: an id range that only several
+    entries cover together is not taken to)."""
+    if not filters:
+        return True
+    for entry in filters:
+        if "extended" in entry and bool(entry["extended"]) != extended:
+            continue
+        mask = entry["can_mask"]
+        if mask & data_mask == 0 and (entry["can_id"] ^ arbitration_id) & mask == 0:
+            return True
+    return False
+
+
 def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
                         options: Mapping[str, Any], fd: bool = False,
                         data_bitrate: int | None = None) -> BusArgumentProblem | None:
@@ -405,3 +425,16 @@ def check_bus_arguments(interface: str, channel: str | int, bitrate: int,
         return BusArgumentProblem(key, f"{backend} does not take {unexpected[0]!r}; expected one of: "
                                   f"{accepted or 'nothing but the channel'}")
     return typed
+
+
+def check_bus_specs(spec: SystemSpec) -> None:
+    """What python-can's backend would refuse at open, for every bus of a
+    configuration (``socketcand`` without host and port, a bad
+    ``can_filters``, an option of the wrong type): a
+    :class:`~canplug.errors.ConfigError` located at the bus's key."""
+    for index, bus in enumerate(spec.bus_specs):
+        problem = check_bus_arguments(bus.interface, bus.channel, bus.bitrate, dict(bus.options),
+                                      bus.fd, bus.data_bitrate)
+        if problem is not None:
+            where = f"buses[{index}]" if spec.buses else "bus"
+            raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")

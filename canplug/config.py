@@ -36,15 +36,15 @@ from pydantic_core import ErrorDetails
 from canplug.budget import BusBudget, analyse
 from canplug.feasibility import check_system
 from canplug.clock import Clock
-from canplug.device_build import check_device_type
 from canplug.errors import ConfigError, DeviceTypeError
 from canplug.device_type import DeviceType
 from canplug.device_type_spec import DeviceTypeSpec
-from canplug.config_model import LocatedValueError, SystemSpec
+from canplug.config_model import BusSpec, LocatedValueError, SystemSpec
 from canplug.config_files import UnreadableFile, read_regular_file
 from canplug.system import BusFactory, CanSystem
 
 __all__ = [
+    "BusOverride",
     "LoadedSystem",
     "MAX_YAML_DEPTH",
     "MAX_ALIAS_NODES",
@@ -57,6 +57,7 @@ __all__ = [
     "check_budget",
     "format_key_path",
     "SystemCheck",
+    "select_bus",
 ]
 
 Loc = tuple[str | int, ...]
@@ -505,22 +506,26 @@ def load_device_type_file(path: str | Path) -> DeviceType:
     return types[0]
 
 
-def load_device_types_file(path: str | Path) -> list[DeviceType]:
+def load_device_types_file(path: str | Path, *, check_now: bool = True) -> list[DeviceType]:
     """The device types of a YAML file: one (a mapping, as
     :func:`load_device_type_file` reads it) or several (a list of them, which
     may share parts through YAML anchors and merge keys: models that differ
     only in their signal ranges). Errors name the file, line and key path
-    (``[1].signal_ranges...`` for the second)."""
+    (``[1].signal_ranges...`` for the second). ``check_now=False`` validates
+    the schema now and leaves each type's check against its DBC for its first
+    use (:attr:`~canplug.device_type.DeviceType.pending_check`, as located):
+    what loading a plugin's types needs, when most of them go unused."""
     file = Path(path)
-    return _device_types_from_text(_decode(_read(file, "a device-type file"), str(file)), file)
+    return _device_types_from_text(_decode(_read(file, "a device-type file"), str(file)), file,
+                                   check_now=check_now)
 
 
-def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
+def _device_types_from_text(text: str, file: Path, *, check_now: bool = True) -> list[DeviceType]:
     tree, data = _parse_yaml(text, str(file))
     if tree is None or data is None:
         raise ConfigError("expected a device type mapping, found an empty file", file=str(file))
     if isinstance(data, dict):
-        return [_device_type_of(data, tree, file, ())]
+        return [_device_type_of(data, tree, file, (), check_now=check_now)]
     if not isinstance(data, list) or not data:
         found = "an empty list" if isinstance(data, list) else type(data).__name__
         raise ConfigError(f"expected a device type (a mapping) or a list of them, found {found}",
@@ -531,7 +536,7 @@ def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
             path, line = _locate(tree, (index,), missing=False)
             raise ConfigError(f"expected a device type (a mapping), found {type(item).__name__}",
                               file=str(file), line=line, key_path=format_key_path(path))
-        device_type = _device_type_of(item, tree, file, (index,))
+        device_type = _device_type_of(item, tree, file, (index,), check_now=check_now)
         if any(t.name == device_type.name for t in types):
             path, line = _locate(tree, (index, "name"), missing=False)
             raise ConfigError(f"device type {device_type.name!r} twice in one file; expected "
@@ -541,18 +546,28 @@ def _device_types_from_text(text: str, file: Path) -> list[DeviceType]:
     return types
 
 
-def _device_type_of(data: Any, tree: yaml.Node, file: Path, prefix: Loc) -> DeviceType:
+def _device_type_of(data: Any, tree: yaml.Node, file: Path, prefix: Loc, *,
+                    check_now: bool = True) -> DeviceType:
     spec = _validated(DeviceTypeSpec, data, tree, str(file), prefix=prefix)
     dbc = spec.dbc if spec.dbc.is_absolute() else (file.parent / spec.dbc).resolve()
     device_type = DeviceType(spec.model_copy(update={"dbc": dbc}))
-    try:
-        check_device_type(device_type)  # against its DBC: the mistake is in this file
-    except DeviceTypeError as exc:
-        loc = prefix + (_parse_key_path(exc.key_path) if exc.key_path else ())
-        raise DeviceTypeError(exc.message + ("" if exc.file is None else f" (in {exc.file})"),
-                              file=str(file),
-                              line=_locator(tree)(loc) if loc else None,
-                              key_path=format_key_path(loc) if loc else None) from None
+
+    def check() -> None:
+        from canplug.device_build import check_device_type  # build time: a codec per message
+
+        try:
+            check_device_type(device_type)  # against its DBC: the mistake is in this file
+        except DeviceTypeError as exc:
+            loc = prefix + (_parse_key_path(exc.key_path) if exc.key_path else ())
+            raise DeviceTypeError(exc.message + ("" if exc.file is None else f" (in {exc.file})"),
+                                  file=str(file),
+                                  line=_locator(tree)(loc) if loc else None,
+                                  key_path=format_key_path(loc) if loc else None) from None
+
+    if check_now:
+        check()
+    else:
+        device_type.pending_check = check
     return device_type
 
 
@@ -625,12 +640,40 @@ def _check_budget(system: CanSystem, file: str | None, locate: _Locate,
 class LoadedSystem:
     """A validated configuration: its spec, the (unconfigured) system, the bus
     budgets, and the warnings of the whole-configuration checks (one located
-    line each: what holds only in part, keys that have no effect)."""
+    line each: what holds only in part, keys that have no effect); with a bus
+    selected (``--bus``), the spec and system of that bus alone, and the
+    joints of the configuration's other buses."""
 
     spec: SystemSpec
     system: CanSystem
     budgets: list[BusBudget]
     warnings: list[str] = field(default_factory=list)
+    other_joints: tuple[str, ...] = ()
+    """With a bus selected: the joints of the devices on the other buses of
+    the configuration (another process runs them)."""
+
+
+def select_bus(spec: SystemSpec, name: str, *, file: str | None = None) -> SystemSpec:
+    """The part of ``spec`` on bus ``name`` (``--bus``): that bus, the devices
+    on it and the demo controller's targets of their joints; every other
+    section as it is (the ``ros2`` section's gains of other joints are for the
+    processes that run them). :class:`ConfigError` for a bus the
+    configuration does not have, or one no device is on."""
+    names = [bus.name for bus in spec.bus_specs]
+    if name not in names:
+        raise ConfigError(f"--bus: expected a bus of this configuration ({', '.join(names)}), "
+                          f"found {name!r}", file=file)
+    devices = [device for device in spec.devices if spec.bus_of(device) == name]
+    if not devices:
+        raise ConfigError(f"--bus {name}: no device of this configuration is on bus {name!r}",
+                          file=file)
+    joints = {device.joint_name for device in devices}
+    update: dict[str, Any] = {
+        "devices": devices,
+        "controller": {j: t for j, t in spec.controller.items() if j in joints}}
+    if spec.buses:
+        update["buses"] = [bus for bus in spec.buses if bus.name == name]
+    return spec.model_copy(update=update)
 
 
 SystemCheck = Callable[[CanSystem], object]
@@ -638,21 +681,85 @@ SystemCheck = Callable[[CanSystem], object]
 :class:`ConfigError` with a key path that :func:`load_system` locates."""
 
 
+@dataclass(frozen=True)
+class BusOverride:
+    """The command line's replacement of a configuration's bus transport
+    (``--interface``, ``--channel``, ``--bitrate``, as moteus_tool's
+    ``--can-iface`` and ``--can-chan``): each given value replaces the one
+    of bus ``bus`` (``None``: the configuration's only bus)."""
+
+    interface: str | None = None
+    channel: str | int | None = None
+    bitrate: int | None = None
+    bus: str | None = None
+
+    @property
+    def empty(self) -> bool:
+        """Whether it replaces nothing."""
+        return self.interface is None and self.channel is None and self.bitrate is None
+
+    def apply(self, spec: SystemSpec) -> SystemSpec:
+        """``spec`` with the bus's transport replaced, checked as the file's
+        would be; :class:`ConfigError` naming the option otherwise."""
+        if self.empty:
+            return spec
+        given = " ".join(f"--{k} {v}" for k, v in (("interface", self.interface),
+                                                    ("channel", self.channel),
+                                                    ("bitrate", self.bitrate)) if v is not None)
+        buses = spec.bus_specs
+        names = [b.name for b in buses]
+        if self.bus is None and len(buses) != 1:
+            raise ConfigError(f"{given}: the configuration has {len(buses)} buses ({', '.join(names)}); "
+                              f"expected one, or the bus to replace named (--bus NAME)")
+        name = self.bus if self.bus is not None else names[0]
+        if name not in names:
+            raise ConfigError(f"{given}: expected a bus of the configuration ({', '.join(names)}), "
+                              f"found {name!r}")
+        target = next(b for b in buses if b.name == name)
+        changes: dict[str, Any] = {k: v for k, v in (("interface", self.interface),
+                                                     ("channel", self.channel),
+                                                     ("bitrate", self.bitrate)) if v is not None}
+        if "interface" in changes and "channel" not in changes and target.interface != changes["interface"]:
+            changes.setdefault("options", {})  # another transport's options do not carry over
+        try:
+            replaced = BusSpec.model_validate({**target.model_dump(exclude_unset=True), **changes})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "bus"
+            raise ConfigError(f"{given}: {where}: "
+                              f"{str(first['msg']).removeprefix('Value error, ')}") from None
+        if spec.buses:
+            update: dict[str, Any] = {"buses": [replaced if b.name == name else b for b in spec.buses]}
+        else:
+            update = {"bus": replaced}
+        try:  # checked whole again: two buses on one channel, a simulator's transport, ...
+            return SystemSpec.model_validate({**dict(spec), **update})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise ConfigError(f"{given}: {str(first['msg']).removeprefix('Value error, ')}") from None
+
+
 def load_system(path: str | Path, device_types: Mapping[str, DeviceType], *,
                 rate_hz: float | None = None, clock: Clock | None = None,
                 bus_factory: BusFactory | None = None,
-                checks: Sequence[SystemCheck] = (), probe: bool = False) -> LoadedSystem:
+                checks: Sequence[SystemCheck] = (), probe: bool = False,
+                bus_override: BusOverride | None = None, bus: str | None = None) -> LoadedSystem:
     """Every check of ``canplug check``: read the file once and compose it
     once, validate it, build the system against ``device_types``, run the
     further ``checks`` on it, and judge the bus budget (at ``rate_hz`` if
     given). Errors are :class:`ConfigError` located in the file (on the one
-    composed tree).
+    composed tree). ``bus_override`` replaces a bus's transport first.
+
+    ``bus`` (``--bus NAME``): the whole file is checked as without it, then
+    the system of that bus alone is built (:func:`select_bus`), with that
+    bus's budget; :attr:`LoadedSystem.other_joints` names the rest.
 
     ``probe``: the configuration is a probe (a step of ``canplug tune``, run to
     see how it fails), not one to run: what the whole-configuration checks
     (:mod:`canplug.feasibility`) refuse is only a warning."""
     with _collector_paused():
-        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks, probe)
+        return _load_system(path, device_types, rate_hz, clock, bus_factory, checks, probe,
+                            bus_override, bus)
 
 
 @contextlib.contextmanager
@@ -672,9 +779,12 @@ def _collector_paused() -> Iterator[None]:
 
 def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_hz: float | None,
                  clock: Clock | None, bus_factory: BusFactory | None,
-                 checks: Sequence[SystemCheck], probe: bool) -> LoadedSystem:
+                 checks: Sequence[SystemCheck], probe: bool,
+                 bus_override: BusOverride | None, bus: str | None) -> LoadedSystem:
     file = str(path)
     spec, tree = _load_config_tree(read_config_text(path), file)
+    if bus_override is not None:
+        spec = bus_override.apply(spec)
     locate = _locator(tree)
     types = dict(device_types)
     loaded_types: dict[int, list[str]] = {}
@@ -720,7 +830,15 @@ def _load_system(path: str | Path, device_types: Mapping[str, DeviceType], rate_
                 f"device type {unused[0]!r} of this file is used by no device: the entry has no "
                 f"effect", file=file, line=locate(("device_types", index)),
                 key_path=f"device_types[{index}]")))
-    return LoadedSystem(spec, system, budgets, warnings)
+    if bus is None:
+        return LoadedSystem(spec, system, budgets, warnings)
+    # the whole file is checked (its errors located by its own indices); now that bus alone
+    part = select_bus(spec, bus, file=file)
+    mine = {d.joint_name for d in part.devices}
+    return LoadedSystem(part, _validate_system(part, types, file, locate, clock, bus_factory),
+                        [b for b in budgets if b.bus == bus], warnings,
+                        other_joints=tuple(d.joint_name for d in spec.devices
+                                           if d.joint_name not in mine))
 
 
 def _parse_key_path(path: str) -> Loc:

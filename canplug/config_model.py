@@ -1,5 +1,6 @@
 """Pydantic models of a system configuration: bus, loop, transmit and receive
-settings, devices, the demo controller and the simulator switch.
+settings, devices, the demo controller, the simulator switch and the ``ros2``
+section (its model in :mod:`canplug.ros2_spec`).
 
 These are plain data, validated field by field; :mod:`canplug.config` loads
 them from YAML and adds the checks that need the plugin registry.
@@ -22,6 +23,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 
 from canplug.device_type_spec import (AddressingSpec, InterfaceScale, LocatedValueError, OnStale,
                                       SignalRange)
+from canplug.ros2_spec import Ros2Config
 
 __all__ = [
     "LocatedValueError",
@@ -303,6 +305,10 @@ class BusSpec(_Strict):
     inject: FaultInjectionSpec | None = None
     sim: BusSimSpec = BusSimSpec()
     """The simulated side's model of this bus (see :class:`BusSimSpec`)."""
+    parameters: dict[str, _Magnitude] = Field(default_factory=dict)
+    """Device parameters for every device of this bus whose type declares
+    them (the host's CAN id, a J1939 source address: ``{host_id: 0xFD}``);
+    a device's own ``parameters`` come first."""
 
     @field_validator("name")
     @classmethod
@@ -551,6 +557,9 @@ class DeviceSpec(_Strict):
     """DBC message -> this device's own addressing of it, over the device
     type's: a setting of the device itself, such as the master id a Damiao
     motor answers on (``{DM_Feedback: {scheme: fixed, wire_id: 0x11}}``)."""
+    parameters: dict[str, _Magnitude] = Field(default_factory=dict)
+    """This device's values of its type's device parameters (``{host_id:
+    0xFD}``), over its bus's ``parameters`` and the type's defaults."""
     sim: SimSpec = Field(default_factory=SimSpec)  # a new one is 4x cheaper than a copy (10,000 devices)
 
     @field_validator("name")
@@ -604,6 +613,10 @@ class SystemSpec(_Strict):
     devices: list[DeviceSpec] = Field(min_length=1)
     controller: dict[str, TrajectorySpec] = Field(default_factory=dict)
     simulate: bool = False
+    ros2: Ros2Config | None = None
+    """ROS 2 (``docs/ros2.md``): with the section, ``canplug run`` plays the
+    robot side of ros2_control's topic-based hardware interface instead of
+    running the demo controller (``--no-ros2``: not)."""
     device_types: list[str] = Field(default_factory=list)
     """YAML device-type files (relative to the configuration file), for device
     types that need no Python."""

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from canplug.bus_open import filters_pass
+from canplug.bus_open import filters_pass, filters_pass_every
 from canplug.config_model import SystemSpec
 from canplug.demo_controller import DemoController
 from canplug.device import Device
@@ -76,13 +76,19 @@ def _filter_findings(system: CanSystem) -> list[Finding]:
         for device in on_bus.get(bus.name, ()):
             for stream in device.streams:
                 route = stream.route
-                if filters_pass(filters, route.wire_id, route.extended):
+                if route.free_mask:  # data in its id: every value of it must pass
+                    if filters_pass_every(filters, route.wire_id, route.extended, route.free_mask):
+                        continue
+                elif filters_pass(filters, route.wire_id, route.extended):
                     continue
-                mask = 0x1FFF_FFFF if route.extended else 0x7FF
+                mask = (0x1FFF_FFFF if route.extended else 0x7FF) & ~route.free_mask
                 add = (f"{{can_id: 0x{route.wire_id:X}, can_mask: 0x{mask:X}"
                        f"{', extended: true' if route.extended else ''}}}")
-                text = (f"no filter lets wire id 0x{route.wire_id:X} through, the {stream.kind} "
-                        f"stream {stream.name!r} ({route.codec.name}) of device {device.name!r}")
+                data = (f" (whatever its data bits 0x{route.free_mask:X})" if route.free_mask
+                        else "")
+                text = (f"no filter lets wire id 0x{route.wire_id:X}{data} through, the "
+                        f"{stream.kind} stream {stream.name!r} ({route.codec.name}) of device "
+                        f"{device.name!r}")
                 if stream.counts_for_health:
                     out.append(Finding(where, f"{text}: the device would never be ok; expected "
                                               f"filters that pass every feedback id (add {add})",

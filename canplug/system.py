@@ -19,30 +19,30 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import can
 
 from canplug.bus import CanBus
-from canplug.bus_open import cannot_open, check_bus_arguments, open_python_can_bus
+from canplug.bus_open import cannot_open, check_bus_specs, open_python_can_bus
 from canplug.clock import Clock, MonotonicClock, is_real_time
 from canplug.config_model import BusSpec, SystemSpec, TimingSpec
 from canplug.device import Device
-from canplug.device_build import build_device
+from canplug.device_build import build_devices
 from canplug.device_parts import Command
 from canplug.device_type import DeviceType
-from canplug.errors import ConfigError, DbcError, LifecycleError, TransportError, exception_text
+from canplug.errors import ConfigError, LifecycleError, TransportError, exception_text
 from canplug.executor import ExecuteResult, FrameExecutor, WritePlan, execute_interleaved
 from canplug.fault_injection import FaultSchedule, FaultyBus
 from canplug.freshness import Health
 from canplug.interface_handles import CommandHandle, StateHandle
 from canplug.lifecycle import LifecycleState, ReturnType
-from canplug.routing import rx_observers
+from canplug.routing import masked_observers, rx_observers
 from canplug.snapshot import SnapshotBuilder, SystemSnapshot
 from canplug.tx_scheduler import TxScheduler
 from canplug.watchdog import CommandWatchdog
-from canplug.wire_ids import check_wire_ids
 
 if TYPE_CHECKING:
     from canplug.device_type_spec import LifecycleEvent
@@ -100,9 +100,11 @@ def clock_for(timing: TimingSpec, *, cycle: bool = False) -> MonotonicClock:
 class CanSystem:
     """A set of CAN devices behind ``read()`` / ``write()``.
 
-    Construction validates the configuration against the device types (DBC
-    messages and signals, wire-id collisions, the devices' address spaces)
-    without touching a bus, so it is also the check behind ``canplug check``.
+    Construction builds the devices from the configuration and the device
+    types (:func:`~canplug.device_build.build_devices`: DBC messages and
+    signals, wire-id collisions, the devices' address spaces; the buses'
+    arguments, :func:`~canplug.bus_open.check_bus_specs`) without touching a
+    bus, so it is also the check behind ``canplug check``.
     """
 
     def __init__(
@@ -120,35 +122,15 @@ class CanSystem:
         """The clock of a control loop's wait for its next cycle (same time base)."""
         self._bus_factory = bus_factory if bus_factory is not None else _open_bus
         self.lifecycle = LifecycleState.UNCONFIGURED
-        self._check_bus_arguments()
-        self.devices: list[Device] = []
-        buses_by_name = {b.name: b for b in spec.bus_specs}
-        build_cache: dict[object, object] = {}  # what devices of one type share while built
-        for index, dev_spec in enumerate(spec.devices):
-            device_type = device_types.get(dev_spec.type)
-            if device_type is None:
-                raise ConfigError(
-                    f"unknown device type {dev_spec.type!r}; expected one of "
-                    f"{sorted(device_types)} (see `canplug plugins`)",
-                    key_path=f"devices[{index}].type",
-                )
-            try:
-                bus_spec = buses_by_name[spec.bus_of(dev_spec)]
-                self.devices.append(build_device(dev_spec, device_type, bus=bus_spec,
-                                                 cache=build_cache))
-            except DbcError as exc:
-                raise DbcError(f"device type {dev_spec.type!r}: {exc}",
-                               key_path=f"devices[{index}].type") from None
-            except ConfigError as exc:
-                # device-level key paths are relative to the device's entry
-                path = f"devices[{index}]" + (f".{exc.key_path}" if exc.key_path else "")
-                raise type(exc)(exc.message, file=exc.file, line=exc.line, key_path=path) from None
-        check_wire_ids(self.devices)
+        check_bus_specs(spec)
+        self.devices: list[Device] = build_devices(spec, device_types)
         self.buses: dict[str, CanBus] = {}
         self.executors: dict[str, FrameExecutor] = {}
         self.fault_schedules: dict[str, FaultSchedule] = {}
         self._states: dict[str, float] = {}
         self._commands: dict[str, tuple[Device, str]] = {}
+        self._state_aliases: dict[str, str] = {}  # an old name of a renamed state interface -> its new one
+        self._aliases_warned: set[str] = set()
         # per bus: its devices, each with its state bindings (full name, local), read
         # under the bus's lock
         on_bus: dict[str, list[Device]] = {b.name: [] for b in spec.bus_specs}
@@ -215,18 +197,12 @@ class CanSystem:
                         bindings.append((full, local))
                     else:
                         self._commands[full] = (device, local)
+            for old, new in device.device_type.spec.state_interface_aliases.items():
+                target = device.state_specs[new]
+                self._state_aliases[device.interface_name(old, target)] = \
+                    device.interface_name(new, target)
 
     # ---- validation ----------------------------------------------------
-    def _check_bus_arguments(self) -> None:
-        """What python-can's backend would refuse at open (``socketcand``
-        without host and port, a bad ``can_filters``), refused now."""
-        for index, bus in enumerate(self.spec.bus_specs):
-            problem = check_bus_arguments(bus.interface, bus.channel, bus.bitrate, dict(bus.options),
-                                          bus.fd, bus.data_bitrate)
-            if problem is not None:
-                where = f"buses[{index}]" if self.spec.buses else "bus"
-                raise ConfigError(problem.message, key_path=f"{where}.{problem.key}")
-
     # ---- lifecycle -----------------------------------------------------
     def _require(self, *states: LifecycleState) -> None:
         if self.lifecycle not in states:
@@ -265,6 +241,10 @@ class CanSystem:
         for bus_name, route, handler, coalesce, flush in rx_observers(self.devices):
             self.buses[bus_name].add_observer(route.wire_id, route.extended, handler,
                                               coalesce=coalesce, flush=flush)
+        for bus_name, route, handler, by, flush_by in masked_observers(self.devices):
+            self.buses[bus_name].add_masked_observer(route.wire_id, route.extended,
+                                                     route.key_mask, handler, coalesce=by,
+                                                     flush=flush_by)
         if self.spec.rx.mode == "thread":
             interval = self.spec.rx.switch_interval_us
             if interval is not None:
@@ -727,12 +707,30 @@ class CanSystem:
         """All command interfaces, ``<joint>/position`` style."""
         return list(self._commands)
 
+    def state_name(self, name: str) -> str:
+        """The state interface ``name`` stands for: itself, or for an old
+        name a device type keeps (``imu/orientation_x``), the new one
+        (``imu/orientation.x``), with a :class:`FutureWarning` the first time
+        each old name is used. :class:`KeyError` for a name neither is."""
+        if name in self._states:
+            return name
+        new = self._state_aliases.get(name)
+        if new is None:
+            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
+        if name not in self._aliases_warned:
+            self._aliases_warned.add(name)
+            warnings.warn(f"state interface {name!r} is now called {new!r}; the old name works "
+                          f"for one more release", FutureWarning, stacklevel=3)
+        return new
+
     def get_state(self, name: str) -> float:
-        """Value of a state interface as of the last ``read()`` (NaN before feedback)."""
+        """Value of a state interface as of the last ``read()`` (NaN before
+        feedback). An old name of a renamed interface works, with a warning
+        (see :meth:`state_name`)."""
         try:
             return self._states[name]
         except KeyError:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}") from None
+            return self._states[self.state_name(name)]
 
     def set_command(self, name: str, value: float) -> None:
         """Set a command interface; NaN clears it (its command is then not sent)."""
@@ -750,9 +748,7 @@ class CanSystem:
     def state_handle(self, name: str) -> StateHandle:
         """A state interface by reference, for a control loop: its ``.value`` is
         :meth:`get_state`'s without the look-up by name."""
-        if name not in self._states:
-            raise KeyError(f"no state interface {name!r}; known: {sorted(self._states)}")
-        return StateHandle(name, self._states)
+        return StateHandle(self.state_name(name), self._states)
 
     def command_handle(self, name: str) -> CommandHandle:
         """A command interface by reference, for a control loop: setting its

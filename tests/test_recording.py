@@ -22,7 +22,7 @@ from canplug import CanBus, FakeClock, Registry
 from canplug.app import App, build_app
 from canplug.cli import main
 from canplug.errors import ConfigError, FrameError
-from canplug.recording import RECORD_FORMATS, Recorder, log_format
+from canplug.recording import RECORD_FORMATS, Recorder, add_tap, log_format
 
 from conftest import EXAMPLES, arm_yaml
 
@@ -367,6 +367,37 @@ def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: P
     assert stamps[4] == pytest.approx(kept, abs=1e-6)
     assert all(before <= stamps[i] <= after for i in (2, 3, 5, 6))  # 6: sent, the tap's time
     assert before - 0.001 <= stamps[1] <= after  # its own time, on the wall clock
+
+
+def test_two_recordings_of_a_bus_stamp_each_frame_alike(tapped) -> None:  # type: ignore[no-untyped-def]
+    """Through the fan-out of two recorders' taps on one bus (``--record``
+    and ``--bag``), a frame gets one wall-clock stamp for both, and one
+    stamped on the host's monotonic clock (the simulator's) is moved onto the
+    wall clock by one offset for both: the two agree to the ns."""
+    _, bus, seen = tapped
+
+    class Sink:
+        def __init__(self) -> None:
+            self.stamps: list[tuple[int, float]] = []
+
+        def on_message_received(self, msg: can.Message) -> None:
+            self.stamps.append((msg.arbitration_id, msg.timestamp))
+
+        def stop(self) -> None:
+            pass
+
+    sinks = [Sink(), Sink()]
+    recorders = [Recorder(f"run{i}.log", ["b"], writer=sink) for i, sink in enumerate(sinks)]
+    for recorder in recorders:
+        add_tap(bus, recorder.tap_for("b"))
+    for ident, own in ((1, time.time() - 0.002), (2, time.perf_counter() - 0.001), (3, 0.0)):
+        bus.tap(can.Message(arbitration_id=ident, data=b"", is_extended_id=False, timestamp=own),
+                False)
+    bus.tap(can.Message(arbitration_id=4, data=b"", is_extended_id=False), True)
+    for recorder in recorders:
+        assert recorder.close().written == 4
+    assert len(sinks[0].stamps) == 4 and sinks[0].stamps == sinks[1].stamps
+    assert len(seen) == 4  # the bus's tap before them still sees every frame
 
 
 def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,

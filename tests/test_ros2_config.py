@@ -9,8 +9,8 @@ import pytest
 from pydantic import ValidationError
 
 from canplug import CanSystem, ConfigError, Registry, load_config_text
-from canplug.ros2.config import Ros2Config
-from canplug.ros2.names import (
+from canplug.ros2_spec import Ros2Config
+from canplug.ros2_spec import (
     check_namespace,
     check_node_name,
     check_topic_name,
@@ -103,8 +103,9 @@ def test_defaults_are_the_topic_based_interfaces() -> None:
 def test_domain_id_bounds() -> None:
     assert Ros2Config(domain_id=0).domain_id == 0
     assert Ros2Config(domain_id=232).domain_id == 232
-    assert "less than or equal to 232" in _error(domain_id=233)
-    assert "greater than or equal to 0" in _error(domain_id=-1)
+    assert "expected a ROS 2 domain id from 0 to 232 (the RTPS ports of a higher one pass " \
+        "65535), found 233" in _error(domain_id=233)
+    assert "from 0 to 232" in _error(domain_id=-1)
     assert _error(domain_id=True).startswith("domain_id")  # strict: true is not domain 1
 
 
@@ -197,3 +198,26 @@ def test_without_the_extra_one_line_names_it() -> None:
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == ('ROS 2 needs Cyclone DDS, which is not installed: pip install '
                                      '"canplug[ros2]" (from a checkout: pip install ".[ros2]")')
+
+
+def test_a_process_per_bus_is_a_node_of_its_own(system: CanSystem) -> None:
+    """``--bus NAME``: the node is canplug_NAME (the name made a node name)
+    unless node_name is set; a private topic is then each process's own."""
+    config = Ros2Config(joint_states_topic="~/robot_joint_states", gains=GAINS)
+    front = config.for_bus("front")
+    assert front.node_name == "canplug_front" and front.gains == config.gains
+    assert build_plan(system, front).joint_states_topic == "/canplug_front/robot_joint_states"
+    assert build_plan(system, front).joint_commands_topic == "/robot_joint_commands"
+    assert config.for_bus("can-1.left").node_name == "canplug_can_1_left"
+    named = Ros2Config(node_name="legs", gains=GAINS)
+    assert named.for_bus("front") is named
+
+
+def test_gains_of_another_buses_joints(system: CanSystem) -> None:
+    """With --bus, the section's gains of the other buses' joints are theirs."""
+    config = Ros2Config(gains={**GAINS, "rear_knee": {"kp": 1.0, "kd": 0.1}})
+    with pytest.raises(ConfigError, match=r"^ros2.gains.rear_knee: expected a joint of a device"):
+        build_plan(system, config)
+    plan = build_plan(system, config, other_joints=["rear_knee", "rear_hip"])
+    assert plan.other_joints == frozenset({"rear_knee", "rear_hip"})
+    assert sorted(plan.commanded) == ["j1", "j2", "j3", "j4"]

@@ -15,7 +15,9 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from canplug.cli.check import add_selection_options
 from canplug.cli.output import EXIT_OK, EXIT_RUNTIME, error, escape
+from canplug.cli.record import add_record_argument, close_recorder, open_recorder
 from canplug.cli.signals import Signals
 from canplug.cli.values import duration, interval, plain
 
@@ -52,6 +54,9 @@ def configure(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argpa
                              "refresh (the first says ready, the last is final)")
     parser.add_argument("--status-interval", type=interval, default=1.0, metavar="S",
                         help="seconds between status lines with --json (default 1)")
+    add_selection_options(parser, ros2=False)
+    add_record_argument(parser, "frame the simulator takes in and sends (tx: sent by the simulated "
+                                "devices)")
     return parser
 
 
@@ -64,10 +69,14 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
         check_transport(system.spec)
         build_sim_devices(system.spec, _types(system), registry.sim_models)
 
-    loaded = load_system(args.config, registry.device_types, checks=[simulator])
+    loaded = load_system(args.config, registry.device_types, checks=[simulator], bus=args.bus)
     spec = loaded.spec
     signals.check()
+    recorder = open_recorder(args.record, [b.name for b in spec.bus_specs])
     sim = open_simulation(spec, _types(loaded.system), models=registry.sim_models)
+    if recorder is not None:  # the simulator's side: what it takes in, what it sends
+        for network, bus in zip(sim.networks, spec.bus_specs):
+            network.tap = recorder.tap_for(bus.name)
     stop = threading.Event()
     try:
         signals.defer(stop.set)
@@ -99,7 +108,10 @@ def run(args: argparse.Namespace, registry: Registry, signals: Signals) -> int:
                 if args.json and not stop.is_set():
                     _json({"ready": True, "buses": sim.stats()})
     finally:
-        sim.close()
+        try:
+            sim.close()
+        finally:
+            close_recorder(recorder)
     if args.json:
         _json({"final": True, "buses": sim.stats()})
     if failed is not None:
@@ -113,5 +125,6 @@ def _types(system: Any) -> dict[str, Any]:
 
 
 def _json(record: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(record) + "\n")
+    """One JSON line, stamped with the wall-clock ``unix_s`` as snapshots are."""
+    sys.stdout.write(json.dumps({"unix_s": time.time(), **record}) + "\n")
     sys.stdout.flush()

@@ -7,13 +7,15 @@ fully qualified topic names. :func:`build_plan` is also the check behind
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from canplug import CanSystem, CommandHandle, ConfigError, Device, StateHandle
-from canplug.ros2.config import CARRIED, Ros2Config
-from canplug.ros2.names import resolve_topic
+from canplug.ros2_spec import CARRIED, Ros2Config
+from canplug.ros2_spec import resolve_topic
 
-__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values"]
+__all__ = ["JointPlan", "DynamicGroup", "BridgePlan", "build_plan", "idle_values",
+           "resolve_topics", "state_joints", "dynamic_groups"]
 
 
 @dataclass(eq=False)
@@ -59,6 +61,9 @@ class BridgePlan:
     """Every joint with a joint-scoped state or command interface, in device order."""
     devices: list[Device]
     dynamic: list[DynamicGroup]
+    other_joints: frozenset[str] = frozenset()
+    """Joints of the configuration's other buses (``--bus``): another
+    process drives them; a command naming them is theirs, not unknown."""
 
     @property
     def commanded(self) -> dict[str, JointPlan]:
@@ -70,18 +75,17 @@ _TOPICS = ("joint_states_topic", "joint_commands_topic", "dynamic_joint_states_t
            "diagnostics_topic")
 
 
-def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
+def build_plan(system: CanSystem, config: Ros2Config, *,
+               other_joints: Iterable[str] = ()) -> BridgePlan:
     """The plan of ``config`` over ``system`` (built, not necessarily
     configured). :class:`~canplug.ConfigError` (key path ``ros2...``) for a
     topic that does not resolve, a joint whose command interfaces a
     JointState cannot carry have no gains, a gain for an interface the joint
-    lacks, or gains for a joint no device drives."""
-    topics: dict[str, str] = {}
-    for key in _TOPICS:
-        try:
-            topics[key] = resolve_topic(getattr(config, key), config.namespace, config.node_name)
-        except ValueError as exc:
-            raise ConfigError(str(exc), key_path=f"ros2.{key}") from None
+    lacks, or gains for a joint no device drives. ``other_joints``: the
+    joints of the configuration's other buses, run by other processes
+    (``--bus``): their gains are theirs."""
+    others = frozenset(other_joints)
+    topics = resolve_topics(config)
     states = set(system.state_interface_names)
     commands = set(system.command_interface_names)
     joints: list[JointPlan] = []
@@ -115,13 +119,45 @@ def build_plan(system: CanSystem, config: Ros2Config) -> BridgePlan:
         joints.append(plan)
     known = {j.name for j in joints}
     for joint in config.gains:
-        if joint not in known:
+        if joint not in known and joint not in others:
             raise ConfigError(f"expected a joint of a device ({sorted(known)}), found {joint!r}",
                               key_path=f"ros2.gains.{joint}")
     return BridgePlan(config, config.namespace, config.node_name, topics["joint_states_topic"],
                       topics["joint_commands_topic"], topics["dynamic_joint_states_topic"],
                       topics["diagnostics_topic"], joints, list(system.devices),
-                      _dynamic_groups(system))
+                      dynamic_groups(system), others - known)
+
+
+def resolve_topics(config: Ros2Config) -> dict[str, str]:
+    """The fully qualified name of each of the bridge's topics
+    (``joint_states_topic``, ``joint_commands_topic``,
+    ``dynamic_joint_states_topic``, ``diagnostics_topic``): the names a ROS
+    tool sees, for the bridge, a rosbag2 bag and Foxglove alike.
+    :class:`~canplug.ConfigError` (key path ``ros2.<key>``) for one that does
+    not resolve."""
+    topics: dict[str, str] = {}
+    for key in _TOPICS:
+        try:
+            topics[key] = resolve_topic(getattr(config, key), config.namespace, config.node_name)
+        except ValueError as exc:
+            raise ConfigError(str(exc), key_path=f"ros2.{key}") from None
+    return topics
+
+
+def state_joints(system: CanSystem) -> list[tuple[str, Device, tuple[StateHandle | None, ...]]]:
+    """The joints ``/robot_joint_states`` carries, in device order: each
+    joint with a position, velocity or effort state interface, its device
+    and those three handles (``None`` for one it lacks: published as NaN)."""
+    states = set(system.state_interface_names)
+    out: list[tuple[str, Device, tuple[StateHandle | None, ...]]] = []
+    for device in system.devices:
+        if not device.has_joint:
+            continue
+        handles = tuple(system.state_handle(f"{device.joint}/{local}")
+                        if f"{device.joint}/{local}" in states else None for local in CARRIED)
+        if any(h is not None for h in handles):
+            out.append((device.joint, device, handles))
+    return out
 
 
 def idle_values(device: Device, handles: dict[str, CommandHandle],
@@ -138,7 +174,7 @@ def idle_values(device: Device, handles: dict[str, CommandHandle],
             for local, handle in handles.items()}
 
 
-def _dynamic_groups(system: CanSystem) -> list[DynamicGroup]:
+def dynamic_groups(system: CanSystem) -> list[DynamicGroup]:
     """``/dynamic_joint_states``' layout: each state interface under its
     prefix (the joint, or the device for a device-scoped one), in the
     system's order, as joint_state_broadcaster groups them."""

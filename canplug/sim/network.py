@@ -34,6 +34,7 @@ from canplug.bus import route_key
 from canplug.clock import Clock, arrival_ns, is_real_time
 from canplug.config_model import BusSimSpec, BusSpec, SimSpec
 from canplug.errors import exception_text
+from canplug.sim.listen import Listeners, listen_masks
 from canplug.sim.wire import BusModel
 
 __all__ = ["SimDevice", "SimNetwork", "Simulation", "PumpingClock"]
@@ -48,7 +49,10 @@ class SimDevice(Protocol):
     origin_ns: int
 
     def listen_keys(self) -> list[int]:
-        """Route keys (see :func:`canplug.bus.route_key`) of the frames it answers."""
+        """Route keys (see :func:`canplug.bus.route_key`) of the frames it answers.
+        A model whose frames carry data in their id also says which ids it
+        hears by their other bits with ``listen_masks() -> list[tuple[int,
+        int]]`` (route key, key mask; optional, see :mod:`canplug.sim.listen`)."""
         ...
 
     def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
@@ -164,10 +168,8 @@ class SimNetwork:
         self.devices = list(devices)
         self.specs = list(specs) if specs is not None else [SimSpec() for _ in self.devices]
         self.bus_spec = bus_spec if bus_spec is not None else BusSpec(channel=channel)
-        self._by_id: dict[int, list[SimDevice]] = {}
-        for device in self.devices:
-            for key in device.listen_keys():
-                self._by_id.setdefault(key, []).append(device)
+        self._by_id: Listeners[SimDevice] = Listeners.of(
+            (device, device.listen_keys(), listen_masks(device)) for device in self.devices)
         self._clock = clock
         origin = clock.now_ns()
         for device in self.devices:
@@ -198,6 +200,9 @@ class SimNetwork:
         self.errors = 0
         self.thread_error: str | None = None
         """Why the background thread ended, if it ended of an exception."""
+        self.tap: Callable[[can.Message, bool], None] | None = None
+        """Told of every frame the network takes (``False``) and sends
+        (``True``), from the simulator's side (``canplug sim --record``)."""
 
     @property
     def transport(self) -> can.BusABC:
@@ -206,7 +211,15 @@ class SimNetwork:
 
     # ---- receiving and sending ---------------------------------------------
     def _receive(self, timeout_s: float) -> tuple[int, can.Message] | None:
-        """The next host frame and when it arrived, waiting up to ``timeout_s``."""
+        """The next host frame and when it arrived, waiting up to ``timeout_s``
+        (told to :attr:`tap`)."""
+        item = self._take(timeout_s)
+        tap = self.tap
+        if item is not None and tap is not None:
+            tap(item[1], False)
+        return item
+
+    def _take(self, timeout_s: float) -> tuple[int, can.Message] | None:
         if self._arrivals is not None:
             if timeout_s <= 0:  # the pump's poll: the deque itself (atomic; the queue is unbounded,
                 try:            # so no waiting sender needs the queue's notification)
@@ -235,6 +248,10 @@ class SimNetwork:
             self.frames_sent += 1
         except can.CanError:
             self.errors += 1
+            return
+        tap = self.tap
+        if tap is not None:
+            tap(msg, True)
 
     def _admit(self) -> bool:
         """Inside the host's send (pumped inline only: the host's thread runs
@@ -278,7 +295,7 @@ class SimNetwork:
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             return
-        for device in self._by_id.get(route_key(msg.arbitration_id, msg.is_extended_id), ()):
+        for device in self._by_id.get(route_key(msg.arbitration_id, msg.is_extended_id)):
             reply = device.handle(msg, self._clock.now_ns())
             self.frames_handled += 1
             if reply is not None:

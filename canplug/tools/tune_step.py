@@ -162,6 +162,9 @@ class Step:
     """Which attempt at this point it is (see ``TuneSettings.retries``)."""
     retried: bool = False
     """It failed and was run again: the point's verdict is the next attempt's."""
+    unix_s: float | None = None
+    """Wall-clock time of the snapshot that ended the step (as a snapshot's
+    ``unix_s``), to join the step with recordings and logs."""
 
     @property
     def stable(self) -> bool:
@@ -390,6 +393,8 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
         return int(base_devices.get(name, {}).get(key, 0))
 
     loop = snapshot["loop"]
+    unix = snapshot.get("unix_s")
+    step.unix_s = float(unix) if isinstance(unix, (int, float)) else None
     step.period_max_us = loop.get("period_max_us")
     if window is not None:
         step.cycles, step.warmup_cycles = window.cycles, window.warmup_cycles

@@ -46,12 +46,12 @@
     voltage: {signal: voltage, scope: device, stream: status1}        # V
     brake: {signal: brake, scope: device, stream: status1}            # 1 released, 0 locked
     error_state: {signal: error_state, scope: device, stream: status1}
-    fine_position: {signal: multi_turn_angle, scope: device, scale: pi/180}  # 0.01 deg -> rad
+    fine_position: {signal: multi_turn_angle, scope: device, scale: pi/180, unit: rad}  # 0.01 deg -> rad
     firmware_date: {signal: version_date, scope: device}              # yyyymmdd
     encoder_offset: {signal: encoder_offset, scope: device, stream: zero_offset}  # pulses
   command_interfaces:
     position: {signal: position_target, scale: pi/180}   # rad -> 0.01 deg, multi-turn
-    max_velocity: {signal: max_speed, default: 0, scale: pi/180}   # 0: the drive's own
+    max_velocity: {signal: max_speed, default: 0, scale: pi/180, unit: rad/s}   # 0: the drive's own
   actions:
     motor_off: {message: RMD_Request, signals: {command: 128}, reply: motor_off_echo}
     stop: {message: RMD_Request, signals: {command: 129}, reply: stop_echo}
