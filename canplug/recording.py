@@ -23,7 +23,8 @@ wall clock at the drain; one on the host's monotonic clock
 (``time.perf_counter``: canplug's simulator stamps its frames with the time
 they were complete on its wire) is kept, moved to the wall clock by the
 offset between the two at the drain (so a replay matches replies to
-commands on the times the live run had); else (a driver stamping on a clock
+commands on the times the live run had; never before the bus's previous
+such frame, by the offset's reading jitter: :data:`MOVED_JITTER_S`); else (a driver stamping on a clock
 of its own: a device's uptime; a stamp of 0) it is stamped with
 ``time.time()`` when it was drained, and counted in
 :attr:`RecorderStats.restamped`; a sent frame is stamped with
@@ -183,6 +184,12 @@ OWN_STAMP_TOLERANCE_S: Final = 1.0
 the drain, in seconds, and still be written: a frame waits in a receive
 queue for milliseconds (a backlog: tens), a stamp on another clock is off by
 the clock's whole epoch."""
+
+MOVED_JITTER_S: Final = 0.001
+"""How far back a received frame's moved stamp (see the module's doc) may
+fall behind its bus's previous one and be taken as the offset's reading
+jitter (a preemption between reading the two clocks), so put just after
+the previous one: frames a bus received in order stay in order in the file."""
 
 _HEAD: Final = struct.Struct("<dddI???????BB")
 """A queued frame's fixed part: the stamp, the frame's own timestamp, its id,
@@ -416,6 +423,7 @@ class Recorder:
         self._peak = 0
         self._not_written = 0
         self._restamped = 0
+        self._moved = [-math.inf] * len(self.bus_names)  # each bus's last moved stamp
         self._not_held: dict[str, int] = {}
         self._error: str | None = None
         self._cpu = 0.0
@@ -495,6 +503,16 @@ class Recorder:
                 # on the host's monotonic clock (canplug's simulator: when the frame was
                 # complete on its wire): kept, moved to the wall clock by the offset then
                 stamp = own + (stamp - mono)
+                # the offset is read per frame, the wall clock just before the monotonic
+                # one: a preemption between the two takes the delay off it, and two frames
+                # a bus received in order could come out reversed by microseconds. Always
+                # after the bus's last one (the next float: a reader sorting by time keeps
+                # the file's order; a step of the wall clock, more than MOVED_JITTER_S
+                # back, is taken as it is)
+                last = self._moved[index]
+                if last - MOVED_JITTER_S < stamp <= last:
+                    stamp = math.nextafter(last, math.inf)
+                self._moved[index] = stamp
             else:
                 self._restamped += 1  # another clock's (or none): the drain's wall-clock time
         out = self._scratch

@@ -400,6 +400,42 @@ def test_two_recordings_of_a_bus_stamp_each_frame_alike(tapped) -> None:  # type
     assert len(seen) == 4  # the bus's tap before them still sees every frame
 
 
+def test_frames_moved_onto_the_wall_clock_keep_their_order(tmp_path: Path) -> None:
+    """A simulator's stamps (the host's monotonic clock) are moved onto the
+    wall clock by the offset read at each frame's drain; a preemption between
+    reading the two clocks takes microseconds off it. Frames a bus received
+    in order stay in order in the file, each within that jitter of its time;
+    a step of the wall clock back is taken as it is."""
+    class Sink:
+        def __init__(self) -> None:
+            self.stamps: list[float] = []
+
+        def on_message_received(self, msg: can.Message) -> None:
+            self.stamps.append(msg.timestamp)
+
+        def stop(self) -> None:
+            pass
+
+    sink = Sink()
+    recorder = Recorder("run.log", ["can0"], writer=sink)
+    tap = recorder.tap_for("can0")
+    wall0, mono0 = 1.7e9, 5000.0
+    truth = []
+    for k in range(200):
+        own = mono0 + k * 2e-6  # a frame every 2 µs, drained 50 µs later
+        jitter = 5e-6 if k % 3 == 1 else 0.0  # preempted between the two reads
+        step = -2.0 if k >= 150 else 0.0  # the wall clock set back by 2 s
+        drained = own + 50e-6
+        tap(can.Message(arbitration_id=1, data=b"", timestamp=own), False,
+            wall0 + drained + step, drained + jitter)
+        truth.append(wall0 + own + step)
+    recorder.close()
+    assert len(sink.stamps) == 200
+    for part in (sink.stamps[:150], sink.stamps[150:]):
+        assert all(a < b for a, b in zip(part, part[1:]))  # a reader sorting by time keeps it
+    assert all(abs(got - want) <= 5.5e-6 for got, want in zip(sink.stamps, truth))
+
+
 def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     """arm4's simulated firmware (a bus model) stamps its replies on the
