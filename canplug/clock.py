@@ -15,7 +15,8 @@ import time
 from collections import deque
 from typing import Protocol
 
-__all__ = ["Clock", "MonotonicClock", "SpinThreshold", "FakeClock", "reduce_timer_slack"]
+__all__ = ["Clock", "MonotonicClock", "SpinThreshold", "FakeClock", "reduce_timer_slack",
+           "is_real_time", "arrival_ns"]
 
 _PR_SET_TIMERSLACK = 29
 
@@ -138,6 +139,10 @@ class MonotonicClock:
     ``spin_threshold_ns`` fixes the threshold instead.
     """
 
+    real_time = True
+    """Its time passes as the wall clock's does: a frame stamped on the wall
+    clock can be placed on it (see :func:`is_real_time`)."""
+
     def __init__(self, spin_threshold_ns: int | None = None, *, spin_quantile: float = 0.9,
                  spin_ceiling_ns: int = 200_000) -> None:
         self.spin = SpinThreshold(fixed_ns=spin_threshold_ns, quantile=spin_quantile,
@@ -170,6 +175,8 @@ class FakeClock:
     check pacing without sleeping.
     """
 
+    real_time = False
+
     def __init__(self, start_ns: int = 1_000_000_000) -> None:
         self._now = start_ns
         self.waits: list[int] = []
@@ -195,3 +202,44 @@ class FakeClock:
         if now_ns < self._now:
             raise ValueError(f"FakeClock.set_ns: time may not go back ({now_ns} < {self._now})")
         self._now = now_ns
+
+
+def is_real_time(clock: object) -> bool:
+    """Whether ``clock``'s time passes as the wall clock's (its ``real_time``
+    attribute; ``False`` for a clock that does not say): only then is a
+    frame stamped on the wall clock (SocketCAN's, udp_multicast's kernel
+    stamps) placed on it by the wall clock's offset."""
+    return bool(getattr(clock, "real_time", False))
+
+
+_WALL_SLACK_NS = 1_000_000  # a wall stamp up to 1 ms ahead of the host's reading of it
+
+
+def arrival_ns(stamp: object, now_ns: int, wall: bool = False, offset_ns: int | None = None, *,
+               window_ns: int = 1_000_000_000) -> int:
+    """When a frame drained at ``now_ns`` (the host's clock) arrived: its own
+    stamp when that is on the host's clock (the simulator's, a replay's) or,
+    with ``wall`` (the host's clock runs in real time), on the wall clock
+    (SocketCAN's and udp_multicast's kernel stamps), within ``window_ns``
+    before the drain (1 s: :data:`canplug.bus.CLOCK_STEP_S`, no receive
+    path delays a frame longer); else the drain's time (an adapter's own
+    clock, no stamp). ``offset_ns``, when given, is how the stamps' clock
+    stands against the host's (a replay: the log's clock moved to the
+    replay's start), and decides."""
+    if type(stamp) is not float:
+        if not isinstance(stamp, int | float) or isinstance(stamp, bool):
+            return now_ns
+        stamp = float(stamp)
+    ns = stamp * 1e9  # a float: NaN and infinities fail every comparison below
+    if offset_ns is not None:
+        ns += offset_ns
+        if now_ns - window_ns <= ns <= now_ns + _WALL_SLACK_NS:
+            return min(round(ns), now_ns)
+        return now_ns
+    if now_ns - window_ns <= ns <= now_ns:
+        return round(ns)  # a stamp of whole ns (the simulator's) comes back whole
+    if wall and ns > 0:
+        ns -= time.time_ns() - now_ns  # the wall clock's time on the host's
+        if now_ns - window_ns <= ns <= now_ns + _WALL_SLACK_NS:
+            return min(round(ns), now_ns)
+    return now_ns

@@ -61,7 +61,7 @@ def require_prometheus() -> None:
 # ---- what each snapshot field is ----------------------------------------------
 # field -> (metric name, kind, help); kind: "counter" (name without _total), "gauge",
 # "flag" (a bool as 0/1), or a scale factor for gauges in other units ("us": µs -> s,
-# "percent": % -> ratio).
+# "ns": ns -> s, "percent": % -> ratio).
 
 _Spec = tuple[str, str, str]
 
@@ -91,6 +91,8 @@ _DEVICE: dict[str, _Spec] = {
                "Frames of the device's cycles that did not go out."),
     "missed": ("canplug_device_missed_replies", "counter",
                "Expected replies (and failed queries) that did not come."),
+    "late": ("canplug_device_late_replies", "counter",
+             "Replies that came after the next frame owing one had gone out."),
     "stale_events": ("canplug_device_stale_events", "counter", "Stream transitions to stale."),
     "lost_events": ("canplug_device_lost_events", "counter", "Stream transitions to lost."),
     "recoveries": ("canplug_device_recoveries", "counter", "Stream recoveries to ok."),
@@ -130,6 +132,10 @@ _STREAM: dict[str, _Spec] = {
     "coalesced": ("canplug_stream_coalesced_frames", "counter",
                   "Frames of the stream a drain found behind a newer one, not decoded."),
     "missed": ("canplug_stream_missed", "counter", "Replies or query answers that did not come."),
+    "late": ("canplug_stream_late", "counter",
+             "Replies that came after the next frame owing one had gone out."),
+    "round_trip_s": ("canplug_stream_round_trip_seconds", "gauge",
+                     "Running mean of the replies' round trip, send to drain."),
     "counts_for_health": ("canplug_stream_counts_for_health", "flag",
                           "1 when the stream's freshness makes the device's health."),
 }
@@ -162,6 +168,8 @@ _BUS: dict[str, _Spec] = {
     "tx": ("canplug_bus_tx_frames", "counter", "Frames sent."),
     "tx_errors": ("canplug_bus_tx_errors", "counter", "Frames the bus refused."),
     "tx_retries": ("canplug_bus_tx_retries", "counter", "Sends retried after a transient error."),
+    "tx_wait_max_ns": ("canplug_bus_tx_wait_max_seconds", "ns",
+                       "Longest a send waited for the TX path to take its frame."),
     "reopens": ("canplug_bus_reopens", "counter", "Times the bus was opened again."),
     "reopen_failures": ("canplug_bus_reopen_failures", "counter", "Failed reopen attempts."),
     "wire_bits": ("canplug_bus_wire_bits", "counter",
@@ -317,6 +325,8 @@ def _section(out: _Families, entry: Mapping[str, Any], table: Mapping[str, _Spec
         name, kind, doc = spec
         if kind == "us":
             number, kind = number / 1e6, "gauge"
+        elif kind == "ns":
+            number, kind = number / 1e9, "gauge"
         elif kind == "percent":
             number, kind = number / 100.0, "gauge"
         elif kind == "flag":

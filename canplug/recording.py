@@ -19,9 +19,14 @@ channel number (``.asc``, ``.blf``, ``.trc``, ``.mf4``; they write it
 Timestamps, by default: a received frame keeps the one its driver gave it
 (python-can's ``virtual`` bus and SocketCAN stamp with the wall clock,
 ``time.time()``) when that is within :data:`OWN_STAMP_TOLERANCE_S` of the
-wall clock at the drain, else (a driver or a simulator stamping on a clock
-of its own: a device's uptime, the host's monotonic clock; a stamp of 0) it
-is stamped with ``time.time()`` when it was drained, and counted in
+wall clock at the drain; one on the host's monotonic clock
+(``time.perf_counter``: canplug's simulator stamps its frames with the time
+they were complete on its wire) is kept, moved to the wall clock by the
+offset between the two at the drain (so a replay matches replies to
+commands on the times the live run had; never before the bus's previous
+such frame, by the offset's reading jitter: :data:`MOVED_JITTER_S`); else (a driver stamping on a clock
+of its own: a device's uptime; a stamp of 0) it is stamped with
+``time.time()`` when it was drained, and counted in
 :attr:`RecorderStats.restamped`; a sent frame is stamped with
 ``time.time()`` when :meth:`CanBus.send` succeeded. So the file has one
 clock, the one outside tools expect. ``stamp=`` stamps
@@ -180,7 +185,13 @@ the drain, in seconds, and still be written: a frame waits in a receive
 queue for milliseconds (a backlog: tens), a stamp on another clock is off by
 the clock's whole epoch."""
 
-_HEAD: Final = struct.Struct("<ddI???????BB")
+MOVED_JITTER_S: Final = 0.001
+"""How far back a received frame's moved stamp (see the module's doc) may
+fall behind its bus's previous one and be taken as the offset's reading
+jitter (a preemption between reading the two clocks), so put just after
+the previous one: frames a bus received in order stay in order in the file."""
+
+_HEAD: Final = struct.Struct("<dddI???????BB")
 """A queued frame's fixed part: the stamp, the frame's own timestamp, its id,
 extended, remote, error, fd, bitrate switch, error state indicator, sent,
 its dlc and its bus's index; its data follows. One ``bytes`` per frame: the
@@ -233,9 +244,13 @@ def _check_kinds(path: Path, fmt: LogFormat, expect: Mapping[str, str]) -> None:
 class Tap(Protocol):
     """A bus tap: called with each frame the bus received (``sent`` false)
     or sent, and, through a fan-out of several, the wall-clock time the
-    fan-out took for all (``wall``)."""
+    fan-out took for all (``wall``) with the host's monotonic time
+    (``time.perf_counter``) it took beside it (``mono``: a simulator's
+    stamps are moved to the wall clock by the two's offset, the same for
+    every recording)."""
 
-    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None: ...
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None,
+                 mono: float | None = None, /) -> None: ...
 
 
 
@@ -257,10 +272,12 @@ class _Taps:
     def __init__(self, taps: list[Tap]) -> None:
         self.taps = taps
 
-    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
-        when = time.time() if wall is None else wall  # one stamp: the recordings agree
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None,
+                 mono: float | None = None, /) -> None:
+        if wall is None:  # one stamp: the recordings agree
+            wall, mono = time.time(), time.perf_counter()
         for tap in self.taps:
-            tap(msg, sent, when)
+            tap(msg, sent, wall, mono)
 
 
 def add_tap(bus: CanBus, tap: Tap) -> None:
@@ -276,21 +293,23 @@ def add_tap(bus: CanBus, tap: Tap) -> None:
 
 
 class Stamped:
-    """A tap that takes the fan-out's wall-clock stamp (``fn(msg, sent,
-    wall)``), as :meth:`Recorder.tap_for` makes them."""
+    """A tap that takes the fan-out's stamps (``fn(msg, sent, wall,
+    mono)``), as :meth:`Recorder.tap_for` makes them."""
 
     __slots__ = ("fn",)
 
     def __init__(self, fn: Tap) -> None:
         self.fn = fn
 
-    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
-        self.fn(msg, sent, wall)
+    def __call__(self, msg: can.Message, sent: bool, wall: float | None = None,
+                 mono: float | None = None, /) -> None:
+        self.fn(msg, sent, wall, mono)
 
 
 def _foreign(fn: Callable[[can.Message, bool], None]) -> Tap:
     """A tap set on the bus by other code (two arguments), in a fan-out."""
-    def tap(msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
+    def tap(msg: can.Message, sent: bool, wall: float | None = None,
+            mono: float | None = None, /) -> None:
         fn(msg, sent)
 
     return tap
@@ -404,6 +423,7 @@ class Recorder:
         self._peak = 0
         self._not_written = 0
         self._restamped = 0
+        self._moved = [-math.inf] * len(self.bus_names)  # each bus's last moved stamp
         self._not_held: dict[str, int] = {}
         self._error: str | None = None
         self._cpu = 0.0
@@ -438,12 +458,17 @@ class Recorder:
         append = self._queue.append
         own = self._stamp
         clock = own if own is not None else time.time
+        monotonic = time.perf_counter  # MonotonicClock's: a simulator's stamps
 
         pack = _HEAD.pack
 
-        def tap(msg: can.Message, sent: bool, wall: float | None = None) -> None:
-            stamp = wall if wall is not None and own is None else clock()
-            append(pack(stamp, msg.timestamp, msg.arbitration_id, msg.is_extended_id,
+        def tap(msg: can.Message, sent: bool, wall: float | None = None,
+                mono: float | None = None, /) -> None:
+            if wall is None or own is not None:
+                wall, mono = clock(), monotonic()
+            elif mono is None:
+                mono = monotonic()
+            append(pack(wall, mono, msg.timestamp, msg.arbitration_id, msg.is_extended_id,
                         msg.is_remote_frame, msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
                         msg.error_state_indicator, sent, msg.dlc, index) + msg.data)
 
@@ -469,11 +494,25 @@ class Recorder:
         thread fills anew for each frame (python-can's writers take what they
         need at once and keep no reference; a new ``can.Message`` per frame
         would cost as much as the writing)."""
-        (stamp, own, ident, extended, remote, error, fd, brs, esi, sent, dlc,
+        (stamp, mono, own, ident, extended, remote, error, fd, brs, esi, sent, dlc,
          index) = self._unpack(entry)
         if not sent and self._stamp is None:
             if -OWN_STAMP_TOLERANCE_S <= stamp - own <= OWN_STAMP_TOLERANCE_S:
                 stamp = own  # the driver's own stamp of a received frame, on the wall clock
+            elif 0 <= mono - own <= OWN_STAMP_TOLERANCE_S:
+                # on the host's monotonic clock (canplug's simulator: when the frame was
+                # complete on its wire): kept, moved to the wall clock by the offset then
+                stamp = own + (stamp - mono)
+                # the offset is read per frame, the wall clock just before the monotonic
+                # one: a preemption between the two takes the delay off it, and two frames
+                # a bus received in order could come out reversed by microseconds. Always
+                # after the bus's last one (the next float: a reader sorting by time keeps
+                # the file's order; a step of the wall clock, more than MOVED_JITTER_S
+                # back, is taken as it is)
+                last = self._moved[index]
+                if last - MOVED_JITTER_S < stamp <= last:
+                    stamp = math.nextafter(last, math.inf)
+                self._moved[index] = stamp
             else:
                 self._restamped += 1  # another clock's (or none): the drain's wall-clock time
         out = self._scratch

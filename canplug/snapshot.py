@@ -54,6 +54,8 @@ class StreamSnapshot(TypedDict):
     rx: int
     coalesced: int
     missed: int
+    late: int
+    round_trip_s: float | None
 
 
 class FaultSignalSnapshot(TypedDict):
@@ -94,6 +96,7 @@ class DeviceSnapshot(TypedDict):
     tx: int
     unsent: int
     missed: int
+    late: int
     stale_events: int
     lost_events: int
     recoveries: int
@@ -153,6 +156,7 @@ class BusSnapshot(TypedDict):
     tx: int
     tx_errors: int
     tx_retries: int
+    tx_wait_max_ns: int
     reopens: int
     reopen_failures: int
     wire_bits: float
@@ -434,7 +438,7 @@ class SnapshotBuilder:
         for plan in self.plans:
             device = plan.device
             streams: dict[str, StreamSnapshot] = {}
-            missed = stale_events = lost_events = recoveries = 0
+            missed = late = stale_events = lost_events = recoveries = 0
             oldest: int | None = None  # the stalest health stream's age
             never = False  # a health stream never received
             fresh = False
@@ -444,6 +448,7 @@ class SnapshotBuilder:
                 age = None if stamp is None else now - stamp
                 counters = freshness.counters
                 missed += counters.missed
+                late += counters.late
                 stale_events += counters.stale_events
                 lost_events += counters.lost_events
                 recoveries += counters.recoveries
@@ -451,7 +456,9 @@ class SnapshotBuilder:
                                  "counts_for_health": counts,
                                  "age_s": None if age is None else age / 1e9,
                                  "rx": stream.rx, "coalesced": stream.coalesced,
-                                 "missed": counters.missed}
+                                 "missed": counters.missed, "late": counters.late,
+                                 "round_trip_s": (None if stream.round_trip_ns is None
+                                                  else stream.round_trip_ns / 1e9)}
                 if counts:
                     health_streams += 1
                     if age is None:
@@ -488,6 +495,7 @@ class SnapshotBuilder:
                 "tx": device.tx,
                 "unsent": device.unsent,
                 "missed": missed,
+                "late": late,
                 "stale_events": stale_events,
                 "lost_events": lost_events,
                 "recoveries": recoveries,

@@ -189,7 +189,7 @@ def test_the_plain_line(quadruped: tuple[dict[str, Any], dict[str, Any]]) -> Non
     # the wall clock, to join the line with snapshots and other logs
     assert f"unix={snapshot['unix_s']:.3f} " in line
     parts = line.split(" | ")
-    assert parts[1] == "devices 10: ok 10, missed 0"
+    assert parts[1] == "devices 10: ok 10, missed 0, late 0"
     # the joints' positions, in rad, as the snapshot has them
     assert parts[2].startswith("pos fl_hip ")
     for joint, value in re.findall(r"(\w+) ([+-]\d+\.\d{3})", parts[2]):

@@ -22,7 +22,7 @@ from canplug import CanBus, FakeClock, Registry
 from canplug.app import App, build_app
 from canplug.cli import main
 from canplug.errors import ConfigError, FrameError
-from canplug.recording import RECORD_FORMATS, Recorder, log_format
+from canplug.recording import RECORD_FORMATS, Recorder, add_tap, log_format
 
 from conftest import EXAMPLES, arm_yaml
 
@@ -343,11 +343,12 @@ def test_the_example_configs_record(tmp_path: Path, channel: str,
 
 
 def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: Path) -> None:
-    """A driver (or the simulator's converter model) stamping on a clock of its
-    own (uptime, the monotonic clock), or with 0 or NaN, would put its frames
-    hours away from the sent ones in the file: such a frame is written with the
-    wall-clock time it was drained, and counted; a stamp on the wall clock is
-    kept as the driver gave it."""
+    """A driver stamping on a clock of its own (uptime), or with 0 or NaN,
+    would put its frames hours away from the sent ones in the file: such a
+    frame is written with the wall-clock time it was drained, and counted; a
+    stamp on the wall clock is kept as the driver gave it, and one on the
+    host's monotonic clock (the simulator's bus model) is moved onto the wall
+    clock by the offset at the drain (its time kept, not the drain's)."""
     log = tmp_path / "run.log"
     recorder = Recorder(log, ["can0"])
     tap = recorder.tap_for("can0")
@@ -361,10 +362,78 @@ def test_a_received_stamp_on_another_clock_is_replaced_by_the_drains(tmp_path: P
     tap(can.Message(arbitration_id=6, data=b"", is_extended_id=False, timestamp=12.5), True)
     after = time.time()
     stats = recorder.close()
-    assert stats.restamped == 4 and stats.written == 6
+    assert stats.restamped == 3 and stats.written == 6
     stamps = {m.arbitration_id: m.timestamp for m in _read(log)}
     assert stamps[4] == pytest.approx(kept, abs=1e-6)
-    assert all(before <= stamps[i] <= after for i in (1, 2, 3, 5, 6))  # 6: sent, the tap's time
+    assert all(before <= stamps[i] <= after for i in (2, 3, 5, 6))  # 6: sent, the tap's time
+    assert before - 0.001 <= stamps[1] <= after  # its own time, on the wall clock
+
+
+def test_two_recordings_of_a_bus_stamp_each_frame_alike(tapped) -> None:  # type: ignore[no-untyped-def]
+    """Through the fan-out of two recorders' taps on one bus (``--record``
+    and ``--bag``), a frame gets one wall-clock stamp for both, and one
+    stamped on the host's monotonic clock (the simulator's) is moved onto the
+    wall clock by one offset for both: the two agree to the ns."""
+    _, bus, seen = tapped
+
+    class Sink:
+        def __init__(self) -> None:
+            self.stamps: list[tuple[int, float]] = []
+
+        def on_message_received(self, msg: can.Message) -> None:
+            self.stamps.append((msg.arbitration_id, msg.timestamp))
+
+        def stop(self) -> None:
+            pass
+
+    sinks = [Sink(), Sink()]
+    recorders = [Recorder(f"run{i}.log", ["b"], writer=sink) for i, sink in enumerate(sinks)]
+    for recorder in recorders:
+        add_tap(bus, recorder.tap_for("b"))
+    for ident, own in ((1, time.time() - 0.002), (2, time.perf_counter() - 0.001), (3, 0.0)):
+        bus.tap(can.Message(arbitration_id=ident, data=b"", is_extended_id=False, timestamp=own),
+                False)
+    bus.tap(can.Message(arbitration_id=4, data=b"", is_extended_id=False), True)
+    for recorder in recorders:
+        assert recorder.close().written == 4
+    assert len(sinks[0].stamps) == 4 and sinks[0].stamps == sinks[1].stamps
+    assert len(seen) == 4  # the bus's tap before them still sees every frame
+
+
+def test_frames_moved_onto_the_wall_clock_keep_their_order(tmp_path: Path) -> None:
+    """A simulator's stamps (the host's monotonic clock) are moved onto the
+    wall clock by the offset read at each frame's drain; a preemption between
+    reading the two clocks takes microseconds off it. Frames a bus received
+    in order stay in order in the file, each within that jitter of its time;
+    a step of the wall clock back is taken as it is."""
+    class Sink:
+        def __init__(self) -> None:
+            self.stamps: list[float] = []
+
+        def on_message_received(self, msg: can.Message) -> None:
+            self.stamps.append(msg.timestamp)
+
+        def stop(self) -> None:
+            pass
+
+    sink = Sink()
+    recorder = Recorder("run.log", ["can0"], writer=sink)
+    tap = recorder.tap_for("can0")
+    wall0, mono0 = 1.7e9, 5000.0
+    truth = []
+    for k in range(200):
+        own = mono0 + k * 2e-6  # a frame every 2 µs, drained 50 µs later
+        jitter = 5e-6 if k % 3 == 1 else 0.0  # preempted between the two reads
+        step = -2.0 if k >= 150 else 0.0  # the wall clock set back by 2 s
+        drained = own + 50e-6
+        tap(can.Message(arbitration_id=1, data=b"", timestamp=own), False,
+            wall0 + drained + step, drained + jitter)
+        truth.append(wall0 + own + step)
+    recorder.close()
+    assert len(sink.stamps) == 200
+    for part in (sink.stamps[:150], sink.stamps[150:]):
+        assert all(a < b for a, b in zip(part, part[1:]))  # a reader sorting by time keeps it
+    assert all(abs(got - want) <= 5.5e-6 for got, want in zip(sink.stamps, truth))
 
 
 def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
@@ -397,6 +466,7 @@ def test_a_timed_simulation_records_on_one_clock(tmp_path: Path, channel: str,
     for name, live in final["devices"].items():
         slack = 3 + live["unsent"]
         assert abs(replayed[name]["missed"] - live["missed"]) <= slack, (name, replayed[name], live)
+        assert abs(replayed[name]["late"] - live["late"]) <= slack, (name, replayed[name], live)
 
 
 def test_mf4_records_and_reads_back(tmp_path: Path, channel: str,

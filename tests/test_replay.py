@@ -202,6 +202,51 @@ def test_injected_faults_and_receive_threads_are_not_replayed(tmp_path: Path, ch
         assert bus.counters.rx_errors == 0 and not bus.rx_threaded
 
 
+def test_a_replay_judges_duplicates_on_the_logs_own_stamps(tmp_path: Path, channel: str,
+                                                           registry: Registry) -> None:
+    """A replayed frame keeps its stamp in the log (a .blf's, to the ns): two
+    replies with the same bytes 400 ns apart are two frames, as they were
+    live; the same frame twice at one stamp is a duplicate."""
+    config = tmp_path / "config.yaml"
+    config.write_text(_config(channel, "") + "rx: {coalesce: false}\n", encoding="utf-8")
+    log = tmp_path / "run.blf"
+    reply = bytes.fromhex("0180008008020000")  # driver 1, mid-range, 25 °C
+    writer = can.Logger(log)
+    for t in (10.0, 10.0000004, 10.002, 10.002):
+        writer.on_message_received(can.Message(timestamp=t, arbitration_id=0, data=reply,
+                                               is_extended_id=False, channel=0))
+    writer.stop()
+    with Replay(log, config, registry.device_types) as replay:
+        list(replay.steps())
+        m1 = replay.system.device("m1")
+        assert (m1.rx, m1.duplicates) == (3, 1)
+
+
+def test_a_cycles_action_logged_before_its_command_owes_from_that_cycle(
+        tmp_path: Path, channel: str, registry: Registry) -> None:
+    """An action a cycle sends goes out before its commands: logged between
+    the last cycle's commands and this one's, it is this cycle's (its reply
+    is owed from this step's time, not a period earlier)."""
+    config = tmp_path / "config.yaml"
+    config.write_text(_config(channel, ""), encoding="utf-8")
+    log = tmp_path / "run.log"
+    enter = bytes.fromhex("FFFFFFFFFFFFFFFC")  # enter_motor_mode
+    command = bytes.fromhex("7FFF7FF000000800")
+    writer = can.Logger(log)
+    for k in range(6):
+        t = 1.0 + k * PERIOD_S
+        frames = [enter, command] if k == 3 else [command]
+        for data in frames:
+            writer.on_message_received(can.Message(timestamp=t, arbitration_id=1, data=data,
+                                                   is_extended_id=False, is_rx=False,
+                                                   channel="can0"))
+    writer.stop()
+    with Replay(log, config, registry.device_types) as replay:
+        sent = [[decoded.role.name for _, decoded in step.sent if decoded.role is not None]
+                for step in replay.steps()]
+    assert sent[2] == ["mit"] and sorted(sent[3]) == ["enter_motor_mode", "mit"], sent
+
+
 # ---- canplug replay -------------------------------------------------------------------------
 
 @pytest.fixture
@@ -247,8 +292,8 @@ def test_replay_json_and_csv(recorded: tuple[Path, Path], tmp_path: Path,
     assert summary["sent"] == summary["devices"]["m1"]["sent"] + summary["devices"]["m2"]["sent"]
     with out.open(encoding="utf-8", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["t_s", "unix_s", "device", "health", "rx", "missed", "position",
-                             "velocity", "effort", "temperature", "error_code"]
+    assert list(rows[0]) == ["t_s", "unix_s", "device", "health", "rx", "missed", "late",
+                             "position", "velocity", "effort", "temperature", "error_code"]
     # wall-clock time, as the snapshots carry it: the log's own (python-can reads its first frame)
     with can.LogReader(log) as reader:
         first = next(iter(reader)).timestamp

@@ -168,7 +168,8 @@ class _Reply:
             route = self.stream.route
             node_of = device.device_type.node_id_of
 
-            def watch(msg: can.Message, sent: bool, wall: float | None = None, /) -> None:
+            def watch(msg: can.Message, sent: bool, wall: float | None = None,
+                      mono: float | None = None, /) -> None:
                 # the reply's id: its address bits (a reply's id may carry data: masked)
                 key = route_key(msg.arbitration_id, msg.is_extended_id)
                 if sent or self.frame is not None or key & route.key_mask != route.key \

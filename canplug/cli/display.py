@@ -209,7 +209,8 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
     """One plain line for ``snapshot`` (no table, no escape code, no line
     break, at most :data:`PLAIN_LINE_MAX` characters however many devices):
     ``canplug t=1.25s unix=1738324800.250 loop 999.8/1000Hz p50 1000us p99
-    1040us overruns 0 | devices 4: ok 4, missed 0 | pos j1 +0.302 j2 -0.988
+    1040us overruns 0 | devices 4: ok 4, missed 0, late 0 | pos j1 +0.302
+    j2 -0.988
     ... | bus arm 88.8% rx 4000/s tx 4000/s`` (the bus's measured load). ``unix`` is
     the snapshot's wall-clock ``unix_s`` (to join with other logs); the
     devices' part names those not ok and the faults; positions are the
@@ -227,10 +228,11 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
     devices: Mapping[str, Any] = snapshot.get("devices", {})
     by_health: dict[str, list[str]] = {}
     faults: list[str] = []
-    missed = 0
+    missed = late = 0
     for name, device in devices.items():
         by_health.setdefault(str(device.get("health")), []).append(escape(name))
         missed += int(_number(device.get("missed")))
+        late += int(_number(device.get("late")))
         if device.get("fault"):
             faults.append(f"{escape(name)}: {escape(str(device['fault']))}")
     health = [f"devices {len(devices)}: ok {len(by_health.get('ok', []))}"]
@@ -239,6 +241,7 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
         if names:
             health.append(f"{state} {len(names)} [{_listed(names, _NAMES_MAX, ',')}]")
     health.append(f"missed {missed}")
+    health.append(f"late {late}")
     if faults:
         health.append(f"fault {_listed(faults, _NAMES_MAX, '; ')}")
     buses: list[str] = []
@@ -280,17 +283,17 @@ def status_line(snapshot: Mapping[str, Any], previous: Mapping[str, Any] | None 
 
 COLUMNS: tuple[tuple[str, str], ...] = (
     ("device", "left"), ("health", "left"), ("age ms", "left"), ("fault", "left"),
-    ("rx/s", "right"), ("missed", "right"), ("tx/s", "right"), ("joint", "left"),
-    ("position rad", "right"), ("target rad", "right"), ("velocity rad/s", "right"),
-    ("effort N·m", "right"), ("temp °C", "right"),
+    ("rx/s", "right"), ("missed", "right"), ("late", "right"), ("tx/s", "right"),
+    ("joint", "left"), ("position rad", "right"), ("target rad", "right"),
+    ("velocity rad/s", "right"), ("effort N·m", "right"), ("temp °C", "right"),
 )
 """The table's columns by priority: on a narrow terminal the last ones go
 first. Each value column says its unit (a joint's position, velocity and
 effort are in rad, rad/s and N·m, whatever the drive's own units)."""
 _GAP = 3  # between two columns: a space of padding each side and the (blank) divider
 _FAULT_WIDTH = 24
-_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "fault", "position rad",
-          "target rad", "velocity rad/s", "effort N·m", "temp °C")  # left to right
+_ORDER = ("device", "joint", "health", "age ms", "rx/s", "tx/s", "missed", "late", "fault",
+          "position rad", "target rad", "velocity rad/s", "effort N·m", "temp °C")  # left to right
 
 
 def table_meta(system: Any) -> dict[str, Any]:
@@ -398,6 +401,8 @@ class StatusTable:
                 "tx/s": Text(_fmt(tx, ".0f")),
                 "missed": Text(str(device.get("missed", 0)),
                                style="yellow" if device.get("missed") else ""),
+                "late": Text(str(device.get("late", 0)),
+                             style="yellow" if device.get("late") else ""),
                 "fault": Text(escape(str(fault)), style="red") if fault else Text("-"),
                 "position rad": Text(_fmt(state.get("position"), "+.3f")),
                 "target rad": Text(_fmt(state.get("command_position"), "+.3f")),

@@ -14,7 +14,11 @@ enable frame, no ``write()``, no query, no watchdog); the bus refuses
 ``send``.
 
 Time: a frame of log time ``t`` is due at ``start + (t - t0)`` on the fake
-clock (``t0``: the log's first frame), to the microsecond. The steps follow
+clock (``t0``: the log's first frame), to the microsecond. A frame keeps
+its stamp in the log (out-of-order frames and duplicates are judged on it,
+as they were live); where a reply arrived is its stamp placed on the fake
+clock by the same move (``Device.stamp_offset_ns``), to the ns, so replies
+are matched to the frames that owe them as live. The steps follow
 the live loop's own cycles where the log shows them: a live cycle reads, then
 sends each of its commands once, so a step falls on the time of a cycle's
 first command frame (the live ``read()`` ran just before it), and the next
@@ -26,16 +30,21 @@ live cycle drained, the frames received up to it, even when the live loop's
 period jittered; a log without command frames is stepped at the nominal
 period from its first frame.
 
-Missed replies: the live engine counts a reply as missed when the device's
-next command that owes one goes out before it came (``max_missed`` makes a
-device stale before its ``stale_timeout``). A replay sends nothing, so it
-takes the commands from the log: after each step's ``read()``, every
-command frame the log says was sent in that step's cycle marks its reply
-stream as owed, and one still owed from before counts as missed, as
-``Device.frames_for_cycle`` does. Action frames owe nothing in a replay: the
-log does not tell an action the cycle sent (re-enabling, a fault's action),
-which owes its reply, from one the activation, deactivation or watchdog
-sent, which does not.
+Missed and late replies: the live engine matches each reply to the frame
+that owes it (``RxStream.answer``: by the drain time against each owed
+frame's send time and the stream's round trip) and counts an owed frame
+as answered on time, late (after the next frame owing a reply went out) or
+missed (``max_missed`` and ``max_late`` make a device stale before its
+``stale_timeout``). A replay sends nothing, so it takes the frames from the
+log: after each step's ``read()``, every command and action frame the log
+says was sent in that step's cycle owes its reply from the step's time (the
+actions logged just before a cycle's first command are that cycle's: they
+went out in its write), as the live ``write()`` owes them from its own
+(activation, deactivation and the watchdog's frames owe theirs too, live
+and replayed). The replay drains
+at the live cycles' times, so it matches as the live run did, within what
+the log holds: a frame the log lost, or a live drain the replay's steps do
+not reproduce (a cycle without commands), moves the verdicts.
 
 Steps during which every device is lost and no frame comes for more than a
 second are skipped (nothing can change in them), so a long quiet stretch
@@ -126,7 +135,8 @@ class Step:
 def device_counters(device: Device) -> dict[str, int]:
     """A device's receive-side counters, as the snapshot names them."""
     counters = device.counters()
-    return {"rx": device.rx, "missed": counters.missed, "stale_events": counters.stale_events,
+    return {"rx": device.rx, "missed": counters.missed, "late": counters.late,
+            "stale_events": counters.stale_events,
             "lost_events": counters.lost_events, "recoveries": counters.recoveries,
             "malformed": device.malformed, "duplicates": device.duplicates,
             "out_of_order": device.out_of_order, "unmatched": device.unmatched,
@@ -201,6 +211,12 @@ class Replay:
                                   f"timestamp, found {frame.time_s}")
             if t0 is None:
                 t0 = self.first_s = frame.time_s
+                # the frames keep the log's stamps (duplicates judged on them, as
+                # live); their arrival is placed on the replay's clock as the
+                # frames are, so replies match commands as they did live
+                offset = _START_NS - round(t0 * 1e9)
+                for device in self.system.devices:
+                    device.stamp_offset_ns = offset
             self.frames += 1
             self.last_s = frame.time_s if self.last_s is None else max(self.last_s, frame.time_s)
             # to the µs: what the text formats keep, and a float epoch time's
@@ -251,14 +267,23 @@ class Replay:
                 pending = None
             step = Step((t - _START_NS) / 1e9, t)
             kept: list[_Held] = []
+            before_read: list[_Held] = []  # sent frames logged before a frame this read drains
             for entry in held:
                 due, frame, _ = entry
                 if not frame.sent and due <= t:
                     self.buses[frame.bus].feed(due, frame.msg)
                     self.received += 1
                     step.received += 1
+                    before_read += [e for e in kept if e[1].sent and e[2] is not None]
+                    kept = [e for e in kept if not (e[1].sent and e[2] is not None)]
                 else:
                     kept.append(entry)
+            # frames the log has before a frame this read drains (the activation's,
+            # before the first read) went out before the read: their replies are
+            # owed before it, as live (from their own time)
+            if before_read:
+                self._account([(f, d) for _, f, d in before_read if d is not None], step,
+                              min(due for due, _, _ in before_read))
             self.clock.set_ns(max(t, self.clock.now_ns()))
             self.system.read()
             for device in self.system.devices:
@@ -271,7 +296,7 @@ class Replay:
             following, sent_now = self._cycle(kept, t, t + period, horizon)
             chosen = {id(frame) for frame, _ in sent_now}
             held = [entry for entry in kept if id(entry[1]) not in chosen]
-            self._account(sent_now, step)
+            self._account(sent_now, step, t)
             yield step
             if exhausted and not held:
                 return
@@ -290,9 +315,14 @@ class Replay:
         once, so the first command frame that repeats one of this cycle's
         begins the next cycle (at any spacing: a loop catching up after an
         overrun runs cycles back to back); with none before ``horizon``, the
-        next step is ``nominal``."""
+        next step is ``nominal``. A cycle's actions go out before its
+        commands (``frames_for_cycle``'s, an ``act()`` between the read and
+        the write): the sent frames after this cycle's last command that are
+        nearer the next cycle's first command than that one begin the next
+        cycle, and owe their replies from its time."""
         seen: set[tuple[str, str]] = set()
         ordered = sorted(kept, key=lambda e: e[0])  # stable: frames of one time in file order
+        last = t  # this cycle's newest command frame (before any: the step's time)
         for index, (due, _, decoded) in enumerate(ordered):
             if due >= horizon:
                 break
@@ -302,14 +332,21 @@ class Replay:
             # a step that is not at a cycle's commands (a nominal one) ends at the next
             # command: the live read() of that cycle came just before it
             if due >= t and (ident in seen or (not seen and due > t)):
-                return due, [(f, d) for _, f, d in ordered[:index] if d is not None]
+                start = index
+                while start > 0:
+                    before, _, what = ordered[start - 1]
+                    if before < t or _command(what) or due - before > before - last:
+                        break
+                    start -= 1  # an action of the next cycle (or a frame received: not sent)
+                return due, [(f, d) for _, f, d in ordered[:start] if d is not None]
             seen.add(ident)
+            last = max(last, due)
         return nominal, [(f, d) for due, f, d in ordered if d is not None and due < nominal]
 
-    def _account(self, frames: list[tuple[LogFrame, Decoded]], step: Step) -> None:
+    def _account(self, frames: list[tuple[LogFrame, Decoded]], step: Step, sent_ns: int) -> None:
         """The log's sent ``frames`` of this step: counted, and the replies
-        they owe marked owed (one still owed counts as missed)."""
-        owed: dict[RxStream, None] = {}
+        they owe owed from ``sent_ns`` (the replay's clock)."""
+        owed: dict[RxStream, int] = {}
         for frame, decoded in frames:
             step.sent.append((frame, decoded))
             self.sent += 1
@@ -319,9 +356,12 @@ class Replay:
             self.sent_by_device[role.device.name] += 1
             if decoded.status != "ok":
                 continue
-            if role.command is not None and role.command.reply is not None:
-                owed[role.command.reply] = None
-        owe_replies(owed)  # as Device.frames_for_cycle does for the frames it sends
+            reply = (role.command.reply if role.command is not None else
+                     role.action.reply if role.action is not None else None)
+            if reply is not None:
+                owed[reply] = owed.get(reply, 0) + 1
+        # as the live write() does for the frames it sends: owed from the cycle's time
+        owe_replies(owed, sent_ns)
 
     def close(self) -> None:
         """Shut the system down (the log buses close). Safe to call twice."""
