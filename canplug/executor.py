@@ -21,7 +21,7 @@ from __future__ import annotations
 import bisect
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
@@ -30,7 +30,7 @@ from canplug.bus import CanBus
 from canplug.clock import Clock
 
 __all__ = ["bounded_timeout", "WritePlan", "ExecuteResult", "FrameExecutor", "ScheduledTxThread", "UnsentListener",
-           "execute_interleaved"]
+           "execute_interleaved", "Pacing", "PACING_TOLERANCE_NS", "PACING_TOLERANCE_SHARE"]
 
 UnsentListener = Callable[[Any, can.Message], None]
 """Told the owner (``WritePlan.owners``) and the frame, for each frame not sent."""
@@ -85,6 +85,73 @@ class ExecuteResult:
         return self.failed == 0 and self.skipped == 0
 
 
+PACING_TOLERANCE_NS = 50_000
+"""A gap between two frames of a plan is *stretched* when it is longer than
+the asked delay by more than this, or :data:`PACING_TOLERANCE_SHARE` of the
+delay if that is more (a host's timer and wake-up noise below it)."""
+PACING_TOLERANCE_SHARE = 0.1
+_PACING_KEEP = 65_536
+"""The most gaps :class:`Pacing` keeps for its percentiles (counts go on)."""
+
+
+@dataclass
+class Pacing:
+    """How the real gaps between consecutive frames of a plan compared with
+    the asked inter-frame delay (:attr:`FrameExecutor.pacing`; measured only
+    when set: a subtraction and a comparison a frame).
+
+    A gap is from one frame's send to the next one's (each taken as its wait
+    ended). It is never shorter than asked; it is longer when a wait woke late
+    or a send took longer than the delay: a host that is preempted (a busy
+    machine) spaces the frames wider than asked, and a receiver then sees the
+    wider spacing, not the asked one."""
+
+    gaps: int = 0
+    """Gaps measured (frames of a paced plan after its first)."""
+    stretched: int = 0
+    """Gaps longer than asked by more than the tolerance (see
+    :data:`PACING_TOLERANCE_NS`)."""
+    plans: int = 0
+    """Paced plans with at least one gap."""
+    plans_stretched: int = 0
+    """Those with at least one stretched gap: a receiver never saw such a
+    plan at the asked delay."""
+    delay_ns: int = 0
+    """The asked delay of the last gap measured."""
+    gaps_ns: list[int] = field(default_factory=list)
+    """The gaps themselves, the first ``65536`` (for percentiles)."""
+
+    @staticmethod
+    def tolerance_ns(delay_ns: int) -> int:
+        """How much longer than ``delay_ns`` a gap may be and still count as paced."""
+        return max(PACING_TOLERANCE_NS, round(PACING_TOLERANCE_SHARE * delay_ns))
+
+    def add(self, gap_ns: int, delay_ns: int, first_gap: bool) -> bool:
+        """Count one gap (``first_gap``: its plan's first); return whether it
+        was stretched."""
+        self.gaps += 1
+        self.plans += first_gap
+        self.delay_ns = delay_ns
+        if len(self.gaps_ns) < _PACING_KEEP:
+            self.gaps_ns.append(gap_ns)
+        if gap_ns - delay_ns > max(PACING_TOLERANCE_NS, PACING_TOLERANCE_SHARE * delay_ns):
+            self.stretched += 1
+            return True
+        return False
+
+    def gap_percentile_ns(self, share: float) -> int | None:
+        """The gap below which ``share`` of the kept gaps lie (``None``: none)."""
+        if not self.gaps_ns:
+            return None
+        ordered = sorted(self.gaps_ns)
+        return ordered[min(len(ordered) - 1, int(share * len(ordered)))]
+
+    @property
+    def stretched_plan_ratio(self) -> float:
+        """The share of plans with a stretched gap (0 with none measured)."""
+        return self.plans_stretched / self.plans if self.plans else 0.0
+
+
 def bounded_timeout(timeout_s: float, deadline_ns: int | None, now_ns: int) -> float:
     """How long one send may wait for room in the TX path: the frame timeout,
     but never past the plan's deadline (a 10 s frame timeout with a full
@@ -125,6 +192,23 @@ class FrameExecutor:
         self._last_send_ns: int | None = None
         self._told: list[tuple[Any, can.Message]] = []
         self._wakeup = threading.Condition(self._lock)
+        self.pacing: Pacing | None = None
+        """Set (to a :class:`Pacing`) to measure the gaps between the frames
+        of paced plans; ``None`` (the default): not measured."""
+        self._pace_prev: int | None = None
+        """Scheduled mode, measuring: when the current plan's previous frame went."""
+        self._pace_marked = False
+        """Scheduled mode: whether the current plan already counts as stretched."""
+
+    def _pace(self, gap_ns: int, delay_ns: int, first_gap: bool, marked: bool) -> bool:
+        """Count one gap in :attr:`pacing` (set); return whether its plan is
+        now counted stretched (``marked``: it already was)."""
+        pacing = self.pacing
+        assert pacing is not None
+        if pacing.add(gap_ns, delay_ns, first_gap) and not marked:
+            pacing.plans_stretched += 1
+            return True
+        return marked
 
     def _first_due(self, now: int, delay: int) -> int:
         """When a new plan's first frame may go: now, or one delay after the
@@ -148,6 +232,8 @@ class FrameExecutor:
         ready = start
         sent = failed = 0
         frames = plan.frames
+        pacing = self.pacing is not None
+        marked = False
         try:
             for index, frame in enumerate(frames):
                 due = max(start + index * delay, ready + delay) if index else start
@@ -156,7 +242,12 @@ class FrameExecutor:
                     return self._skip_rest(plan, index, sent, failed)
                 if clock.now_ns() < due:
                     clock.sleep_until(due)
-                ready = clock.now_ns()
+                if pacing and index:
+                    now = clock.now_ns()
+                    marked = self._pace(now - ready, delay, index == 1, marked)
+                    ready = now
+                else:
+                    ready = clock.now_ns()
                 if deadline is not None and ready > deadline:  # the wait woke too late
                     return self._skip_rest(plan, index, sent, failed)
                 with self._lock:
@@ -225,6 +316,7 @@ class FrameExecutor:
                 self._plan = plan
                 self._due = [first + offset for offset in plan.offsets_ns()]
                 self._next = 0
+                self._pace_prev, self._pace_marked = None, False
                 self.plans += 1
                 skipped = 0
                 if plan.deadline_ns is not None and self._due and self._due[-1] > plan.deadline_ns:
@@ -305,6 +397,12 @@ class FrameExecutor:
                 if self._next < len(due):
                     # late or not, the next frame keeps its distance from this one
                     due[self._next] = max(due[self._next], now + plan.inter_frame_delay_ns)
+                if self.pacing is not None and plan.inter_frame_delay_ns:
+                    prev = self._pace_prev
+                    if prev is not None:
+                        self._pace_marked = self._pace(now - prev, plan.inter_frame_delay_ns,
+                                                       index == 1, self._pace_marked)
+                    self._pace_prev = now
                 self._last_send_ns = now
                 if self.bus.send(frame, bounded_timeout(timeout_s, deadline, now)):
                     sent += 1
@@ -347,6 +445,8 @@ class _Job:
     sent: int = 0
     failed: int = 0
     result: ExecuteResult | None = None
+    stretched: bool = False
+    """Whether a gap of this plan was stretched (:attr:`FrameExecutor.pacing`)."""
 
 
 def execute_interleaved(jobs: Sequence[tuple[FrameExecutor, WritePlan]], clock: Clock
@@ -384,6 +484,9 @@ def execute_interleaved(jobs: Sequence[tuple[FrameExecutor, WritePlan]], clock: 
                     job.result = job.executor._skip_rest(plan, job.index, job.sent, job.failed)
                     pending.remove(job)
                     continue
+                if job.index and job.executor.pacing is not None and plan.inter_frame_delay_ns:
+                    job.stretched = job.executor._pace(now - job.ready, plan.inter_frame_delay_ns,
+                                                       job.index == 1, job.stretched)
                 job.ready = now
                 job.executor._last_send_ns = now
                 if job.executor.bus.send(plan.frames[job.index],

@@ -10,6 +10,7 @@ import can
 import pytest
 
 from canplug import CanBus, ExecuteResult, FakeClock, FrameExecutor, WritePlan
+from canplug.executor import Pacing, execute_interleaved
 
 
 class TimedBus(can.BusABC):
@@ -261,3 +262,64 @@ def test_the_spacing_holds_from_one_plan_to_the_next(make_executor: Any, clock: 
     executor.execute(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
     executor.execute(WritePlan.of(_frames(2), inter_frame_delay_ns=100_000))
     assert [t - start for t, _ in raw.sent] == [0, 100_000, 200_000, 300_000]
+
+
+def test_pacing_is_measured_only_when_asked(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    executor.execute(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000))
+    assert executor.pacing is None
+    executor.pacing = Pacing()
+    executor.execute(WritePlan.of(_frames(4), inter_frame_delay_ns=100_000))
+    executor.execute(WritePlan.of(_frames(3), inter_frame_delay_ns=0))  # unpaced: nothing to measure
+    pacing = executor.pacing
+    assert (pacing.gaps, pacing.stretched, pacing.plans, pacing.plans_stretched) == (3, 0, 1, 0)
+    assert pacing.gaps_ns == [100_000] * 3 and pacing.delay_ns == 100_000
+    assert pacing.gap_percentile_ns(0.9) == 100_000 and pacing.stretched_plan_ratio == 0.0
+
+
+def test_late_wakes_are_measured_as_stretched_gaps() -> None:
+    # Waits 1 and 4 wake 200 µs late (the host preempted): plan one has one
+    # gap stretched, plan two one; a gap late by 40 µs is within the
+    # tolerance (max(50 µs, 10 % of the delay)).
+    clock = LateClock(200_000, {1, 4})
+    raw = TimedBus(clock)
+    bus = CanBus(raw, name="tx", clock=clock)
+    try:
+        executor = FrameExecutor(bus, clock)
+        executor.pacing = Pacing()
+        for _ in range(3):
+            executor.execute(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))
+        pacing = executor.pacing
+        assert (pacing.gaps, pacing.stretched, pacing.plans, pacing.plans_stretched) == (6, 2, 3, 2)
+        assert sorted(pacing.gaps_ns) == [100_000] * 4 + [300_000] * 2
+        assert pacing.stretched_plan_ratio == 2 / 3
+        assert pacing.gap_percentile_ns(0.9) == 300_000
+        assert Pacing.tolerance_ns(100_000) == 50_000 and Pacing.tolerance_ns(1_000_000) == 100_000
+        slightly = Pacing()
+        assert not slightly.add(140_000, 100_000, True) and slightly.add(151_000, 100_000, False)
+    finally:
+        bus.close()
+
+
+def test_pacing_in_scheduled_mode_counts_late_releases(make_executor: Any, clock: FakeClock) -> None:
+    raw, executor = make_executor()
+    executor.pacing = Pacing()
+    executor.submit(WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))
+    clock.advance(100e-6)
+    executor.release_due()
+    clock.advance(400e-6)  # the loop came back late: this gap is stretched
+    executor.release_due()
+    pacing = executor.pacing
+    assert (pacing.gaps, pacing.stretched, pacing.plans, pacing.plans_stretched) == (2, 1, 1, 1)
+    assert pacing.gaps_ns == [100_000, 400_000]
+
+
+def test_pacing_of_interleaved_plans(make_executor: Any, clock: FakeClock) -> None:
+    raw_a, a = make_executor(send_cost_ns=180_000)  # each send outlasts the delay
+    raw_b, b = make_executor()
+    a.pacing, b.pacing = Pacing(), Pacing()
+    execute_interleaved([(a, WritePlan.of(_frames(3), inter_frame_delay_ns=100_000)),
+                         (b, WritePlan.of(_frames(3), inter_frame_delay_ns=100_000))], clock)
+    assert a.pacing.gaps == b.pacing.gaps == 2
+    assert a.pacing.stretched == 2 and a.pacing.plans_stretched == 1  # 360 µs apart, asked 100
+    assert all(gap >= 100_000 for gap in b.pacing.gaps_ns)
