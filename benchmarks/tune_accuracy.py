@@ -259,6 +259,20 @@ class TuneRun:
         return bool(rec and rec.get("host_limited")) or any(
             x == "overruns" or "host" in x.lower() for x in self.limited_by())
 
+    def delay_host_limited(self) -> bool:
+        """Whether the tune says the host set its delay edge: below it the
+        devices held only where the host did not pace the frames at the
+        asked delay (their gaps stretched)."""
+        rec = self.rec
+        edges = (self.result or {}).get("device_edges") or {}
+        return bool((rec or {}).get("delay_host_limited") or edges.get("delay_host_limited"))
+
+    def delay_host_gap_us(self) -> float | None:
+        rec = self.rec
+        edges = (self.result or {}).get("device_edges") or {}
+        gap = (rec or {}).get("delay_host_gap_us") or edges.get("delay_host_gap_us")
+        return None if gap is None else float(gap)
+
     def host_is_the_answer(self) -> bool:
         """Whether a tune without a recommendation says plainly that the host
         is why (today's stall note, "some misses may be the host's", is a
@@ -290,6 +304,8 @@ class TuneRun:
                    frame_timeout_ms=self.frame_timeout_ms(),
                    host_limits_rate=self.host_limits_rate(),
                    host_is_the_answer=self.host_is_the_answer(), stall_note=self.stall_note(),
+                   delay_host_limited=self.delay_host_limited(),
+                   delay_host_gap_us=self.delay_host_gap_us(),
                    recommendation=None if self.rec is None else {
                        "rate_hz": self.rec["rate_hz"], "delay_us": self.rec["delay_us"],
                        "notes": self.rec.get("notes", [])},
@@ -504,6 +520,7 @@ def rows_for(preset: str, run: TuneRun, truth: Truth | None) -> list[Row]:
 
     answer = "host named" if run.host_is_the_answer() else None
     rate_host = answer or ("host: overruns" if run.host_limits_rate() else None)
+    delay_host = answer or ("host: pacing" if run.delay_host_limited() else None)
 
     d_tune = run.delay_edge()
     d_err = _err(d_tune, truth.delay_us)
@@ -513,8 +530,10 @@ def rows_for(preset: str, run: TuneRun, truth: Truth | None) -> list[Row]:
     rows.append(Row(preset, run.clock, run.start, f"delay edge @ {run.start_rate:g} Hz",
                     "-" if d_tune is None else f"{d_tune:g} µs",
                     "-" if truth.delay_us is None else f"{truth.delay_us:.1f} µs",
-                    d_err, verdict(d_err, answer) if d_tune is not None else (answer or "no answer"),
-                    (d_note + ("; a note: some misses may be the host's" if run.stall_note() else ""))
+                    d_err, verdict(d_err, delay_host) if d_tune is not None else (answer or "no answer"),
+                    (d_note + ("" if run.delay_host_gap_us() is None else
+                               f"; host paced {run.delay_host_gap_us():g} µs")
+                     + ("; a note: some misses may be the host's" if run.stall_note() else ""))
                     if d_tune is not None else _reason(run)))
     r_tune = run.rate_edge()
     r_err = _err(r_tune, truth.rate_expected_hz)

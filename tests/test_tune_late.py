@@ -306,3 +306,97 @@ def test_the_edge_search_finds_an_edge_from_either_side(edge: float, start: floa
     found = tuner._edge(start, first, test, step_to, tuner._delay_between)
     assert found.good is not None and found.bad is not None
     assert found.bad < edge <= found.good <= edge * 1.02 + 1
+
+
+def _paced_step(step: Step, *, device_edge_us: float, host_gap_us: float) -> None:
+    """A step of a host that cannot space frames closer than ``host_gap_us``
+    (preempted: every gap of a plan asked closer is stretched to it), of
+    devices that fail below ``device_edge_us`` of real spacing."""
+    step.cycles, step.commands = 100, 400
+    step.worst_missed_ratio = step.worst_late_ratio = 0.0
+    if step.delay_us:
+        achieved = max(step.delay_us, host_gap_us)
+        stretched = achieved - step.delay_us > max(50.0, 0.1 * step.delay_us)
+        step.pacing_gaps = 300
+        step.pacing_slow_ratio = step.pacing_plans_slow_ratio = 1.0 if stretched else 0.0
+        step.pacing_gap_p50_us = step.pacing_gap_p90_us = achieved
+    else:
+        achieved = 0.0  # no delay: a burst, nothing to pace
+    if achieved < device_edge_us:
+        step.worst_missed_ratio = 0.5
+        step.failed, step.failures = ["missed"], ["missed 50.00 % > 0.1 % (m1)"]
+
+
+def test_a_delay_the_host_did_not_pace_does_not_vouch_for_it(
+        tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 23, the busy host: at a delay below the devices' edge the steps
+    held because the host spaced the frames wider than asked (its wake-ups
+    late), so the devices never saw the asked delay. Such a step does not
+    vouch for its delay: the edge is where the host paced and the devices
+    held, and the host is named as what limits it, with the gap it
+    achieved."""
+    config = tmp_path / "fifo.yaml"
+    config.write_text(_config(channel, devices=4, parse_us=50, latency_us=100), encoding="utf-8")
+    settings = TuneSettings(window_s=0.1, retries=0, tune_frame_timeout=False, max_rate_hz=200)
+
+    def slow_host(self: Tuner, step: Step) -> None:
+        _paced_step(step, device_edge_us=300.0, host_gap_us=320.0)
+
+    monkeypatch.setattr(Tuner, "_run_step", slow_host)
+    result = Tuner(config, registry, settings).run()
+    rec = result.recommendation
+    assert rec is not None, result.reason
+    held_unpaced = [s for s in result.steps if s.phase == "delay" and s.stable and not s.paced]
+    assert held_unpaced and all(s.delay_us < rec.delay_edge_us for s in held_unpaced)
+    # not the 200 µs the stretched gaps showed stable: at most the tolerance (50 µs) below
+    # the spacing the host achieved, and the bisection's 2 %
+    assert rec.delay_edge_us >= (320 - 50) * 0.98
+    assert rec.delay_host_limited and rec.delay_host_gap_us == 320.0
+    assert rec.delay_us >= rec.delay_edge_us
+    assert any(n.startswith("the host limits the delay: at ") for n in rec.notes)
+    assert result.device_edges is not None and result.device_edges["delay_host_limited"]
+
+    def quiet_host(self: Tuner, step: Step) -> None:
+        _paced_step(step, device_edge_us=300.0, host_gap_us=0.0)
+
+    monkeypatch.setattr(Tuner, "_run_step", quiet_host)
+    quiet = Tuner(config, registry, settings).run().recommendation
+    assert quiet is not None and not quiet.delay_host_limited and quiet.delay_host_gap_us is None
+    assert abs(quiet.delay_edge_us - 300) <= 0.02 * 300 + 1  # the devices' own edge
+    assert not any("limits the delay" in n for n in quiet.notes)
+
+
+def test_a_host_that_paces_no_delay_the_devices_held_is_named(
+        tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The host stretched every gap up to the largest delay tried: the devices
+    held only there, nothing was verified at its delay, and the host is the
+    answer."""
+    config = tmp_path / "fifo.yaml"
+    config.write_text(_config(channel, devices=4, parse_us=50, latency_us=100), encoding="utf-8")
+
+    def hopeless(self: Tuner, step: Step) -> None:
+        _paced_step(step, device_edge_us=300.0, host_gap_us=1e6)
+
+    monkeypatch.setattr(Tuner, "_run_step", hopeless)
+    settings = TuneSettings(window_s=0.1, retries=0, tune_frame_timeout=False, max_rate_hz=200,
+                            max_delay_us=800)
+    result = Tuner(config, registry, settings).run()
+    assert result.recommendation is None and result.host_limited
+    assert result.reason is not None and result.reason.startswith(
+        "the host is the limit: the devices held at 100 Hz only where the host did not pace")
+
+
+def test_a_fake_clock_steps_gaps_are_exact(tmp_path: Path, channel: str, registry: Registry) -> None:
+    """Under simulated time the host paces exactly: every step that measured
+    gaps is paced, and no delay is the host's."""
+    config = tmp_path / "fifo3.yaml"
+    config.write_text(_config(channel, devices=5, parse_us=300, latency_us=200, fifo=3,
+                              accept="all"), encoding="utf-8")
+    result = tune(config, registry, TuneSettings(window_s=0.3, tune_frame_timeout=False),
+                  fake_clock=True)
+    rec = result.recommendation
+    assert rec is not None, result.reason
+    measured = [s for s in result.steps if s.pacing_gaps]
+    assert measured and all(s.paced and s.pacing_slow_ratio == 0 for s in measured)
+    assert all(s.pacing_gap_p90_us == s.delay_us for s in measured)
+    assert not rec.delay_host_limited

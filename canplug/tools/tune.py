@@ -56,8 +56,9 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from canplug.errors import ConfigError
+from canplug.executor import Pacing
 from canplug.tools.tune_step import (WARMUP_CYCLES, Criteria, Recorder, Step, counters, judge,
-                                     measure)
+                                     measure, merge_pacing)
 
 if TYPE_CHECKING:
     from canplug.app import App
@@ -221,6 +222,13 @@ class Recommendation:
     host_ceiling_hz: float | None = None
     """The lowest rate at which the host's loop failed its own deadlines
     (``None``: it held every rate tried)."""
+    delay_host_limited: bool = False
+    """Whether the host, not the devices, set the delay edge: at a smaller
+    delay the devices held, but the host did not pace the frames at it (most
+    plans had a gap stretched: :attr:`Step.paced`), so that step vouched for
+    the spacing the host achieved, not for its delay."""
+    delay_host_gap_us: float | None = None
+    """The median gap the host achieved at the smallest such delay, µs."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -467,17 +475,20 @@ class Tuner:
 
     def _edge(self, start: float, first: Step, test: Callable[[float], Step],
               next_value: Callable[[float], float | None],
-              between: Callable[[float, float], float | None]) -> _Edge:
+              between: Callable[[float, float], float | None],
+              verdict: Callable[[Step], bool] | None = None) -> _Edge:
         """The one edge search of the procedure: from ``start`` (its step
         ``first``), step to ``next_value`` while the verdict stays ``first``'s;
         at the first change, bisect between the two (``between``: a value
-        strictly between, or ``None`` when they are close enough)."""
-        holds = self._holds(first)
+        strictly between, or ``None`` when they are close enough). The verdict
+        is ``verdict`` (default :meth:`_holds`)."""
+        judged = verdict if verdict is not None else self._holds
+        holds = judged(first)
         value, step = start, first
         changed: tuple[float, Step] | None = None
         while (nxt := next_value(value)) is not None:
             trial = test(nxt)
-            if self._holds(trial) != holds:
+            if judged(trial) != holds:
                 changed = (nxt, trial)
                 break
             value, step = nxt, trial
@@ -486,7 +497,7 @@ class Tuner:
         same, other = (value, step), changed
         while (mid := between(same[0], other[0])) is not None:
             trial = test(mid)
-            if self._holds(trial) == holds:
+            if judged(trial) == holds:
                 same = (mid, trial)
             else:
                 other = (mid, trial)
@@ -537,6 +548,21 @@ class Tuner:
                 and self._frames * step.delay_us * 1e-6 * step.rate_hz < 1):
             failed.discard("overruns")
         return not failed
+
+    def _vouches(self, step: Step) -> bool:
+        """Whether a step holds for the delay search: :meth:`_holds`, and on
+        the real clock the host paced its plans at the asked delay (a step
+        whose gaps the host stretched held at a wider spacing: it does not
+        vouch for the delay asked)."""
+        return self._holds(step) and (self.fake_clock or step.paced)
+
+    def _unpaced_words(self, step: Step) -> str:
+        """What the host did to a step's spacing, in words."""
+        return (f"at {_fmt(step.delay_us)} µs the host spaced the frames wider than asked in "
+                f"{100 * (step.pacing_plans_slow_ratio or 0):.0f} % of the plans ("
+                f"{100 * (step.pacing_slow_ratio or 0):.0f} % of {step.pacing_gaps} gaps; median "
+                f"gap {_fmt(step.pacing_gap_p50_us or 0)} µs, 90 % at most "
+                f"{_fmt(step.pacing_gap_p90_us or 0)} µs)")
 
     def _host_failed(self, step: Step) -> bool:
         """Whether, on the real clock, a step failed the host's own criteria
@@ -598,11 +624,17 @@ class Tuner:
         def at_r0(delay: float) -> Step:
             return self._test("delay", r0, delay)
 
-        if self._holds(first):
-            edge = self._edge(d0, first, at_r0, self._delay_down, self._delay_between)
+        if self._vouches(first):
+            edge = self._edge(d0, first, at_r0, self._delay_down, self._delay_between,
+                              self._vouches)
         else:
             edge = self._edge(d0, first, at_r0, lambda d: self._delay_up(d, d_top),
-                              self._delay_between)
+                              self._delay_between, self._vouches)
+        # the steps the devices held but the host did not pace: they vouch for the
+        # spacing it achieved, not for their delay
+        unpaced = sorted((s for s in self._steps if s.phase in ("verify", "delay") and not s.retried
+                          and s.rate_hz == r0 and self._holds(s) and not self._vouches(s)),
+                         key=lambda s: s.delay_us)
         if edge.good is None:
             bad = edge.bad_step or first
             result.reason = (f"no delay from {_fmt(d0)} to {_fmt(d_top)} µs held at {_fmt(r0)} Hz "
@@ -615,9 +647,19 @@ class Tuner:
                                      "; lower the start rate, and check that every device is "
                                      "powered and wired", "; tune on a quieter machine, or lower "
                                      "--start-rate"))
+            elif unpaced:
+                result.host_limited = True
+                result.reason = (f"the host is the limit: the devices held at {_fmt(r0)} Hz only "
+                                 f"where the host did not pace the frames at the asked delay "
+                                 f"({self._unpaced_words(unpaced[-1])}): no delay was verified; "
+                                 "tune on a quieter machine, or see docs/timing.md (precise "
+                                 "waits, priority)")
             return
         stable_d = edge.good
         delay_edge_found = edge.bad is not None
+        below = [s for s in unpaced if s.delay_us < stable_d]
+        delay_host_limited = bool(below)
+        delay_host_gap_us = below[0].pacing_gap_p50_us if below else None
         d_rec = float(math.ceil(stable_d * margin)) if delay_edge_found else stable_d
         d_rec = min(d_rec, 100_000.0)
 
@@ -655,7 +697,17 @@ class Tuner:
                                 f"stable down to {_fmt(stable_d)} µs, the smallest tried, as is")
         notes: list[str] = []
         result.device_edges = {"delay_edge_us": stable_d, "delay_edge_found": delay_edge_found,
-                               "rate_edge_hz": stable_r, "rate_limited_by": limited_by}
+                               "rate_edge_hz": stable_r, "rate_limited_by": limited_by,
+                               "delay_host_limited": delay_host_limited,
+                               "delay_host_gap_us": delay_host_gap_us}
+        if delay_host_limited:
+            notes.append(f"the host limits the delay: {self._unpaced_words(below[0])}, so the "
+                         f"devices held there at the spacing it achieved, not at the delay; "
+                         f"{_fmt(stable_d)} µs is the smallest delay the host paced and the "
+                         "devices held, their own edge may be lower (a quieter host, "
+                         "docs/timing.md)")
+            rule += (f"; the delay edge is the host's: below {_fmt(stable_d)} µs it did not pace "
+                     "at the delay asked")
         # the host's own ceiling: the lowest rate at which its loop overran while
         # the devices held (their verdicts taken over the cycles it met)
         ran = [s for s in self._steps if not s.retried and s.cycles]
@@ -733,7 +785,8 @@ class Tuner:
             devices=[spec.devices[i].name for i in target.devices],
             delay_edge_us=stable_d, delay_edge_found=delay_edge_found, rate_edge_hz=stable_r,
             rate_limited_by=limited_by, margin=margin, rule=rule, confirmed=confirmed, notes=notes,
-            host_limited=host_limited, host_ceiling_hz=host_ceiling)
+            host_limited=host_limited, host_ceiling_hz=host_ceiling,
+            delay_host_limited=delay_host_limited, delay_host_gap_us=delay_host_gap_us)
         result.recommendation = rec
 
         # 5. the frame timeout: the longest time in the TX path at the recommendation
@@ -901,8 +954,15 @@ class Tuner:
                 app.sim.clear_residence()
             for bus in app.system.buses.values():
                 bus.counters.tx_wait_max_ns = 0
+            # the gaps the host achieves between a plan's frames, against the asked delay
+            executors = list(app.system.executors.values())
+            for executor in executors:
+                executor.pacing = Pacing()
             if not self._stop:
                 app.loop.run(duration_s=window, on_status=each_cycle, status_interval_s=1e-9)
+            pacing = merge_pacing([e.pacing for e in executors if e.pacing is not None])
+            for executor in executors:
+                executor.pacing = None
             snapshot = app.snapshot()
             sim_stats = app.sim.stats() if app.sim is not None else None
         finally:
@@ -914,7 +974,8 @@ class Tuner:
         period = round(1e9 / app.loop.rate_hz)
         measured = measure(recorder, period, window_cycles=round(step.window_s * app.loop.rate_hz),
                            host_stalls=not self.fake_clock)
-        judge(step, snapshot, self.settings.criteria, self._ceilings, sim_stats, window=measured)
+        judge(step, snapshot, self.settings.criteria, self._ceilings, sim_stats, window=measured,
+              pacing=pacing)
 
 
 def _sweep_converter_phases(data: dict[str, Any], window_s: float) -> None:

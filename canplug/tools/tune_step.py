@@ -20,7 +20,14 @@ sent in:
   judged apart, ``host_missed`` / ``host_late``, with the stale events
   around such cycles (``host_stale``); the cycles themselves are counted
   (``host_stalls``). So a busy host does not make a device look slow, and a
-  host that stalls in most cycles is a failure of its own (``host``).
+  host that stalls in most cycles is a failure of its own (``host``);
+- **the host's pacing** (real clock): the executors measure the real gaps
+  between the frames of each plan (:class:`canplug.executor.Pacing`). A host
+  that is preempted spaces them wider than asked, and the devices see the
+  wider spacing: a step whose plans were mostly stretched
+  (``pacing_plans_slow_ratio`` above :data:`HOST_PACING_FAILS_AT`) held at
+  the spacing the host achieved, not at the asked delay (:attr:`Step.paced`);
+  it is no criterion of its own, the delay search reads it.
 """
 
 from __future__ import annotations
@@ -32,12 +39,13 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from canplug.device_parts import LATE, MISSED
+from canplug.executor import Pacing
 
 if TYPE_CHECKING:
     from canplug.app import App
 
 __all__ = ["Criteria", "Step", "Tally", "Window", "judge", "counters", "measure", "WARMUP_CYCLES",
-           "WARMUP_SHARE", "HOST_SLACK", "HOST_FAILS_AT"]
+           "WARMUP_SHARE", "HOST_SLACK", "HOST_FAILS_AT", "HOST_PACING_FAILS_AT", "merge_pacing"]
 
 WARMUP_CYCLES = 2
 """Cycles after the enable frames that a step never judges: the first
@@ -53,6 +61,10 @@ more took it away)."""
 HOST_FAILS_AT = 0.5
 """When more than this share of a step's cycles are the host's stalls, the
 devices cannot be judged: the step fails (``host``)."""
+HOST_PACING_FAILS_AT = 0.5
+"""When more than this share of a step's plans had a gap stretched past the
+asked delay (beyond :func:`canplug.executor.Pacing.tolerance_ns`), the host
+did not pace at the delay: what held there held at a wider spacing."""
 _STALE_AROUND = 3
 """Stale events within this many cycles after a stall are the host's."""
 
@@ -152,6 +164,18 @@ class Step:
     """The longest a send waited for the host's TX path to take a frame."""
     tx_errors: int = 0
     """Sends the TX path refused for good (a frame timeout ran out)."""
+    pacing_gaps: int = 0
+    """Gaps measured between consecutive frames of the judged cycles' plans
+    (a delay of 0: none; a fake clock: none either, its gaps are exact)."""
+    pacing_slow_ratio: float | None = None
+    """The share of those gaps longer than asked by more than the tolerance
+    (max(50 µs, 10 % of the delay)): the host's wake-ups and sends late."""
+    pacing_plans_slow_ratio: float | None = None
+    """The share of plans with such a gap: no device saw them at the asked delay."""
+    pacing_gap_p50_us: float | None = None
+    """The median gap, µs (the spacing the devices mostly saw)."""
+    pacing_gap_p90_us: float | None = None
+    """The gap 90 % of gaps were at most, µs."""
     failures: list[str] = field(default_factory=list)
     """The criteria that failed, each ``name: measured > threshold``."""
     failed: list[str] = field(default_factory=list)
@@ -170,6 +194,14 @@ class Step:
     def stable(self) -> bool:
         """Whether every criterion held (and the step ran to its end)."""
         return not self.failed and not self.interrupted
+
+    @property
+    def paced(self) -> bool:
+        """Whether the host paced the step's plans at the asked delay (not
+        measured: taken as paced). When not, what the devices did was at the
+        wider spacing the host achieved (:attr:`pacing_gap_p50_us`)."""
+        ratio = self.pacing_plans_slow_ratio
+        return ratio is None or ratio <= HOST_PACING_FAILS_AT
 
     @property
     def host_only(self) -> bool:
@@ -196,6 +228,7 @@ class Step:
         out["reply_ratio"] = self.reply_ratio
         out["overrun_ratio"] = self.overrun_ratio
         out["host_only"] = self.host_only
+        out["paced"] = self.paced
         return out
 
 
@@ -372,9 +405,23 @@ def measure(recorder: Recorder, period_ns: int, *, window_cycles: int,
                   tallies=tallies)
 
 
+def merge_pacing(measured: Sequence[Pacing]) -> Pacing:
+    """Several buses' :class:`Pacing` as one (a step's)."""
+    out = Pacing()
+    for pacing in measured:
+        out.gaps += pacing.gaps
+        out.stretched += pacing.stretched
+        out.plans += pacing.plans
+        out.plans_stretched += pacing.plans_stretched
+        out.delay_ns = max(out.delay_ns, pacing.delay_ns)
+        out.gaps_ns.extend(pacing.gaps_ns)
+    return out
+
+
 def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
           load_ceilings: Mapping[str, float], sim_stats: Mapping[str, Any] | None = None, *,
-          baseline: Mapping[str, Any] | None = None, window: Window | None = None) -> None:
+          baseline: Mapping[str, Any] | None = None, window: Window | None = None,
+          pacing: Pacing | None = None) -> None:
     """Fill ``step`` in from an engine's snapshot (:meth:`canplug.app.App.snapshot`,
     at the end of the step's window) and judge it by ``criteria``, each bus's
     load against its entry in ``load_ceilings`` (100 % if absent).
@@ -384,7 +431,15 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
     ``baseline`` (:func:`counters`, at the start-up's end) are taken off the
     snapshot's (what they missed is :attr:`Step.startup_missed`). The
     simulator's counters (``sim_stats``), if given, add the firmware's drops
-    and the TX path's residence."""
+    and the TX path's residence; the executors' ``pacing`` (:func:`merge_pacing`),
+    if given, the gaps the host achieved (:attr:`Step.paced`: no criterion)."""
+    if pacing is not None and pacing.gaps:
+        step.pacing_gaps = pacing.gaps
+        step.pacing_slow_ratio = pacing.stretched / pacing.gaps
+        step.pacing_plans_slow_ratio = pacing.stretched_plan_ratio
+        for share, name in ((0.5, "pacing_gap_p50_us"), (0.9, "pacing_gap_p90_us")):
+            gap = pacing.gap_percentile_ns(share)
+            setattr(step, name, None if gap is None else round(gap / 1e3, 1))
     base = baseline if baseline is not None else {}
     base_loop: Mapping[str, Any] = base.get("loop", {})
     base_devices: Mapping[str, Any] = base.get("devices", {})
