@@ -366,6 +366,23 @@ def test_a_delay_the_host_did_not_pace_does_not_vouch_for_it(
     assert not any("limits the delay" in n for n in quiet.notes)
 
 
+def test_the_summary_names_the_host_of_the_delay(
+        tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    config = tmp_path / "fifo.yaml"
+    config.write_text(_config(channel, devices=4, parse_us=50, latency_us=100), encoding="utf-8")
+
+    def slow_host(self: Tuner, step: Step) -> None:
+        _paced_step(step, device_edge_us=300.0, host_gap_us=320.0)
+
+    monkeypatch.setattr(Tuner, "_run_step", slow_host)
+    assert main(["tune", str(config), "--window", "0.1", "--max-rate", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "the host is the limit of the delay: below the delay edge it did not space the " \
+           "frames as asked (median gap 320 µs)" in out
+    assert "note: the host limits the delay: at " in out
+
+
 def test_a_host_that_paces_no_delay_the_devices_held_is_named(
         tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
     """The host stretched every gap up to the largest delay tried: the devices

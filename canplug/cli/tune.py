@@ -310,6 +310,11 @@ class _Table:
                         "not the devices' edge (see the note)")
         elif rec.host_ceiling_hz is not None:
             self._print(f"host: its loop failed its deadlines at {rec.host_ceiling_hz:g} Hz")
+        if rec.delay_host_limited:
+            self._print("the host is the limit of the delay: below the delay edge it did not "
+                        "space the frames as asked (median gap "
+                        f"{rec.delay_host_gap_us or 0:g} µs), so no smaller delay was verified "
+                        "(see the note)")
         for note in rec.notes:
             self._print(f"note: {note}")
         if written:
