@@ -217,6 +217,26 @@ def test_replies_the_host_gave_less_than_a_period_are_its_own() -> None:
     assert (exact.tallies["m1"].late, exact.host_stalls) == (1, 0)  # a fake clock: no stall
 
 
+def test_a_residence_in_the_host_s_stall_is_its_own() -> None:
+    """Issue 23, the frame timeout on a busy host: a catch-up after a stall
+    sends a cycle's commands into the last one's replies, and a command
+    waits on the wire far longer than the TX path ever makes it wait. The
+    residences of frames sent in the host's stalls are kept apart."""
+    starts = [k * P for k in range(30)]
+    starts[10] += 800_000
+    verdicts = [(s + 1000, ON_TIME) for s in starts]
+    residences = [(s + 1000, 300_000) for s in starts]
+    residences[10] = (starts[10] + 1000, 1_100_000)  # the catch-up's frame
+    window = measure(_Recorded(starts, verdicts), P, window_cycles=28, host_stalls=True,  # type: ignore[arg-type]
+                     residences=residences)
+    assert window.residence_max_ns == 300_000 and window.residence_stalled_max_ns == 1_100_000
+    exact = measure(_Recorded(starts, verdicts), P, window_cycles=28, host_stalls=False,  # type: ignore[arg-type]
+                    residences=residences)
+    assert exact.residence_max_ns == 1_100_000 and exact.residence_stalled_max_ns is None
+    assert measure(_Recorded(starts, verdicts), P, window_cycles=28,  # type: ignore[arg-type]
+                   host_stalls=True).residence_max_ns is None
+
+
 def test_a_host_that_cannot_hold_its_loop_is_named(
         tmp_path: Path, channel: str, registry: Registry, monkeypatch: pytest.MonkeyPatch) -> None:
     """On the real clock the host's overruns are its own: the devices, judged

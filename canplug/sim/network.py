@@ -437,6 +437,18 @@ class Simulation:
             if network.model is not None:
                 network.model.counters.host_residence_max_ns = 0
 
+    def log_residences(self, on: bool) -> None:
+        """Start (afresh) or stop logging each host frame's ``(sent_ns,
+        residence_ns)`` on the buses' models (:attr:`BusModel.residences`)."""
+        for network in self.networks:
+            if network.model is not None:
+                network.model.residences = [] if on else None
+
+    def residences(self) -> list[tuple[int, int]]:
+        """What :meth:`log_residences` logged, every bus together."""
+        return [r for n in self.networks if n.model is not None and n.model.residences is not None
+                for r in n.model.residences]
+
     def __enter__(self) -> Simulation:
         return self
 

@@ -205,6 +205,11 @@ class BusModel:
         self._poll_ns = 0 if sim.converter is None else round(
             sim.converter.poll_interval_us * 1e3 * (1 + sim.converter.drift_ppm * 1e-6))
         self._sent_at: dict[int, int] = {}  # id(host frame) -> when the host sent it
+        self.residences: list[tuple[int, int]] | None = None
+        """When a list (``None``: off), each host frame's ``(sent_ns,
+        residence_ns)`` as it completes on the wire (what
+        ``host_residence_max_ns`` is the longest of), for a caller that
+        judges them apart (``canplug tune``: not those of the host's stalls)."""
         self._poll_due: int | None = None
         self._tick_floor = [0] * len(self.devices)
         self.trace: Callable[[str, int, can.Message], None] | None = None
@@ -366,8 +371,11 @@ class BusModel:
         self._note("wire_end", t, msg)
         if sender == _HOST_NODE:
             sent = self._sent_at.pop(id(msg), None)
-            if sent is not None and t - sent > self.counters.host_residence_max_ns:
-                self.counters.host_residence_max_ns = t - sent
+            if sent is not None:
+                if t - sent > self.counters.host_residence_max_ns:
+                    self.counters.host_residence_max_ns = t - sent
+                if self.residences is not None:
+                    self.residences.append((sent, t - sent))
         self._arrive(t, msg, sender)
         self._want_arbitration(t)
 

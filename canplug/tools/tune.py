@@ -824,7 +824,11 @@ class Tuner:
             basis = measured
             rec.frame_timeout_rule = (
                 f"the longest time a command spent in the host's TX path, from its send until "
-                f"it was complete on the wire: {measured:.0f} µs x {rec.margin:g}")
+                f"it was complete on the wire: {measured:.0f} µs x {rec.margin:g}"
+                + ("" if not confirm.residence_stalled_max_us
+                   or confirm.residence_stalled_max_us <= measured else
+                   f" (up to {confirm.residence_stalled_max_us:.0f} µs in the host's stalls, "
+                   "left out: a catch-up's wait is the host's)"))
         else:
             # the TX path does not say when a frame left: its longest send, at
             # least the time the bus takes to carry one cycle's frames (what a send
@@ -952,6 +956,7 @@ class Tuner:
             # commands back to back are a burst the steady state never sends
             if app.sim is not None:
                 app.sim.clear_residence()
+                app.sim.log_residences(True)
             for bus in app.system.buses.values():
                 bus.counters.tx_wait_max_ns = 0
             # the gaps the host achieves between a plan's frames, against the asked delay
@@ -965,6 +970,9 @@ class Tuner:
                 executor.pacing = None
             snapshot = app.snapshot()
             sim_stats = app.sim.stats() if app.sim is not None else None
+            residences = app.sim.residences() if app.sim is not None else []
+            if app.sim is not None:
+                app.sim.log_residences(False)
         finally:
             self._app = None
             if recorder is not None:
@@ -973,7 +981,7 @@ class Tuner:
         assert recorder is not None
         period = round(1e9 / app.loop.rate_hz)
         measured = measure(recorder, period, window_cycles=round(step.window_s * app.loop.rate_hz),
-                           host_stalls=not self.fake_clock)
+                           host_stalls=not self.fake_clock, residences=residences)
         judge(step, snapshot, self.settings.criteria, self._ceilings, sim_stats, window=measured,
               pacing=pacing)
 

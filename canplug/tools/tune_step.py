@@ -160,6 +160,9 @@ class Step:
     residence_max_us: float | None = None
     """Simulated buses: the longest a command took from its send until it was
     complete on the wire."""
+    residence_stalled_max_us: float | None = None
+    """The longest residence of a command sent in the host's stalls (real
+    clock), left out of :attr:`residence_max_us`."""
     send_wait_max_us: float | None = None
     """The longest a send waited for the host's TX path to take a frame."""
     tx_errors: int = 0
@@ -257,6 +260,11 @@ class Window:
     host_stalls: int = 0
     host_stale: int = 0
     tallies: dict[str, Tally] = field(default_factory=dict)
+    residence_max_ns: int | None = None
+    """The longest a host frame took from its send until complete on the
+    wire (simulated buses, ``residences`` given), its cycle not a host's stall."""
+    residence_stalled_max_ns: int | None = None
+    """The same over the frames sent in the host's stalls (``None``: none)."""
 
 
 def counters(app: App) -> dict[str, Any]:
@@ -329,11 +337,15 @@ class Recorder:
 
 
 def measure(recorder: Recorder, period_ns: int, *, window_cycles: int,
-            host_stalls: bool) -> Window:
+            host_stalls: bool, residences: Sequence[tuple[int, int]] = ()) -> Window:
     """The judged window of a recorded step: the warm-up found (see the
     module docstring), the verdicts of the frames sent in the judged cycles
     tallied per device (a frame still owed at the end is not judged), the
-    host's stalls (``host_stalls``: the real clock) set apart."""
+    host's stalls (``host_stalls``: the real clock) set apart. The simulated
+    wire's ``(sent_ns, residence_ns)`` of each host frame, if given, give the
+    longest residence outside the host's stalls and inside them apart (a
+    stall's catch-up sends a cycle's commands into the last one's replies:
+    that wait is the host's)."""
     cycles = recorder.cycles
     starts = [c.start_ns for c in cycles]
     n = len(cycles)
@@ -399,10 +411,13 @@ def measure(recorder: Recorder, period_ns: int, *, window_cycles: int,
     events = sum(cycles[k].events - cycles[k - 1].events for k in judged)
     host_stale = sum(cycles[k].events - cycles[k - 1].events for k in judged
                      if any(k - j in stalled for j in range(_STALE_AROUND + 1)))
+    inside = [r for sent, r in residences if cycle_of(sent) in stalled]
+    outside = [r for sent, r in residences if cycle_of(sent) not in stalled]
     return Window(cycles=max(0, n - first), warmup_cycles=first,
                   overruns=sum(1 for k in range(first, n) if cycles[k].overran),
                   stale_events=events - host_stale, host_stalls=len(stalled), host_stale=host_stale,
-                  tallies=tallies)
+                  tallies=tallies, residence_max_ns=max(outside, default=None),
+                  residence_stalled_max_ns=max(inside, default=None))
 
 
 def merge_pacing(measured: Sequence[Pacing]) -> Pacing:
@@ -513,6 +528,11 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
             longest = max(longest, int(stats.get("bus", {}).get("host_residence_max_ns", 0)))
         if longest:
             step.residence_max_us = longest / 1e3
+        if window is not None and window.residence_max_ns is not None:
+            # the host's stalls' frames apart: a catch-up's wait is not the TX path's
+            step.residence_max_us = window.residence_max_ns / 1e3
+            if window.residence_stalled_max_ns is not None:
+                step.residence_stalled_max_us = window.residence_stalled_max_ns / 1e3
     worst = step.worst_missed_ratio
     if worst is not None and worst > criteria.max_missed_ratio:
         step.failed.insert(0, "missed")
