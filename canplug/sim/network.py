@@ -72,21 +72,28 @@ class _ArrivalQueue(queue.Queue[Any]):
     """A virtual bus's receive queue that stamps each frame with ``clock``
     as it is put, which happens inside the sender's ``send``.
 
-    ``admit``, when set, is asked first (inside the send) whether the frame
-    finds room on the host's side of the simulated bus; a ``False`` refuses
-    the send with ENOBUFS, as a full SocketCAN queue does."""
+    ``admit``, when set, is asked first (inside the send, with the frame's
+    stamp) whether the frame finds room on the host's side of the simulated
+    bus; a ``False`` refuses the send with ENOBUFS, as a full SocketCAN queue
+    does. The stamp is read before ``admit`` runs: what it does (an inline
+    model brought up to the stamp, on the sender's thread, for a time that
+    varies with the model's backlog) is the simulator's work, not the time
+    the host handed the frame over (stamped after it, evenly paced frames
+    reached the firmware from 30 µs to 80 µs off their spacing on a real
+    clock)."""
 
     def __init__(self, clock: Clock) -> None:
         super().__init__()
         self._clock = clock
-        self.admit: Callable[[], bool] | None = None
+        self.admit: Callable[[int], bool] | None = None
 
     def _put(self, item: Any) -> None:
+        now = self._clock.now_ns()
         admit = self.admit
-        if admit is not None and not admit():
+        if admit is not None and not admit(now):
             raise can.CanOperationError("simulated host TX queue full: no buffer space available",
                                         error_code=errno.ENOBUFS)
-        self.queue.append((self._clock.now_ns(), item))
+        self.queue.append((now, item))
 
 
 def _virtual_sender(bus: can.BusABC) -> Callable[[can.Message], None] | None:
@@ -253,23 +260,24 @@ class SimNetwork:
         if tap is not None:
             tap(msg, True)
 
-    def _admit(self) -> bool:
+    def _admit(self, now_ns: int) -> bool:
         """Inside the host's send (pumped inline only: the host's thread runs
-        the model): bring the model up to now, and whether the frame finds
-        room on the host's side; counted when it does not."""
+        the model): bring the model up to the frame's stamp ``now_ns``, and
+        whether the frame finds room on the host's side; counted when it
+        does not."""
         model = self.model
         if model is None or self._thread is not None:
             return True  # a background thread runs the model: a full queue drops
-        self.pump()
+        self.pump(now_ns)
         if model.host_has_room():
             return True
         model.counters.host_tx_refused += 1
         return False
 
-    def pump(self) -> int:
-        """Do what is due up to now: take every frame that has arrived, send
-        what the devices (and the bus model) have due. Returns how many host
-        frames were taken."""
+    def pump(self, until_ns: int | None = None) -> int:
+        """Do what is due up to now (or ``until_ns``): take every frame that
+        has arrived, send what the devices (and the bus model) have due.
+        Returns how many host frames were taken."""
         if self.model is None:
             self._tick()
             count = 0
@@ -277,7 +285,7 @@ class SimNetwork:
                 self._handle(item[1])
                 count += 1
             return count
-        now = self._clock.now_ns()
+        now = self._clock.now_ns() if until_ns is None else until_ns
         count = 0
         while (item := self._receive(0.0)) is not None:
             if not item[1].is_error_frame:
