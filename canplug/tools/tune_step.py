@@ -24,7 +24,7 @@ sent in:
 - **the host's pacing** (real clock): the executors measure the real gaps
   between the frames of each plan (:class:`canplug.executor.Pacing`). A host
   that is preempted spaces them wider than asked, and the devices see the
-  wider spacing: a step whose plans were mostly stretched
+  wider spacing: a step whose plans were nearly all stretched
   (``pacing_plans_slow_ratio`` above :data:`HOST_PACING_FAILS_AT`) held at
   the spacing the host achieved, not at the asked delay (:attr:`Step.paced`);
   it is no criterion of its own, the delay search reads it.
@@ -61,10 +61,16 @@ more took it away)."""
 HOST_FAILS_AT = 0.5
 """When more than this share of a step's cycles are the host's stalls, the
 devices cannot be judged: the step fails (``host``)."""
-HOST_PACING_FAILS_AT = 0.5
+HOST_PACING_FAILS_AT = 0.9
 """When more than this share of a step's plans had a gap stretched past the
 asked delay (beyond :func:`canplug.executor.Pacing.tolerance_ns`), the host
-did not pace at the delay: what held there held at a wider spacing."""
+did not pace at the delay: what held there held at a wider spacing. Below
+it, at least a tenth of the plans reached the devices at the delay asked
+throughout, and a device that fails at that spacing would have failed in
+each of them, far above the missed criterion (0.1 %): the step vouches for
+its delay. (On a 2-core host with a CPU hog a core, a third to three
+quarters of 1-2 ms plans had a gap stretched by a preemption of 3-5 ms;
+their median gap was the delay asked.)"""
 _STALE_AROUND = 3
 """Stale events within this many cycles after a stall are the host's."""
 
