@@ -482,3 +482,37 @@ def test_the_actuator_model_takes_a_type_without_an_effort_command(
     finally:
         system.shutdown()
         sim.close()
+
+
+def test_a_host_frame_is_stamped_before_the_inline_model_catches_up(
+        channel: str, registry: Registry) -> None:
+    """Issue 23, the busy host: inside each send the inline model is brought
+    up to the frame's time, on the host's thread, for as long as its
+    backlog takes (here: the clock moves 120 µs in the second send's pump).
+    The frame is stamped when the send hands it over, before that work, so
+    evenly paced frames reach the firmware evenly spaced."""
+    text = _config(channel, 3, bus_sim="wire: true", rate_hz=100)
+    clock = FakeClock()
+    with _rig(text, registry, clock) as (system, sim):
+        model = sim.networks[0].model
+        assert model is not None
+        stamps: list[int] = []
+        costs = iter([0, 120_000] + [0] * 100)
+        run_until, host_frame = model.run_until, model.host_frame
+
+        def slow_run_until(t: int) -> None:
+            clock.set_ns(clock.now_ns() + next(costs, 0))
+            run_until(t)
+
+        def stamped(t: int, msg: can.Message) -> None:
+            stamps.append(t)
+            host_frame(t, msg)
+
+        model.run_until = slow_run_until  # type: ignore[method-assign]
+        model.host_frame = stamped  # type: ignore[method-assign]
+        executor = FrameExecutor(system.buses["can0"], clock)
+        frames = [can.Message(arbitration_id=0x1, is_extended_id=False, data=[i]) for i in range(3)]
+        start = clock.now_ns()
+        executor.execute(WritePlan.of(frames, inter_frame_delay_ns=200_000))
+        sim.pump()
+        assert [t - start for t in stamps] == [0, 200_000, 400_000]
