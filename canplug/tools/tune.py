@@ -224,11 +224,13 @@ class Recommendation:
     (``None``: it held every rate tried)."""
     delay_host_limited: bool = False
     """Whether the host, not the devices, set the delay edge: at a smaller
-    delay the devices held, but the host did not pace the frames at it (most
-    plans had a gap stretched: :attr:`Step.paced`), so that step vouched for
-    the spacing the host achieved, not for its delay."""
+    delay the devices held, but the host did not pace the frames at it (more
+    than 90 % of the plans had a gap stretched: :attr:`Step.paced`), so that
+    step did not vouch for its delay."""
     delay_host_gap_us: float | None = None
-    """The median gap the host achieved at the smallest such delay, µs."""
+    """The median gap the host achieved at the smallest such delay, µs (a
+    host preempted now and then keeps the median near the delay; the note
+    gives the 90th percentile too)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
