@@ -20,7 +20,14 @@ sent in:
   judged apart, ``host_missed`` / ``host_late``, with the stale events
   around such cycles (``host_stale``); the cycles themselves are counted
   (``host_stalls``). So a busy host does not make a device look slow, and a
-  host that stalls in most cycles is a failure of its own (``host``).
+  host that stalls in most cycles is a failure of its own (``host``);
+- **the host's pacing** (real clock): the executors measure the real gaps
+  between the frames of each plan (:class:`canplug.executor.Pacing`). A host
+  that is preempted spaces them wider than asked, and the devices see the
+  wider spacing: a step whose plans were nearly all stretched
+  (``pacing_plans_slow_ratio`` above :data:`HOST_PACING_FAILS_AT`) held at
+  the spacing the host achieved, not at the asked delay (:attr:`Step.paced`);
+  it is no criterion of its own, the delay search reads it.
 """
 
 from __future__ import annotations
@@ -32,12 +39,13 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from canplug.device_parts import LATE, MISSED
+from canplug.executor import Pacing
 
 if TYPE_CHECKING:
     from canplug.app import App
 
 __all__ = ["Criteria", "Step", "Tally", "Window", "judge", "counters", "measure", "WARMUP_CYCLES",
-           "WARMUP_SHARE", "HOST_SLACK", "HOST_FAILS_AT"]
+           "WARMUP_SHARE", "HOST_SLACK", "HOST_FAILS_AT", "HOST_PACING_FAILS_AT", "merge_pacing"]
 
 WARMUP_CYCLES = 2
 """Cycles after the enable frames that a step never judges: the first
@@ -53,6 +61,16 @@ more took it away)."""
 HOST_FAILS_AT = 0.5
 """When more than this share of a step's cycles are the host's stalls, the
 devices cannot be judged: the step fails (``host``)."""
+HOST_PACING_FAILS_AT = 0.9
+"""When more than this share of a step's plans had a gap stretched past the
+asked delay (beyond :func:`canplug.executor.Pacing.tolerance_ns`), the host
+did not pace at the delay: what held there held at a wider spacing. Below
+it, at least a tenth of the plans reached the devices at the delay asked
+throughout, and a device that fails at that spacing would have failed in
+each of them, far above the missed criterion (0.1 %): the step vouches for
+its delay. (On a 2-core host with a CPU hog a core, a third to three
+quarters of 1-2 ms plans had a gap stretched by a preemption of 3-5 ms;
+their median gap was the delay asked.)"""
 _STALE_AROUND = 3
 """Stale events within this many cycles after a stall are the host's."""
 
@@ -148,10 +166,25 @@ class Step:
     residence_max_us: float | None = None
     """Simulated buses: the longest a command took from its send until it was
     complete on the wire."""
+    residence_stalled_max_us: float | None = None
+    """The longest residence of a command sent in the host's stalls (real
+    clock), left out of :attr:`residence_max_us`."""
     send_wait_max_us: float | None = None
     """The longest a send waited for the host's TX path to take a frame."""
     tx_errors: int = 0
     """Sends the TX path refused for good (a frame timeout ran out)."""
+    pacing_gaps: int = 0
+    """Gaps measured between consecutive frames of the judged cycles' plans
+    (a delay of 0: none; a fake clock: none either, its gaps are exact)."""
+    pacing_slow_ratio: float | None = None
+    """The share of those gaps longer than asked by more than the tolerance
+    (max(50 µs, 10 % of the delay)): the host's wake-ups and sends late."""
+    pacing_plans_slow_ratio: float | None = None
+    """The share of plans with such a gap: no device saw them at the asked delay."""
+    pacing_gap_p50_us: float | None = None
+    """The median gap, µs (the spacing the devices mostly saw)."""
+    pacing_gap_p90_us: float | None = None
+    """The gap 90 % of gaps were at most, µs."""
     failures: list[str] = field(default_factory=list)
     """The criteria that failed, each ``name: measured > threshold``."""
     failed: list[str] = field(default_factory=list)
@@ -170,6 +203,14 @@ class Step:
     def stable(self) -> bool:
         """Whether every criterion held (and the step ran to its end)."""
         return not self.failed and not self.interrupted
+
+    @property
+    def paced(self) -> bool:
+        """Whether the host paced the step's plans at the asked delay (not
+        measured: taken as paced). When not, what the devices did was at the
+        wider spacing the host achieved (:attr:`pacing_gap_p50_us`)."""
+        ratio = self.pacing_plans_slow_ratio
+        return ratio is None or ratio <= HOST_PACING_FAILS_AT
 
     @property
     def host_only(self) -> bool:
@@ -196,6 +237,7 @@ class Step:
         out["reply_ratio"] = self.reply_ratio
         out["overrun_ratio"] = self.overrun_ratio
         out["host_only"] = self.host_only
+        out["paced"] = self.paced
         return out
 
 
@@ -224,6 +266,11 @@ class Window:
     host_stalls: int = 0
     host_stale: int = 0
     tallies: dict[str, Tally] = field(default_factory=dict)
+    residence_max_ns: int | None = None
+    """The longest a host frame took from its send until complete on the
+    wire (simulated buses, ``residences`` given), its cycle not a host's stall."""
+    residence_stalled_max_ns: int | None = None
+    """The same over the frames sent in the host's stalls (``None``: none)."""
 
 
 def counters(app: App) -> dict[str, Any]:
@@ -296,11 +343,15 @@ class Recorder:
 
 
 def measure(recorder: Recorder, period_ns: int, *, window_cycles: int,
-            host_stalls: bool) -> Window:
+            host_stalls: bool, residences: Sequence[tuple[int, int]] = ()) -> Window:
     """The judged window of a recorded step: the warm-up found (see the
     module docstring), the verdicts of the frames sent in the judged cycles
     tallied per device (a frame still owed at the end is not judged), the
-    host's stalls (``host_stalls``: the real clock) set apart."""
+    host's stalls (``host_stalls``: the real clock) set apart. The simulated
+    wire's ``(sent_ns, residence_ns)`` of each host frame, if given, give the
+    longest residence outside the host's stalls and inside them apart (a
+    stall's catch-up sends a cycle's commands into the last one's replies:
+    that wait is the host's)."""
     cycles = recorder.cycles
     starts = [c.start_ns for c in cycles]
     n = len(cycles)
@@ -366,15 +417,32 @@ def measure(recorder: Recorder, period_ns: int, *, window_cycles: int,
     events = sum(cycles[k].events - cycles[k - 1].events for k in judged)
     host_stale = sum(cycles[k].events - cycles[k - 1].events for k in judged
                      if any(k - j in stalled for j in range(_STALE_AROUND + 1)))
+    inside = [r for sent, r in residences if cycle_of(sent) in stalled]
+    outside = [r for sent, r in residences if cycle_of(sent) not in stalled]
     return Window(cycles=max(0, n - first), warmup_cycles=first,
                   overruns=sum(1 for k in range(first, n) if cycles[k].overran),
                   stale_events=events - host_stale, host_stalls=len(stalled), host_stale=host_stale,
-                  tallies=tallies)
+                  tallies=tallies, residence_max_ns=max(outside, default=None),
+                  residence_stalled_max_ns=max(inside, default=None))
+
+
+def merge_pacing(measured: Sequence[Pacing]) -> Pacing:
+    """Several buses' :class:`Pacing` as one (a step's)."""
+    out = Pacing()
+    for pacing in measured:
+        out.gaps += pacing.gaps
+        out.stretched += pacing.stretched
+        out.plans += pacing.plans
+        out.plans_stretched += pacing.plans_stretched
+        out.delay_ns = max(out.delay_ns, pacing.delay_ns)
+        out.gaps_ns.extend(pacing.gaps_ns)
+    return out
 
 
 def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
           load_ceilings: Mapping[str, float], sim_stats: Mapping[str, Any] | None = None, *,
-          baseline: Mapping[str, Any] | None = None, window: Window | None = None) -> None:
+          baseline: Mapping[str, Any] | None = None, window: Window | None = None,
+          pacing: Pacing | None = None) -> None:
     """Fill ``step`` in from an engine's snapshot (:meth:`canplug.app.App.snapshot`,
     at the end of the step's window) and judge it by ``criteria``, each bus's
     load against its entry in ``load_ceilings`` (100 % if absent).
@@ -384,7 +452,15 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
     ``baseline`` (:func:`counters`, at the start-up's end) are taken off the
     snapshot's (what they missed is :attr:`Step.startup_missed`). The
     simulator's counters (``sim_stats``), if given, add the firmware's drops
-    and the TX path's residence."""
+    and the TX path's residence; the executors' ``pacing`` (:func:`merge_pacing`),
+    if given, the gaps the host achieved (:attr:`Step.paced`: no criterion)."""
+    if pacing is not None and pacing.gaps:
+        step.pacing_gaps = pacing.gaps
+        step.pacing_slow_ratio = pacing.stretched / pacing.gaps
+        step.pacing_plans_slow_ratio = pacing.stretched_plan_ratio
+        for share, name in ((0.5, "pacing_gap_p50_us"), (0.9, "pacing_gap_p90_us")):
+            gap = pacing.gap_percentile_ns(share)
+            setattr(step, name, None if gap is None else round(gap / 1e3, 1))
     base = baseline if baseline is not None else {}
     base_loop: Mapping[str, Any] = base.get("loop", {})
     base_devices: Mapping[str, Any] = base.get("devices", {})
@@ -458,6 +534,11 @@ def judge(step: Step, snapshot: Mapping[str, Any], criteria: Criteria,
             longest = max(longest, int(stats.get("bus", {}).get("host_residence_max_ns", 0)))
         if longest:
             step.residence_max_us = longest / 1e3
+        if window is not None and window.residence_max_ns is not None:
+            # the host's stalls' frames apart: a catch-up's wait is not the TX path's
+            step.residence_max_us = window.residence_max_ns / 1e3
+            if window.residence_stalled_max_ns is not None:
+                step.residence_stalled_max_us = window.residence_stalled_max_ns / 1e3
     worst = step.worst_missed_ratio
     if worst is not None and worst > criteria.max_missed_ratio:
         step.failed.insert(0, "missed")
