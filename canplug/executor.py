@@ -134,7 +134,7 @@ class Pacing:
         self.delay_ns = delay_ns
         if len(self.gaps_ns) < _PACING_KEEP:
             self.gaps_ns.append(gap_ns)
-        if gap_ns - delay_ns > max(PACING_TOLERANCE_NS, PACING_TOLERANCE_SHARE * delay_ns):
+        if gap_ns - delay_ns > self.tolerance_ns(delay_ns):
             self.stretched += 1
             return True
         return False
