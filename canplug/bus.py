@@ -602,14 +602,22 @@ class CanBus:
             self._dispatch(handler, msg, self._clock.now_ns())
             return
         kept = pending.get(slot)
-        if kept is None:
+        if kept is None:  # the first of its kind in this drain (the common case: no call)
             pending[slot] = (handler, msg, token, 0)
             return
-        if kept[2] != token:  # its fault bits differ: the kept frame is seen first, in order
+        self._merge_kept(pending, slot, kept, handler, msg, token)
+
+    def _merge_kept(self, pending: _Pending, slot: Hashable,
+                    kept: tuple[RxHandler, can.Message, Hashable, int], handler: RxHandler,
+                    msg: can.Message, token: Hashable) -> None:
+        """A second frame of one kind in a drain (:meth:`_take`, :meth:`_take_masked`):
+        the newer kept, the older counted coalesced, unless their fault bits
+        (``token``) differ, when the kept frame is seen first, in order."""
+        if kept[2] != token:
             self._dispatch(kept[0], kept[1], self._clock.now_ns(), kept[3])
             pending[slot] = (handler, msg, token, 0)
             return
-        counters.coalesced += 1
+        self.counters.coalesced += 1
         stamp, before = msg.timestamp, kept[1].timestamp
         if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
             # reordered on its way in: the one kept is the newer
@@ -645,19 +653,10 @@ class CanBus:
             self._dispatch(handler, msg, self._clock.now_ns())
             return
         kept = pending.get(slot)
-        if kept is None:
+        if kept is None:  # the first of its kind in this drain (the common case: no call)
             pending[slot] = (handler, msg, token, 0)
             return
-        if kept[2] != token:  # its fault bits differ: the kept frame is seen first, in order
-            self._dispatch(kept[0], kept[1], self._clock.now_ns(), kept[3])
-            pending[slot] = (handler, msg, token, 0)
-            return
-        self.counters.coalesced += 1
-        stamp, before = msg.timestamp, kept[1].timestamp
-        if stamp and before and 0 < before - stamp <= CLOCK_STEP_S:
-            pending[slot] = (handler, kept[1], token, kept[3] + 1)  # the one kept is the newer
-            return
-        pending[slot] = (handler, msg, token, kept[3] + 1)
+        self._merge_kept(pending, slot, kept, handler, msg, token)
 
     # ---- RX thread mode ---------------------------------------------------
     def start_rx_thread(self) -> None:

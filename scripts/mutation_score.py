@@ -123,7 +123,7 @@ MUTANTS: tuple[Mutant, ...] = (
            "routing: frames of different streams on one shared id coalesced together", _BUS_TESTS),
     Mutant("flush-never", "bus.py", "        if kept[2] != token:", "        if False:",
            "CanBus: a frame whose fault bits changed coalesced away", _BUS_TESTS),
-    Mutant("coalesced-uncounted", "bus.py", "        counters.coalesced += 1\n        stamp, before",
+    Mutant("coalesced-uncounted", "bus.py", "        self.counters.coalesced += 1\n        stamp, before",
            "        stamp, before", "CanBus: a coalesced frame not counted", _BUS_TESTS),
     Mutant("drain-ignores-budget", "bus.py", "                if clock.now_ns() - start >= time_budget_ns:",
            "                if clock.now_ns() - start >= 10 * time_budget_ns:",
